@@ -1,0 +1,73 @@
+"""Validation helpers for the public boundary: shapes, dtypes and devices with messages that state the contract."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["as_index", "check_floating", "check_same_device", "check_shape", "check_tensor"]
+
+
+def check_tensor(x: object, name: str) -> Tensor:
+    """Raise TypeError unless ``x`` is a tensor; return it."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def check_shape(x: object, spec: str, name: str, dims: dict[str, int] | None = None) -> dict[str, int]:
+    """Check ``x`` against a shape spec such as ``"* N 3"`` or ``"B V H W"``.
+
+    Letters bind across calls sharing ``dims``; digits are fixed sizes; ``*`` (first only) matches any leading
+    dims; ``_`` matches any single size. Raises ValueError naming the argument, expected and actual shape.
+
+    Returns:
+        ``dims``, updated with the sizes bound here.
+    """
+    x = check_tensor(x, name)
+    dims = {} if dims is None else dims
+    tokens = spec.split()
+    lead = tokens[0] == "*"
+    fixed = tokens[1:] if lead else tokens
+    shape = tuple(x.shape)
+    ok = len(shape) >= len(fixed) if lead else len(shape) == len(fixed)
+    tail = shape[len(shape) - len(fixed) :] if ok else ()
+    bound: dict[str, int] = {}
+    if ok:
+        for tok, size in zip(fixed, tail):
+            if tok == "_":
+                continue
+            if tok.isdigit():
+                ok = ok and size == int(tok)
+                continue
+            want = dims.get(tok, bound.get(tok))
+            if want is not None and want != size:
+                ok = False
+            bound[tok] = size
+    if not ok:
+        parts = ["*"] if lead else []
+        for tok in fixed:
+            known = dims.get(tok)
+            parts.append(f"{tok}={known}" if known is not None else tok)
+        raise ValueError(f"{name}: expected shape ({', '.join(parts)}), got {shape}")
+    dims.update(bound)
+    return dims
+
+
+def check_floating(x: Tensor, name: str) -> None:
+    """Raise TypeError unless ``x`` has a floating dtype."""
+    if not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+
+
+def check_same_device(x: Tensor, ref: Tensor, name: str, ref_name: str) -> None:
+    """Raise ValueError unless ``x`` and ``ref`` are on the same device."""
+    if x.device != ref.device:
+        raise ValueError(f"{name}: expected device {ref.device} (that of {ref_name}), got {x.device}")
+
+
+def as_index(x: Tensor, name: str) -> Tensor:
+    """Return integer index tensor ``x`` as int64, raising TypeError for other dtypes."""
+    if x.dtype.is_floating_point or x.dtype == torch.bool or x.is_complex():
+        raise TypeError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
+    return x.long()

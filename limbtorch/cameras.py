@@ -1,0 +1,378 @@
+"""Calibrated multi-camera rigs: projection of world points into every view and back-projection of pixels to rays.
+
+Conventions (OpenCV): ``x_cam = R @ x_world + t``; +x right, +y down, +z forward; K in pixels, pixel centres at
+integer (u, v), so a view of size (H, W) spans u in [-0.5, W - 0.5] and v in [-0.5, H - 0.5]. Distortion is
+OpenCV's Brown-Conrady vector ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4]]])``; the skew entry
+``K[0, 1]`` is ignored, as in ``cv2.projectPoints``.
+
+This is the one module that talks to kornia's camera models (``kornia.geometry.camera``,
+``kornia.geometry.calibration``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from kornia.geometry.calibration import distort_points
+from kornia.geometry.camera import project_points
+from torch import Tensor
+
+from limbtorch._check import as_index, check_floating, check_same_device, check_shape, check_tensor
+
+__all__ = ["CameraRig", "look_at"]
+
+_DIST_SIZES = (4, 5, 8, 12)
+_MIN_DEPTH_M = 1e-6  # points closer than this to the camera plane are treated as behind it
+_RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
+_RADIUS_GRID_STEPS = 40_000
+_NEWTON_ITERS = 12
+_RAY_TOLERANCE_PX = 0.01  # a ray is valid when it reprojects onto its pixel this closely  # undistortion: Newton steps from the distorted point; quadratic convergence inside the fold
+
+
+@dataclass(frozen=True, eq=False)
+class CameraRig:
+    """V calibrated cameras.
+
+    Attributes:
+        K: (V, 3, 3) intrinsics, pixels.
+        dist: (V, P) OpenCV distortion, P in {5, 8, 12} (4 coefficients are padded with k3 = 0).
+        R: (V, 3, 3) world-to-camera rotations.
+        t: (V, 3) world-to-camera translations, metres.
+        image_size: (V, 2) int64, each camera's own (H, W) in pixels.
+        names: V camera names, in camera order.
+
+    Derived (not fields): ``valid_radius`` (V,), the normalised undistorted radius beyond which the radial
+    distortion folds back on itself (``inf`` when it never does within ~87 degrees); points beyond it are
+    never valid, since the polynomial would map them back into the image.
+    """
+
+    K: Tensor
+    dist: Tensor
+    R: Tensor
+    t: Tensor
+    image_size: Tensor
+    names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        dims: dict[str, int] = {}
+        check_shape(self.K, "V 3 3", "K", dims)
+        check_shape(self.dist, "V _", "dist", dims)
+        check_shape(self.R, "V 3 3", "R", dims)
+        check_shape(self.t, "V 3", "t", dims)
+        for name in ("dist", "R", "t"):
+            value = getattr(self, name)
+            check_floating(value, name)
+            check_same_device(value, self.K, name, "K")
+            if value.dtype != self.K.dtype:
+                raise TypeError(f"{name}: expected dtype {self.K.dtype} (that of K), got {value.dtype}")
+        check_floating(self.K, "K")
+        n_views = dims["V"]
+        if n_views < 1:
+            raise ValueError("K: expected at least one camera, got V=0")
+        if self.dist.shape[1] not in _DIST_SIZES:
+            raise ValueError(f"dist: expected {_DIST_SIZES} coefficients per camera, got {self.dist.shape[1]}")
+        if self.dist.shape[1] == 4:
+            object.__setattr__(self, "dist", torch.nn.functional.pad(self.dist, (0, 1)))
+        size = self.image_size
+        if not isinstance(size, Tensor):
+            size = torch.as_tensor(size, dtype=torch.int64)
+        size = size.to(device=self.K.device, dtype=torch.int64)
+        if size.shape == (2,):
+            size = size.expand(n_views, 2).clone()
+        check_shape(size, f"{n_views} 2", "image_size")
+        object.__setattr__(self, "image_size", size)
+        names = tuple(self.names) if self.names else tuple(f"cam{i}" for i in range(n_views))
+        if len(names) != n_views or len(set(names)) != n_views:
+            raise ValueError(f"names: expected {n_views} distinct camera names, got {names}")
+        object.__setattr__(self, "names", names)
+        self._validate_values()
+        object.__setattr__(self, "_sizes", tuple(tuple(int(v) for v in hw) for hw in size.cpu()))
+        object.__setattr__(self, "_valid_radius", _fold_radius(self.dist))
+
+    def _validate_values(self) -> None:
+        for name in ("K", "dist", "R", "t"):
+            if not torch.isfinite(getattr(self, name)).all():
+                raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        if (self.K[:, 0, 0] <= 0).any() or (self.K[:, 1, 1] <= 0).any():
+            raise ValueError(f"K: expected positive focal lengths, got fx={self.K[:, 0, 0].tolist()}, "
+                             f"fy={self.K[:, 1, 1].tolist()}")
+        eye = torch.eye(3, dtype=self.R.dtype, device=self.R.device)
+        orth = (self.R.transpose(1, 2) @ self.R - eye).flatten(1).norm(dim=1)
+        det = torch.linalg.det(self.R)
+        tol = 1e-4 if self.R.dtype == torch.float64 else 2e-4
+        if (orth > tol).any() or ((det - 1).abs() > tol).any():
+            raise ValueError(f"R: expected rotation matrices (R^T R = I, det = +1), got ||R^T R - I|| = "
+                             f"{orth.tolist()}, det = {det.tolist()}")
+        if (self.image_size <= 0).any():
+            raise ValueError(f"image_size: expected positive (H, W), got {self.image_size.tolist()}")
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_views(self) -> int:
+        """Number of cameras V."""
+        return self.K.shape[0]
+
+    def __len__(self) -> int:
+        return self.num_views
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the camera tensors."""
+        return self.K.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Floating dtype of the camera tensors."""
+        return self.K.dtype
+
+    @property
+    def sizes(self) -> tuple[tuple[int, int], ...]:
+        """Each camera's (H, W), as Python ints."""
+        return self._sizes  # type: ignore[attr-defined]
+
+    @property
+    def max_image_size(self) -> tuple[int, int]:
+        """(H, W) of the padded frame that holds every camera's image."""
+        return max(h for h, _ in self.sizes), max(w for _, w in self.sizes)
+
+    @property
+    def valid_radius(self) -> Tensor:
+        """(V,) normalised undistorted radius where the distortion stops being monotonic (inf if never)."""
+        return self._valid_radius.to(self.K)  # type: ignore[attr-defined]
+
+    @property
+    def centers(self) -> Tensor:
+        """(V, 3) camera centres in the world frame, metres: ``-R^T t``."""
+        return -(self.R.transpose(1, 2) @ self.t[..., None])[..., 0]
+
+    # ------------------------------------------------------------------ geometry
+    def project(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Project world points into every view.
+
+        Args:
+            points: (*, N, 3) world frame, metres; dtype and device of the rig.
+
+        Returns:
+            pixels: (*, V, N, 2) distorted pixel coordinates (u = column, v = row).
+            depth: (*, V, N) z in each camera frame, metres.
+            valid: (*, V, N) bool: in front of the camera, inside the distortion's monotonic radius, and
+                inside that camera's own image.
+        """
+        check_shape(points, "* N 3", "points")
+        self._check_operand(points, "points")
+        x_cam = torch.einsum("vij,...nj->...vni", self.R, points) + self.t[:, None, :]  # (*, V, N, 3)
+        depth = x_cam[..., 2]  # (*, V, N)
+        in_front = depth > _MIN_DEPTH_M
+        safe = torch.where(in_front[..., None], x_cam, x_cam.new_tensor([0.0, 0.0, 1.0]))
+        eye = torch.eye(3, dtype=points.dtype, device=points.device)
+        xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates
+        radius2 = xy_norm.square().sum(-1)  # (*, V, N)
+        pixels = distort_points(xy_norm, self.K, self.dist, eye)  # (*, V, N, 2)
+        return pixels, depth, in_front & (radius2 <= self.valid_radius[:, None].square()) & self._inside(pixels)
+
+    def inside(self, pixels: Tensor) -> Tensor:
+        """Whether pixels lie inside each camera's own image.
+
+        Args:
+            pixels: (*, V, N, 2) pixel coordinates (u, v).
+
+        Returns:
+            (*, V, N) bool.
+        """
+        check_shape(pixels, f"* {self.num_views} N 2", "pixels")
+        return self._inside(pixels)
+
+    def _inside(self, pixels: Tensor) -> Tensor:
+        hw = self.image_size.to(pixels.dtype)[:, None, :]  # (V, 1, 2)
+        u, v = pixels[..., 0], pixels[..., 1]
+        return (u >= -0.5) & (v >= -0.5) & (u <= hw[..., 1] - 0.5) & (v <= hw[..., 0] - 0.5)
+
+    def rays(self, view: Tensor, pixels: Tensor, *, return_valid: bool = False
+             ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+        """Back-project pixels to world rays, undoing lens distortion.
+
+        Pixels beyond the distortion's fold (strong barrel models often fold before the image corners, so no
+        point in front of the camera projects there) get the ray at the fold radius, the nearest the model can
+        reach, and are flagged by ``return_valid``.
+
+        Args:
+            view: (N,) int64 camera index of each pixel.
+            pixels: (N, 2) distorted pixel coordinates (u, v) in that camera.
+            return_valid: also return whether each ray reprojects onto its pixel (within 0.01 px).
+
+        Returns:
+            origins: (N, 3) camera centres, world frame, metres.
+            directions: (N, 3) unit ray directions, world frame.
+            valid: (N,) bool, only with ``return_valid``.
+        """
+        dims = check_shape(view, "N", "view")
+        check_shape(pixels, "N 2", "pixels", dims)
+        view = as_index(view, "view")
+        self._check_operand(pixels, "pixels")
+        check_same_device(view, pixels, "view", "pixels")
+        if view.numel() and ((view < 0) | (view >= self.num_views)).any():
+            raise ValueError(f"view: expected camera indices in [0, {self.num_views}), got out-of-range values")
+        xy, residual_px = self._undistort(view, pixels)  # (N, 2) normalised, (N,)
+        d_cam = torch.cat([xy, torch.ones_like(xy[:, :1])], dim=-1)  # (N, 3)
+        d_world = torch.einsum("nji,nj->ni", self.R[view], d_cam)  # R^T d, (N, 3)
+        origins, directions = self.centers[view], torch.nn.functional.normalize(d_world, dim=-1)
+        if return_valid:
+            return origins, directions, residual_px <= _RAY_TOLERANCE_PX
+        return origins, directions
+
+    def undistort(self, view: Tensor, pixels: Tensor) -> Tensor:
+        """Undistorted normalised image coordinates of pixels (the inverse of ``project``'s lens model).
+
+        Newton's method on the forward Brown-Conrady model with its analytic Jacobian, started at the distorted
+        point and kept inside the monotonic radius, so it converges where kornia's fixed-point
+        ``undistort_points`` cycles (kornia issue #4285).
+
+        Args:
+            view: (N,) int64 camera index of each pixel.
+            pixels: (N, 2) distorted pixel coordinates.
+
+        Returns:
+            (N, 2) normalised coordinates ``(x/z, y/z)`` in the camera frame.
+        """
+        dims = check_shape(as_index(check_tensor(view, "view"), "view"), "N", "view")
+        check_shape(pixels, "N 2", "pixels", dims)
+        self._check_operand(pixels, "pixels")
+        return self._undistort(as_index(view, "view"), pixels)[0]
+
+    def _undistort(self, view: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
+        """Newton undistortion; returns (N, 2) normalised points and (N,) reprojection residual in pixels."""
+        K, dist = self.K[view], self.dist[view]  # (N, 3, 3), (N, P)
+        f, c = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1), K[:, :2, 2]  # (N, 2)
+        target = (pixels - c) / f  # (N, 2) distorted normalised coordinates
+        r_max = self.valid_radius[view][:, None] * (1 - 1e-6)  # (N, 1)
+        xy = target
+        for _ in range(_NEWTON_ITERS):
+            value, jac = _distort_with_jacobian(xy, dist)  # (N, 2), (N, 2, 2)
+            step = torch.linalg.solve(jac, (value - target)[..., None])[..., 0]  # (N, 2)
+            xy = xy - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+            radius = xy.norm(dim=-1, keepdim=True)
+            xy = xy * torch.clamp(r_max / radius.clamp_min(1e-30), max=1.0)
+        residual = (_distort_with_jacobian(xy, dist)[0] - target) * f  # (N, 2) pixels
+        return xy, residual.norm(dim=-1)
+
+    def _check_operand(self, x: Tensor, name: str) -> None:
+        check_tensor(x, name)
+        check_same_device(x, self.K, name, "the rig")
+        if x.dtype != self.dtype:
+            raise TypeError(f"{name}: expected dtype {self.dtype} (that of the rig), got {x.dtype}")
+
+    # ------------------------------------------------------------------ conversions
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> CameraRig:
+        """A copy on ``device`` with floating tensors cast to ``dtype`` (either may be None: unchanged)."""
+        def cast(x: Tensor) -> Tensor:
+            return x.to(device=device, dtype=dtype)
+
+        return CameraRig(cast(self.K), cast(self.dist), cast(self.R), cast(self.t),
+                         self.image_size.to(device=device), self.names)
+
+    def select(self, views: list[int] | Tensor) -> CameraRig:
+        """A rig of the given cameras, in the given order."""
+        idx = torch.as_tensor(views, dtype=torch.int64, device=self.device)
+        return CameraRig(self.K[idx], self.dist[idx], self.R[idx], self.t[idx], self.image_size[idx],
+                         tuple(self.names[int(i)] for i in idx.cpu()))
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """Flat dict of tensors (names as UTF-8 JSON bytes), for safetensors."""
+        names = torch.frombuffer(bytearray(json.dumps(list(self.names)).encode()), dtype=torch.uint8)
+        return {"K": self.K, "dist": self.dist, "R": self.R, "t": self.t, "image_size": self.image_size,
+                "names_json": names.clone()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor]) -> CameraRig:
+        """Inverse of ``state_dict``; raises ValueError on a missing key."""
+        missing = {"K", "dist", "R", "t", "image_size", "names_json"} - set(state)
+        if missing:
+            raise ValueError(f"state: missing camera keys {sorted(missing)}")
+        names = tuple(json.loads(bytes(state["names_json"].cpu().tolist()).decode()))
+        return cls(state["K"], state["dist"], state["R"], state["t"], state["image_size"], names)
+
+    @classmethod
+    def from_arrays(cls, K: Any, dist: Any, R: Any, t: Any, image_size: Any,
+                    names: list[str] | tuple[str, ...] | None = None, *,
+                    dtype: torch.dtype = torch.float64) -> CameraRig:
+        """Build a rig from array-likes (numpy, lists) of the field shapes; ``dist`` may be ragged per camera."""
+        dist_rows = [list(map(float, torch.as_tensor(d, dtype=torch.float64).flatten())) for d in dist]
+        width = max(max(len(d) for d in dist_rows), 5)
+        width = next((n for n in _DIST_SIZES if n >= width), width)
+        padded = [d + [0.0] * (width - len(d)) for d in dist_rows]
+        return cls(torch.as_tensor(K, dtype=dtype).reshape(-1, 3, 3), torch.tensor(padded, dtype=dtype),
+                   torch.as_tensor(R, dtype=dtype).reshape(-1, 3, 3), torch.as_tensor(t, dtype=dtype).reshape(-1, 3),
+                   torch.as_tensor(image_size, dtype=torch.int64), tuple(names or ()))
+
+    def __repr__(self) -> str:
+        return f"CameraRig(V={self.num_views}, names={self.names}, sizes={self.sizes}, dtype={self.dtype})"
+
+
+def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV extrinsics of cameras at ``eye`` looking at ``target``.
+
+    Args:
+        eye: (V, 3) camera centres, world frame, metres.
+        target: (V, 3) points each camera looks at.
+        up: (3,) world up direction (image rows run against it).
+
+    Returns:
+        R: (V, 3, 3), t: (V, 3) with ``x_cam = R @ x_world + t``.
+    """
+    z = torch.nn.functional.normalize(target - eye, dim=-1)  # (V, 3) forward
+    x = torch.nn.functional.normalize(torch.linalg.cross(z, -up.expand_as(z)), dim=-1)  # right
+    y = torch.linalg.cross(z, x)  # down
+    R = torch.stack([x, y, z], dim=1)  # (V, 3, 3)
+    return R, -(R @ eye[..., None])[..., 0]
+
+
+def _distort_with_jacobian(xy: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
+    """Brown-Conrady distortion of normalised points and its 2x2 Jacobian.
+
+    The same model as ``kornia.geometry.calibration.distort_points`` (without sensor tilt).
+
+    Args:
+        xy: (N, 2) undistorted normalised coordinates.
+        dist: (N, P) coefficients, P in {5, 8, 12}.
+
+    Returns:
+        (N, 2) distorted normalised coordinates and (N, 2, 2) d(distorted)/d(xy).
+    """
+    c = torch.nn.functional.pad(dist, (0, 12 - dist.shape[-1])).unbind(-1)
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = c
+    x, y = xy.unbind(-1)
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    g = num / den
+    dg = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
+    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+    sx, sy = s1 + 2 * s2 * r2, s3 + 2 * s4 * r2
+    j00 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x + 2 * x * sx
+    j01 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * y * sx
+    j10 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * x * sy
+    j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
+    jac = torch.stack([torch.stack([j00, j01], -1), torch.stack([j10, j11], -1)], -2)  # (N, 2, 2)
+    return torch.stack([xd, yd], -1), jac
+
+
+def _fold_radius(dist: Tensor) -> Tensor:
+    """(V,) first normalised radius r where d/dr [r g(r^2)] <= 0 (the radial model folds), inf if none."""
+    d = torch.nn.functional.pad(dist.detach().to(torch.float64), (0, 12 - dist.shape[-1]))
+    r = torch.linspace(0.0, _RADIUS_GRID_MAX, _RADIUS_GRID_STEPS + 1, dtype=torch.float64, device=d.device)
+    r = r[1:]  # (S,)
+    zeros = torch.zeros_like(r)
+    xy = torch.stack([r, zeros], -1).expand(d.shape[0], -1, -1)  # (V, S, 2) along the x axis
+    radial = d.clone()
+    radial[:, 2:4] = 0  # tangential and thin prism do not decide the fold
+    radial[:, 8:] = 0
+    _, jac = _distort_with_jacobian(xy.reshape(-1, 2), radial.repeat_interleave(r.numel(), 0))
+    slope = jac[:, 0, 0].reshape(d.shape[0], -1)  # (V, S) d r_d / d r along a ray
+    folds = slope <= 0
+    first = torch.where(folds.any(1), folds.float().argmax(1), torch.full_like(folds[:, 0], -1, dtype=torch.long))
+    prev = r[(first - 1).clamp_min(0)]
+    return torch.where(first > 0, prev, torch.where(first == 0, r.new_zeros(()), r.new_tensor(float("inf"))))
