@@ -34,7 +34,7 @@ def check_shape(x: object, spec: str, name: str, dims: dict[str, int] | None = N
     tail = shape[len(shape) - len(fixed) :] if ok else ()
     bound: dict[str, int] = {}
     if ok:
-        for tok, size in zip(fixed, tail):
+        for tok, size in zip(fixed, tail, strict=True):
             if tok == "_":
                 continue
             if tok.isdigit():

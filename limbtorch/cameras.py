@@ -28,8 +28,8 @@ _DIST_SIZES = (4, 5, 8, 12)
 _MIN_DEPTH_M = 1e-6  # points closer than this to the camera plane are treated as behind it
 _RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
 _RADIUS_GRID_STEPS = 40_000
-_NEWTON_ITERS = 12
-_RAY_TOLERANCE_PX = 0.01  # a ray is valid when it reprojects onto its pixel this closely  # undistortion: Newton steps from the distorted point; quadratic convergence inside the fold
+_NEWTON_ITERS = 12  # undistortion: Newton steps from the distorted point; quadratic convergence inside the fold
+_RAY_TOLERANCE_PX = 0.01  # a ray is valid when it reprojects onto its pixel this closely
 
 
 @dataclass(frozen=True, eq=False)
