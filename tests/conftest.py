@@ -1,0 +1,42 @@
+"""Shared fixtures: devices (cpu, plus cuda when available), dtypes, data paths, tolerance-aware assert_close."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+_DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=_DEVICES)
+def device(request: pytest.FixtureRequest) -> torch.device:
+    """Every available device."""
+    return torch.device(request.param)
+
+
+@pytest.fixture(params=[torch.float32, torch.float64], ids=["f32", "f64"])
+def dtype(request: pytest.FixtureRequest) -> torch.dtype:
+    """Both floating dtypes."""
+    return request.param
+
+
+def data_path(*parts: str) -> Path:
+    """A path under ../shared/data, skipping the test with a reason when it is absent."""
+    path = DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"development data not found at {path} (../shared/data beside the repository)")
+    return path
+
+
+def assert_close(actual: torch.Tensor, expected: torch.Tensor, *, rtol: float | None = None,
+                 atol: float | None = None) -> None:
+    """torch.testing.assert_close with tolerances picked by dtype (float32 looser than float64)."""
+    if actual.dtype == torch.float64 and rtol is None and atol is None:
+        rtol, atol = 1e-9, 1e-9
+    elif rtol is None and atol is None:
+        rtol, atol = 1e-4, 1e-4
+    torch.testing.assert_close(actual, expected.to(actual), rtol=rtol, atol=atol)
