@@ -1,0 +1,86 @@
+"""The benchmark harness runs a tiny fake benchmark package into a temporary results dir (no timings asserted)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from benchmarks import harness
+
+_TINY = '''
+from benchmarks.harness import Case, Metric
+
+def cases(quick):
+    data = list(range(100))
+    return [
+        Case("tiny", "sum_ref", lambda: sum(data), params={"n": 100}, items=100),
+        Case("tiny", "sorted", lambda: sorted(data), params={"n": 100}, reference="sum_ref", items=100),
+        Case("tiny", "fixed", lambda: max(data), reference="sum_ref", repeats=5),
+        Case("tiny", "boom", lambda: 1 / 0),
+        Metric("tiny", "accuracy", lambda: {"acc": 0.5, "note": "ok"}, params={"seed": 0}),
+    ]
+'''
+
+
+@pytest.fixture
+def fake_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    name = f"fakebench_{tmp_path.name.replace('-', '_')}"
+    pkg = tmp_path / "src" / name
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "bm_tiny.py").write_text(textwrap.dedent(_TINY))
+    (pkg / "bm_broken.py").write_text("raise RuntimeError('broken on purpose')\n")
+    (pkg / "bm_badref.py").write_text("from benchmarks.harness import Case\n"
+                                      "def cases(quick):\n    return [Case('badref', 'a', int, reference='nope')]\n")
+    (pkg / "helper.py").write_text("")  # not a bm_ module: not a group
+    monkeypatch.syspath_prepend(str(tmp_path / "src"))
+    yield name
+    for mod in [m for m in sys.modules if m == name or m.startswith(name + ".")]:
+        del sys.modules[mod]
+
+
+def test_discover_lists_bm_modules(fake_package: str) -> None:
+    assert harness.discover(fake_package) == ["badref", "broken", "tiny"]
+
+
+def test_run_writes_json_and_markdown(fake_package: str, tmp_path: Path) -> None:
+    results, md = tmp_path / "out" / "results", tmp_path / "out" / "RESULTS.md"
+    results.mkdir(parents=True)
+    (results / "old.json").write_text(json.dumps({"group": "old", "command": "python -m benchmarks old",
+                                                  "environment": {}, "results": []}))
+    logs: list[str] = []
+    rc = harness.run_groups(["tiny", "broken", "badref"], quick=True, results_dir=results, markdown_path=md,
+                            package=fake_package, command="python -m benchmarks --quick", log=logs.append)
+    assert rc == 1  # the broken module and the failing case make the run fail, after the others ran
+    assert "broken on purpose" in "\n".join(logs) and "nope" in "\n".join(logs)
+    assert not (results / "broken.json").exists() and not (results / "badref.json").exists()
+    data = json.loads((results / "tiny.json").read_text())
+    assert data["group"] == "tiny" and data["quick"] is True and data["command"] == "python -m benchmarks --quick"
+    env = data["environment"]
+    for key in ("platform", "cpu", "cores", "python", "torch", "kornia", "numpy", "opencv", "torch_threads",
+                "device", "git_commit", "git_dirty", "date"):
+        assert key in env
+    by_name = {r["name"]: r for r in data["results"]}
+    assert list(by_name) == ["sum_ref", "sorted", "fixed", "boom", "accuracy"]
+    ref, srt, fixed = by_name["sum_ref"], by_name["sorted"], by_name["fixed"]
+    assert ref["median_ms"] > 0 and ref["iqr_ms"] >= 0 and ref["throughput_per_s"] > 0
+    assert srt["ratio"] == pytest.approx(srt["median_ms"] / ref["median_ms"])
+    assert fixed["measurements"] == 3 and fixed["number_per_run"] == 1  # --quick caps fixed repeats at 3
+    assert "ZeroDivisionError" in by_name["boom"]["error"]
+    assert by_name["accuracy"]["values"] == {"acc": 0.5, "note": "ok"}
+    text = md.read_text()
+    assert "## tiny" in text and "## old" in text  # regenerated from every JSON file present
+    assert "| sorted | n=100 |" in text and "× sum_ref" in text and "acc=0.5" in text and "failed:" in text
+    assert "Command: `python -m benchmarks --quick`" in text
+
+
+def test_main_rejects_unknown_group(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        harness.main(["no_such_group"])
+    assert info.value.code == 2
+    assert "no_such_group" in capsys.readouterr().err
