@@ -1,0 +1,133 @@
+"""Multi-view eigen models (PCA) and their Gaussian log-likelihood: DIFS + DFFS (Moghaddam & Pentland 1995).
+
+With x~ = x - mu, y_i = phi_i^T x~ (i <= M), residual eps^2 = ||x~||^2 - sum y_i^2 and
+rho = (1 / (D - M)) sum_{i > M} lambda_i (the mean of all D - M discarded eigenvalues, zeros included):
+
+    log P(x | Omega) = -1/2 (sum_i y_i^2 / lambda_i + eps^2 / rho) - 1/2 sum_i log lambda_i
+                       - (D - M)/2 log rho - D/2 log 2 pi
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_floating, check_shape, check_tensor
+
+__all__ = ["EigenModel", "log_likelihood_ratio"]
+
+_RHO_FLOOR = 1e-12  # keeps rho positive when the data span the whole space (D - M residual variance zero)
+
+
+@dataclass(frozen=True)
+class EigenModel:
+    """A PCA subspace with the Gaussian density of Moghaddam & Pentland.
+
+    mean: (D,) data mean.
+    basis: (D, M) orthonormal principal directions phi, by decreasing eigenvalue.
+    eigenvalues: (M,) lambda_1 >= ... >= lambda_M > 0 (sample covariance, N - 1 normalisation).
+    rho: () mean of the D - M discarded eigenvalues.
+    """
+
+    mean: Tensor
+    basis: Tensor
+    eigenvalues: Tensor
+    rho: Tensor
+
+    @classmethod
+    def fit(cls, data: Tensor, *, explained_variance: float = 0.8, max_components: int | None = None) -> EigenModel:
+        """Fit by SVD of the centred data, in float64; keep the first M components explaining the variance.
+
+        Args:
+            data: (N, D) samples, N >= 2.
+            explained_variance: keep the smallest M whose eigenvalues sum to at least this share of the total.
+            max_components: optional cap on M.
+
+        Returns:
+            The model, in the dtype of ``data``.
+
+        References:
+            Moghaddam, Pentland. Probabilistic Visual Learning for Object Detection. ICCV 1995.
+        """
+        check_shape(data, "N D", "data")
+        check_floating(data, "data")
+        n, d = data.shape
+        if n < 2:
+            raise ValueError(f"data: expected at least 2 samples, got N={n}")
+        if not 0 < explained_variance <= 1:
+            raise ValueError(f"explained_variance: expected a share in (0, 1], got {explained_variance}")
+        if not torch.isfinite(data).all():
+            raise ValueError("data: expected finite values, got NaN or inf")
+        x = data.double()
+        mean = x.mean(0)
+        _, s, vh = torch.linalg.svd(x - mean, full_matrices=False)  # s (min(N, D),), vh (min(N, D), D)
+        lam = s.square() / (n - 1)  # (min(N, D),) eigenvalues, the rest are zero
+        total = lam.sum()
+        if total <= 0:
+            raise ValueError("data: all samples are identical; an eigen model needs variation")
+        share = torch.cumsum(lam, 0) / total
+        m = int((share < explained_variance - 1e-12).sum()) + 1
+        m = min(m, int((lam > 0).sum()), d - 1 if d > 1 else 1)
+        if max_components is not None:
+            m = max(1, min(m, int(max_components)))
+        rho = ((total - lam[:m].sum()) / (d - m)).clamp_min(_RHO_FLOOR) if d > m else lam.new_tensor(_RHO_FLOOR)
+        dt = data.dtype
+        return cls(mean.to(dt), vh[:m].T.contiguous().to(dt), lam[:m].to(dt), rho.to(dt))
+
+    @property
+    def dim(self) -> int:
+        """Data dimension D."""
+        return self.mean.shape[0]
+
+    @property
+    def num_components(self) -> int:
+        """Number of principal components M."""
+        return self.eigenvalues.shape[0]
+
+    def coefficients(self, x: Tensor) -> Tensor:
+        """(*, M) projections y = phi^T (x - mu) of (*, D) vectors."""
+        return (x - self.mean) @ self.basis
+
+    def distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """DIFS (*,) = sum y_i^2 / lambda_i and DFFS (*,) = eps^2 of (*, D) vectors."""
+        centred = x - self.mean  # (*, D)
+        y = centred @ self.basis  # (*, M)
+        difs = (y.square() / self.eigenvalues).sum(-1)
+        dffs = (centred.square().sum(-1) - y.square().sum(-1)).clamp_min(0)
+        return difs, dffs
+
+    def log_likelihood(self, x: Tensor) -> Tensor:
+        """(*,) log P(x | model) of (*, D) vectors (module docstring)."""
+        check_tensor(x, "x")
+        if x.shape[-1] != self.dim:
+            raise ValueError(f"x: expected last dimension D={self.dim}, got shape {tuple(x.shape)}")
+        difs, dffs = self.distances(x.to(self.mean.dtype))
+        d, m = self.dim, self.num_components
+        const = (-0.5 * self.eigenvalues.log().sum() - 0.5 * (d - m) * self.rho.log()
+                 - 0.5 * d * math.log(2 * math.pi))
+        return -0.5 * (difs + dffs / self.rho) + const
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> EigenModel:
+        """A copy on ``device`` / in ``dtype``."""
+        return EigenModel(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.eigenvalues,
+                                                                         self.rho)))
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """Flat dict of tensors."""
+        return {"mean": self.mean, "basis": self.basis, "eigenvalues": self.eigenvalues, "rho": self.rho}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor]) -> EigenModel:
+        """Inverse of ``state_dict``."""
+        missing = {"mean", "basis", "eigenvalues", "rho"} - set(state)
+        if missing:
+            raise ValueError(f"state: missing eigen model keys {sorted(missing)}")
+        return cls(state["mean"], state["basis"], state["eigenvalues"], state["rho"])
+
+
+def log_likelihood_ratio(x: Tensor, limb: EigenModel, background: EigenModel) -> Tensor:
+    """(*,) log P(x | limb) - log P(x | background) of (*, D) vectors (Bhatia et al. 2004, Eq. 9, in logs)."""
+    return limb.log_likelihood(x) - background.log_likelihood(x)

@@ -1,0 +1,116 @@
+"""EigenModel: PCA fit, DIFS/DFFS, rho and log-likelihood against float64 numpy references."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from limbtorch.eigen import EigenModel, log_likelihood_ratio
+
+
+def _data(n: int = 200, d: int = 12, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(d, d, generator=g, dtype=torch.float64) * torch.logspace(0, -2, d, dtype=torch.float64)
+    return torch.randn(n, d, generator=g, dtype=torch.float64) @ mix.T + 3.0
+
+
+def _numpy_log_likelihood(x: np.ndarray, data: np.ndarray, m: int) -> np.ndarray:
+    """PAPER.md's formula, written out in float64 numpy from an eigendecomposition of the covariance."""
+    mu = data.mean(0)
+    cov = np.cov(data, rowvar=False)
+    lam, phi = np.linalg.eigh(cov)
+    lam, phi = lam[::-1], phi[:, ::-1]
+    d = data.shape[1]
+    rho = lam[m:].sum() / (d - m)
+    xc = x - mu
+    y = xc @ phi[:, :m]
+    difs = (y**2 / lam[:m]).sum(-1)
+    eps2 = (xc**2).sum(-1) - (y**2).sum(-1)
+    return (-0.5 * (difs + eps2 / rho) - 0.5 * np.log(lam[:m]).sum() - 0.5 * (d - m) * np.log(rho)
+            - 0.5 * d * np.log(2 * np.pi))
+
+
+def test_log_likelihood_matches_numpy_reference():
+    data = _data()
+    model = EigenModel.fit(data, explained_variance=0.8)
+    x = _data(n=30, seed=1)
+    expected = _numpy_log_likelihood(x.numpy(), data.numpy(), model.num_components)
+    np.testing.assert_allclose(model.log_likelihood(x).numpy(), expected, rtol=1e-9, atol=1e-8)
+
+
+def test_full_rank_reduces_to_exact_gaussian():
+    # With M = D - 1, rho is the last eigenvalue, so DIFS + DFFS / rho is the exact Mahalanobis distance under
+    # the sample covariance and log P is the exact multivariate normal log density.
+    data = _data(d=6)
+    model = EigenModel.fit(data, explained_variance=1.0)
+    assert model.num_components == 5
+    x = _data(n=20, d=6, seed=2)
+    mu, cov = data.mean(0), torch.cov(data.T)
+    diff = x - mu
+    maha = (diff @ torch.linalg.inv(cov) * diff).sum(-1)
+    difs, dffs = model.distances(x)
+    torch.testing.assert_close(difs + dffs / model.rho, maha, rtol=1e-9, atol=1e-9)
+    exact = torch.distributions.MultivariateNormal(mu, cov).log_prob(x)
+    torch.testing.assert_close(model.log_likelihood(x), exact, rtol=1e-9, atol=1e-9)
+
+
+def test_components_by_explained_variance():
+    data = _data()
+    lam = torch.linalg.eigvalsh(torch.cov(data.T)).flip(0)
+    share = torch.cumsum(lam, 0) / lam.sum()
+    for target in (0.5, 0.8, 0.95):
+        m = EigenModel.fit(data, explained_variance=target).num_components
+        assert share[m - 1] >= target - 1e-12 and (m == 1 or share[m - 2] < target)
+
+
+def test_rho_counts_zero_eigenvalues():
+    # N = 5 samples in D = 40: 36 eigenvalues are exactly zero and must enter rho's denominator.
+    data = _data(n=5, d=40)
+    model = EigenModel.fit(data, explained_variance=0.5)
+    lam = torch.linalg.svdvals(data - data.mean(0)).square() / 4
+    expected = lam[model.num_components :].sum() / (40 - model.num_components)
+    torch.testing.assert_close(model.rho, expected)
+
+
+def test_ratio_prefers_own_class():
+    limb, other = _data(seed=0), _data(seed=5) + 2.0
+    ratio = log_likelihood_ratio(torch.cat([limb[:10], other[:10]]), EigenModel.fit(limb), EigenModel.fit(other))
+    assert (ratio[:10] > 0).all() and (ratio[10:] < 0).all()
+
+
+def test_float32_and_state_roundtrip():
+    data = _data().float()
+    model = EigenModel.fit(data)
+    assert model.mean.dtype == torch.float32
+    again = EigenModel.from_state_dict(model.state_dict())
+    torch.testing.assert_close(again.log_likelihood(data), model.log_likelihood(data))
+    assert torch.isfinite(model.to(dtype=torch.float64).log_likelihood(data.double())).all()
+
+
+def test_gradcheck_log_likelihood():
+    model = EigenModel.fit(_data(d=5))
+    x = _data(n=3, d=5, seed=3).requires_grad_()
+    assert torch.autograd.gradcheck(model.log_likelihood, (x,))
+
+
+@pytest.mark.parametrize(("data", "match"), [
+    (torch.zeros(1, 4), "at least 2"),
+    (torch.zeros(4), "data"),
+    (torch.ones(5, 3), "identical"),
+    (torch.full((5, 3), math.nan), "finite"),
+])
+def test_fit_rejects_bad_data(data, match):
+    with pytest.raises(ValueError, match=match):
+        EigenModel.fit(data)
+
+
+def test_bad_arguments():
+    with pytest.raises(TypeError, match="data"):
+        EigenModel.fit(torch.ones(5, 3, dtype=torch.int64))
+    with pytest.raises(ValueError, match="explained_variance"):
+        EigenModel.fit(_data(), explained_variance=1.5)
+    with pytest.raises(ValueError, match="x"):
+        EigenModel.fit(_data()).log_likelihood(torch.zeros(3, 5, dtype=torch.float64))

@@ -1,0 +1,52 @@
+"""Nearest-neighbour pose lookup against a brute-force float64 loop."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from limbtorch.pose import PoseTable, nearest_pose
+
+
+def _table(m: int = 50, j: int = 6, seed: int = 0) -> PoseTable:
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.nn.functional.normalize(torch.randn(m, 3, generator=g, dtype=torch.float64), dim=-1)
+    return PoseTable(torch.randn(m, j, generator=g, dtype=torch.float64), axis,
+                     torch.eye(3, dtype=torch.float64).expand(m, 3, 3).clone(), torch.zeros(m, 3, dtype=torch.float64),
+                     torch.arange(m) * 2)
+
+
+def test_nearest_matches_loop():
+    table = _table()
+    g = torch.Generator().manual_seed(1)
+    query = torch.randn(4, 7, 6, generator=g, dtype=torch.float64)
+    idx = nearest_pose(query, table)
+    assert idx.shape == (4, 7) and idx.dtype == torch.int64
+    for q, i in zip(query.reshape(-1, 6), idx.flatten(), strict=True):
+        best = min(range(50), key=lambda m: float(((q - table.coefficients[m]) ** 2).sum()))
+        assert int(i) == best
+
+
+def test_nearest_is_exact_for_close_points():
+    # Far from the origin, nearly equal points: the matmul form of cdist (pytorch #42479) can pick the wrong one.
+    base = torch.full((1, 64), 1000.0, dtype=torch.float32)
+    coeffs = torch.cat([base, base + 1e-2, base + 2e-2])
+    table = PoseTable(coeffs, torch.zeros(3, 3), torch.eye(3).expand(3, 3, 3).clone(), torch.zeros(3, 3),
+                      torch.arange(3))
+    assert nearest_pose(base + 1.1e-2, table).item() == 1
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="coefficients"):
+        nearest_pose(torch.zeros(3, 5, dtype=torch.float64), _table())
+    with pytest.raises(ValueError, match="axis"):
+        PoseTable(torch.zeros(4, 2), torch.zeros(3, 3), torch.zeros(4, 3, 3), torch.zeros(4, 3), torch.arange(4))
+    with pytest.raises(ValueError, match="at least one"):
+        PoseTable(torch.zeros(0, 2), torch.zeros(0, 3), torch.zeros(0, 3, 3), torch.zeros(0, 3),
+                  torch.zeros(0, dtype=torch.int64))
+
+
+def test_state_roundtrip():
+    table = _table()
+    again = PoseTable.from_state_dict(table.state_dict())
+    assert torch.equal(again.coefficients, table.coefficients) and torch.equal(again.frame, table.frame)
