@@ -48,7 +48,7 @@ def to_float_images(frames: Tensor, *, grey: bool = True) -> Tensor:
     return images
 
 
-def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float],
+def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
                   size_px: tuple[int, int]) -> Crops:
     """Sample an h x w crop of every view around the projection of every point.
 
@@ -56,7 +56,8 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
         images: (B, V, C, H, W) float images in [0, 1] (padded to ``rig.max_image_size``).
         rig: the V cameras, same device; its dtype is used for the projection.
         points: (B, N, 3) world frame, metres.
-        extent_m: (height_m, width_m) of the crop at the point's depth.
+        extent_m: (height_m, width_m) of the crop at the point's depth, or an (N, 2) tensor of one extent per
+            point (so the crops of several limbs come from one call).
         size_px: (h, w) samples per crop.
 
     Returns:
@@ -73,23 +74,26 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
     check_same_device(images, points, "images", "points")
     if (dims["H"], dims["W"]) != rig.max_image_size:
         raise ValueError(f"images: expected (H, W) = {rig.max_image_size} (the rig's), got {(dims['H'], dims['W'])}")
-    height_m, width_m = (float(e) for e in extent_m)
+    if isinstance(extent_m, Tensor):
+        check_shape(extent_m, "N 2", "extent_m", dims)
+        extent = extent_m.to(device=points.device, dtype=rig.dtype)
+    else:
+        extent = points.new_tensor([float(e) for e in extent_m], dtype=rig.dtype)
     h, w = (int(s) for s in size_px)
-    if height_m <= 0 or width_m <= 0:
+    if not (extent > 0).all():
         raise ValueError(f"extent_m: expected positive (height_m, width_m), got {extent_m}")
     if h < 2 or w < 2:
         raise ValueError(f"size_px: expected (h, w) of at least 2 samples each, got {size_px}")
-    return _sample(images, rig, points.to(rig.dtype), (height_m, width_m), (h, w))
+    return _sample(images, rig, points.to(rig.dtype), extent, (h, w))
 
 
-def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float],
-            size_px: tuple[int, int]) -> Crops:
+def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int]) -> Crops:
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
     pixels, depth, valid = rig.project(points)  # (B, V, N, 2), (B, V, N), (B, V, N)
     focal = torch.stack([rig.K[:, 0, 0], rig.K[:, 1, 1]], -1)  # (V, 2) fx, fy
-    half = pixels.new_tensor([extent_m[1], extent_m[0]]) / 2  # (2,) half width, half height, metres
+    half = extent_m.flip(-1) / 2  # (2,) or (N, 2) half width, half height, metres
     radius_px = half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None]  # (B, V, N, 2)
     steps_u = torch.linspace(-1.0, 1.0, w, dtype=pixels.dtype, device=pixels.device) * (w - 1) / w
     steps_v = torch.linspace(-1.0, 1.0, h, dtype=pixels.dtype, device=pixels.device) * (h - 1) / h
@@ -107,7 +111,7 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[floa
     return Crops(normalised, valid.permute(0, 2, 1))
 
 
-def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float],
+def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
                  size_px: tuple[int, int], *, chunk_points: int = 4096) -> tuple[Tensor, Tensor]:
     """Multi-view vectors of many points, in chunks of ``chunk_points`` to bound memory.
 
@@ -115,7 +119,7 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
         images: (B, V, C, H, W) float images in [0, 1].
         rig: the V cameras.
         points: (B, N, 3) world frame, metres.
-        extent_m: (height_m, width_m) crop extent.
+        extent_m: (height_m, width_m) crop extent, or (N, 2) one per point.
         size_px: (h, w) samples per crop.
         chunk_points: points per sampling call (memory: B * chunk * V * C * h * w floats).
 
@@ -124,7 +128,9 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
     """
     vectors, valid = [], []
     for start in range(0, points.shape[1], chunk_points):
-        crops = extract_crops(images, rig, points[:, start : start + chunk_points], extent_m, size_px)
+        stop = start + chunk_points
+        extent = extent_m[start:stop] if isinstance(extent_m, Tensor) else extent_m
+        crops = extract_crops(images, rig, points[:, start:stop], extent, size_px)
         vectors.append(crops.vectors())
         valid.append(crops.valid.all(-1))
     if not vectors:

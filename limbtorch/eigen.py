@@ -17,7 +17,7 @@ from torch import Tensor
 
 from limbtorch._check import check_floating, check_shape, check_tensor
 
-__all__ = ["EigenModel", "log_likelihood_ratio"]
+__all__ = ["EigenBank", "EigenModel", "log_likelihood_ratio"]
 
 _RHO_FLOOR = 1e-12  # keeps rho positive when the data span the whole space (D - M residual variance zero)
 
@@ -131,3 +131,60 @@ class EigenModel:
 def log_likelihood_ratio(x: Tensor, limb: EigenModel, background: EigenModel) -> Tensor:
     """(*,) log P(x | limb) - log P(x | background) of (*, D) vectors (Bhatia et al. 2004, Eq. 9, in logs)."""
     return limb.log_likelihood(x) - background.log_likelihood(x)
+
+
+@dataclass(frozen=True)
+class EigenBank:
+    """L eigen models of one dimension D, zero-padded to a common M, so that all limbs score in one batch.
+
+    mean: (L, D).
+    basis: (L, D, M) principal directions, zero columns past each model's own M.
+    inv_eigenvalues: (L, M) 1 / lambda, zero past each model's own M.
+    rho: (L,) mean discarded eigenvalue.
+    const: (L,) -1/2 sum log lambda - (D - M_l)/2 log rho - D/2 log 2 pi, each model's own M_l.
+    """
+
+    mean: Tensor
+    basis: Tensor
+    inv_eigenvalues: Tensor
+    rho: Tensor
+    const: Tensor
+
+    @classmethod
+    def stack(cls, models: list[EigenModel] | tuple[EigenModel, ...]) -> EigenBank:
+        """Stack models of equal D."""
+        if not models:
+            raise ValueError("models: expected at least one EigenModel, got none")
+        d = models[0].dim
+        if any(m.dim != d for m in models):
+            raise ValueError(f"models: expected one dimension D, got {[m.dim for m in models]}")
+        width = max(m.num_components for m in models)
+        basis = torch.stack([torch.nn.functional.pad(m.basis, (0, width - m.num_components)) for m in models])
+        inv = torch.stack([torch.nn.functional.pad(1 / m.eigenvalues, (0, width - m.num_components)) for m in models])
+        rho = torch.stack([m.rho for m in models])
+        const = torch.stack([-0.5 * m.eigenvalues.log().sum() - 0.5 * (d - m.num_components) * m.rho.log()
+                             - 0.5 * d * math.log(2 * math.pi) for m in models])
+        return cls(torch.stack([m.mean for m in models]), basis, inv, rho, const)
+
+    @property
+    def num_models(self) -> int:
+        """L."""
+        return self.mean.shape[0]
+
+    def coefficients(self, x: Tensor) -> Tensor:
+        """(*, L, N, M) coefficients of (*, L, N, D) vectors, each under its own model (padded columns zero)."""
+        return torch.einsum("...lnd,ldm->...lnm", x - self.mean[:, None, :], self.basis)
+
+    def log_likelihood(self, x: Tensor) -> Tensor:
+        """(*, L, N) log P of (*, L, N, D) vectors, vector [..., l, n] under model l."""
+        check_shape(x, f"* {self.num_models} N {self.mean.shape[1]}", "x")
+        centred = x - self.mean[:, None, :]  # (*, L, N, D)
+        y2 = torch.einsum("...lnd,ldm->...lnm", centred, self.basis).square()  # (*, L, N, M)
+        difs = (y2 * self.inv_eigenvalues[:, None, :]).sum(-1)  # (*, L, N)
+        dffs = (centred.square().sum(-1) - y2.sum(-1)).clamp_min(0)
+        return -0.5 * (difs + dffs / self.rho[:, None]) + self.const[:, None]
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> EigenBank:
+        """A copy on ``device`` / in ``dtype``."""
+        return EigenBank(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.inv_eigenvalues,
+                                                                        self.rho, self.const)))

@@ -140,3 +140,15 @@ def test_bad_arguments():
         extract_crops(images, rig, points, (0.2, 0.2), (1, 3))
     with pytest.raises(TypeError, match="images"):
         extract_crops(images.to(torch.uint8), rig, points, (0.2, 0.2), (3, 3))
+
+
+def test_per_point_extents_equal_separate_calls():
+    g = torch.Generator().manual_seed(4)
+    rig = _rig()
+    images = torch.rand(2, 3, 1, 60, 80, generator=g, dtype=torch.float64)
+    points = (torch.rand(2, 4, 3, generator=g, dtype=torch.float64) - 0.5) * 0.4
+    extents = torch.tensor([[0.1, 0.2], [0.3, 0.1], [0.2, 0.2], [0.15, 0.25]], dtype=torch.float64)
+    joint = extract_crops(images, rig, points, extents, (4, 3)).values
+    for n in range(4):
+        alone = extract_crops(images, rig, points[:, n : n + 1], tuple(extents[n].tolist()), (4, 3)).values
+        torch.testing.assert_close(joint[:, n : n + 1], alone)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from limbtorch.eigen import EigenModel, log_likelihood_ratio
+from limbtorch.eigen import EigenBank, EigenModel, log_likelihood_ratio
 
 
 def _data(n: int = 200, d: int = 12, seed: int = 0) -> torch.Tensor:
@@ -114,3 +114,17 @@ def test_bad_arguments():
         EigenModel.fit(_data(), explained_variance=1.5)
     with pytest.raises(ValueError, match="x"):
         EigenModel.fit(_data()).log_likelihood(torch.zeros(3, 5, dtype=torch.float64))
+
+
+def test_bank_equals_separate_models():
+    models = [EigenModel.fit(_data(seed=s), explained_variance=v) for s, v in ((0, 0.5), (1, 0.8), (2, 0.95))]
+    assert len({m.num_components for m in models}) > 1
+    bank = EigenBank.stack(models)
+    x = torch.stack([_data(n=7, seed=10 + i) for i in range(3)])[None]  # (1, L=3, N=7, D)
+    joint = bank.log_likelihood(x)
+    for i, m in enumerate(models):
+        torch.testing.assert_close(joint[0, i], m.log_likelihood(x[0, i]))
+    with pytest.raises(ValueError, match="x"):
+        bank.log_likelihood(x[:, :2])
+    with pytest.raises(ValueError, match="models"):
+        EigenBank.stack([models[0], EigenModel.fit(_data(d=5))])
