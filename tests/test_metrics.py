@@ -1,0 +1,56 @@
+"""Metrics: errors, recall and left/right tolerance on hand-made proposals."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from limbtorch.metrics import axis_error_deg, format_table, mirror_limb, score_proposals
+from limbtorch.proposals import Proposals
+
+
+def _one_frame(positions: list[list[float]], axes: list[list[float]], limbs=("left_calf", "right_calf")) -> Proposals:
+    pos = torch.tensor(positions, dtype=torch.float64)[None, :, None]  # (1, L, 1, 3)
+    axis = torch.tensor(axes, dtype=torch.float64)[None, :, None]
+    n = len(limbs)
+    return Proposals(tuple(limbs), pos, axis, torch.eye(3, dtype=torch.float64).expand(1, n, 1, 3, 3).clone(),
+                     torch.zeros(1, n, 1, dtype=torch.float64), torch.zeros(1, n, 1, dtype=torch.int64),
+                     torch.ones(1, n, 1, dtype=torch.bool))
+
+
+def test_axis_error_worked_values():
+    z, x = torch.tensor([0.0, 0, 1]), torch.tensor([1.0, 0, 0])
+    assert axis_error_deg(z, z).item() == pytest.approx(0.0, abs=1e-3)
+    assert axis_error_deg(z, x).item() == pytest.approx(90.0)
+    assert axis_error_deg(z, -z).item() == pytest.approx(180.0)
+
+
+def test_swapped_limbs_are_wrong_strict_right_tolerant():
+    # Proposals for left and right calves placed exactly on each other's truth (0.3 m apart).
+    truth = torch.tensor([[[0.0, 0.15, 0.25], [0.0, -0.15, 0.25]]], dtype=torch.float64)
+    axes = torch.tensor([[[0.0, 0, -1], [0.0, 0.6, -0.8]]], dtype=torch.float64)
+    p = _one_frame(truth[0].flip(0).tolist(), axes[0].flip(0).tolist())
+    s = score_proposals(p, truth, axes)
+    assert s.best_error_mm.tolist() == pytest.approx([300.0, 300.0])
+    assert s.best_error_mm_tolerant.tolist() == pytest.approx([0.0, 0.0])
+    assert s.recall.tolist() == [0.0, 0.0] and s.recall_tolerant.tolist() == [1.0, 1.0]
+    assert s.axis_error_deg_tolerant.tolist() == pytest.approx([0.0, 0.0], abs=1e-3)
+    assert "left_calf" in format_table(s)
+
+
+def test_missing_truth_is_excluded():
+    truth = torch.tensor([[[0.0, 0, 0], [math.nan, math.nan, math.nan]]], dtype=torch.float64)
+    axes = torch.tensor([[[0.0, 0, 1], [math.nan, math.nan, math.nan]]], dtype=torch.float64)
+    p = _one_frame([[0.05, 0, 0], [0.0, 0, 0]], [[0.0, 0, 1], [0.0, 0, 1]])
+    s = score_proposals(p, truth, axes)
+    assert s.best_error_mm[0].item() == pytest.approx(50.0) and math.isnan(s.best_error_mm[1].item())
+    assert s.frames.tolist() == [1.0, 0.0]
+
+
+def test_mirror_names_and_bad_shapes():
+    assert mirror_limb("left_upper_arm") == "right_upper_arm" and mirror_limb("head") == "head"
+    p = _one_frame([[0.0, 0, 0], [0.0, 0, 0]], [[0.0, 0, 1], [0.0, 0, 1]])
+    with pytest.raises(ValueError, match="centre"):
+        score_proposals(p, torch.zeros(1, 3, 3), torch.zeros(1, 2, 3))
