@@ -1,0 +1,324 @@
+"""``Detector``: a thin composer of the stages (silhouettes -> carving -> crops -> eigen scores -> pose).
+
+``fit_detector`` learns everything from a capture with 3D joints; ``Detector.propose`` runs detection. Every
+step is a stage function a user can call alone (``limbtorch.silhouette``, ``.carving``, ``.crops``, ``.eigen``,
+``.pose``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_shape, check_tensor
+from limbtorch.body import PAPER_LIMB_NAMES, limb
+from limbtorch.cameras import CameraRig
+from limbtorch.carving import sample_candidates
+from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.eigen import EigenBank, EigenModel
+from limbtorch.pose import PoseTable, nearest_pose
+from limbtorch.proposals import Proposals
+from limbtorch.silhouette import BackgroundModel
+
+__all__ = ["Detector", "DetectorConfig"]
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything that sets how a detector is fitted and run. Units are in the names.
+
+    Attributes:
+        limbs: limb names to detect (``limbtorch.body.LIMB_NAMES``), the paper's seven by default.
+        crop_size_px: (h, w) samples of each view's crop (all limbs share it, so they score in one batch).
+        crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
+        grey: crops from luma (True) or RGB (False).
+        explained_variance: share of variance the eigen models keep (the paper's 80 %).
+        box_margin_m: growth of each limb's box (the span of its training centres) on every side.
+        n_rays: rays per limb and frame for the carving search.
+        step_m: step along each ray (the paper's 5 cm).
+        top_k: proposals kept per limb and frame (the paper's 25).
+        refine: score a 3x3x3 grid of offsets (step/3 apart) around each of the top-K and keep the best.
+        background_per_frame: non-limb crops per training frame and limb for the background eigen model.
+        background_clearance_m: a background point lies this far outside the limb's surface, at least.
+        background_components: Gaussians per pixel of the silhouette model.
+        fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
+        frames_per_batch: frames processed together (memory: frames x limbs x n_rays x steps crops).
+        chunk_points: points per crop-sampling call (memory bound within a batch).
+        seed: seed of the generator used by ``fit`` and, by default, by ``propose``.
+    """
+
+    limbs: tuple[str, ...] = PAPER_LIMB_NAMES
+    crop_size_px: tuple[int, int] = (16, 16)
+    crop_scale: float = 1.2
+    grey: bool = True
+    explained_variance: float = 0.8
+    box_margin_m: float = 0.15
+    n_rays: int = 300
+    step_m: float = 0.05
+    top_k: int = 25
+    refine: bool = True
+    background_per_frame: int = 12
+    background_clearance_m: float = 0.05
+    background_components: int = 3
+    fg_prior: float = 0.5
+    frames_per_batch: int = 4
+    chunk_points: int = 16384
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "limbs", tuple(self.limbs))
+        object.__setattr__(self, "crop_size_px", tuple(int(s) for s in self.crop_size_px))
+        for name in self.limbs:
+            limb(name)  # ValueError for an unknown limb name
+        if not self.limbs or len(set(self.limbs)) != len(self.limbs):
+            raise ValueError(f"limbs: expected distinct limb names, got {self.limbs}")
+        positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "n_rays": self.n_rays,
+                    "top_k": self.top_k, "background_per_frame": self.background_per_frame,
+                    "frames_per_batch": self.frames_per_batch, "chunk_points": self.chunk_points}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ValueError(f"{name}: expected a positive value, got {value}")
+        if len(self.crop_size_px) != 2 or min(self.crop_size_px) < 2:
+            raise ValueError(f"crop_size_px: expected (h, w) of at least 2 each, got {self.crop_size_px}")
+        if not 0 < self.explained_variance <= 1:
+            raise ValueError(f"explained_variance: expected a share in (0, 1], got {self.explained_variance}")
+        if self.box_margin_m < 0 or self.background_clearance_m < 0:
+            raise ValueError("box_margin_m, background_clearance_m: expected non-negative distances")
+
+    def to_json(self) -> str:
+        """The config as JSON (for model files)."""
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> DetectorConfig:
+        """Inverse of ``to_json``; unknown keys raise ValueError."""
+        values = json.loads(text)
+        known = set(cls.__dataclass_fields__)
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"config: unknown keys {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+@dataclass(frozen=True)
+class LimbModels:
+    """Fitted per-limb state, L limbs in ``config.limbs`` order.
+
+    boxes: (L, 2, 3) where each limb's centre can be, metres.
+    extents: (L, 2) crop (height_m, width_m).
+    appearance: L eigen models of limb crops; background: L eigen models of non-limb crops.
+    poses: L pose tables.
+    """
+
+    boxes: Tensor
+    extents: Tensor
+    appearance: tuple[EigenModel, ...]
+    background: tuple[EigenModel, ...]
+    poses: tuple[PoseTable, ...]
+    banks: tuple[EigenBank, EigenBank] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "banks", (EigenBank.stack(self.appearance), EigenBank.stack(self.background)))
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
+        """A copy on ``device`` / in ``dtype``."""
+        return LimbModels(self.boxes.to(device=device, dtype=dtype), self.extents.to(device=device, dtype=dtype),
+                          tuple(m.to(device, dtype) for m in self.appearance),
+                          tuple(m.to(device, dtype) for m in self.background),
+                          tuple(p.to(device, dtype) for p in self.poses))
+
+
+class Detector:
+    """Finds limbs in 3D from calibrated multi-view frames; returns scored proposals per limb and frame.
+
+    Build one with ``Detector.fit(capture, frames, config)`` or ``Detector.load(path)``.
+    """
+
+    def __init__(self, config: DetectorConfig, rig: CameraRig, background: BackgroundModel | None,
+                 models: LimbModels) -> None:
+        self.config = config
+        self.rig = rig
+        self.background = background
+        self.models = models
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def fit(cls, capture: Any, frames: range | list[int] | None = None, config: DetectorConfig | None = None, *,
+            progress: bool = True) -> Detector:
+        """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints.
+
+        See ``limbtorch.training.fit_limb_models`` for the steps.
+        """
+        from limbtorch.training import fit_detector
+
+        return fit_detector(capture, frames, config or DetectorConfig(), progress=progress)
+
+    def with_background(self, background: BackgroundModel) -> Detector:
+        """The same detector with another silhouette model (same cameras, new scene)."""
+        if not isinstance(background, BackgroundModel):
+            raise TypeError(f"background: expected a BackgroundModel, got {type(background).__name__}")
+        if background.num_views != self.rig.num_views or background.image_size != self.rig.max_image_size:
+            raise ValueError(f"background: expected {self.rig.num_views} views of {self.rig.max_image_size}, got "
+                             f"{background.num_views} of {background.image_size}")
+        return Detector(self.config, self.rig, background.to(self.rig.device), self.models)
+
+    def to(self, device: torch.device | str | None = None) -> Detector:
+        """The detector on another device (float32 models, float64 cameras stay as they are)."""
+        bg = self.background.to(device) if self.background is not None else None
+        return Detector(self.config, self.rig.to(device), bg, self.models.to(device))
+
+    @property
+    def limbs(self) -> tuple[str, ...]:
+        """Limb names, in proposal order."""
+        return self.config.limbs
+
+    # ------------------------------------------------------------------ detection
+    def propose(self, frames: Tensor, masks: Tensor | None = None, *,
+                generator: torch.Generator | None = None) -> Proposals:
+        """Scored 3D proposals for every limb in every frame.
+
+        Args:
+            frames: (V, 3, H, W) or (B, V, 3, H, W) uint8 RGB (e.g. ``capture.frames(i)``), padded to the rig's
+                largest image.
+            masks: optional (B, V, H, W) bool silhouettes from elsewhere (then no background model is needed).
+            generator: randomness of the carving search; default: a fresh generator seeded with
+                ``config.seed``, so the same frames give the same proposals.
+
+        Returns:
+            ``Proposals`` (B, L, K) sorted by log ratio; a frame without foreground gives valid all False.
+        """
+        frames, masks = self._check_inputs(frames, masks)
+        gen = generator if generator is not None else _generator(self.config.seed, frames.device)
+        step = self.config.frames_per_batch
+        parts = [self._propose_batch(frames[i : i + step], None if masks is None else masks[i : i + step], gen)
+                 for i in range(0, frames.shape[0], step)]
+        return Proposals(self.limbs, *(torch.cat([getattr(p, f) for p in parts]) for f in
+                                       ("position", "axis", "rotation", "log_ratio", "train_index", "valid")))
+
+    def _propose_batch(self, frames: Tensor, masks: Tensor | None, gen: torch.Generator) -> Proposals:
+        images = to_float_images(frames, grey=self.config.grey)  # (B, V, C, H, W)
+        if masks is None:
+            masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
+        cand = sample_candidates(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m, gen)
+        scores, _ = self._score_points(images, cand.points, cand.valid)  # (B, L, N)
+        k = min(self.config.top_k, scores.shape[-1])
+        top, idx = scores.topk(k, dim=-1)  # (B, L, K)
+        points = torch.gather(cand.points, 2, idx[..., None].expand(-1, -1, -1, 3))  # (B, L, K, 3)
+        if self.config.refine:
+            points, top = self._refine(images, points, top)
+        return self._with_pose(images, points, top)
+
+    def _score_points(self, images: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """Log ratios (B, L, N) (-inf where not valid) and crop vectors (B, L, N, D) of candidate points."""
+        b, n_limbs, n = valid.shape
+        extents = self.models.extents.repeat_interleave(n, 0)  # (L*N, 2)
+        vectors, inside = crop_vectors(images, self.rig, points.reshape(b, n_limbs * n, 3), extents,
+                                       self.config.crop_size_px, chunk_points=self.config.chunk_points)
+        vectors = vectors.reshape(b, n_limbs, n, -1)  # (B, L, N, D)
+        limb_bank, bg_bank = self.models.banks
+        ratio = limb_bank.log_likelihood(vectors) - bg_bank.log_likelihood(vectors)  # (B, L, N)
+        ok = valid & inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
+        return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), vectors
+
+    def _refine(self, images: Tensor, points: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
+        """Best of a 3x3x3 grid of offsets (step/3 apart) around each valid point; re-sorted."""
+        b, n_limbs, k, _ = points.shape
+        s = torch.tensor([-1.0, 0.0, 1.0], device=points.device, dtype=points.dtype) * self.config.step_m / 3
+        offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # (27, 3)
+        grid = points[:, :, :, None] + offsets  # (B, L, K, 27, 3)
+        alive = torch.isfinite(scores)[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, K, 27)
+        grid_scores, _ = self._score_points(images, grid.reshape(b, n_limbs, -1, 3), alive.reshape(b, n_limbs, -1))
+        best, arg = grid_scores.reshape(b, n_limbs, k, -1).max(-1)  # (B, L, K)
+        refined = torch.gather(grid, 3, arg[..., None, None].expand(-1, -1, -1, 1, 3))[:, :, :, 0]
+        best = torch.where(torch.isfinite(scores), best, scores)
+        order = best.argsort(dim=-1, descending=True)  # (B, L, K)
+        return torch.gather(refined, 2, order[..., None].expand(-1, -1, -1, 3)), torch.gather(best, 2, order)
+
+    def _with_pose(self, images: Tensor, points: Tensor, scores: Tensor) -> Proposals:
+        """Proposals of scored points: nearest training pose per point, per limb."""
+        _, vectors = self._score_points(images, points, torch.isfinite(scores))  # (B, L, K, D)
+        valid = torch.isfinite(scores)
+        axes, rotations, positions, index = [], [], [], []
+        for i, (model, table) in enumerate(zip(self.models.appearance, self.models.poses, strict=True)):
+            m = nearest_pose(model.coefficients(vectors[:, i]), table)  # (B, K) - one lookup per limb model
+            axes.append(table.axis[m])
+            rotations.append(table.rotation[m])
+            positions.append(points[:, i] + table.offset[m].to(points))
+            index.append(torch.where(valid[:, i], table.frame[m], torch.full_like(m, -1)))
+        return Proposals(self.limbs, torch.stack(positions, 1), torch.stack(axes, 1).to(points),
+                         torch.stack(rotations, 1).to(points), scores, torch.stack(index, 1), valid)
+
+    def score(self, frames: Tensor, limb_name: str, positions: Tensor) -> Tensor:
+        """Log likelihood ratio of limb hypotheses at arbitrary 3D positions (the tracker's local evidence).
+
+        Args:
+            frames: (B, V, 3, H, W) uint8 (or (V, 3, H, W)).
+            limb_name: one of ``self.limbs``.
+            positions: (B, N, 3) limb centres, world frame, metres.
+
+        Returns:
+            (B, N) log ratio, -inf where a position falls outside some view.
+        """
+        frames, _ = self._check_inputs(frames, None, need_background=False)
+        if limb_name not in self.limbs:
+            raise ValueError(f"limb_name: unknown limb {limb_name!r}; expected one of {self.limbs}")
+        check_shape(positions, f"{frames.shape[0]} N 3", "positions")
+        i = self.limbs.index(limb_name)
+        images = to_float_images(frames, grey=self.config.grey)
+        pts = positions.to(self.rig.dtype)
+        vectors, inside = crop_vectors(images, self.rig, pts, tuple(self.models.extents[i].tolist()),
+                                       self.config.crop_size_px, chunk_points=self.config.chunk_points)
+        ratio = (self.models.appearance[i].log_likelihood(vectors)
+                 - self.models.background[i].log_likelihood(vectors))  # (B, N)
+        return torch.where(inside, ratio, ratio.new_tensor(-math.inf))
+
+    def _check_inputs(self, frames: Tensor, masks: Tensor | None, *, need_background: bool = True
+                      ) -> tuple[Tensor, Tensor | None]:
+        check_tensor(frames, "frames")
+        if frames.dim() == 4:
+            frames = frames[None]
+        h, w = self.rig.max_image_size
+        check_shape(frames, f"B {self.rig.num_views} 3 {h} {w}", "frames")
+        if frames.dtype != torch.uint8 and not frames.is_floating_point():
+            raise TypeError(f"frames: expected uint8 (or float in [0, 1]), got {frames.dtype}")
+        if masks is not None:
+            check_shape(masks, f"{frames.shape[0]} {self.rig.num_views} {h} {w}", "masks")
+            if masks.dtype != torch.bool:
+                raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
+        elif need_background and self.background is None:
+            raise ValueError("masks: this detector has no background model (its capture had no background "
+                             "frames); pass masks= or use det.with_background(BackgroundModel.fit(...))")
+        return frames.to(self.rig.device), None if masks is None else masks.to(self.rig.device)
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> None:
+        """Write one .safetensors file: all tensors, with config, limb names and versions in its metadata."""
+        from limbtorch.io.model import save_detector
+
+        save_detector(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str | None = None) -> Detector:
+        """Read a file written by ``save``; ValueError naming the path for foreign, truncated or newer files."""
+        from limbtorch.io.model import load_detector
+
+        return load_detector(path, device=device)
+
+    def with_config(self, **changes: Any) -> Detector:
+        """The same fitted detector with run-time settings changed (n_rays, step_m, top_k, refine, ...)."""
+        return Detector(replace(self.config, **changes), self.rig, self.background, self.models)
+
+    def __repr__(self) -> str:
+        m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
+             zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
+        return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
+
+
+def _generator(seed: int, device: torch.device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed)

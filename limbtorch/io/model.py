@@ -1,0 +1,108 @@
+"""Detector model files: one .safetensors file, every tensor flat, config and versions in its string metadata.
+
+No pickle: a model file from a stranger cannot run code. Foreign, truncated and newer-format files raise a
+``ValueError`` naming the path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorsError
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "load_detector", "save_detector"]
+
+FORMAT = "limbtorch-detector"
+FORMAT_VERSION = 1
+
+
+def _flatten(prefix: str, state: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {f"{prefix}.{k}": v.detach().contiguous().cpu() for k, v in state.items()}
+
+
+def _section(tensors: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
+    head = prefix + "."
+    return {k[len(head):]: v for k, v in tensors.items() if k.startswith(head)}
+
+
+def save_detector(detector: Any, path: str | Path) -> None:
+    """Write ``detector`` to ``path`` atomically (a temporary file renamed into place)."""
+    from limbtorch import __version__
+
+    models = detector.models
+    tensors = {**_flatten("rig", detector.rig.state_dict()),
+               "limbs.boxes": models.boxes.contiguous().cpu(), "limbs.extents": models.extents.contiguous().cpu()}
+    if detector.background is not None:
+        tensors.update(_flatten("background", detector.background.state_dict()))
+    for i, name in enumerate(detector.limbs):
+        tensors.update(_flatten(f"appearance.{name}", models.appearance[i].state_dict()))
+        tensors.update(_flatten(f"background_model.{name}", models.background[i].state_dict()))
+        tensors.update(_flatten(f"pose.{name}", models.poses[i].state_dict()))
+    metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "limbtorch_version": __version__,
+                "config": detector.config.to_json(), "limbs": json.dumps(list(detector.limbs)),
+                "has_background": json.dumps(detector.background is not None)}
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _read(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:
+    from safetensors import safe_open
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such model file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorsError, OSError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: not a readable safetensors model file ({err})") from err
+    return tensors, metadata
+
+
+def load_detector(path: str | Path, device: torch.device | str | None = None) -> Any:
+    """Read a detector written by ``save_detector``, onto ``device`` (default CPU)."""
+    from limbtorch.cameras import CameraRig
+    from limbtorch.detector import Detector, DetectorConfig, LimbModels
+    from limbtorch.eigen import EigenModel
+    from limbtorch.pose import PoseTable
+    from limbtorch.silhouette import BackgroundModel
+
+    path = Path(path)
+    tensors, meta = _read(path)
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a limbtorch detector file (format {meta.get('format')!r})")
+    try:
+        version = int(meta.get("format_version", ""))
+    except ValueError as err:
+        raise ValueError(f"{path}: unreadable format_version {meta.get('format_version')!r}") from err
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{path}: format version {version} is newer than this limbtorch reads ({FORMAT_VERSION}); "
+                         f"upgrade limbtorch (file written by limbtorch {meta.get('limbtorch_version')})")
+    try:
+        config = DetectorConfig.from_json(meta["config"])
+        rig = CameraRig.from_state_dict(_section(tensors, "rig"))
+        background = (BackgroundModel.from_state_dict(_section(tensors, "background"))
+                      if json.loads(meta.get("has_background", "false")) else None)
+        appearance = tuple(EigenModel.from_state_dict(_section(tensors, f"appearance.{n}")) for n in config.limbs)
+        bg_models = tuple(EigenModel.from_state_dict(_section(tensors, f"background_model.{n}"))
+                          for n in config.limbs)
+        poses = tuple(PoseTable.from_state_dict(_section(tensors, f"pose.{n}")) for n in config.limbs)
+        models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses)
+    except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
+    detector = Detector(config, rig, background, models)
+    return detector.to(device) if device is not None else detector

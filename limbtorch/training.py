@@ -1,0 +1,146 @@
+"""Fitting a detector from a capture with 3D joints (Bhatia et al. 2004, Sec. 3 "Training").
+
+1. Limb boxes: the span of each limb's training centres, grown by a margin.
+2. Limb crops at the true limb centres of every training frame (frames where a limb's joints are missing are
+   skipped for that limb), one multi-view vector each.
+3. Background crops: silhouette-consistent candidates of the same carving search (so the background model sees
+   what detection will show it), kept where they lie clear of the limb's surface; without silhouettes, random
+   box points clear of the limb.
+4. Eigen models of both; the pose table holds each training crop's coefficients with its true pose.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
+from limbtorch.carving import sample_candidates
+from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.eigen import EigenModel
+from limbtorch.pose import PoseTable
+from limbtorch.silhouette import BackgroundModel
+
+__all__ = ["fit_detector", "fit_limb_boxes", "segment_distance"]
+
+_BACKGROUND_FIT_FRAMES = 100  # background frames the silhouette model is fitted on (evenly spread)
+
+
+def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
+    """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``."""
+    finite = torch.isfinite(centres).all(-1, keepdim=True)  # (T, L, 1)
+    lo = torch.where(finite, centres, centres.new_tensor(math.inf)).amin(0)
+    hi = torch.where(finite, centres, centres.new_tensor(-math.inf)).amax(0)
+    return torch.stack([lo - margin_m, hi + margin_m], 1)
+
+
+def segment_distance(points: Tensor, ends: Tensor) -> Tensor:
+    """Distance of (*, N, 3) points to the segments (*, 2, 3) [proximal, distal], metres: (*, N)."""
+    a, b = ends[..., None, 0, :], ends[..., None, 1, :]  # (*, 1, 3)
+    ab = b - a
+    s = ((points - a) * ab).sum(-1) / ab.square().sum(-1).clamp_min(1e-12)
+    return (points - (a + s.clamp(0, 1)[..., None] * ab)).norm(dim=-1)
+
+
+def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *, progress: bool = True) -> Any:
+    """Fit a ``Detector`` on ``frames`` of ``capture`` (all frames when None)."""
+    from limbtorch.detector import Detector, LimbModels
+
+    if capture.joints is None:
+        raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
+    frames = list(range(len(capture))) if frames is None else [int(f) for f in frames]
+    if len(frames) < 2:
+        raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
+    rig = capture.rig
+    order = [capture.joint_names.index(n) if n in capture.joint_names else -1 for n in JOINT_NAMES]
+    if min(order) < 0:
+        missing = [n for n, i in zip(JOINT_NAMES, order, strict=True) if i < 0]
+        raise ValueError(f"capture: joints lack {missing}")
+    joints = capture.joints[frames][:, order].to(rig.dtype)  # (T, J, 3)
+    poses = limb_poses(joints, config.limbs)
+    ends = limb_endpoints(joints, config.limbs)  # (T, L, 2, 3)
+    boxes = fit_limb_boxes(poses.centre, config.box_margin_m).to(rig.device)
+    extents = _crop_extents(poses.length, config)
+    background = None
+    if capture.has_background:
+        background = BackgroundModel.fit(capture.background(max_frames=_BACKGROUND_FIT_FRAMES).to(rig.device),
+                                         components=config.background_components)
+    gen = torch.Generator(device=rig.device).manual_seed(config.seed)
+    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, background,
+                                                 config, gen, progress)
+    appearance, bg_models, tables = [], [], []
+    for i, name in enumerate(config.limbs):
+        x, keep = limb_vectors[:, i], limb_vectors[:, i].isfinite().all(-1)
+        if int(keep.sum()) < 2:
+            raise ValueError(f"frames: limb {name!r} has fewer than 2 training frames with its joints in view")
+        model = EigenModel.fit(x[keep], explained_variance=config.explained_variance)
+        bg = bg_vectors[:, i].reshape(-1, x.shape[-1])
+        bg = bg[bg.isfinite().all(-1)]
+        if bg.shape[0] < 2:
+            raise ValueError(f"capture: too few background samples for limb {name!r}; widen n_rays or frames")
+        bg_models.append(EigenModel.fit(bg, explained_variance=config.explained_variance))
+        appearance.append(model)
+        tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
+                                poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
+                                torch.tensor(frames, device=keep.device)[keep]))
+    models = LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables))
+    return Detector(config, rig, background, models)
+
+
+def _crop_extents(length: Tensor, config: Any) -> Tensor:
+    """(L, 2) square crop extents: crop_scale x the median training length (at least twice the radius)."""
+    median = torch.nanmedian(length, dim=0).values  # (L,)
+    sides = [config.crop_scale * max(float(m), 2 * max(limb(n).radius_proximal_m, limb(n).radius_distal_m))
+             for n, m in zip(config.limbs, median, strict=True)]
+    return length.new_tensor(sides)[:, None].expand(-1, 2).float().contiguous()
+
+
+def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
+                      extents: Tensor, background: BackgroundModel | None, config: Any, gen: torch.Generator,
+                      progress: bool) -> tuple[Tensor, Tensor]:
+    """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none)."""
+    rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
+    limb_out, bg_out = [], []
+    step = config.frames_per_batch
+    for start in tqdm(range(0, len(frames), step), desc="fit: crops", disable=not progress, unit="batch"):
+        idx = frames[start : start + step]
+        raw = capture.frames(idx).to(rig.device)  # (B, V, 3, H, W)
+        images = to_float_images(raw, grey=config.grey)
+        c = centres[start : start + step].to(rig.device)  # (B, L, 3)
+        ok = torch.isfinite(c).all(-1)  # (B, L)
+        vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
+        limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
+        points, valid = _background_points(raw, rig, boxes, ends[start : start + step].to(rig.device), background,
+                                           config, gen)  # (B, L, S, 3), (B, L, S)
+        b, _, s, _ = points.shape
+        bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
+                                         extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points)
+        keep = (valid.reshape(b, -1) & bg_inside)[..., None]
+        bg_out.append(bg_vec.masked_fill(~keep, math.nan).reshape(b, n_limbs, s, -1))
+    return torch.cat(limb_out), torch.cat(bg_out)
+
+
+def _background_points(raw: Tensor, rig: Any, boxes: Tensor, ends: Tensor, background: BackgroundModel | None,
+                       config: Any, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S)."""
+    b, n_limbs = raw.shape[0], boxes.shape[0]
+    if background is not None:
+        masks = background.foreground(raw, prior_fg=config.fg_prior)
+        cand = sample_candidates(masks, rig, boxes, config.n_rays, config.step_m, gen)
+        points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
+    else:
+        n = config.n_rays * 4
+        u = torch.rand(b, n_limbs, n, 3, generator=gen, device=boxes.device, dtype=boxes.dtype)
+        points = boxes[:, 0, None] + u * (boxes[:, 1] - boxes[:, 0])[:, None]
+        valid = torch.ones(b, n_limbs, n, dtype=torch.bool, device=boxes.device)
+    radius = boxes.new_tensor([max(limb(n).radius_proximal_m, limb(n).radius_distal_m) for n in config.limbs])
+    clear = segment_distance(points, ends.to(points)) > (radius + config.background_clearance_m)[:, None]
+    ok = valid & clear & torch.isfinite(ends).flatten(-2).all(-1)[..., None]
+    keys = torch.rand(ok.shape, generator=gen, device=ok.device).masked_fill(~ok, -1.0)  # random pick among ok
+    s = min(config.background_per_frame, keys.shape[-1])
+    top, idx = keys.topk(s, dim=-1)
+    return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
