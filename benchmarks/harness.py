@@ -341,6 +341,16 @@ def run_groups(groups: Sequence[str], *, quick: bool = False, results_dir: Path 
     return 0
 
 
+def _set_threads(count: int) -> None:
+    torch.set_num_threads(count)
+    try:
+        import cv2
+
+        cv2.setNumThreads(count)
+    except ImportError:
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m benchmarks``."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
@@ -350,8 +360,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"where <group>.json goes (default {_DEFAULT_RESULTS.relative_to(_ROOT)})")
     parser.add_argument("--markdown", type=Path, default=None,
                         help="Markdown output (default benchmarks/RESULTS.md, or DIR/RESULTS.md with --results-dir)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch and OpenCV intra-op threads (default: torch's own default); recorded")
     parser.add_argument("--list", action="store_true", help="list the groups and exit")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            parser.error(f"--threads: expected a positive count, got {args.threads}")
+        _set_threads(args.threads)
     known = discover()
     if args.list:
         print("\n".join(known))

@@ -84,3 +84,10 @@ def test_main_rejects_unknown_group(capsys: pytest.CaptureFixture[str]) -> None:
         harness.main(["no_such_group"])
     assert info.value.code == 2
     assert "no_such_group" in capsys.readouterr().err
+
+
+def test_main_rejects_non_positive_threads(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        harness.main(["--threads", "0"])
+    assert info.value.code == 2
+    assert "--threads" in capsys.readouterr().err
