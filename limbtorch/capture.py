@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -92,6 +96,144 @@ class Capture:
         return cls(rig, TensorFrames(frames, "frames"), background=bg, joints=joints, joint_names=joint_names,
                    fps=fps)
 
+    @classmethod
+    def from_files(cls, *, calibration: str | Path | Sequence[str | Path], videos: Sequence[str | Path],
+                   backgrounds: Sequence[str | Path] | None = None, joints: str | Path | None = None,
+                   units: str | None = None, fps: float | None = None) -> Capture:
+        """A capture from calibration, video (or image-folder) and joints files.
+
+        Args:
+            calibration: one file for all cameras (limbtorch JSON, OpenCV/EasyMocap YAML, Middlebury par), or a
+                list of per-camera OpenCV files (``camN/config.xml``) in camera order.
+            videos: V video files (or V image folders), in camera order; they give the image sizes when the
+                calibration has none, and must match its sizes when it has.
+            backgrounds: V videos or image folders of the empty scene, or None.
+            joints: a ``joints.npz`` (names, positions (T, J, 3) metres, optional fps), T = frame count; or None.
+            units: translation units of the calibration ("m", "cm", "mm"); limbtorch JSON carries its own.
+            fps: frame rate in Hz; default: the joints file's, else the first video's.
+
+        Returns:
+            A lazy capture: frames are decoded on ``cap.frames(...)``.
+        """
+        from limbtorch.io.calibration import read_calibration
+        from limbtorch.io.frames import open_frames
+
+        videos = [Path(v) for v in _as_list(videos, "videos")]
+        if not isinstance(calibration, (str, Path)):
+            calibration = [Path(c) for c in calibration]
+            if len(calibration) != len(videos):
+                raise ValueError(f"calibration: expected one file per video ({len(videos)}), got {len(calibration)}")
+        frames = open_frames(videos)
+
+        def video_sizes(names: tuple[str, ...]) -> list[tuple[int, int]]:
+            if len(names) != len(videos):
+                raise ValueError(f"videos: expected {len(names)} videos (one per camera {names}), got {len(videos)}")
+            return frames.sizes
+
+        rig = read_calibration(calibration, units=units, image_size=video_sizes)
+        return cls._assemble(rig, frames, backgrounds, joints, fps)
+
+    @classmethod
+    def open(cls, folder: str | Path, *, units: str | None = None) -> Capture:
+        """Open a capture folder.
+
+        Layouts (DESIGN.md "Capture folder"): ``calibration.json`` (or ``calibration.yml/.xml``, or
+        ``intri.yml`` + ``extri.yml``); ``video/<cam>.mp4|.avi`` or ``frames/<cam>/*.png``; optional
+        ``background/<cam>.mp4|.avi`` or ``background/<cam>/*.png``; optional ``joints.npz``. Cameras are
+        matched by name, in calibration order. Also one folder per camera holding ``config.xml``,
+        ``video.avi|.mp4`` and optionally ``background.avi|.mp4`` (the Utrecht layout; units default "mm").
+
+        Args:
+            folder: the capture folder.
+            units: translation units of an OpenCV calibration (default "m"; "mm" for the per-camera layout).
+        """
+        from limbtorch.io.calibration import read_calibration
+        from limbtorch.io.frames import open_frames
+
+        root = Path(folder)
+        if not root.is_dir():
+            raise FileNotFoundError(f"{root}: capture folder not found")
+        calib = _find_calibration(root)
+        joints = root / "joints.npz" if (root / "joints.npz").is_file() else None
+        if calib is None:
+            cams = _per_camera_folders(root)
+            videos = [_find_media(c, "video", required=True) for c in cams]
+            bgs = [_find_media(c, "background", required=False) for c in cams]
+            return cls.from_files(calibration=[c / "config.xml" for c in cams], videos=videos,
+                                  backgrounds=bgs if all(bgs) else None, joints=joints,
+                                  units="mm" if units is None else units)
+        found: dict[str, object] = {}
+
+        def video_sizes(names: tuple[str, ...]) -> list[tuple[int, int]]:
+            found["names"] = names
+            found["frames"] = open_frames([_camera_media(root, ("video", "frames"), n, True) for n in names])
+            return found["frames"].sizes  # type: ignore[union-attr]
+
+        rig = read_calibration(calib, units=units, image_size=video_sizes)
+        bgs = [_camera_media(root, ("background",), n, False) for n in rig.names]
+        return cls._assemble(rig, found["frames"], bgs if all(bgs) else None, joints, None)  # type: ignore[arg-type]
+
+    @classmethod
+    def _assemble(cls, rig: CameraRig, frames: FrameSource, backgrounds: Sequence[str | Path | None] | None,
+                  joints: str | Path | None, fps: float | None) -> Capture:
+        from limbtorch.io.frames import open_frames
+        from limbtorch.io.joints import read_joints
+
+        bg = None
+        if backgrounds is not None:
+            backgrounds = _as_list(backgrounds, "backgrounds")
+            if len(backgrounds) != rig.num_views:
+                raise ValueError(f"backgrounds: expected {rig.num_views} (one per camera), got {len(backgrounds)}")
+            bg = open_frames(backgrounds, rig.sizes)  # type: ignore[arg-type]
+        names, positions = None, None
+        if joints is not None:
+            names, positions, joints_fps = read_joints(joints)
+            if positions.shape[0] != len(frames):
+                raise ValueError(f"{joints}: positions: expected {len(frames)} frames (those of the videos), got "
+                                 f"{positions.shape[0]}")
+            fps = fps if fps is not None else joints_fps
+        fps = fps if fps is not None else getattr(frames, "fps", None)
+        return cls(rig, frames, background=bg, joints=positions, joint_names=names, fps=fps)
+
+    def save(self, folder: str | Path, *, overwrite: bool = False, chunk: int = 16) -> Path:
+        """Write the capture as a capture folder: calibration.json, frames/<cam>/000000.png ... (lossless PNG,
+        each view cropped to its own size), background/<cam>/*.png if any, joints.npz if any.
+
+        Everything is written into a temporary folder beside ``folder`` and renamed at the end, so a failure
+        never leaves a half-written capture.
+
+        Args:
+            folder: target folder; must not exist unless ``overwrite``.
+            overwrite: replace an existing folder (only after the new one is complete).
+            chunk: frames decoded per read (memory bound: chunk * V * 3 * H * W bytes).
+        """
+        from limbtorch.io.calibration import write_calibration
+        from limbtorch.io.joints import write_joints
+
+        target = Path(folder)
+        if target.exists() and not overwrite:
+            raise FileExistsError(f"{target}: already exists (pass overwrite=True to replace it)")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+        try:
+            write_calibration(tmp / "calibration.json", self.rig.to("cpu", torch.float64))
+            _write_pngs(tmp / "frames", self.rig, self._frames, len(self), chunk)
+            if self.has_background:
+                _write_pngs(tmp / "background", self.rig, self._background, len(self._background), chunk)
+            if self.joints is not None:
+                write_joints(tmp / "joints.npz", self.joint_names, self.joints, self.fps)  # type: ignore[arg-type]
+            if target.exists():
+                old = target.with_name(f".{target.name}.old")
+                os.replace(target, old)
+                os.replace(tmp, target)
+                shutil.rmtree(old)
+            else:
+                os.replace(tmp, target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return target
+
     def __len__(self) -> int:
         return len(self._frames)
 
@@ -146,3 +288,74 @@ class Capture:
         joints = "none" if self.joints is None else f"{tuple(self.joints.shape)}"
         return (f"Capture(frames={len(self)}, views={self.rig.num_views}, sizes={self.rig.sizes}, "
                 f"background={len(self._background) if self._background is not None else 0}, joints={joints})")
+
+
+def _as_list(paths: object, name: str) -> list:
+    if isinstance(paths, (str, Path)) or not isinstance(paths, Sequence):
+        raise TypeError(f"{name}: expected a list of paths (one per camera), got {type(paths).__name__}")
+    if not paths:
+        raise ValueError(f"{name}: expected one path per camera, got an empty list")
+    return list(paths)
+
+
+_VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+
+
+def _find_calibration(root: Path) -> Path | None:
+    for name in ("calibration.json", "calibration.yml", "calibration.yaml", "calibration.xml"):
+        if (root / name).is_file():
+            return root / name
+    if (root / "intri.yml").is_file():
+        return root
+    return None
+
+
+def _per_camera_folders(root: Path) -> list[Path]:
+    from limbtorch.io.frames import _natural_key
+
+    cams = sorted((d for d in root.iterdir() if d.is_dir() and (d / "config.xml").is_file()), key=_natural_key)
+    if not cams:
+        raise FileNotFoundError(f"{root}: no calibration.json (or calibration.yml/.xml, intri.yml + extri.yml) and "
+                                "no per-camera folders with config.xml")
+    return cams
+
+
+def _find_media(cam_dir: Path, stem: str, required: bool) -> Path | None:
+    """``<cam_dir>/<stem>.avi|.mp4|…`` (per-camera folder layout)."""
+    for ext in _VIDEO_EXTS:
+        if (cam_dir / f"{stem}{ext}").is_file():
+            return cam_dir / f"{stem}{ext}"
+    if required:
+        raise FileNotFoundError(f"{cam_dir}: no {stem}{'|'.join(_VIDEO_EXTS)}")
+    return None
+
+
+def _camera_media(root: Path, dirs: Sequence[str], cam: str, required: bool) -> Path | None:
+    """``<root>/<dir>/<cam>.mp4|.avi|…`` or the image folder ``<root>/<dir>/<cam>/``, first found in ``dirs``."""
+    for d in dirs:
+        for ext in _VIDEO_EXTS:
+            if (root / d / f"{cam}{ext}").is_file():
+                return root / d / f"{cam}{ext}"
+        if (root / d / cam).is_dir():
+            return root / d / cam
+    if required:
+        tried = ", ".join(f"{d}/{cam}.mp4|.avi or {d}/{cam}/" for d in dirs)
+        raise FileNotFoundError(f"{root}: no frames for camera {cam!r} (looked for {tried})")
+    return None
+
+
+def _write_pngs(folder: Path, rig: CameraRig, source: FrameSource, count: int, chunk: int) -> None:
+    """Write frames of ``source`` as ``folder/<cam>/000000.png``, each view cropped to its own (H, W)."""
+    import cv2
+
+    dirs = [folder / name for name in rig.names]
+    for d in dirs:
+        d.mkdir(parents=True)
+    for start in range(0, count, chunk):  # memory chunks
+        block = source.read(list(range(start, min(start + chunk, count)))).cpu()  # (b, V, 3, H, W)
+        bgr = block.flip(2).permute(0, 1, 3, 4, 2).numpy()  # (b, V, H, W, 3)
+        for b in range(bgr.shape[0]):  # I/O: one PNG per frame and view
+            for v, (h, w) in enumerate(rig.sizes):
+                path = dirs[v] / f"{start + b:06d}.png"
+                if not cv2.imwrite(str(path), bgr[b, v, :h, :w]):
+                    raise OSError(f"{path}: could not write PNG")

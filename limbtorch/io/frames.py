@@ -1,0 +1,261 @@
+"""Frame sources on disk: one video per camera (OpenCV) or one image folder per camera.
+
+Both implement :class:`~limbtorch.capture.FrameSource`: ``len`` and ``read(indices) -> (B, V, 3, H, W)`` uint8
+RGB, each view padded at the bottom/right to the largest camera size. Cameras whose sources differ in length are
+cut to the shortest, with a warning naming the longer ones. A missing or unreadable file raises at open time.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["VideoFrames", "ImageFolderFrames", "open_frames", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+_TAIL_PROBE = 64  # frames probed back from the header's frame count to find the last decodable one
+_SEEK_AHEAD = 8  # a forward jump up to this many frames is read through (grab) instead of seeking
+
+
+def _natural_key(path: Path) -> list[int | str]:
+    return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", path.name)]
+
+
+def _common_length(lengths: Sequence[int], paths: Sequence[Path], what: str) -> int:
+    """The shortest length; warn naming the sources that are longer, and by how much."""
+    n = min(lengths)
+    longer = [f"{p} (+{m - n})" for p, m in zip(paths, lengths, strict=True) if m > n]
+    if longer:
+        warnings.warn(f"{what} differ in length: using the common {n} frames; longer: {', '.join(longer)}",
+                      stacklevel=3)
+    return n
+
+
+def _check_sizes(own: list[tuple[int, int]], sizes: Sequence[Sequence[int]] | None,
+                 paths: Sequence[Path]) -> list[tuple[int, int]]:
+    if sizes is None:
+        return own
+    sizes = [tuple(int(x) for x in s) for s in sizes]
+    if len(sizes) != len(own):
+        raise ValueError(f"sizes: expected {len(own)} (H, W) pairs (one per source), got {len(sizes)}")
+    for p, o, s in zip(paths, own, sizes, strict=True):
+        if o != s:
+            raise ValueError(f"{p}: frame size (H, W) = {o}, but the camera's image_size is {s}")
+    return sizes  # type: ignore[return-value]
+
+
+class _PaddedSource:
+    """Shared part: per-view sizes, padding to the largest, and BGR uint8 -> (3, H, W) RGB."""
+
+    paths: list[Path]
+    sizes: list[tuple[int, int]]
+    length: int
+
+    def __len__(self) -> int:
+        return self.length
+
+    @property
+    def max_size(self) -> tuple[int, int]:
+        """(H, W) of the padded frame."""
+        return max(h for h, _ in self.sizes), max(w for _, w in self.sizes)
+
+    def _alloc(self, count: int) -> Tensor:
+        return torch.zeros(count, len(self.paths), 3, *self.max_size, dtype=torch.uint8)  # (B, V, 3, H, W)
+
+    def _put(self, out: Tensor, b: int, v: int, bgr: np.ndarray, where: str) -> None:
+        h, w = self.sizes[v]
+        if bgr.shape[:2] != (h, w):
+            raise ValueError(f"{where}: frame size (H, W) = {bgr.shape[:2]}, expected {(h, w)}")
+        rgb = torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1]))  # (h, w, 3)
+        out[b, v, :, :h, :w] = rgb.permute(2, 0, 1)
+
+    def _check_indices(self, indices: Sequence[int]) -> list[int]:
+        idx = [int(i) for i in indices]
+        bad = [i for i in idx if not 0 <= i < self.length]
+        if bad:
+            raise IndexError(f"indices: frames {bad[:5]} out of range for {self.length} frames")
+        return idx
+
+
+class VideoFrames(_PaddedSource):
+    """V synchronised videos read lazily through OpenCV (``cv2.VideoCapture``), one per camera.
+
+    Sequential indices are read one after another; jumps seek with ``CAP_PROP_POS_FRAMES``. The length is the
+    number of frames every video can decode (the container's frame count can be larger: a few codecs store
+    empty placeholder frames; the count is found by probing back from the last frame).
+
+    Args:
+        paths: V video files, in camera order.
+        sizes: each camera's (H, W) (the rig's ``sizes``), checked against the videos; None: the videos' own.
+
+    Attributes:
+        sizes: each camera's (H, W). fps: frame rate of the first video (None when unknown).
+    """
+
+    def __init__(self, paths: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None) -> None:
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise ValueError("paths: expected at least one video, got none")
+        self._caps: list[cv2.VideoCapture | None] = [None] * len(self.paths)
+        self._next = [0] * len(self.paths)
+        own, lengths, rates = [], [], []
+        for v, path in enumerate(self.paths):
+            n, hw, fps = self._probe(v, path)
+            own.append(hw)
+            lengths.append(n)
+            rates.append(fps)
+        self.sizes = _check_sizes(own, sizes, self.paths)
+        self.frame_counts = lengths
+        self.length = _common_length(lengths, self.paths, "videos")
+        self.fps: float | None = rates[0] if rates[0] and rates[0] > 0 else None
+
+    def _open(self, v: int) -> cv2.VideoCapture:
+        cap = self._caps[v]
+        if cap is None:
+            cap = cv2.VideoCapture(str(self.paths[v]))
+            if not cap.isOpened():
+                raise ValueError(f"{self.paths[v]}: cannot be opened as a video")
+            self._caps[v], self._next[v] = cap, 0
+        return cap
+
+    def _probe(self, v: int, path: Path) -> tuple[int, tuple[int, int], float]:
+        """(decodable frame count, (H, W) of frame 0, fps); raises naming the path."""
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: video not found")
+        cap = self._open(v)
+        ok, frame = cap.read()
+        if not ok or frame is None:
+            raise ValueError(f"{path}: cannot be read as a video (no decodable frame)")
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        header = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        count = 0
+        for k in range(header - 1, max(header - 1 - _TAIL_PROBE, 0), -1):
+            cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+            if cap.grab():
+                count = k + 1
+                break
+        if count == 0:  # no usable count in the header: count by decoding through
+            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            while cap.grab():
+                count += 1
+        count = max(count, 1)
+        cap.release()
+        self._caps[v] = None
+        return count, (int(frame.shape[0]), int(frame.shape[1])), fps
+
+    def _read_one(self, v: int, i: int) -> np.ndarray:
+        cap = self._open(v)
+        ahead = i - self._next[v]
+        if ahead < 0 or ahead > _SEEK_AHEAD:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+        else:
+            for _ in range(ahead):
+                cap.grab()
+        ok, frame = cap.read()
+        if not ok or frame is None:
+            self._next[v] = -1  # unknown position: seek next time
+            raise RuntimeError(f"{self.paths[v]}: could not decode frame {i}")
+        self._next[v] = i + 1
+        return frame
+
+    def read(self, indices: Sequence[int]) -> Tensor:
+        """(B, V, 3, H, W) uint8 RGB frames ``indices`` of every video, padded to the largest size."""
+        idx = self._check_indices(indices)
+        out = self._alloc(len(idx))
+        order = sorted(range(len(idx)), key=idx.__getitem__)  # read forwards; duplicates read once
+        for v in range(len(self.paths)):  # I/O: decoding is sequential per video
+            last, frame = None, None
+            for b in order:
+                if idx[b] != last:
+                    frame, last = self._read_one(v, idx[b]), idx[b]
+                self._put(out, b, v, frame, f"{self.paths[v]} frame {idx[b]}")
+        return out
+
+    def close(self) -> None:
+        """Release the open video handles (they reopen on the next read)."""
+        for v, cap in enumerate(self._caps):
+            if cap is not None:
+                cap.release()
+            self._caps[v] = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001, S110 - interpreter shutdown
+            pass
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_caps"] = [None] * len(self.paths)
+        return state
+
+    def __repr__(self) -> str:
+        return f"VideoFrames(views={len(self.paths)}, frames={self.length}, sizes={self.sizes})"
+
+
+class ImageFolderFrames(_PaddedSource):
+    """V folders of images (``*.png``, ``*.jpg``; natural sort order: 2 before 10), one folder per camera.
+
+    Args:
+        folders: V folders, in camera order.
+        sizes: each camera's (H, W), checked against the first image; None: the images' own.
+    """
+
+    def __init__(self, folders: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None) -> None:
+        self.paths = [Path(f) for f in folders]
+        if not self.paths:
+            raise ValueError("folders: expected at least one image folder, got none")
+        self.files: list[list[Path]] = []
+        own = []
+        for folder in self.paths:
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{folder}: image folder not found")
+            files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+            if not files:
+                raise ValueError(f"{folder}: no {'/'.join(IMAGE_SUFFIXES)} images in the folder")
+            first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
+            if first is None:
+                raise ValueError(f"{files[0]}: cannot be read as an image")
+            self.files.append(files)
+            own.append((int(first.shape[0]), int(first.shape[1])))
+        self.sizes = _check_sizes(own, sizes, self.paths)
+        self.length = _common_length([len(f) for f in self.files], self.paths, "image folders")
+        self.fps: float | None = None
+
+    def read(self, indices: Sequence[int]) -> Tensor:
+        """(B, V, 3, H, W) uint8 RGB images ``indices`` of every folder, padded to the largest size."""
+        idx = self._check_indices(indices)
+        out = self._alloc(len(idx))
+        for v, files in enumerate(self.files):  # I/O: one image file per frame and view
+            for b, i in enumerate(idx):
+                img = cv2.imread(str(files[i]), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise RuntimeError(f"{files[i]}: cannot be read as an image")
+                self._put(out, b, v, img, str(files[i]))
+        return out
+
+    def __repr__(self) -> str:
+        return f"ImageFolderFrames(views={len(self.paths)}, frames={self.length}, sizes={self.sizes})"
+
+
+def open_frames(paths: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None
+                ) -> VideoFrames | ImageFolderFrames:
+    """A frame source for V paths: all video files (:class:`VideoFrames`) or all folders (image folders)."""
+    paths = [Path(p) for p in paths]
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: video or image folder not found")
+    dirs = [p.is_dir() for p in paths]
+    if all(dirs):
+        return ImageFolderFrames(paths, sizes)
+    if any(dirs):
+        raise ValueError(f"paths: expected all video files or all image folders, got a mix: {[str(p) for p in paths]}")
+    return VideoFrames(paths, sizes)
