@@ -14,6 +14,7 @@ __all__ = ["main"]
 _COMMAND_MODULES = (
     "limbtorch._cli_info",
     "limbtorch.synthetic.cli",
+    "limbtorch._cli_detect",
 )
 
 

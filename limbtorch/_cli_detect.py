@@ -1,0 +1,202 @@
+"""Sub-commands of the detector: ``demo``, ``fit``, ``propose``, ``evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+__all__ = ["register", "parse_frames", "propose_to_file", "evaluate_capture"]
+
+_CHUNK_FRAMES = 10  # frames per resumable chunk of `limbtorch propose`
+
+
+def parse_frames(text: str | None, length: int) -> list[int]:
+    """``"a:b"`` / ``"a:b:s"`` / ``"i,j,k"`` / None (all) -> frame indices within ``length``."""
+    if text is None:
+        return list(range(length))
+    try:
+        if ":" in text:
+            parts = [int(p) if p else None for p in text.split(":")]
+            return list(range(length))[slice(*parts)]
+        frames = [int(p) for p in text.split(",")]
+    except ValueError as err:
+        raise ValueError(f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k', got {text!r}") from err
+    bad = [f for f in frames if not 0 <= f < length]
+    if bad:
+        raise ValueError(f"--frames: {bad} out of range for {length} frames")
+    return frames
+
+
+def _open_capture(path: str) -> Any:
+    from limbtorch.capture import Capture
+
+    return Capture.open(path)
+
+
+def _limb_truth(capture: Any, frames: list[int], limbs: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    from limbtorch.body import JOINT_NAMES, limb_poses
+
+    order = [capture.joint_names.index(n) for n in JOINT_NAMES]
+    poses = limb_poses(capture.joints[frames][:, order].double(), limbs)
+    return poses.centre, poses.axis
+
+
+def evaluate_capture(detector: Any, capture: Any, frames: list[int], *, progress: bool = True,
+                     batch: int = 10) -> tuple[Any, Any]:
+    """Propose on ``frames`` and score against the capture's joints: (Proposals, LimbScores)."""
+    from limbtorch.metrics import score_proposals
+    from limbtorch.proposals import Proposals
+
+    if capture.joints is None:
+        raise ValueError("capture: evaluation needs 3D joints (capture.joints is None)")
+    parts = []
+    for start in tqdm(range(0, len(frames), batch), desc="propose", disable=not progress, unit="batch"):
+        parts.append(detector.propose(capture.frames(frames[start : start + batch])))
+    props = Proposals(parts[0].limbs, *(torch.cat([getattr(p, f) for p in parts]) for f in
+                                       ("position", "axis", "rotation", "log_ratio", "train_index", "valid")))
+    centre, axis = _limb_truth(capture, frames, props.limbs)
+    return props, score_proposals(props, centre, axis)
+
+
+def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def propose_to_file(detector: Any, capture: Any, frames: list[int], out: Path, *, model_id: str,
+                    progress: bool = True) -> Path:
+    """Propose on ``frames`` into ``out`` (.npz), resumably: finished chunks wait in ``out.parts/`` until the
+    whole file is written atomically, so an interrupted run loses nothing and never leaves a partial ``out``.
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir(exist_ok=True)
+    job = hashlib.sha256(json.dumps({"model": model_id, "frames": frames}).encode()).hexdigest()[:16]
+    fields = ("position", "axis", "rotation", "log_ratio", "train_index", "valid")
+    chunks = [frames[i : i + _CHUNK_FRAMES] for i in range(0, len(frames), _CHUNK_FRAMES)]
+    for c, chunk in enumerate(tqdm(chunks, desc="propose", disable=not progress, unit="chunk")):
+        part = parts / f"{job}-{c:06d}.npz"
+        if part.exists():
+            continue
+        props = detector.propose(capture.frames(chunk))
+        _save_npz_atomic(part, {f: getattr(props, f).cpu().numpy() for f in fields})
+    loaded = [np.load(parts / f"{job}-{c:06d}.npz") for c in range(len(chunks))]
+    arrays = {f: np.concatenate([p[f] for p in loaded]) for f in fields}
+    arrays["frames"] = np.asarray(frames, dtype=np.int64)
+    arrays["limbs"] = np.asarray(detector.limbs)
+    _save_npz_atomic(out, arrays)
+    shutil.rmtree(parts)
+    return out
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from limbtorch.detector import Detector, DetectorConfig
+
+    cap = _open_capture(args.capture)
+    frames = parse_frames(args.frames, len(cap))
+    det = Detector.fit(cap, frames, DetectorConfig(seed=args.seed))
+    det.save(args.output)
+    print(f"wrote {args.output}: {det}")
+    return 0
+
+
+def _cmd_propose(args: argparse.Namespace) -> int:
+    from limbtorch.detector import Detector
+
+    det = Detector.load(args.model)
+    cap = _open_capture(args.capture)
+    frames = parse_frames(args.frames, len(cap))
+    stat = Path(args.model).stat()
+    model_id = f"{Path(args.model).resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{Path(args.capture).resolve()}"
+    out = propose_to_file(det, cap, frames, Path(args.output), model_id=model_id)
+    print(f"wrote {out}: {len(frames)} frames x {len(det.limbs)} limbs x top-{det.config.top_k}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from limbtorch.detector import Detector
+    from limbtorch.metrics import format_table
+
+    det = Detector.load(args.model)
+    cap = _open_capture(args.capture)
+    _, scores = evaluate_capture(det, cap, parse_frames(args.frames, len(cap)))
+    print(format_table(scores))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from limbtorch import synthetic
+    from limbtorch.detector import Detector, DetectorConfig
+    from limbtorch.metrics import format_table
+    from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
+
+    out = Path(args.output)
+    t0 = time.perf_counter()
+    cap = synthetic.make_capture(frames=args.frames, views=4, seed=args.seed)
+    n_train = int(round(args.frames * 5 / 6))
+    print(f"built-in capture: {len(cap)} frames x {cap.rig.num_views} views ({time.perf_counter() - t0:.1f} s)")
+    det = Detector.fit(cap, range(n_train), DetectorConfig(seed=args.seed))
+    print(f"fitted on frames 0-{n_train - 1}: {det} ({time.perf_counter() - t0:.1f} s)")
+    test = list(range(n_train, len(cap)))
+    props, scores = evaluate_capture(det, cap, test)
+    print(f"proposals for frames {test[0]}-{test[-1]} ({time.perf_counter() - t0:.1f} s); "
+          "each cell strict / left-right tolerant:")
+    print(format_table(scores))
+    for i in (0, len(test) // 2):
+        frame = cap.frames(test[i])
+        views = draw_proposals(frame, cap.rig, props[i], top=3)
+        write_png(out / f"proposals_frame{test[i]:04d}.png", mosaic(views))
+    size = det.config.crop_size_px
+    channels = 1 if det.config.grey else 3
+    fig = eigen_figure(dict(zip(det.limbs, det.models.appearance, strict=True)), cap.rig.num_views, channels, size)
+    write_png(out / "eigen_images.png", fig)
+    det.save(out / "model.safetensors")
+    (out / "scores.json").write_text(json.dumps(scores.as_dict(), indent=2))
+    print(f"wrote overlays, eigen images, model and scores to {out}/ ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add ``demo``, ``fit``, ``propose`` and ``evaluate`` to the ``limbtorch`` command."""
+    p = subparsers.add_parser("demo", help="make the built-in capture, fit, propose, print the table, draw")
+    p.add_argument("--output", "-o", default="limbtorch-demo", help="folder for the pictures (./limbtorch-demo)")
+    p.add_argument("--frames", type=int, default=600, help="frames of the built-in capture (5/6 train, 1/6 test)")
+    p.add_argument("--seed", type=int, default=0, help="subject and search seed")
+    p.set_defaults(func=_cmd_demo)
+
+    p = subparsers.add_parser("fit", help="fit a detector on a capture folder with joints")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--output", "-o", required=True, help="model file (.safetensors)")
+    p.add_argument("--frames", help="training frames, 'a:b' (default all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_fit)
+
+    p = subparsers.add_parser("propose", help="write proposals for a capture (resumable)")
+    p.add_argument("model", help="model file")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--output", "-o", required=True, help="proposals file (.npz)")
+    p.add_argument("--frames", help="frames, 'a:b' (default all)")
+    p.set_defaults(func=_cmd_propose)
+
+    p = subparsers.add_parser("evaluate", help="per-limb accuracy table on a capture with joints")
+    p.add_argument("model", help="model file")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--frames", help="frames, 'a:b' (default all)")
+    p.set_defaults(func=_cmd_evaluate)
