@@ -266,6 +266,11 @@ class Capture:
         """(B, V, 3, H, W) uint8 RGB frames, read lazily; an int index gives B = 1."""
         return self._frames.read(self._indices(index, len(self), "index"))
 
+    @property
+    def num_background_frames(self) -> int:
+        """Number of background-only frames (0 when there are none)."""
+        return len(self._background) if self._background is not None else 0
+
     def background(self, max_frames: int | None = None) -> Tensor:
         """(T', V, 3, H, W) uint8 background-only frames, evenly spread, at most ``max_frames`` of them."""
         if not self.has_background:

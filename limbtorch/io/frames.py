@@ -21,7 +21,6 @@ __all__ = ["VideoFrames", "ImageFolderFrames", "open_frames", "IMAGE_SUFFIXES", 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
-_TAIL_PROBE = 64  # frames probed back from the header's frame count to find the last decodable one
 _SEEK_AHEAD = 8  # a forward jump up to this many frames is read through (grab) instead of seeking
 
 
@@ -37,6 +36,62 @@ def _common_length(lengths: Sequence[int], paths: Sequence[Path], what: str) -> 
         warnings.warn(f"{what} differ in length: using the common {n} frames; longer: {', '.join(longer)}",
                       stacklevel=3)
     return n
+
+
+def _pts_key(ms: float) -> int:
+    return round(ms * 1000)  # microseconds: exact dictionary key for OpenCV's float milliseconds
+
+
+def _unique_lookup(pts: list[float]) -> dict[int, int]:
+    """Timestamp key -> decoded index, for timestamps that occur once."""
+    keys = [_pts_key(p) for p in pts]
+    counts: dict[int, int] = {}
+    for k in keys:
+        counts[k] = counts.get(k, 0) + 1
+    return {k: d for d, k in enumerate(keys) if counts[k] == 1}
+
+
+def _slots(pts: list[float], fps: float) -> np.ndarray:
+    """(F,) int64 frame slot (timestamp * fps) of each decoded frame; decode order when fps is unknown.
+
+    A timestamp that does not increase (decoders flushing the last delayed frame report 0) is taken as one
+    frame period after the previous one.
+    """
+    if fps <= 0:
+        return np.arange(len(pts))
+    t = np.asarray(pts, dtype=np.float64) * fps / 1000.0  # (F,) in frame periods
+    for k in range(1, t.size):  # timestamps of the index pass, not frame data
+        if t[k] <= t[k - 1]:
+            t[k] = t[k - 1] + 1
+    return np.round(t).astype(np.int64)
+
+
+def _synchronise(stamps: list[list[float]], rates: list[float], paths: list[Path]) -> Tensor:
+    """(V, T) decoded index of each common slot per video; warns about cut and repeated frames."""
+    slots = [_slots(p, f) for p, f in zip(stamps, rates, strict=True)]
+    lo, hi = max(int(s[0]) for s in slots), min(int(s[-1]) for s in slots)
+    if hi < lo:
+        raise ValueError(f"videos: no common time span (frame slots {[(int(s[0]), int(s[-1])) for s in slots]}) in "
+                         f"{[str(p) for p in paths]}")
+    common = np.arange(lo, hi + 1)  # (T,)
+    rows, longer, repeated = [], [], []
+    for s, path in zip(slots, paths, strict=True):
+        uniq, first = np.unique(s, return_index=True)  # keep the first frame of a slot
+        pos = np.searchsorted(uniq, common, side="right") - 1  # (T,) last decoded slot <= each common slot
+        rows.append(first[pos])
+        extra = (lo - int(s[0]), int(s[-1]) - hi)
+        if any(extra):
+            longer.append(f"{path} (+{extra[0]} at the start, +{extra[1]} at the end)")
+        held = int((~np.isin(common, uniq)).sum())
+        if held:
+            repeated.append(f"{path} ({held})")
+    if longer:
+        warnings.warn(f"videos differ in length: using the common {common.size} frames; longer: "
+                      f"{', '.join(longer)}", stacklevel=4)
+    if repeated:
+        warnings.warn(f"videos with frames missing from the stream (the previous frame is repeated): "
+                      f"{', '.join(repeated)}", stacklevel=4)
+    return torch.from_numpy(np.stack(rows).astype(np.int64))
 
 
 def _check_sizes(own: list[tuple[int, int]], sizes: Sequence[Sequence[int]] | None,
@@ -88,9 +143,13 @@ class _PaddedSource:
 class VideoFrames(_PaddedSource):
     """V synchronised videos read lazily through OpenCV (``cv2.VideoCapture``), one per camera.
 
-    Sequential indices are read one after another; jumps seek with ``CAP_PROP_POS_FRAMES``. The length is the
-    number of frames every video can decode (the container's frame count can be larger: a few codecs store
-    empty placeholder frames; the count is found by probing back from the last frame).
+    Opening decodes through each video once (``grab``) to index its frames by timestamp. Frames are matched
+    across cameras by timestamp slot (``round(pts * fps)``), not by decode order: containers with dropped or
+    placeholder frames (e.g. Xvid AVIs with packed B-frames) decode fewer frames than their header says, and not
+    always the same ones per camera. A slot missing inside a video repeats that video's previous frame. The
+    capture spans the slots every video has; longer videos are cut, with a warning. Reads are sequential where
+    the indices allow; jumps seek with ``CAP_PROP_POS_FRAMES`` and are verified by timestamp (OpenCV's seek can
+    land one frame off in such files).
 
     Args:
         paths: V video files, in camera order.
@@ -98,6 +157,8 @@ class VideoFrames(_PaddedSource):
 
     Attributes:
         sizes: each camera's (H, W). fps: frame rate of the first video (None when unknown).
+        frame_counts: decodable frames per video. decoded: (V, T) int64; ``decoded[v, i] = d`` means frame i
+            of the capture is decoded frame d of video v.
     """
 
     def __init__(self, paths: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None) -> None:
@@ -105,17 +166,19 @@ class VideoFrames(_PaddedSource):
         if not self.paths:
             raise ValueError("paths: expected at least one video, got none")
         self._caps: list[cv2.VideoCapture | None] = [None] * len(self.paths)
-        self._next = [0] * len(self.paths)
-        own, lengths, rates = [], [], []
+        self._next = [0] * len(self.paths)  # decoded index the next grab returns
+        own, rates, stamps = [], [], []
         for v, path in enumerate(self.paths):
-            n, hw, fps = self._probe(v, path)
+            hw, fps, pts = self._index(v, path)
             own.append(hw)
-            lengths.append(n)
             rates.append(fps)
+            stamps.append(pts)
         self.sizes = _check_sizes(own, sizes, self.paths)
-        self.frame_counts = lengths
-        self.length = _common_length(lengths, self.paths, "videos")
-        self.fps: float | None = rates[0] if rates[0] and rates[0] > 0 else None
+        self.fps: float | None = rates[0] if rates[0] > 0 else None
+        self.frame_counts = [len(p) for p in stamps]
+        self._lookup = [_unique_lookup(p) for p in stamps]
+        self.decoded = _synchronise(stamps, rates, self.paths)  # (V, T)
+        self.length = self.decoded.shape[1]
 
     def _open(self, v: int) -> cv2.VideoCapture:
         cap = self._caps[v]
@@ -126,57 +189,67 @@ class VideoFrames(_PaddedSource):
             self._caps[v], self._next[v] = cap, 0
         return cap
 
-    def _probe(self, v: int, path: Path) -> tuple[int, tuple[int, int], float]:
-        """(decodable frame count, (H, W) of frame 0, fps); raises naming the path."""
+    def _index(self, v: int, path: Path) -> tuple[tuple[int, int], float, list[float]]:
+        """((H, W) of frame 0, fps, timestamps in ms of every decodable frame); raises naming the path."""
         if not path.is_file():
             raise FileNotFoundError(f"{path}: video not found")
         cap = self._open(v)
         ok, frame = cap.read()
         if not ok or frame is None:
             raise ValueError(f"{path}: cannot be read as a video (no decodable frame)")
-        fps = float(cap.get(cv2.CAP_PROP_FPS))
-        header = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        count = 0
-        for k in range(header - 1, max(header - 1 - _TAIL_PROBE, 0), -1):
-            cap.set(cv2.CAP_PROP_POS_FRAMES, k)
-            if cap.grab():
-                count = k + 1
-                break
-        if count == 0:  # no usable count in the header: count by decoding through
-            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-            while cap.grab():
-                count += 1
-        count = max(count, 1)
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        pts = [cap.get(cv2.CAP_PROP_POS_MSEC)]
+        while cap.grab():  # index pass: timestamps of every decodable frame
+            pts.append(cap.get(cv2.CAP_PROP_POS_MSEC))
         cap.release()
         self._caps[v] = None
-        return count, (int(frame.shape[0]), int(frame.shape[1])), fps
+        return (int(frame.shape[0]), int(frame.shape[1])), fps, pts
 
-    def _read_one(self, v: int, i: int) -> np.ndarray:
+    def _seek(self, v: int, d: int) -> None:
+        """Position video v so the next grab returns decoded frame <= d (verified by timestamp)."""
         cap = self._open(v)
-        ahead = i - self._next[v]
-        if ahead < 0 or ahead > _SEEK_AHEAD:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
-        else:
-            for _ in range(ahead):
-                cap.grab()
-        ok, frame = cap.read()
-        if not ok or frame is None:
-            self._next[v] = -1  # unknown position: seek next time
-            raise RuntimeError(f"{self.paths[v]}: could not decode frame {i}")
-        self._next[v] = i + 1
+        for back in (0, 4, 16, 64, 256):
+            target = d - back
+            if target <= 0:
+                break
+            cap.set(cv2.CAP_PROP_POS_FRAMES, target)
+            if cap.grab():
+                got = self._lookup[v].get(_pts_key(cap.get(cv2.CAP_PROP_POS_MSEC)))
+                if got is not None and got <= d:
+                    self._next[v] = got + 1  # frame `got` is grabbed
+                    return
+        cap.release()  # from the start
+        self._caps[v] = None
+        self._open(v)
+
+    def _read_decoded(self, v: int, d: int) -> np.ndarray:
+        self._open(v)
+        if not 0 <= d - self._next[v] <= _SEEK_AHEAD:
+            self._seek(v, d)
+        cap = self._caps[v]
+        ok = True
+        while ok and self._next[v] <= d:
+            ok = cap.grab()
+            self._next[v] += 1
+        frame = cap.retrieve()[1] if ok else None
+        if frame is None:
+            self._next[v] = -(2**62)  # unknown position: seek next time
+            raise RuntimeError(f"{self.paths[v]}: could not decode frame {d}")
         return frame
 
     def read(self, indices: Sequence[int]) -> Tensor:
         """(B, V, 3, H, W) uint8 RGB frames ``indices`` of every video, padded to the largest size."""
         idx = self._check_indices(indices)
         out = self._alloc(len(idx))
-        order = sorted(range(len(idx)), key=idx.__getitem__)  # read forwards; duplicates read once
+        order = sorted(range(len(idx)), key=idx.__getitem__)  # read forwards; repeated frames decoded once
         for v in range(len(self.paths)):  # I/O: decoding is sequential per video
+            decoded = self.decoded[v].tolist()
             last, frame = None, None
             for b in order:
-                if idx[b] != last:
-                    frame, last = self._read_one(v, idx[b]), idx[b]
-                self._put(out, b, v, frame, f"{self.paths[v]} frame {idx[b]}")
+                d = decoded[idx[b]]
+                if d != last:
+                    frame, last = self._read_decoded(v, d), d
+                self._put(out, b, v, frame, f"{self.paths[v]} frame {d}")
         return out
 
     def close(self) -> None:
