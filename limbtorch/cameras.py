@@ -62,13 +62,13 @@ class CameraRig:
         check_shape(self.dist, "V _", "dist", dims)
         check_shape(self.R, "V 3 3", "R", dims)
         check_shape(self.t, "V 3", "t", dims)
+        check_floating(self.K, "K")  # first, so that a non-floating K is not reported as the others' dtype
         for name in ("dist", "R", "t"):
             value = getattr(self, name)
             check_floating(value, name)
             check_same_device(value, self.K, name, "K")
             if value.dtype != self.K.dtype:
                 raise TypeError(f"{name}: expected dtype {self.K.dtype} (that of K), got {value.dtype}")
-        check_floating(self.K, "K")
         n_views = dims["V"]
         if n_views < 1:
             raise ValueError("K: expected at least one camera, got V=0")
@@ -76,14 +76,16 @@ class CameraRig:
             raise ValueError(f"dist: expected {_DIST_SIZES} coefficients per camera, got {self.dist.shape[1]}")
         if self.dist.shape[1] == 4:
             object.__setattr__(self, "dist", torch.nn.functional.pad(self.dist, (0, 1)))
-        size = self.image_size
-        if not isinstance(size, Tensor):
-            size = torch.as_tensor(size, dtype=torch.int64)
+        size = torch.as_tensor(self.image_size)  # keeps floats as floats, so fractions are caught below
+        if size.is_floating_point() and not (torch.isfinite(size) & (size == size.round())).all():
+            raise ValueError(f"image_size: expected integer (H, W) pixels, got {size.tolist()}")
         size = size.to(device=self.K.device, dtype=torch.int64)
         if size.shape == (2,):
             size = size.expand(n_views, 2).clone()
         check_shape(size, f"{n_views} 2", "image_size")
         object.__setattr__(self, "image_size", size)
+        if isinstance(self.names, str):
+            raise TypeError(f"names: expected a sequence of camera names, got the string {self.names!r}")
         names = tuple(self.names) if self.names else tuple(f"cam{i}" for i in range(n_views))
         if len(names) != n_views or len(set(names)) != n_views:
             raise ValueError(f"names: expected {n_views} distinct camera names, got {names}")
@@ -208,13 +210,7 @@ class CameraRig:
             directions: (N, 3) unit ray directions, world frame.
             valid: (N,) bool, only with ``return_valid``.
         """
-        dims = check_shape(view, "N", "view")
-        check_shape(pixels, "N 2", "pixels", dims)
-        view = as_index(view, "view")
-        self._check_operand(pixels, "pixels")
-        check_same_device(view, pixels, "view", "pixels")
-        if view.numel() and ((view < 0) | (view >= self.num_views)).any():
-            raise ValueError(f"view: expected camera indices in [0, {self.num_views}), got out-of-range values")
+        view = self._check_view_pixels(view, pixels)
         xy, residual_px = self._undistort(view, pixels)  # (N, 2) normalised, (N,)
         d_cam = torch.cat([xy, torch.ones_like(xy[:, :1])], dim=-1)  # (N, 3)
         d_world = torch.einsum("nji,nj->ni", self.R[view], d_cam)  # R^T d, (N, 3)
@@ -237,10 +233,18 @@ class CameraRig:
         Returns:
             (N, 2) normalised coordinates ``(x/z, y/z)`` in the camera frame.
         """
-        dims = check_shape(as_index(check_tensor(view, "view"), "view"), "N", "view")
+        return self._undistort(self._check_view_pixels(view, pixels), pixels)[0]
+
+    def _check_view_pixels(self, view: Tensor, pixels: Tensor) -> Tensor:
+        """Validate ``rays``/``undistort`` inputs; return ``view`` as int64."""
+        dims = check_shape(view, "N", "view")
         check_shape(pixels, "N 2", "pixels", dims)
+        view = as_index(view, "view")
         self._check_operand(pixels, "pixels")
-        return self._undistort(as_index(view, "view"), pixels)[0]
+        check_same_device(view, pixels, "view", "pixels")
+        if view.numel() and ((view < 0) | (view >= self.num_views)).any():
+            raise ValueError(f"view: expected camera indices in [0, {self.num_views}), got out-of-range values")
+        return view
 
     def _undistort(self, view: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
         """Newton undistortion; returns (N, 2) normalised points and (N,) reprojection residual in pixels."""
