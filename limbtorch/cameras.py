@@ -255,12 +255,17 @@ class CameraRig:
         xy = target
         for _ in range(_NEWTON_ITERS):
             value, jac = _distort_with_jacobian(xy, dist)  # (N, 2), (N, 2, 2)
-            step = torch.linalg.solve(jac, (value - target)[..., None])[..., 0]  # (N, 2)
-            xy = xy - torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+            xy = xy - _solve_2x2(jac, value - target)  # (N, 2); a singular Jacobian gives a zero step
             radius = xy.norm(dim=-1, keepdim=True)
             xy = xy * torch.clamp(r_max / radius.clamp_min(1e-30), max=1.0)
-        residual = (_distort_with_jacobian(xy, dist)[0] - target) * f  # (N, 2) pixels
-        return xy, residual.norm(dim=-1)
+        residual = ((_distort_with_jacobian(xy, dist)[0] - target) * f).norm(dim=-1)  # (N,) pixels
+        # Beyond the fold there is no solution and Newton can settle anywhere on the fold circle (even opposite
+        # the pixel); the nearest reachable point is, up to the small tangential terms, the fold radius in the
+        # pixel's own direction. Keep whichever of the two reprojects closer.
+        fallback = target * (r_max / target.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # (N, 2)
+        fallback_residual = ((_distort_with_jacobian(fallback, dist)[0] - target) * f).norm(dim=-1)  # (N,)
+        use = fallback_residual < residual  # (N,); False where either is NaN: the Newton result stays
+        return torch.where(use[:, None], fallback, xy), torch.where(use, fallback_residual, residual)
 
     def _check_operand(self, x: Tensor, name: str) -> None:
         check_tensor(x, name)
@@ -362,6 +367,17 @@ def _distort_with_jacobian(xy: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
     j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
     jac = torch.stack([torch.stack([j00, j01], -1), torch.stack([j10, j11], -1)], -2)  # (N, 2, 2)
     return torch.stack([xd, yd], -1), jac
+
+
+def _solve_2x2(jac: Tensor, rhs: Tensor) -> Tensor:
+    """Closed-form ``jac^{-1} rhs`` for (N, 2, 2) and (N, 2); rows with a singular or non-finite ``jac`` give 0.
+
+    ``torch.linalg.solve`` would raise for the whole batch if one Jacobian were singular.
+    """
+    a, b, c, d = jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1]
+    det = a * d - b * c  # (N,)
+    step = torch.stack([d * rhs[:, 0] - b * rhs[:, 1], a * rhs[:, 1] - c * rhs[:, 0]], -1) / det[:, None]  # (N, 2)
+    return torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def _fold_radius(dist: Tensor) -> Tensor:
