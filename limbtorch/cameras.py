@@ -332,7 +332,7 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
         R: (V, 3, 3), t: (V, 3) with ``x_cam = R @ x_world + t``.
     """
     z = torch.nn.functional.normalize(target - eye, dim=-1)  # (V, 3) forward
-    x = torch.nn.functional.normalize(torch.linalg.cross(z, -up.expand_as(z)), dim=-1)  # right
+    x = torch.nn.functional.normalize(torch.linalg.cross(z, up.expand_as(z)), dim=-1)  # right = forward x up
     y = torch.linalg.cross(z, x)  # down
     R = torch.stack([x, y, z], dim=1)  # (V, 3, 3)
     return R, -(R @ eye[..., None])[..., 0]
