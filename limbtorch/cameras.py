@@ -224,7 +224,8 @@ class CameraRig:
 
         Newton's method on the forward Brown-Conrady model with its analytic Jacobian, started at the distorted
         point and kept inside the monotonic radius, so it converges where kornia's fixed-point
-        ``undistort_points`` cycles (kornia issue #4285).
+        ``undistort_points`` cycles (kornia issue #4285). Pixels beyond the fold get about the point at the fold radius
+        in their own direction, the nearest the model reaches (``rays(..., return_valid=True)`` flags them).
 
         Args:
             view: (N,) int64 camera index of each pixel.
