@@ -128,6 +128,26 @@ def test_open_video_folder_layout(tmp_path: Path) -> None:
         Capture.open(root)
 
 
+def test_open_opencv_calibration_takes_sizes_from_videos(tmp_path: Path) -> None:
+    from tests.test_io_calibration import write_fs
+
+    rig = make_rig(("b", "a")).select([0, 1])
+    entries: dict = {"names": list(rig.names)}
+    for v, n in enumerate(rig.names):
+        entries |= {f"K_{n}": rig.K[v].numpy(), f"dist_{n}": rig.dist[v].numpy()[None],
+                    f"R_{n}": cv2.Rodrigues(rig.R[v].numpy())[0], f"T_{n}": rig.t[v].numpy()[:, None]}
+    root = tmp_path / "cap"
+    (root / "frames" / "a").mkdir(parents=True)
+    (root / "frames" / "b").mkdir()
+    write_fs(root / "calibration.yml", entries)  # no image sizes in the file
+    for k in range(2):
+        cv2.imwrite(str(root / "frames" / "b" / f"{k:06d}.png"), np.full((20, 30, 3), k, np.uint8))
+        cv2.imwrite(str(root / "frames" / "a" / f"{k:06d}.png"), np.full((10, 40, 3), k, np.uint8))
+    cap = Capture.open(root)
+    assert cap.rig.names == ("b", "a") and cap.rig.sizes == ((20, 30), (10, 40)) and len(cap) == 2
+    assert cap.frames(1).shape == (1, 2, 3, 20, 40)
+
+
 def test_open_size_mismatch_and_missing(tmp_path: Path) -> None:
     rig = make_rig().select([2])  # (240, 320)
     root = tmp_path / "cap"

@@ -174,6 +174,16 @@ def test_easymocap_round_trip(tmp_path: Path, rotation_key: str) -> None:
     assert_rig_equal(read_easymocap(tmp_path / "intri.yml", image_size=rig.sizes), rig, atol=1e-12)
 
 
+def test_single_opencv_file_for_all_cameras(tmp_path: Path) -> None:
+    rig = make_rig()
+    entries: dict = {"names": list(rig.names)}
+    for v, n in enumerate(rig.names):
+        entries |= {f"K_{n}": rig.K[v].numpy(), f"dist_{n}": rig.dist[v].numpy()[None],
+                    f"Rot_{n}": rig.R[v].numpy(), f"T_{n}": rig.t[v].numpy()[:, None] * 100}
+    write_fs(tmp_path / "calibration.yml", entries)
+    assert_rig_equal(read_calibration(tmp_path, units="cm", image_size=list(rig.sizes)), rig, atol=1e-12)
+
+
 def test_read_calibration_folder_and_unknown_format(tmp_path: Path) -> None:
     rig = make_rig()
     write_calibration(tmp_path / "calibration.json", rig)

@@ -9,13 +9,20 @@ from limbtorch.io.calibration import (
     read_opencv_cameras,
     write_calibration,
 )
+from limbtorch.io.frames import ImageFolderFrames, VideoFrames, open_frames
+from limbtorch.io.joints import read_joints, write_joints
 
 __all__ = [
+    "ImageFolderFrames",
+    "VideoFrames",
+    "open_frames",
     "read_calibration",
     "read_easymocap",
     "read_filestorage",
+    "read_joints",
     "read_limbtorch_json",
     "read_middlebury_par",
     "read_opencv_cameras",
     "write_calibration",
+    "write_joints",
 ]

@@ -429,12 +429,14 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
     - ``*_par.txt``: Middlebury (``image_size`` default (480, 640)).
     - a folder with ``intri.yml`` + ``extri.yml``, or ``intri.yml`` itself: EasyMocap.
     - a folder with ``calibration.json`` or ``calibration.{yml,yaml,xml}``: that file.
-    - ``*.xml`` / ``*.yml`` / ``*.yaml``, or a list of them: OpenCV FileStorage, one file per camera.
+    - ``*.xml`` / ``*.yml`` / ``*.yaml``, or a list of them: OpenCV FileStorage, one file per camera (a single
+      file with a ``names`` list and ``K_<cam>`` ... keys is read as EasyMocap intri + extri in one file).
 
     Args:
         path_or_paths: a file, a folder, or a list of per-camera files in camera order.
         units: translation units of the file(s): "m" (default), "cm" or "mm".
-        image_size: (H, W), or one per camera, for formats without image sizes.
+        image_size: (H, W), or one per camera, or a function from the camera names to those; needed for formats
+            without image sizes, and checked against the file where it has them.
 
     Returns:
         float64 CameraRig, translations in metres.
