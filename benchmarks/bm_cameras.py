@@ -1,9 +1,11 @@
-"""Camera benchmarks: ``CameraRig.project`` and ``CameraRig.rays`` against OpenCV, 4 views x 1 M points, CPU.
+"""Cameras, CPU: ``CameraRig.project`` against ``cv2.projectPoints`` looped over views, and ``CameraRig.rays``
+(Newton undistortion to world rays) against ``cv2.undistortPoints`` looped over views on the same pixel count,
+4 views x 1 M points, on a Utrecht-like rig (cam1's intrinsics and strong barrel distortion). OpenCV's default
+undistortion is 5 fixed-point steps without a convergence test; ``_converged`` iterates to COUNT+EPS (50, 1e-9).
+The metric is each undistortion's reprojection error (px) on pixels inside the distortion fold.
 
-The rig is Utrecht-like (the real capture's intrinsics and strong barrel distortion, four cameras on a circle
-looking at the origin). ``project`` is compared with ``cv2.projectPoints`` in a loop over views; ``rays`` with
-``cv2.undistortPoints`` in a loop over views (the same pixel count: 1 M random pixels per view). A metric
-records how far each undistortion is from exact (reprojection error) on pixels inside the distortion fold.
+Four cameras on a 4 m circle look at the origin; points are uniform in a 2 m box in front of all of them, pixels
+uniform over each image (the corners beyond the fold included).
 """
 
 from __future__ import annotations

@@ -86,8 +86,10 @@ def discover(package: str = "benchmarks") -> list[str]:
     return sorted(m.name[len(_PREFIX):] for m in pkgutil.iter_modules(pkg.__path__) if m.name.startswith(_PREFIX))
 
 
-def _load_cases(group: str, package: str, quick: bool) -> list[Case | Metric]:
+def _load_cases(group: str, package: str, quick: bool) -> tuple[list[Case | Metric], str]:
+    """The group's cases, checked, and the first paragraph of its module docstring (its description)."""
     module = importlib.import_module(f"{package}.{_PREFIX}{group}")
+    description = " ".join((module.__doc__ or "").strip().split("\n\n")[0].split())
     items = list(module.cases(quick))
     names: set[str] = set()
     for item in items:
@@ -104,7 +106,7 @@ def _load_cases(group: str, package: str, quick: bool) -> list[Case | Metric]:
         if ref is not None and not any(isinstance(c, Case) and c.name == ref for c in items):
             raise ValueError(f"{module.__name__}.cases: case {item.name!r} has reference {ref!r}, "
                              "which is not a Case of the group")
-    return items
+    return items, description
 
 
 # ---------------------------------------------------------------------------------------------------- timing
@@ -261,8 +263,11 @@ def _fmt_value(v: Any) -> str:
 
 
 def _group_section(data: dict[str, Any]) -> list[str]:
-    lines = [f"## {data['group']}", "", f"Command: `{data['command']}`" + (" (quick)" if data.get("quick") else ""),
-             "", f"Environment: {_env_line(data.get('environment', {}))}", ""]
+    lines = [f"## {data['group']}", ""]
+    if data.get("description"):
+        lines += [data["description"], ""]
+    lines += [f"Command: `{data['command']}`" + (" (quick)" if data.get("quick") else ""), "",
+              f"Environment: {_env_line(data.get('environment', {}))}", ""]
     cases = [r for r in data["results"] if r["kind"] == "case"]
     metrics = [r for r in data["results"] if r["kind"] == "metric"]
     if cases:
@@ -322,7 +327,7 @@ def run_groups(groups: Sequence[str], *, quick: bool = False, results_dir: Path 
     for group in groups:
         log(f"[{group}]")
         try:
-            items = _load_cases(group, package, quick)
+            items, description = _load_cases(group, package, quick)
         except Exception:  # noqa: BLE001 - a broken module must not kill the others
             log(f"  {group}: module failed\n{traceback.format_exc()}")
             failed.append(group)
@@ -331,7 +336,8 @@ def run_groups(groups: Sequence[str], *, quick: bool = False, results_dir: Path 
         del items
         if failures:
             failed.append(group)
-        data = {"group": group, "command": command.strip(), "quick": quick, "environment": env, "results": results}
+        data = {"group": group, "description": description, "command": command.strip(), "quick": quick,
+                "environment": env, "results": results}
         (results_dir / f"{group}.json").write_text(json.dumps(data, indent=2) + "\n")
     markdown_path.write_text(render_markdown(results_dir))
     log(f"wrote {results_dir} and {markdown_path}")

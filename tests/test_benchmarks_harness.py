@@ -13,6 +13,9 @@ import pytest
 from benchmarks import harness
 
 _TINY = '''
+"""Tiny fake group: sums and sorts.
+
+Not part of the description."""
 from benchmarks.harness import Case, Metric
 
 def cases(quick):
@@ -77,6 +80,8 @@ def test_run_writes_json_and_markdown(fake_package: str, tmp_path: Path) -> None
     assert "## tiny" in text and "## old" in text  # regenerated from every JSON file present
     assert "| sorted | n=100 |" in text and "× sum_ref" in text and "acc=0.5" in text and "failed:" in text
     assert "Command: `python -m benchmarks --quick`" in text
+    assert data["description"] == "Tiny fake group: sums and sorts." and "Tiny fake group: sums and sorts." in text
+    assert "Not part" not in text
 
 
 def test_main_rejects_unknown_group(capsys: pytest.CaptureFixture[str]) -> None:
