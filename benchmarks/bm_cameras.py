@@ -2,7 +2,8 @@
 (Newton undistortion to world rays) against ``cv2.undistortPoints`` looped over views on the same pixel count,
 4 views x 1 M points, on a Utrecht-like rig (cam1's intrinsics and strong barrel distortion). OpenCV's default
 undistortion is 5 fixed-point steps without a convergence test; ``_converged`` iterates to COUNT+EPS (50, 1e-9).
-The metric is each undistortion's reprojection error (px) on pixels inside the distortion fold.
+The metric is each undistortion's reprojection error (px) on pixels inside the distortion fold. Note that
+``cv2.projectPoints`` called from Python always also computes its (2N, 15) Jacobian, which the baseline includes.
 
 Four cameras on a 4 m circle look at the origin; points are uniform in a 2 m box in front of all of them, pixels
 uniform over each image (the corners beyond the fold included).

@@ -192,6 +192,14 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _load_average() -> float | None:
+    """1-minute load average (other processes on the machine inflate timings), None where unavailable."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
+
+
 def _git(*args: str) -> str | None:
     try:
         done = subprocess.run(["git", *args], cwd=_ROOT, capture_output=True, text=True, timeout=10, check=True)
@@ -241,6 +249,7 @@ def _env_line(env: dict[str, Any]) -> str:
             f"device {env.get('device')} · Python {env.get('python')} · torch {env.get('torch')} · "
             f"kornia {env.get('kornia')} · numpy {env.get('numpy')} · opencv {env.get('opencv')} · "
             f"threads torch {env.get('torch_threads')} / opencv {env.get('opencv_threads')} · "
+            f"load average {env.get('load_average_1m')} before / {env.get('load_average_1m_after')} after · "
             f"commit {commit} · {env.get('date')}")
 
 
@@ -332,12 +341,14 @@ def run_groups(groups: Sequence[str], *, quick: bool = False, results_dir: Path 
             log(f"  {group}: module failed\n{traceback.format_exc()}")
             failed.append(group)
             continue
+        load = _load_average()
         results, failures = _run_group(items, quick, log)
         del items
         if failures:
             failed.append(group)
         data = {"group": group, "description": description, "command": command.strip(), "quick": quick,
-                "environment": env, "results": results}
+                "environment": {**env, "load_average_1m": load, "load_average_1m_after": _load_average()},
+                "results": results}
         (results_dir / f"{group}.json").write_text(json.dumps(data, indent=2) + "\n")
     markdown_path.write_text(render_markdown(results_dir))
     log(f"wrote {results_dir} and {markdown_path}")

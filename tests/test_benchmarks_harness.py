@@ -66,7 +66,7 @@ def test_run_writes_json_and_markdown(fake_package: str, tmp_path: Path) -> None
     assert data["group"] == "tiny" and data["quick"] is True and data["command"] == "python -m benchmarks --quick"
     env = data["environment"]
     for key in ("platform", "cpu", "cores", "python", "torch", "kornia", "numpy", "opencv", "torch_threads",
-                "device", "git_commit", "git_dirty", "date"):
+                "device", "git_commit", "git_dirty", "date", "load_average_1m"):
         assert key in env
     by_name = {r["name"]: r for r in data["results"]}
     assert list(by_name) == ["sum_ref", "sorted", "fixed", "boom", "accuracy"]

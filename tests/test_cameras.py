@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -518,7 +521,7 @@ def test_select() -> None:
     assert torch.equal(rig.select(torch.tensor([3])).K, rig.K[3:])
 
 
-def test_state_dict_round_trip(tmp_path) -> None:  # noqa: ANN001 - pytest's tmp_path
+def test_state_dict_round_trip(tmp_path: Path) -> None:
     rig = make_rig(3, seed=16)
     rig = CameraRig(rig.K, rig.dist, rig.R, rig.t, torch.tensor([[480, 640], [240, 320], [480, 640]]),
                     ("front", "side é", "cam_10"))
@@ -592,10 +595,6 @@ def _with(**changes: object) -> dict[str, object]:
     return fields
 
 
-def _bad(name: str, fn):  # noqa: ANN001, ANN202 - tiny helper for the table below
-    return pytest.param(fn, id=name)
-
-
 _RIG = make_rig(2, seed=18)
 _FLIP = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64))
 
@@ -643,7 +642,7 @@ _FLIP = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64))
                                                  "R": torch.zeros(0, 3, 3, dtype=F64),
                                                  "t": torch.zeros(0, 3, dtype=F64), "image_size": (480, 640)}),
 ])
-def test_rig_validation(error: type[Exception], match: str, changes) -> None:  # noqa: ANN001
+def test_rig_validation(error: type[Exception], match: str, changes: Callable[[], dict[str, object]]) -> None:
     with pytest.raises(error, match=match):
         CameraRig(**changes())
 
@@ -656,7 +655,7 @@ def test_rig_validation(error: type[Exception], match: str, changes) -> None:  #
     (TypeError, "points", lambda: torch.zeros(4, 3, dtype=torch.int64)),
     (ValueError, "points", lambda: torch.zeros(4, 3, dtype=F64, device="meta")),
 ])
-def test_project_validation(error: type[Exception], match: str, points) -> None:  # noqa: ANN001
+def test_project_validation(error: type[Exception], match: str, points: Callable[[], object]) -> None:
     with pytest.raises(error, match=match):
         _RIG.project(points())
 
@@ -681,8 +680,8 @@ _VIEW = torch.tensor([0, 1])
     (ValueError, "view", lambda: torch.tensor([0, 2]), lambda: _PIX),  # V = 2
     (ValueError, "view", lambda: torch.tensor([-1, 0]), lambda: _PIX),
 ])
-def test_rays_and_undistort_validation(method: str, error: type[Exception], match: str, view, pixels  # noqa: ANN001
-                                       ) -> None:
+def test_rays_and_undistort_validation(method: str, error: type[Exception], match: str, view: Callable[[], object],
+                                       pixels: Callable[[], object]) -> None:
     with pytest.raises(error, match=match):
         getattr(_RIG, method)(view(), pixels())
 
