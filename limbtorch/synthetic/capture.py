@@ -1,0 +1,242 @@
+"""``make_capture``: the built-in synthetic capture, rendered lazily with exact ground truth.
+
+Frames are rendered on read, a few at a time, and are a pure function of (arguments, frame index): the same
+arguments give the same bytes whichever frames are read together. Sensor noise comes from one Gaussian bank per
+camera, read at an offset that advances with the frame index, so no per-frame random draws are needed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from limbtorch import body
+from limbtorch.cameras import CameraRig
+from limbtorch.capture import Capture
+from limbtorch.synthetic.motion import Motion, walk_circle
+from limbtorch.synthetic.render import pixel_rays, trace
+from limbtorch.synthetic.scene import lighting, make_rig, render_scene
+from limbtorch.synthetic.subject import PART_NAMES, Subject, body_parts, sample_subject
+from limbtorch.synthetic.texture import albedo
+
+__all__ = ["SyntheticCapture", "SyntheticFrames", "make_capture"]
+
+_NOISE_STEP = 7919  # bank offset between consecutive frames (a prime, so frames see shifted, unrelated samples)
+_CHUNK_FRAMES = 8  # frames traced at once: bounds the (pixel, part) pair buffers to ~100 MB at 640x480
+
+
+class _Renderer:
+    """Shared state of one synthetic capture: rays, the lit room, camera gains, the noise bank."""
+
+    def __init__(self, rig: CameraRig, subject: Subject, motion: Motion, *, total_frames: int, noise_sigma: float,
+                 illumination_drift: float, seed: int) -> None:
+        self.rig = rig.to(dtype=torch.float32)
+        self.subject, self.motion = subject, motion
+        self.rays = pixel_rays(self.rig)  # (V, H*W, 3)
+        v = rig.num_views
+        k = torch.arange(v, dtype=torch.float32, device=rig.device)
+        gain = 1 + 0.06 * torch.sin(2.3 * k + 0.5)  # (V,) per-camera exposure
+        balance = 1 + 0.03 * torch.stack([torch.sin(1.7 * k), torch.sin(2.9 * k + 1), torch.sin(4.1 * k + 2)], -1)
+        self.gain = gain[:, None] * balance  # (V, 3)
+        scene = render_scene(self.rig, self.rays)  # (V, 3, H, W)
+        self.scene = scene * self.gain[..., None, None]
+        self.background = (self.scene * 255).round().clamp(0, 255).to(torch.int16)  # (V, 3, H, W)
+        self.drift = float(illumination_drift)
+        h, w = self.rig.max_image_size
+        self.bank_len = 3 * h * w + _NOISE_STEP * total_frames
+        gen = torch.Generator().manual_seed(int(seed) * 104729 + 11)
+        bank = torch.randn(v, self.bank_len, generator=gen) * float(noise_sigma)
+        self.bank = bank.round().clamp(-127, 127).to(device=rig.device, dtype=torch.int16)  # (V, L)
+
+    def _noise(self, index: Tensor) -> Tensor:
+        """(B, V, 3, H, W) int16 noise of global frame indices ``index`` (B,)."""
+        v = self.rig.num_views
+        h, w = self.rig.max_image_size
+        first, last = int(index.min()), int(index.max())
+        window = torch.as_strided(self.bank, (last - first + 1, v, 3, h, w),
+                                  (_NOISE_STEP, self.bank_len, h * w, w, 1), first * _NOISE_STEP)
+        return window.index_select(0, index - first)
+
+    def _gain(self, index: Tensor) -> Tensor:
+        """(B,) slow illumination drift of global frame indices (1 where off)."""
+        if self.drift == 0:
+            return torch.ones(index.shape, device=index.device)
+        t = index.to(torch.float32) / self.motion.fps
+        return 1 + self.drift * torch.sin(2 * math.pi * t / 20.0)
+
+    def empty(self, index: Tensor) -> Tensor:
+        """(B, V, 3, H, W) uint8 frames of the empty room at global frame indices ``index``."""
+        noise = self._noise(index)
+        if self.drift == 0:
+            out = noise.add_(self.background[None])
+        else:
+            lit = (self.scene[None] * self._gain(index)[:, None, None, None, None] * 255).round()
+            out = noise.add_(lit.to(torch.int16))
+        return out.clamp_(0, 255).to(torch.uint8)
+
+    def render(self, index: Tensor, *, shade: bool = True) -> tuple[Tensor | None, Tensor]:
+        """Frames (B, V, 3, H, W) uint8 (None when ``shade`` is False) and part labels (B, V, H, W) int8 (-1: none)."""
+        b, v = index.numel(), self.rig.num_views
+        h, w = self.rig.max_image_size
+        joints = self.motion.joints[index.cpu()].to(device=self.rig.device, dtype=torch.float32)
+        toes = self.motion.toes[index.cpu()].to(device=self.rig.device, dtype=torch.float32)
+        parts = body_parts(joints, toes, self.subject, self.motion.scale)
+        hits = trace(parts, self.rig, self.rays)
+        pix = (hits.frame * v + hits.view) * (h * w) + hits.pixel  # (M,) into (B, V, H, W)
+        labels = torch.full((b, v, h, w), -1, dtype=torch.int8, device=self.rig.device)
+        labels.view(-1)[pix] = hits.part.to(torch.int8)
+        if not shade:
+            return None, labels
+        color = albedo(hits.part, hits.point, parts.length[hits.frame, hits.part], self.subject, self.motion.scale)
+        light = lighting(hits.normal) * self._gain(index)[hits.frame]  # (M,)
+        value = (color * light[:, None] * self.gain[hits.view] * 255).round()  # (M, 3)
+        chan = torch.arange(3, device=pix.device)
+        flat = ((hits.frame * v + hits.view)[:, None] * 3 + chan) * (h * w) + hits.pixel[:, None]  # (M, 3)
+        noise_at = index[hits.frame][:, None] * _NOISE_STEP + chan * (h * w) + hits.pixel[:, None]  # (M, 3)
+        noise = self.bank[hits.view[:, None], noise_at]
+        frames = self.empty(index)
+        frames.view(-1)[flat] = (value + noise).clamp(0, 255).to(torch.uint8)
+        return frames, labels
+
+
+class SyntheticFrames:
+    """A ``FrameSource`` that renders frames on read (``offset`` shifts into the noise bank: background frames)."""
+
+    def __init__(self, renderer: _Renderer, length: int, *, offset: int = 0, person: bool = True) -> None:
+        self._r, self._len, self._offset, self._person = renderer, int(length), int(offset), person
+        self._cache: tuple[tuple[int, ...], Tensor, Tensor | None] | None = None
+
+    def __len__(self) -> int:
+        return self._len
+
+    def render(self, indices: Sequence[int]) -> tuple[Tensor, Tensor | None]:
+        """Frames (B, V, 3, H, W) uint8 and, for frames with the person, labels (B, V, H, W) int8."""
+        key = tuple(int(i) for i in indices)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1], self._cache[2]
+        device = self._r.rig.device
+        frames, labels = [], []
+        for start in range(0, len(key), _CHUNK_FRAMES):  # memory chunks
+            index = torch.tensor(key[start:start + _CHUNK_FRAMES], dtype=torch.int64, device=device)
+            if self._person:
+                f, lab = self._r.render(index)
+                frames.append(f)
+                labels.append(lab)
+            else:
+                frames.append(self._r.empty(index + self._offset))
+        out = torch.cat(frames) if frames else torch.zeros(0, dtype=torch.uint8, device=device)
+        lab = torch.cat(labels) if labels else None
+        self._cache = (key, out, lab)
+        return out, lab
+
+    def read(self, indices: Sequence[int]) -> Tensor:
+        """(B, V, 3, H, W) uint8 frames."""
+        return self.render(indices)[0]
+
+    def labels(self, indices: Sequence[int]) -> Tensor:
+        """(B, V, H, W) int8 part index per pixel (-1: no part), without shading when not cached."""
+        key = tuple(int(i) for i in indices)
+        if self._cache is not None and self._cache[0] == key and self._cache[2] is not None:
+            return self._cache[2]
+        device = self._r.rig.device
+        chunks = [self._r.render(torch.tensor(key[s:s + _CHUNK_FRAMES], dtype=torch.int64, device=device),
+                                 shade=False)[1] for s in range(0, len(key), _CHUNK_FRAMES)]
+        return torch.cat(chunks)
+
+
+class SyntheticCapture(Capture):
+    """A ``Capture`` rendered by limbtorch, with exact ground truth.
+
+    Beyond ``Capture``: ``subject`` (the person), ``motion`` (joints, toe tips, fps), ``toes`` (T, 2, 3),
+    ``part_names``, ``true_parts(i)`` and ``true_masks(i)``.
+    """
+
+    def __init__(self, rig: CameraRig, renderer: _Renderer, frames: int, background_frames: int) -> None:
+        self._source = SyntheticFrames(renderer, frames)
+        bg = SyntheticFrames(renderer, background_frames, offset=frames, person=False) if background_frames else None
+        motion = renderer.motion
+        super().__init__(rig, self._source, background=bg, joints=motion.joints.to(rig.device),
+                         joint_names=body.JOINT_NAMES, fps=motion.fps)
+        self.subject: Subject = renderer.subject
+        self.motion: Motion = motion
+        self.toes: Tensor = motion.toes.to(rig.device)
+        self.part_names: tuple[str, ...] = PART_NAMES
+
+    def true_parts(self, index: int | slice | Sequence[int]) -> Tensor:
+        """(B, V, H, W) int8: index into ``part_names`` of the body part seen at each pixel, -1 where none."""
+        return self._source.labels(self._indices(index, len(self), "index"))
+
+    def true_masks(self, index: int | slice | Sequence[int]) -> Tensor:
+        """(B, V, H, W) bool: exact foreground (the person) of each view."""
+        return self.true_parts(index) >= 0
+
+
+def _positive_int(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"{name}: expected a positive int, got {value}")
+    return value
+
+
+def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480, 640), seed: int = 0,
+                 motion: str | Path = "circle", fps: float = 25.0, *, background_frames: int = 60,
+                 noise_sigma: float = 2.0, illumination_drift: float = 0.0, radius_m: float = 1.5,
+                 speed_mps: float = 1.1, bvh_units: str | None = None, rig: CameraRig | None = None,
+                 device: torch.device | str | None = None) -> SyntheticCapture:
+    """The built-in capture: a textured person walking, seen by calibrated cameras, with exact ground truth.
+
+    Args:
+        frames: number of frames T.
+        views: number of cameras V (ignored when ``rig`` is given).
+        size: (H, W) image size (ignored when ``rig`` is given).
+        seed: chooses the person (proportions, skin, hair, clothes), the walk's variation and the sensor noise.
+        motion: ``"circle"`` for the procedural walk around a circle, or the path of a BVH file (retargeted to
+            our skeleton, resampled to ``fps``, looped with a cross-fade when shorter than ``frames``).
+        fps: frame rate, Hz.
+        background_frames: frames of the empty room (the same noise model), for background models; 0 for none.
+        noise_sigma: sensor noise standard deviation, in 8-bit levels.
+        illumination_drift: amplitude of a slow (20 s) change of the light, as a fraction (0 = steady).
+        radius_m: radius of the circle walked (procedural walk).
+        speed_mps: walking speed (procedural walk).
+        bvh_units: units of the BVH file's offsets (``"m"``, ``"cm"``, ``"mm"``, ``"in"``, ``"ft"``); None guesses
+            them from the leg length.
+        rig: cameras to render with (inside the 12 m x 12 m room); default ``make_rig(views, size)``.
+        device: where rendering runs and frames are returned (default: the CPU).
+
+    Returns:
+        ``SyntheticCapture`` with joints (T, J, 3) float64 metres in ``limbtorch.body.JOINT_NAMES`` order.
+    """
+    frames = _positive_int(frames, "frames")
+    if not isinstance(background_frames, int) or isinstance(background_frames, bool) or background_frames < 0:
+        raise ValueError(f"background_frames: expected a non-negative int, got {background_frames}")
+    if not (isinstance(fps, (int, float)) and fps > 0):
+        raise ValueError(f"fps: expected a positive frame rate, got {fps}")
+    if not noise_sigma >= 0:
+        raise ValueError(f"noise_sigma: expected a non-negative value, got {noise_sigma}")
+    if rig is None:
+        views = _positive_int(views, "views")
+        if len(tuple(size)) != 2:
+            raise ValueError(f"size: expected (H, W), got {size}")
+        size = (_positive_int(size[0], "size[0] (H)"), _positive_int(size[1], "size[1] (W)"))
+        rig = make_rig(views, size, device=device)
+    elif not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig or None, got {type(rig).__name__}")
+    else:
+        rig = rig.to(device=device, dtype=torch.float64)
+    subject = sample_subject(seed)
+    if isinstance(motion, str) and motion == "circle":
+        walk = walk_circle(frames, fps, subject, radius_m=radius_m, speed_mps=speed_mps, seed=seed)
+    elif isinstance(motion, (str, Path)):
+        from limbtorch.synthetic.bvh import bvh_motion
+
+        walk = bvh_motion(motion, frames, fps, subject, units=bvh_units)
+    else:
+        raise TypeError(f"motion: expected 'circle' or a BVH path, got {type(motion).__name__}")
+    renderer = _Renderer(rig, subject, walk, total_frames=frames + background_frames, noise_sigma=noise_sigma,
+                         illumination_drift=illumination_drift, seed=seed)
+    return SyntheticCapture(rig, renderer, frames, background_frames)
