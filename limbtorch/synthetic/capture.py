@@ -26,6 +26,7 @@ from limbtorch.synthetic.texture import albedo
 __all__ = ["SyntheticCapture", "SyntheticFrames", "make_capture"]
 
 _NOISE_STEP = 7919  # bank offset between consecutive frames (a prime, so frames see shifted, unrelated samples)
+_MAX_RING_M = 5.6  # cameras stay inside the 12 m x 12 m room
 _CHUNK_FRAMES = 8  # frames traced at once: bounds the (pixel, part) pair buffers to ~100 MB at 640x480
 
 
@@ -183,6 +184,23 @@ def _positive_int(value: object, name: str) -> int:
     return value
 
 
+def _between_cameras(motion: Motion, rig: CameraRig) -> Motion:
+    """Turn a motion about the vertical so the long axis of its path points between the two cameras nearest it."""
+    xy = motion.joints[:, body.JOINT_NAMES.index("pelvis"), :2]  # (T, 2)
+    centred = xy - xy.mean(0)
+    _, vecs = torch.linalg.eigh(centred.T @ centred)
+    long_axis = vecs[:, -1]
+    cams = rig.centers[:, :2].cpu().to(torch.float64)
+    az = torch.atan2(cams[:, 1], cams[:, 0]).sort().values
+    gaps = torch.cat([az[1:] - az[:-1], (az[:1] + 2 * math.pi) - az[-1:]])
+    k = int(gaps.argmax())
+    target = float(az[k] + gaps[k] / 2)
+    angle = target - math.atan2(float(long_axis[1]), float(long_axis[0]))
+    c, s_ = math.cos(angle), math.sin(angle)
+    turn = torch.tensor([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return Motion(joints=motion.joints @ turn.T, toes=motion.toes @ turn.T, fps=motion.fps, scale=motion.scale)
+
+
 def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480, 640), seed: int = 0,
                  motion: str | Path = "circle", fps: float = 25.0, *, background_frames: int = 60,
                  noise_sigma: float = 2.0, illumination_drift: float = 0.0, radius_m: float = 1.5,
@@ -218,25 +236,31 @@ def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480
         raise ValueError(f"fps: expected a positive frame rate, got {fps}")
     if not noise_sigma >= 0:
         raise ValueError(f"noise_sigma: expected a non-negative value, got {noise_sigma}")
+    if rig is not None and not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig or None, got {type(rig).__name__}")
     if rig is None:
         views = _positive_int(views, "views")
         if len(tuple(size)) != 2:
             raise ValueError(f"size: expected (H, W), got {size}")
         size = (_positive_int(size[0], "size[0] (H)"), _positive_int(size[1], "size[1] (W)"))
-        rig = make_rig(views, size, device=device)
-    elif not isinstance(rig, CameraRig):
-        raise TypeError(f"rig: expected a CameraRig or None, got {type(rig).__name__}")
-    else:
-        rig = rig.to(device=device, dtype=torch.float64)
     subject = sample_subject(seed)
     if isinstance(motion, str) and motion == "circle":
         walk = walk_circle(frames, fps, subject, radius_m=radius_m, speed_mps=speed_mps, seed=seed)
+        ring = max(4.6, radius_m + 3.1)
     elif isinstance(motion, (str, Path)):
         from limbtorch.synthetic.bvh import bvh_motion
 
         walk = bvh_motion(motion, frames, fps, subject, units=bvh_units)
+        reach = float(walk.joints[:, body.JOINT_NAMES.index("pelvis"), :2].norm(dim=-1).max())
+        ring = max(4.6, reach + 2.6)
     else:
         raise TypeError(f"motion: expected 'circle' or a BVH path, got {type(motion).__name__}")
+    if rig is None:
+        rig = make_rig(views, size, radius_m=min(ring, _MAX_RING_M), device=device)
+    else:
+        rig = rig.to(device=device, dtype=torch.float64)
+    if not (isinstance(motion, str) and motion == "circle"):
+        walk = _between_cameras(walk, rig)
     renderer = _Renderer(rig, subject, walk, total_frames=frames + background_frames, noise_sigma=noise_sigma,
                          illumination_drift=illumination_drift, seed=seed)
     return SyntheticCapture(rig, renderer, frames, background_frames)

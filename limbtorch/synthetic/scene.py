@@ -24,7 +24,7 @@ AMBIENT = 0.42
 _KEY, _FILL = 0.62, 0.18
 
 
-def make_rig(views: int = 4, size: tuple[int, int] = (480, 640), *, radius_m: float = 5.0, height_m: float = 2.4,
+def make_rig(views: int = 4, size: tuple[int, int] = (480, 640), *, radius_m: float = 4.6, height_m: float = 2.3,
              hfov_deg: float = 60.0, k1: float = -0.1, dtype: torch.dtype = torch.float64,
              device: torch.device | str | None = None) -> CameraRig:
     """V cameras on a ring around the walking area, above head height, looking at its centre.
@@ -52,8 +52,8 @@ def make_rig(views: int = 4, size: tuple[int, int] = (480, 640), *, radius_m: fl
     alt = 1.0 - 2.0 * (i % 2)  # +1, -1, +1, ...
     azimuth = 2 * math.pi * i / views + math.radians(20.0) + math.radians(6.0) * alt
     radius = radius_m * (1 + 0.04 * alt)
-    eye = torch.stack([radius * azimuth.cos(), radius * azimuth.sin(), height_m + 0.2 * alt], -1)  # (V, 3)
-    target = torch.stack([0.15 * alt * azimuth.sin(), -0.15 * alt * azimuth.cos(), torch.full_like(i, 0.85)], -1)
+    eye = torch.stack([radius * azimuth.cos(), radius * azimuth.sin(), height_m + 0.15 * alt], -1)  # (V, 3)
+    target = torch.stack([0.15 * alt * azimuth.sin(), -0.15 * alt * azimuth.cos(), torch.full_like(i, 0.9)], -1)
     R, t = look_at(eye, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
     f = (w / 2) / math.tan(math.radians(hfov_deg) / 2)
     K = torch.zeros(int(views), 3, 3, dtype=torch.float64)
