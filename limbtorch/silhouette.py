@@ -1,0 +1,441 @@
+"""Silhouettes: a per-pixel mixture of Gaussians over colour, fitted by EM to frames of the empty scene.
+
+The background of every pixel of every view is a mixture of G Gaussians with diagonal covariance over the C
+colour channels (Bhatia et al. 2004, section 4: three components, fitted by EM). The foreground likelihood is
+uniform over the value range [0, 1]^C (density 1), and a pixel is foreground where
+``prior_fg * 1 >= (1 - prior_fg) * p(x | background)`` (the paper's ``P(fg) >= P(bg)``, equal priors).
+
+Values are in [0, 1] inside (uint8 frames are divided by 255), so log-likelihoods are log densities over the
+unit cube.
+
+References:
+    Bhatia, Sigal, Isard, Black. 3D Human Limb Detection using Space Carving and Multi-view Eigen Models, 2004.
+    Stauffer, Grimson. Adaptive background mixture models for real-time tracking, CVPR 1999.
+    OpenCV ``createBackgroundSubtractorMOG2`` (Zivkovic 2004), the adaptive alternative used for comparison.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_shape, check_tensor
+
+__all__ = ["BackgroundModel", "remove_small_blobs"]
+
+_FORMAT = "limbtorch-background"
+_VERSION = 1
+_DEFAULT_VAR_FLOOR = (2.0 / 255.0) ** 2  # std of 2 grey levels: noise-free pixels must not collapse to zero
+_DEFAULT_CHUNK_PIXELS = 1 << 14  # EM works on this many pixels at a time: (T, P, G) float64 for T=200 is ~80 MB
+_FG_CHUNK_VALUES = 1 << 22  # foreground: frames per chunk so that (b, V, C, H, W) holds about this many values
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True, eq=False)
+class BackgroundModel:
+    """Per-pixel Gaussian mixtures of the empty scene, for every view.
+
+    Attributes:
+        means: (V, G, C, H, W) component means, values in [0, 1].
+        variances: (V, G, C, H, W) diagonal variances, >= ``var_floor``.
+        weights: (V, G, H, W) mixture weights, summing to 1 over G.
+        var_floor: the variance floor used when fitting (values in [0, 1], so 1/255 is one grey level).
+    """
+
+    means: Tensor
+    variances: Tensor
+    weights: Tensor
+    var_floor: float = _DEFAULT_VAR_FLOOR
+
+    def __post_init__(self) -> None:
+        dims: dict[str, int] = {}
+        check_shape(self.means, "V G C H W", "means", dims)
+        check_shape(self.variances, "V G C H W", "variances", dims)
+        check_shape(self.weights, "V G H W", "weights", dims)
+        for name in ("means", "variances", "weights"):
+            value = getattr(self, name)
+            if not value.is_floating_point():
+                raise TypeError(f"{name}: expected a floating-point tensor, got dtype {value.dtype}")
+            if value.dtype != self.means.dtype or value.device != self.means.device:
+                raise ValueError(f"{name}: expected dtype {self.means.dtype} on {self.means.device} (that of "
+                                 f"means), got {value.dtype} on {value.device}")
+        if dims["C"] not in (1, 3):
+            raise ValueError(f"means: expected C = 1 (grey) or 3 (colour) channels, got {dims['C']}")
+        if not self.var_floor > 0:
+            raise ValueError(f"var_floor: expected a positive variance, got {self.var_floor}")
+        # Precomputed for foreground(): scale = sqrt(1 / (2 var)) and per-component log constants.
+        scale = (0.5 / self.variances).sqrt()  # (V, G, C, H, W)
+        const = self.weights.clamp_min(1e-30).log() - 0.5 * (self.variances.log() + _LOG_2PI).sum(2)  # (V, G, H, W)
+        object.__setattr__(self, "_scale", scale)
+        object.__setattr__(self, "_const", const)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_views(self) -> int:
+        """Number of views V."""
+        return self.means.shape[0]
+
+    @property
+    def components(self) -> int:
+        """Mixture components per pixel G."""
+        return self.means.shape[1]
+
+    @property
+    def channels(self) -> int:
+        """Colour channels C (1 = grey, 3 = colour)."""
+        return self.means.shape[2]
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the frames the model was fitted on."""
+        return self.means.shape[3], self.means.shape[4]
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def fit(cls, frames: Tensor, components: int = 3, *, iters: int = 100, tol: float = 1e-3,
+            var_floor: float = _DEFAULT_VAR_FLOOR, chunk_pixels: int = _DEFAULT_CHUNK_PIXELS,
+            init: str = "quantiles", generator: torch.Generator | None = None,
+            dtype: torch.dtype = torch.float64) -> BackgroundModel:
+        """Fit a G-component mixture to every pixel of every view by EM, all pixels at once.
+
+        EM runs in ``dtype`` on chunks of ``chunk_pixels`` pixels (the frames stay in their own dtype, so 200
+        frames of 4 x 640 x 480 uint8 need 0.7 GiB plus ~0.5 GiB of working memory). Each pixel has its own
+        stopping rule (mean log-likelihood per frame improved by less than ``tol``), so the result does not
+        depend on the chunking or on the order of the pixels.
+
+        Args:
+            frames: (T, V, C, H, W) or grey (T, V, H, W) frames of the empty scene, uint8 or float in [0, 1];
+                C in {1, 3}.
+            components: G, mixture components per pixel (the paper's 3); at most T.
+            iters: maximum number of EM iterations.
+            tol: stop a pixel when its mean log-likelihood per frame improves by less than this (nats).
+            var_floor: lower bound of every variance (values in [0, 1]).
+            chunk_pixels: pixels per EM chunk (memory only; the result does not depend on it).
+            init: "quantiles" (deterministic: frames sorted by brightness, split into G equal groups) or
+                "random" (G distinct random frames per pixel as means, drawn with ``generator``).
+            generator: random source for ``init="random"``; a CPU generator seeded 0 when None.
+            dtype: EM arithmetic (float64 by default; float32 is about twice as fast and adequate for
+                values in [0, 1] with the default variance floor).
+
+        Returns:
+            The fitted model, float32 for uint8 frames, else the frames' dtype, on the frames' device.
+        """
+        x_all = _as_frames(frames, "frames", None)  # (T, V, C, H, W)
+        n_frames, n_views, n_ch, height, width = x_all.shape
+        _check_fit_args(n_frames, components, iters, tol, var_floor, chunk_pixels, init)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
+        if x_all.is_floating_point() and x_all.numel() and (x_all.min() < 0 or x_all.max() > 1):
+            raise ValueError("frames: expected float values in [0, 1] (or uint8), got values outside")
+        out_dtype = torch.float32 if x_all.dtype == torch.uint8 else x_all.dtype
+        pixels = x_all.permute(1, 3, 4, 0, 2).reshape(-1, n_frames, n_ch)  # (P, T, C), P = V*H*W
+        start_idx = None
+        if init == "random":
+            gen = generator if generator is not None else torch.Generator().manual_seed(0)
+            keys = torch.rand(pixels.shape[0], n_frames, generator=gen, device=gen.device)  # (P, T)
+            start_idx = keys.argsort(dim=1)[:, :components].to(x_all.device)  # (P, G) distinct frames
+        params = [_fit_chunk(pixels[s:s + chunk_pixels], components, iters, tol, var_floor,
+                             None if start_idx is None else start_idx[s:s + chunk_pixels], dtype)
+                  for s in range(0, pixels.shape[0], chunk_pixels)]
+        means, variances, weights = (torch.cat(p, 0) for p in zip(*params, strict=True))  # (P, G, C) ...
+
+        def grid(x: Tensor) -> Tensor:  # (P, G, ...) -> (V, G, ..., H, W)
+            x = x.reshape(n_views, height, width, *x.shape[1:]).to(out_dtype)
+            return x.permute(0, 3, 4, 1, 2) if x.dim() == 5 else x.permute(0, 3, 1, 2)
+
+        return cls(grid(means).contiguous(), grid(variances).contiguous(), grid(weights).contiguous(),
+                   float(var_floor))
+
+    # ------------------------------------------------------------------ inference
+    def log_likelihood(self, frames: Tensor) -> Tensor:
+        """Log density of every pixel under its background mixture.
+
+        Args:
+            frames: (B, V, C, H, W) or one frame (V, C, H, W); grey models also take (B, V, H, W). uint8 or
+                float in [0, 1]; H, W and V those the model was fitted on.
+
+        Returns:
+            (B, V, H, W) log p(x | background) (density over [0, 1]^C), in the model's dtype.
+        """
+        x, _ = self._frames(frames)
+        return torch.cat([self._log_density(c) for c in self._chunks(x)], 0)
+
+    def foreground(self, frames: Tensor, *, prior_fg: float = 0.5, open_px: int = 0, close_px: int = 0,
+                   min_blob_px: int = 0) -> Tensor:
+        """Foreground masks: P(fg) >= P(bg) with a uniform foreground likelihood over [0, 1]^C.
+
+        Clean-up (all off by default, in this order): morphological opening then closing with a square
+        structuring element of side ``2 r + 1`` (``kornia.morphology``), then removal of 8-connected foreground
+        blobs of fewer than ``min_blob_px`` pixels.
+
+        Args:
+            frames: (B, V, C, H, W) or one frame (V, C, H, W); grey models also take (B, V, H, W).
+            prior_fg: prior probability of foreground, in (0, 1); the paper's rule is 0.5.
+            open_px: opening radius in pixels (removes specks), 0 = off.
+            close_px: closing radius in pixels (fills pinholes), 0 = off.
+            min_blob_px: remove blobs smaller than this many pixels, 0 = off.
+
+        Returns:
+            (B, V, H, W) bool, True = foreground.
+        """
+        if not 0 < prior_fg < 1:
+            raise ValueError(f"prior_fg: expected a probability in (0, 1), got {prior_fg}")
+        for name, value in (("open_px", open_px), ("close_px", close_px), ("min_blob_px", min_blob_px)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
+        x, _ = self._frames(frames)
+        log_tau = math.log(prior_fg / (1.0 - prior_fg))  # log p_fg = 0: uniform density 1 on [0, 1]^C
+        masks = torch.cat([self._is_foreground(c, log_tau) for c in self._chunks(x)], 0)  # (B, V, H, W)
+        if open_px or close_px:
+            masks = _open_close(masks, open_px, close_px)
+        if min_blob_px:
+            masks = remove_small_blobs(masks, min_blob_px)
+        return masks
+
+    def _frames(self, frames: Tensor) -> tuple[Tensor, bool]:
+        x = check_tensor(frames, "frames")
+        single = x.dim() == (3 if self.channels == 1 else 4)
+        if single:
+            x = x[None]
+        x = _as_frames(x, "frames", self.channels)  # (B, V, C, H, W)
+        want = (self.num_views, self.channels, *self.image_size)
+        if tuple(x.shape[1:]) != want:
+            raise ValueError(f"frames: expected (B, V={want[0]}, C={want[1]}, H={want[2]}, W={want[3]}) as "
+                             f"fitted, got {tuple(frames.shape)}")
+        if x.device != self.means.device:
+            raise ValueError(f"frames: expected device {self.means.device} (that of the model), got {x.device}")
+        return x, single
+
+    def _chunks(self, x: Tensor) -> list[Tensor]:
+        per = max(1, _FG_CHUNK_VALUES // max(1, x[0].numel()))
+        return list(x.split(per, 0))
+
+    def _values(self, x: Tensor) -> Tensor:
+        if x.dtype == torch.uint8:
+            return x.to(self.means.dtype).mul_(1.0 / 255.0)
+        return x.to(self.means.dtype)
+
+    def _component_logs(self, x: Tensor) -> Tensor:
+        """(b, V, G, H, W) log w_g + log N(x | component g)."""
+        x = self._values(x)[:, :, None]  # (b, V, 1, C, H, W)
+        d = (x - self.means).mul_(self._scale)  # (b, V, G, C, H, W)
+        return self._const - d.square_().sum(3)  # (b, V, G, H, W)
+
+    def _log_density(self, x: Tensor) -> Tensor:
+        return torch.logsumexp(self._component_logs(x), dim=2)  # (b, V, H, W)
+
+    def _is_foreground(self, x: Tensor, log_tau: float) -> Tensor:
+        # fg iff sum_g exp(l_g) <= tau  <=>  sum_g exp(l_g - log tau) <= 1 (exp underflows harmlessly to 0)
+        return self._component_logs(x).sub_(log_tau).exp_().sum(2) <= 1.0  # (b, V, H, W)
+
+    # ------------------------------------------------------------------ state
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> BackgroundModel:
+        """A copy on ``device`` with parameters cast to ``dtype`` (either may be None: unchanged)."""
+        return BackgroundModel(self.means.to(device=device, dtype=dtype),
+                               self.variances.to(device=device, dtype=dtype),
+                               self.weights.to(device=device, dtype=dtype), self.var_floor)
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """Flat dict of tensors (safetensors-ready); ``meta_json`` holds format, version and var_floor."""
+        meta = json.dumps({"format": _FORMAT, "version": _VERSION, "var_floor": self.var_floor}).encode()
+        return {"means": self.means, "variances": self.variances, "weights": self.weights,
+                "meta_json": torch.frombuffer(bytearray(meta), dtype=torch.uint8).clone()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor]) -> BackgroundModel:
+        """Inverse of ``state_dict``; ValueError on missing keys, a foreign format or an unknown version."""
+        missing = {"means", "variances", "weights", "meta_json"} - set(state)
+        if missing:
+            raise ValueError(f"state: missing background-model keys {sorted(missing)}")
+        try:
+            meta = json.loads(bytes(state["meta_json"].cpu().tolist()).decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError("state: meta_json is not valid JSON") from err
+        if meta.get("format") != _FORMAT:
+            raise ValueError(f"state: expected format {_FORMAT!r}, got {meta.get('format')!r}")
+        if meta.get("version") != _VERSION:
+            raise ValueError(f"state: unsupported background-model version {meta.get('version')!r} "
+                             f"(this limbtorch reads version {_VERSION})")
+        return cls(state["means"], state["variances"], state["weights"], float(meta["var_floor"]))
+
+    def save(self, path: str | Path) -> None:
+        """Write the model with safetensors (no pickle)."""
+        from safetensors.torch import save_file
+
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(state, str(path), metadata={"format": _FORMAT, "version": str(_VERSION)})
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str | None = None) -> BackgroundModel:
+        """Read a model written by ``save``; ValueError naming the path for a truncated or foreign file."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        try:
+            state = load_file(str(path), device=str(device) if device is not None else "cpu")
+        except (SafetensorError, OSError, RuntimeError) as err:
+            if isinstance(err, FileNotFoundError):
+                raise
+            raise ValueError(f"{path}: not a readable safetensors file ({err})") from err
+        try:
+            return cls.from_state_dict(state)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from err
+
+    def __repr__(self) -> str:
+        return (f"BackgroundModel(V={self.num_views}, G={self.components}, C={self.channels}, "
+                f"size={self.image_size}, dtype={self.means.dtype})")
+
+
+# ---------------------------------------------------------------------- helpers
+def _as_frames(frames: Tensor, name: str, channels: int | None) -> Tensor:
+    """Validate frames and return them as (T, V, C, H, W), dtype unchanged (uint8 or floating)."""
+    x = check_tensor(frames, name)
+    if x.dtype != torch.uint8 and not x.is_floating_point():
+        raise TypeError(f"{name}: expected uint8 or floating-point frames, got dtype {x.dtype}")
+    if x.dim() == 4 and channels in (None, 1):
+        x = x[:, :, None]
+    check_shape(x, "T V C H W", name)
+    if x.shape[2] not in (1, 3) or (channels is not None and x.shape[2] != channels):
+        want = "1 or 3" if channels is None else str(channels)
+        raise ValueError(f"{name}: expected C={want} channels in (T, V, C, H, W), got {tuple(frames.shape)}")
+    return x
+
+
+def _check_fit_args(n_frames: int, components: int, iters: int, tol: float, var_floor: float,
+                    chunk_pixels: int, init: str) -> None:
+    if not isinstance(components, int) or components < 1:
+        raise ValueError(f"components: expected a positive int, got {components!r}")
+    if n_frames < components:
+        raise ValueError(f"frames: expected at least components={components} background frames, got {n_frames}")
+    if not isinstance(iters, int) or iters < 0:
+        raise ValueError(f"iters: expected a non-negative int, got {iters!r}")
+    if not tol >= 0:
+        raise ValueError(f"tol: expected a non-negative number, got {tol}")
+    if not var_floor > 0:
+        raise ValueError(f"var_floor: expected a positive variance, got {var_floor}")
+    if not isinstance(chunk_pixels, int) or chunk_pixels < 1:
+        raise ValueError(f"chunk_pixels: expected a positive int, got {chunk_pixels!r}")
+    if init not in ("quantiles", "random"):
+        raise ValueError(f"init: expected 'quantiles' or 'random', got {init!r}")
+
+
+def _fit_chunk(pixels: Tensor, components: int, iters: int, tol: float, var_floor: float,
+               start_idx: Tensor | None, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """EM for a chunk of pixels; returns means (P, G, C), variances (P, G, C), weights (P, G) in ``dtype``."""
+    x = pixels.to(dtype)  # (P, T, C)
+    if pixels.dtype == torch.uint8:
+        x = x.mul_(1.0 / 255.0)
+    feats = torch.cat([x.square(), x], -1).transpose(1, 2).contiguous()  # (P, 2C, T) sufficient statistics
+    n_pix, n_frames, n_ch = x.shape
+    if start_idx is None:  # hard assignment by brightness rank: frames sorted, split into G equal groups
+        rank = x.mean(-1).argsort(dim=1, stable=True).argsort(dim=1)  # (P, T) rank of each frame
+        group = rank * components // n_frames  # (P, T)
+        resp = torch.zeros(n_pix, components, n_frames, dtype=dtype, device=x.device)
+        resp.scatter_(1, group[:, None], 1.0)  # (P, G, T)
+        params = _m_step(resp, feats, var_floor, None)
+    else:  # means at G distinct random frames, shared spread, equal weights
+        means = x.gather(1, start_idx[..., None].expand(-1, -1, n_ch))  # (P, G, C)
+        var = x.var(1, unbiased=False).clamp_min(var_floor)[:, None].expand(-1, components, -1)  # (P, G, C)
+        params = (means, var.clone(), x.new_full((n_pix, components), 1.0 / components))
+    del x
+    prev = torch.full((n_pix,), -math.inf, dtype=dtype, device=feats.device)
+    active = torch.arange(n_pix, device=feats.device)
+    for _ in range(iters):  # EM iterations, each over the pixels that have not converged yet
+        sub_feats = feats if active.numel() == n_pix else feats[active]
+        sub = params if active.numel() == n_pix else tuple(p[active] for p in params)
+        resp, loglik = _e_step(sub_feats, *sub)  # (A, G, T), (A,)
+        new = _m_step(resp, sub_feats, var_floor, sub)
+        if active.numel() == n_pix:
+            params = new
+        else:
+            for p, q in zip(params, new, strict=True):
+                p[active] = q
+        done = (loglik - prev[active]) < tol
+        prev[active] = loglik
+        active = active[~done]
+        if active.numel() == 0:
+            break
+    return params
+
+
+def _e_step(feats: Tensor, means: Tensor, var: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+    """Responsibilities (P, G, T) and mean log-likelihood per frame (P,), computed in the log domain."""
+    prec = var.reciprocal()  # (P, G, C)
+    coef = torch.cat([-0.5 * prec, prec * means], -1)  # (P, G, 2C)
+    const = weights.clamp_min(1e-30).log() - 0.5 * (prec * means.square() + var.log() + _LOG_2PI).sum(-1)
+    logp = torch.baddbmm(const[..., None], coef, feats)  # (P, G, T) log w_g + log N(x_t | g)
+    log_resp = torch.log_softmax(logp, dim=1)  # (P, G, T)
+    loglik = (logp[:, 0] - log_resp[:, 0]).mean(1)  # (P,) logsumexp_g, averaged over frames
+    return log_resp.exp_(), loglik
+
+
+def _m_step(resp: Tensor, feats: Tensor, var_floor: float, old: tuple[Tensor, Tensor, Tensor] | None
+            ) -> tuple[Tensor, Tensor, Tensor]:
+    """Means, floored variances and weights from responsibilities; empty components keep their old values."""
+    n_ch = feats.shape[1] // 2
+    count = resp.sum(2)  # (P, G)
+    stats = torch.bmm(resp, feats.transpose(1, 2)) / count.clamp_min(1e-12)[..., None]  # (P, G, 2C)
+    means = stats[..., n_ch:]
+    var = (stats[..., :n_ch] - means.square()).clamp_min(var_floor)  # (P, G, C)
+    weights = count / resp.shape[2]  # (P, G)
+    if old is not None:
+        empty = (count < 1e-6)[..., None]
+        means, var = torch.where(empty, old[0], means), torch.where(empty, old[1], var)
+    return means.contiguous(), var, weights
+
+
+def _open_close(masks: Tensor, open_px: int, close_px: int) -> Tensor:
+    """Morphological opening then closing (square elements) of (B, V, H, W) bool masks with kornia."""
+    from kornia.morphology import closing, opening
+
+    b, v, h, w = masks.shape
+    x = masks.reshape(b * v, 1, h, w).to(torch.float32)  # (B*V, 1, H, W)
+    if open_px:
+        x = opening(x, x.new_ones(2 * open_px + 1, 2 * open_px + 1), border_type="constant", border_value=0.0)
+    if close_px:
+        x = closing(x, x.new_ones(2 * close_px + 1, 2 * close_px + 1), border_type="constant", border_value=0.0)
+    return x.reshape(b, v, h, w) > 0.5
+
+
+def remove_small_blobs(masks: Tensor, min_px: int, *, max_iters: int = 10_000) -> Tensor:
+    """Remove 8-connected foreground blobs smaller than ``min_px`` pixels from every image at once.
+
+    Connected components by min-label propagation (3 x 3 max-pooling of negated labels) with pointer jumping,
+    iterated until no label changes; blob sizes by ``bincount``.
+
+    Args:
+        masks: (*, H, W) bool.
+        min_px: blobs with fewer pixels are removed.
+        max_iters: bound on the propagation iterations (reached only by pathological spirals).
+
+    Returns:
+        (*, H, W) bool.
+    """
+    check_shape(masks, "* H W", "masks")
+    if masks.dtype != torch.bool:
+        raise TypeError(f"masks: expected a bool tensor, got dtype {masks.dtype}")
+    h, w = masks.shape[-2:]
+    flat = masks.reshape(-1, 1, h, w)  # (I, 1, H, W)
+    n = flat.numel()
+    ftype = torch.float32 if n < (1 << 24) else torch.float64  # labels must be exact in the float type
+    idx = torch.arange(n, device=masks.device, dtype=torch.int64).reshape(flat.shape)
+    big = float(n)
+    labels = torch.where(flat, idx.to(ftype), big)  # (I, 1, H, W)
+    for _ in range(max_iters):  # propagation until a fixed point (a loop over iterations, not over data)
+        pooled = -torch.nn.functional.max_pool2d(-labels, 3, stride=1, padding=1)
+        new = torch.where(flat, torch.minimum(labels, pooled), big)
+        jump = new.reshape(-1).long().clamp_max(n - 1)
+        new = torch.where(flat, torch.minimum(new, new.reshape(-1)[jump].reshape(new.shape)), big)
+        if torch.equal(new, labels):
+            break
+        labels = new
+    lab = labels.reshape(-1).long().clamp_max(n - 1)
+    sizes = torch.bincount(lab[flat.reshape(-1)], minlength=n)  # (n,) pixels per root label
+    keep = flat.reshape(-1) & (sizes[lab] >= min_px)
+    return keep.reshape(masks.shape)

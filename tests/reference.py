@@ -1,0 +1,194 @@
+"""Deliberately naive references: Python loops over pixels, frames, rays, steps, views and voxels.
+
+Run them at tiny sizes only; the batched library functions must agree with them. Later stages append theirs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from limbtorch.cameras import CameraRig
+
+__all__ = ["carve_rays_loop", "em_pixel", "foreground_pixel", "pixel_lookup", "ray_box_faces", "visual_hull_loop"]
+
+
+# ---------------------------------------------------------------------- silhouettes
+def _log_normal(x: list[float], mean: list[float], var: list[float]) -> float:
+    return sum(-0.5 * ((xc - m) ** 2 / s + math.log(2 * math.pi * s)) for xc, m, s in zip(x, mean, var, strict=True))
+
+
+def _logsumexp(values: list[float]) -> float:
+    top = max(values)
+    if top == -math.inf:
+        return -math.inf
+    return top + math.log(sum(math.exp(v - top) for v in values))
+
+
+def em_pixel(samples: Tensor, components: int, iters: int, tol: float, var_floor: float
+             ) -> tuple[Tensor, Tensor, Tensor]:
+    """EM for one pixel, frame by frame and component by component, in Python floats.
+
+    The same algorithm as ``BackgroundModel.fit`` (quantile initialisation: frames sorted by mean brightness,
+    stable, split into G equal groups; E-step, then stop when the mean log-likelihood per frame improved by
+    less than ``tol``, after which one more M-step is still applied).
+
+    Args:
+        samples: (T, C) float64 values in [0, 1].
+
+    Returns:
+        means (G, C), variances (G, C), weights (G,), float64.
+    """
+    x = samples.tolist()
+    n_frames, n_ch = len(x), len(x[0])
+    brightness = samples.mean(-1)  # torch's mean, so ties sort the same way
+    order = sorted(range(n_frames), key=lambda t: float(brightness[t]))
+    resp = [[0.0] * components for _ in range(n_frames)]
+    for rank, t in enumerate(order):
+        resp[t][rank * components // n_frames] = 1.0
+
+    def m_step(resp: list[list[float]], old: tuple | None) -> tuple[list, list, list]:
+        means, var, weights = [], [], []
+        for g in range(components):
+            count = sum(resp[t][g] for t in range(n_frames))
+            if old is not None and count < 1e-6:
+                means.append(old[0][g])
+                var.append(old[1][g])
+            else:
+                c = max(count, 1e-12)
+                mu = [sum(resp[t][g] * x[t][ch] for t in range(n_frames)) / c for ch in range(n_ch)]
+                sq = [sum(resp[t][g] * x[t][ch] ** 2 for t in range(n_frames)) / c for ch in range(n_ch)]
+                means.append(mu)
+                var.append([max(sq[ch] - mu[ch] ** 2, var_floor) for ch in range(n_ch)])
+            weights.append(count / n_frames)
+        return means, var, weights
+
+    params = m_step(resp, None)
+    prev = -math.inf
+    for _ in range(iters):
+        total = 0.0
+        for t in range(n_frames):
+            logs = [math.log(max(params[2][g], 1e-30)) + _log_normal(x[t], params[0][g], params[1][g])
+                    for g in range(components)]
+            lse = _logsumexp(logs)
+            total += lse
+            resp[t] = [math.exp(v - lse) for v in logs]
+        loglik = total / n_frames
+        params = m_step(resp, params)
+        if loglik - prev < tol:
+            break
+        prev = loglik
+    means, var, weights = params
+    return (torch.tensor(means, dtype=torch.float64), torch.tensor(var, dtype=torch.float64),
+            torch.tensor(weights, dtype=torch.float64))
+
+
+def foreground_pixel(x: Tensor, means: Tensor, var: Tensor, weights: Tensor, prior_fg: float) -> bool:
+    """P(fg) >= P(bg) for one pixel: prior_fg * 1 >= (1 - prior_fg) * sum_g w_g N(x | g); x (C,) in [0, 1]."""
+    density = 0.0
+    for g in range(means.shape[0]):
+        log_n = _log_normal(x.tolist(), means[g].tolist(), var[g].tolist())
+        density += float(weights[g]) * math.exp(log_n)
+    return prior_fg >= (1.0 - prior_fg) * density
+
+
+# ---------------------------------------------------------------------- carving
+def ray_box_faces(origin: list[float], direction: list[float], box: list[list[float]]
+                  ) -> tuple[float, float, bool]:
+    """Ray-box intersection face by face (the paper's way: each of the six rectangles tested in turn).
+
+    Returns (t_near, t_far, hit) for the half-line t >= 0; t_near = 0 when the origin is inside the box.
+    """
+    lo, hi = box
+    hits = []
+    for axis in range(3):
+        if direction[axis] == 0:
+            continue
+        for plane in (lo[axis], hi[axis]):
+            t = (plane - origin[axis]) / direction[axis]
+            if t < 0:
+                continue
+            point = [origin[a] + t * direction[a] for a in range(3)]
+            scale = [max(1.0, abs(lo[a]), abs(hi[a])) for a in range(3)]
+            if all(lo[a] - 1e-12 * scale[a] <= point[a] <= hi[a] + 1e-12 * scale[a] for a in range(3) if a != axis):
+                hits.append(t)
+    inside = all(lo[a] <= origin[a] <= hi[a] for a in range(3))
+    if inside:
+        return 0.0, max(hits) if hits else 0.0, True
+    if not hits:
+        return 0.0, 0.0, False
+    return min(hits), max(hits), True
+
+
+def pixel_lookup(rig: CameraRig, mask: Tensor, view: int, point: Tensor) -> bool:
+    """Whether one point is foreground in one view: ``rig.project`` alone, then the nearest pixel."""
+    pixels, _, valid = rig.project(point.reshape(1, 3))  # (V, 1, 2), (V, 1, 1)
+    if not bool(valid[view, 0]):
+        return False
+    u, v = (float(c) for c in pixels[view, 0])
+    col, row = math.floor(u + 0.5), math.floor(v + 0.5)
+    h, w = rig.sizes[view]
+    if not (0 <= col < w and 0 <= row < h):
+        return False
+    return bool(mask[row, col])
+
+
+def carve_rays_loop(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
+                    generator: torch.Generator, n_steps: int) -> tuple[Tensor, Tensor]:
+    """The ray sampler one frame, limb, ray, step and view at a time, with the same random draws.
+
+    Returns points (B, L, R * S, 3) (zeros where not valid) and valid (B, L, R * S).
+    """
+    b, n_views, h, w = masks.shape
+    n_limbs = boxes.shape[0]
+    u = torch.rand(2, b, n_limbs, n_rays, generator=generator, device=generator.device).double()
+    points = torch.zeros(b, n_limbs, n_rays * n_steps, 3, dtype=rig.dtype)
+    valid = torch.zeros(b, n_limbs, n_rays * n_steps, dtype=torch.bool)
+    for f in range(b):
+        own = [masks[f, v].clone() for v in range(n_views)]
+        for v in range(n_views):
+            hh, ww = rig.sizes[v]
+            own[v][hh:, :] = False
+            own[v][:, ww:] = False
+        for lb in range(n_limbs):
+            for r in range(n_rays):
+                view = min(int(float(u[0, f, lb, r]) * n_views), n_views - 1)
+                fg = own[view].flatten().nonzero()[:, 0].tolist()
+                if not fg:
+                    continue
+                pix = fg[min(int(float(u[1, f, lb, r]) * len(fg)), len(fg) - 1)]
+                pixel = torch.tensor([[pix % w, pix // w]], dtype=rig.dtype)
+                origin, direction, ok = rig.rays(torch.tensor([view]), pixel, return_valid=True)
+                if not bool(ok[0]):
+                    continue
+                o, d = origin[0], direction[0]
+                near, far, hit = ray_box_faces(o.tolist(), d.tolist(), boxes[lb].tolist())
+                if not hit:
+                    continue
+                mid = 0.5 * (near + far)
+                for s in range(n_steps):
+                    k = (s + 1) // 2 if s % 2 else -(s // 2)
+                    t = mid + k * step_m
+                    if not near <= t <= far:
+                        continue
+                    p = o + t * d
+                    if all(pixel_lookup(rig, own[vv], vv, p) for vv in range(n_views)):
+                        points[f, lb, r * n_steps + s] = p
+                        valid[f, lb, r * n_steps + s] = True
+    return points, valid
+
+
+def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float) -> Tensor:
+    """(B, X, Y, Z) occupancy, voxel by voxel and view by view (centres at min + (i + 0.5) * voxel_m)."""
+    b, n_views = masks.shape[:2]
+    sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
+    out = torch.zeros(b, *sizes, dtype=torch.bool)
+    for f in range(b):
+        for i in range(sizes[0]):
+            for j in range(sizes[1]):
+                for k in range(sizes[2]):
+                    centre = box[0] + (torch.tensor([i, j, k], dtype=box.dtype) + 0.5) * voxel_m
+                    out[f, i, j, k] = all(pixel_lookup(rig, masks[f, v], v, centre) for v in range(n_views))
+    return out

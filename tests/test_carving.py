@@ -1,0 +1,364 @@
+"""Carving: ray-box intersection, the batched ray sampler, the hull sampler, the dense visual hull."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from limbtorch.cameras import CameraRig, look_at
+from limbtorch.carving import (
+    Candidates,
+    Hull,
+    ray_box_intersect,
+    ray_table,
+    reproject_hull,
+    sample_candidates,
+    visual_hull,
+)
+from tests import reference
+from tests.conftest import assert_close
+
+
+# ---------------------------------------------------------------------- factories (also used by benchmarks)
+def make_rig(views: int = 4, size: tuple[int, int] = (60, 80), *, radius_m: float = 3.0, focal: float | None = None,
+             k1: float = -0.1, sizes: list[tuple[int, int]] | None = None, dtype: torch.dtype = torch.float64,
+             device: torch.device | str = "cpu") -> CameraRig:
+    """V cameras on a ring of ``radius_m`` at 1.6 m height, looking at (0, 0, 1); z up, mild barrel distortion.
+
+    Cached (building a rig checks its distortion for folding, which takes a while).
+    """
+    return _make_rig(views, tuple(size), radius_m, focal, k1, None if sizes is None else tuple(map(tuple, sizes)),
+                     dtype, str(device))
+
+
+@functools.lru_cache(maxsize=32)
+def _make_rig(views: int, size: tuple[int, int], radius_m: float, focal: float | None, k1: float,
+              sizes: tuple | None, dtype: torch.dtype, device: str) -> CameraRig:
+    h, w = size
+    ang = torch.arange(views, dtype=torch.float64) * 2 * math.pi / views + 0.3
+    eye = torch.stack([radius_m * ang.cos(), radius_m * ang.sin(), torch.full_like(ang, 1.6)], -1)
+    target = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(views, 3)
+    R, t = look_at(eye, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    f = focal if focal is not None else 0.9 * w
+    K = torch.tensor([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], dtype=torch.float64).expand(views, 3, 3)
+    dist = torch.tensor([k1, 0.01, 1e-3, -1e-3, 0.0], dtype=torch.float64).expand(views, 5)
+    image_size = torch.tensor(sizes if sizes is not None else [size] * views)
+    return CameraRig(K.clone(), dist.clone(), R, t, image_size).to(device=device, dtype=dtype)
+
+
+def sphere_masks(rig: CameraRig, centres: torch.Tensor, radii: torch.Tensor) -> torch.Tensor:
+    """(B, V, H, W) silhouettes of one sphere per frame (centres (B, 3), radii (B,)), by ray casting."""
+    table = ray_table(rig)
+    d = table.directions  # (V, H, W, 3)
+    o = rig.centers[:, None, None, :]  # (V, 1, 1, 3)
+    rel = centres[:, None, None, None, :].to(d) - o  # (B, V, 1, 1, 3)
+    along = (rel * d).sum(-1)  # (B, V, H, W)
+    miss2 = (rel * rel).sum(-1) - along.square()
+    return table.valid & (along > 0) & (miss2 <= radii[:, None, None, None].to(d).square())
+
+
+def make_scene(frames: int = 2, views: int = 4, size: tuple[int, int] = (60, 80), seed: int = 0,
+               dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+               ) -> tuple[torch.Tensor, CameraRig, torch.Tensor]:
+    """Masks (B, V, H, W) of random spheres near (0, 0, 1), the rig, and two boxes around them (L=2)."""
+    masks = _scene_masks(frames, views, tuple(size), seed)
+    boxes = torch.tensor([[[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], [[-0.2, -0.4, 0.9], [0.3, 0.1, 1.4]]])
+    return (masks.clone().to(device), make_rig(views, size, dtype=dtype, device=str(device)),
+            boxes.to(device=device, dtype=dtype))
+
+
+@functools.lru_cache(maxsize=16)
+def _scene_masks(frames: int, views: int, size: tuple[int, int], seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([0.0, 0.0, 1.0]) + 0.2 * (torch.rand(frames, 3, generator=g) - 0.5)
+    radii = 0.25 + 0.15 * torch.rand(frames, generator=g)
+    return sphere_masks(make_rig(views, size), centres.double(), radii.double())
+
+
+# ---------------------------------------------------------------------- ray-box intersection
+def test_ray_box_worked_example() -> None:
+    # Unit box, ray along +x from x=-1 at (y, z) = (0.5, 0.5): enters at t=1, leaves at t=2 (by hand).
+    o = torch.tensor([[-1.0, 0.5, 0.5], [0.5, 0.5, 0.5], [-1.0, 2.0, 0.5], [2.0, 0.5, 0.5]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    t_near, t_far, hit = ray_box_intersect(o, d, box)
+    assert hit.tolist() == [True, True, False, False]  # parallel outside the y slab; box behind the origin
+    assert_close(t_near, torch.tensor([1.0, 0.0, 0.0, 0.0]))  # inside: t_near = 0; no hit: zeros
+    assert_close(t_far, torch.tensor([2.0, 0.25, 0.0, 0.0]))  # dir length 2: z = 1 at t = 0.25
+
+
+def test_ray_box_zero_direction_on_the_boundary_is_not_nan() -> None:
+    # Origin exactly on the y = 0 face with a zero y component: 0 * inf would be NaN in a naive slab test.
+    t_near, t_far, hit = ray_box_intersect(torch.tensor([-1.0, 0.0, 0.5]), torch.tensor([1.0, 0.0, 0.0]),
+                                           torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]))
+    assert bool(hit) and torch.isfinite(t_near) and torch.isfinite(t_far)
+    assert_close(torch.stack([t_near, t_far]), torch.tensor([1.0, 2.0]))
+
+
+def test_ray_box_broadcasts_and_matches_face_reference(dtype: torch.dtype, device: torch.device) -> None:
+    g = torch.Generator().manual_seed(1)
+    o = (torch.rand(200, 3, generator=g) * 4 - 2).double()
+    d = torch.nn.functional.normalize(torch.randn(200, 3, generator=g).double(), dim=-1)
+    d[::7, 0] = 0  # zero components
+    lo = torch.rand(5, 1, 3, generator=g).double() - 0.5
+    boxes = torch.stack([lo, lo + 0.2 + torch.rand(5, 1, 3, generator=g).double()], -2)  # (5, 1, 2, 3)
+    t_near, t_far, hit = ray_box_intersect(o.to(device, dtype), d.to(device, dtype), boxes.to(device, dtype))
+    assert hit.shape == (5, 200)
+    for i in range(5):
+        for n in range(200):
+            rn, rf, rh = reference.ray_box_faces(o[n].tolist(), d[n].tolist(), boxes[i, 0].tolist())
+            assert bool(hit[i, n]) == rh
+            if rh:
+                tol = 1e-9 if dtype == torch.float64 else 1e-5
+                assert abs(float(t_near[i, n]) - rn) < tol and abs(float(t_far[i, n]) - rf) < tol
+
+
+coord = st.floats(-3, 3, allow_nan=False, width=64)
+
+
+@settings(max_examples=300, deadline=None)
+@given(o=st.tuples(coord, coord, coord), d=st.tuples(coord, coord, coord),
+       lo=st.tuples(coord, coord, coord), ext=st.tuples(*[st.floats(0, 2, width=64)] * 3),
+       zero=st.tuples(st.booleans(), st.booleans(), st.booleans()))
+def test_ray_box_fuzz(o, d, lo, ext, zero) -> None:
+    d = [0.0 if z else c for c, z in zip(d, zero, strict=True)]
+    box = torch.tensor([lo, [a + e for a, e in zip(lo, ext, strict=True)]], dtype=torch.float64)
+    t_near, t_far, hit = ray_box_intersect(torch.tensor(o, dtype=torch.float64), torch.tensor(d, dtype=torch.float64),
+                                           box)
+    assert torch.isfinite(t_near) and torch.isfinite(t_far) and t_near >= 0
+    if not any(d):  # a zero ray is its origin: hit iff inside
+        assert bool(hit) == all(box[0, a] <= o[a] <= box[1, a] for a in range(3))
+        return
+    if hit:  # the points at both ends and the middle lie in the box (up to rounding)
+        scale = 1e-9 * (1 + max(abs(c) for c in o) + float(t_far) * max(abs(c) for c in d))
+        for t in (t_near, t_far, 0.5 * (t_near + t_far)):
+            p = torch.tensor(o, dtype=torch.float64) + t * torch.tensor(d, dtype=torch.float64)
+            assert ((p >= box[0] - scale) & (p <= box[1] + scale)).all()
+    rn, rf, rh = reference.ray_box_faces(list(o), d, box.tolist())
+    mid = [o[a] + 0.5 * (rn + rf) * d[a] for a in range(3)]
+    robust = rh and rf - rn > 1e-6 and all(box[0, a] + 1e-6 < mid[a] < box[1, a] - 1e-6 for a in range(3))
+    if robust:  # a hit through the interior (not grazing a face or an edge) must be found
+        assert bool(hit) and abs(float(t_near) - rn) < 1e-6 and abs(float(t_far) - rf) < 1e-6
+
+
+def test_ray_box_errors() -> None:
+    with pytest.raises(ValueError, match="boxes"):
+        ray_box_intersect(torch.zeros(3), torch.ones(3), torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="origins"):
+        ray_box_intersect(torch.zeros(2), torch.ones(3), torch.zeros(2, 3))
+    with pytest.raises(TypeError, match="dirs"):
+        ray_box_intersect(torch.zeros(3), torch.ones(3, dtype=torch.int64), torch.zeros(2, 3))
+
+
+# ---------------------------------------------------------------------- ray sampler
+def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
+    masks, rig, boxes = make_scene(frames=2, views=3, size=(30, 40), dtype=dtype, device=device)
+    n_rays, step, n_steps = 6, 0.1, 11
+    gen = torch.Generator(device=device).manual_seed(5)
+    cand = sample_candidates(masks, rig, boxes, n_rays, step, gen, max_steps=n_steps)
+    gen = torch.Generator(device=device).manual_seed(5)
+    points, valid = reference.carve_rays_loop(masks.cpu(), make_rig(3, (30, 40), dtype=dtype), boxes.cpu(), n_rays,
+                                             step, gen, n_steps)
+    assert cand.points.shape == (2, 2, n_rays * n_steps, 3) and cand.valid.shape == (2, 2, n_rays * n_steps)
+    assert cand.valid.sum() > 20  # the scene gives candidates
+    mismatch = (cand.valid.cpu() != valid).sum()
+    assert mismatch <= (0 if dtype == torch.float64 else 2)  # float32: a point may sit on a pixel border
+    both = cand.valid.cpu() & valid
+    assert_close(cand.points.cpu()[both], points[both], atol=1e-9 if dtype == torch.float64 else 1e-4, rtol=0)
+
+
+def test_sample_candidates_table_equals_direct_rays() -> None:
+    masks, rig, boxes = make_scene(frames=2)
+    a = sample_candidates(masks, rig, boxes, 50, 0.05, torch.Generator().manual_seed(0))
+    b = sample_candidates(masks, rig, boxes, 50, 0.05, torch.Generator().manual_seed(0), rays=ray_table(rig))
+    assert torch.equal(a.valid, b.valid)
+    assert_close(a.points, b.points, atol=1e-9, rtol=0)
+
+
+def test_candidates_are_silhouette_consistent_and_inside_boxes() -> None:
+    masks, rig, boxes = make_scene(frames=3)
+    cand = sample_candidates(masks, rig, boxes, 200, 0.05, torch.Generator().manual_seed(2))
+    assert isinstance(cand, Candidates)
+    assert cand.valid.any(-1).all()  # every frame and limb finds some
+    pts = cand.points[cand.valid.all(0).any(0)[None].expand_as(cand.valid) & cand.valid]
+    assert pts.numel() > 0
+    for b in range(3):
+        for lb in range(2):
+            p = cand.points[b, lb][cand.valid[b, lb]]
+            assert ((p >= boxes[lb, 0] - 1e-9) & (p <= boxes[lb, 1] + 1e-9)).all()
+            for v in range(rig.num_views):
+                assert all(reference.pixel_lookup(rig, masks[b, v], v, q) for q in p[:10])
+    assert (cand.points[~cand.valid] == 0).all()
+
+
+def test_steps_go_from_the_midpoint_outwards() -> None:
+    # A box larger than the sphere, all masks full: every in-segment step is valid; step 0 is the midpoint.
+    rig = make_rig(2, (30, 40))
+    masks = torch.ones(1, 2, 30, 40, dtype=torch.bool)
+    box = torch.tensor([[[-0.6, -0.6, 0.4], [0.6, 0.6, 1.6]]], dtype=torch.float64)
+    cand = sample_candidates(masks, rig, box, 20, 0.02, torch.Generator().manual_seed(0), max_steps=5)
+    pts, valid = cand.points.reshape(20, 5, 3), cand.valid.reshape(20, 5)
+    ok = valid.all(1)  # rays whose segment holds all five steps
+    assert ok.any()
+    gaps = (pts[ok, 1:] - pts[ok, :1]).norm(dim=-1)  # distances of steps 1..4 from the midpoint
+    assert_close(gaps, torch.tensor([0.02, 0.02, 0.04, 0.04], dtype=torch.float64).expand_as(gaps), atol=1e-12,
+                 rtol=0)
+    assert ((pts[ok, 1] - pts[ok, 0]) * (pts[ok, 2] - pts[ok, 0])).sum(-1).lt(0).all()  # +1 and -1 opposite
+
+
+def test_empty_silhouette_box_missed_and_box_behind_give_nothing() -> None:
+    masks, rig, boxes = make_scene(frames=2)
+    masks[1] = False  # frame 1: empty silhouettes
+    far_box = torch.tensor([[[20.0, 20.0, 20.0], [21.0, 21.0, 21.0]]], dtype=torch.float64)  # no ray crosses it
+    behind = rig.centers[0] + 2.0 * (rig.centers[0] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    behind_box = torch.stack([behind - 0.3, behind + 0.3])[None]  # behind camera 0
+    all_boxes = torch.cat([boxes, far_box, behind_box])
+    cand = sample_candidates(masks, rig, all_boxes, 100, 0.05, torch.Generator().manual_seed(0))
+    assert torch.isfinite(cand.points).all()
+    assert not cand.valid[1].any()
+    assert cand.valid[0, :2].any() and not cand.valid[0, 2:].any()
+
+
+def test_one_empty_view_empties_the_frame() -> None:
+    masks, rig, boxes = make_scene(frames=1)
+    masks[0, 2] = False  # a point must be foreground in every view
+    cand = sample_candidates(masks, rig, boxes, 100, 0.05, torch.Generator().manual_seed(0))
+    assert not cand.valid.any()
+
+
+def test_cameras_of_different_sizes_ignore_the_padding() -> None:
+    sizes = [(60, 80), (50, 70), (60, 80)]
+    rig = make_rig(3, (60, 80), sizes=sizes)
+    masks = sphere_masks(rig, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), torch.tensor([0.3]))
+    garbage = masks.clone()
+    garbage[0, 1, 50:, :] = True  # padding of camera 1 (its image is 50 x 70)
+    garbage[0, 1, :, 70:] = True
+    a = sample_candidates(masks, rig, torch.tensor([[[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]]], dtype=torch.float64),
+                          100, 0.05, torch.Generator().manual_seed(3))
+    b = sample_candidates(garbage, rig, torch.tensor([[[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]]], dtype=torch.float64),
+                          100, 0.05, torch.Generator().manual_seed(3))
+    assert torch.equal(a.valid, b.valid) and a.valid.any()
+
+
+def test_same_generator_same_candidates_and_int_seed() -> None:
+    masks, rig, boxes = make_scene()
+    a = sample_candidates(masks, rig, boxes, 30, 0.05, torch.Generator().manual_seed(9))
+    b = sample_candidates(masks, rig, boxes, 30, 0.05, 9)
+    assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points)
+
+
+def test_hull_sampler() -> None:
+    masks, rig, boxes = make_scene(frames=2)
+    cand = sample_candidates(masks, rig, boxes, 10, 0.05, torch.Generator().manual_seed(0), sampler="hull",
+                             max_steps=4)
+    assert cand.points.shape == (2, 2, 40, 3)
+    assert cand.valid.all()  # plenty of hull voxels in both boxes
+    hull = visual_hull(masks, rig, torch.tensor([[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], dtype=torch.float64), 0.05)
+    centres = hull.centres().reshape(-1, 3)
+    for b in range(2):
+        occ = centres[hull.occupied[b].flatten()]
+        d = torch.cdist(cand.points[b].reshape(-1, 3), occ).amin(1)
+        assert d.max() < 1e-6  # every candidate is an occupied voxel centre (cdist rounds at ~1e-8)
+        assert len({tuple(p.tolist()) for p in cand.points[b, 0]}) == 40  # without replacement
+    few = sample_candidates(masks, rig, boxes, 4000, 0.05, torch.Generator().manual_seed(0), sampler="hull",
+                            max_steps=1)
+    assert few.points.shape == (2, 2, 4000, 3) and not few.valid.all() and few.valid.any()
+
+
+def test_sample_candidates_errors() -> None:
+    masks, rig, boxes = make_scene(frames=1)
+    gen = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="masks"):
+        sample_candidates(masks[:, :, :-1], rig, boxes, 10, 0.05, gen)
+    with pytest.raises(ValueError, match="masks"):
+        sample_candidates(masks[:, :3], rig, boxes, 10, 0.05, gen)
+    with pytest.raises(TypeError, match="masks"):
+        sample_candidates(masks.float(), rig, boxes, 10, 0.05, gen)
+    with pytest.raises(ValueError, match="boxes"):
+        sample_candidates(masks, rig, boxes[:, 0], 10, 0.05, gen)
+    with pytest.raises(ValueError, match="boxes"):
+        sample_candidates(masks, rig, boxes.flip(1), 10, 0.05, gen)
+    for bad in (0.0, -0.1, math.nan):
+        with pytest.raises(ValueError, match="step_m"):
+            sample_candidates(masks, rig, boxes, 10, bad, gen)
+    with pytest.raises(ValueError, match="n_rays"):
+        sample_candidates(masks, rig, boxes, 0, 0.05, gen)
+    with pytest.raises(ValueError, match="sampler"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, gen, sampler="grid")
+    with pytest.raises(ValueError, match="voxel_m"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, gen, sampler="hull", voxel_m=-1.0)
+    with pytest.raises(TypeError, match="generator"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, "seed")
+
+
+# ---------------------------------------------------------------------- dense hull
+def test_visual_hull_matches_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
+    masks, rig, _ = make_scene(frames=2, views=3, size=(30, 40), dtype=dtype, device=device)
+    box = torch.tensor([[-0.4, -0.4, 0.6], [0.4, 0.35, 1.4]], dtype=dtype, device=device)
+    hull = visual_hull(masks, rig, box, 0.1)
+    assert isinstance(hull, Hull) and hull.occupied.shape == (2, 8, 8, 8)  # ceil(0.75 / 0.1) = 8
+    looped = reference.visual_hull_loop(masks.cpu(), make_rig(3, (30, 40), dtype=dtype), box.cpu(), 0.1)
+    assert (hull.occupied.cpu() != looped).sum() <= (0 if dtype == torch.float64 else 1)
+    assert looped.any()
+
+
+def test_visual_hull_of_a_sphere() -> None:
+    # The hull of a sphere seen by 8 cameras contains the sphere and stays close to it.
+    rig = make_rig(8, (90, 120))
+    centre, radius = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), torch.tensor([0.3])
+    masks = sphere_masks(rig, centre, radius)
+    box = torch.tensor([[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], dtype=torch.float64)
+    hull = visual_hull(masks[0], rig, box, 0.025)
+    c = hull.centres()
+    dist = (c - centre[0]).norm(dim=-1)
+    inside = dist < radius - 0.03
+    assert hull.occupied[0][inside].all()  # contains the sphere (a margin for pixel rounding)
+    assert not hull.occupied[0][dist > radius + 0.12].any()  # 8 views: the cone intersection is close
+    bounds, nonempty = hull.bounds()
+    assert nonempty.all() and ((bounds[0, 0] - (centre[0] - 0.3)).abs() < 0.06).all()
+    assert hull.points().shape[1] == 3 and hull.points().shape[0] == int(hull.occupied.sum())
+
+
+def test_hull_reprojection_matches_the_masks() -> None:
+    rig = make_rig(6, (60, 80))
+    masks = sphere_masks(rig, torch.tensor([[0.05, 0.0, 1.0]], dtype=torch.float64), torch.tensor([0.3]))
+    hull = visual_hull(masks, rig, torch.tensor([[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], dtype=torch.float64), 0.02)
+    drawn = reproject_hull(hull, rig)
+    assert drawn.shape == masks.shape
+    # A convex object: the hull's cubes cover every silhouette, plus a band of about one pixel (a voxel's
+    # footprint is ~0.5 px here and a centre may sit anywhere in its pixel); the circles are ~7 px in radius,
+    # so that band alone costs ~20 % IoU.
+    covered = (drawn & masks).flatten(2).sum(-1) / masks.flatten(2).sum(-1)
+    iou = (drawn & masks).flatten(2).sum(-1) / (drawn | masks).flatten(2).sum(-1)
+    assert (covered == 1).all() and (iou > 0.75).all(), (covered, iou)
+    centres_only = reproject_hull(hull, rig, subsamples=1)  # voxel centres: exactly the silhouettes again
+    assert torch.equal(centres_only, masks)
+
+
+def test_empty_hull() -> None:
+    rig = make_rig(3)
+    hull = visual_hull(torch.zeros(3, 60, 80, dtype=torch.bool), rig,
+                       torch.tensor([[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], dtype=torch.float64), 0.1)
+    assert not hull.occupied.any()
+    bounds, nonempty = hull.bounds()
+    assert not nonempty.any() and torch.isfinite(bounds).all()
+    assert not reproject_hull(hull, rig).any()
+
+
+def test_visual_hull_errors() -> None:
+    masks, rig, boxes = make_scene(frames=1)
+    with pytest.raises(ValueError, match="voxel_m"):
+        visual_hull(masks, rig, boxes[0], 0.0)
+    with pytest.raises(ValueError, match="box"):
+        visual_hull(masks, rig, boxes, 0.1)
+    with pytest.raises(ValueError, match="masks"):
+        visual_hull(masks[..., :-2], rig, boxes[0], 0.1)
+    with pytest.raises(TypeError, match="rig"):
+        visual_hull(masks, "rig", boxes[0], 0.1)
+    with pytest.raises(TypeError, match="hull"):
+        reproject_hull(masks, rig)
