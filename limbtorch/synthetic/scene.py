@@ -65,8 +65,12 @@ def make_rig(views: int = 4, size: tuple[int, int] = (480, 640), *, radius_m: fl
     dist = torch.stack([k1 * (1 + 0.1 * alt), 0.02 * k1 * torch.ones_like(i), 0.0005 * alt, -0.0003 * alt,
                         torch.zeros_like(i)], -1)
     names = tuple(f"cam{k}" for k in range(int(views)))
-    rig = CameraRig(K, dist, R, t, torch.tensor([h, w], dtype=torch.int64), names)
-    return rig.to(device=device, dtype=dtype)
+
+    def cast(x: Tensor) -> Tensor:
+        return x.to(device=device, dtype=dtype)
+
+    return CameraRig(cast(K), cast(dist), cast(R), cast(t), torch.tensor([h, w], dtype=torch.int64, device=device),
+                     names)
 
 
 def hash01(*coords: Tensor, salt: int = 0) -> Tensor:
