@@ -91,16 +91,18 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
-    pixels, depth, valid = rig.project(points)  # (B, V, N, 2), (B, V, N), (B, V, N)
+    pixels, depth, valid = rig.project(points)  # (B, V, N, 2), (B, V, N), (B, V, N) in the rig's dtype
     focal = torch.stack([rig.K[:, 0, 0], rig.K[:, 1, 1]], -1)  # (V, 2) fx, fy
     half = extent_m.flip(-1) / 2  # (2,) or (N, 2) half width, half height, metres
-    radius_px = half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None]  # (B, V, N, 2)
-    steps_u = torch.linspace(-1.0, 1.0, w, dtype=pixels.dtype, device=pixels.device) * (w - 1) / w
-    steps_v = torch.linspace(-1.0, 1.0, h, dtype=pixels.dtype, device=pixels.device) * (h - 1) / h
-    offset = torch.stack(torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]), -1)  # (h, w, 2)
-    grid_px = pixels[..., None, None, :] + radius_px[..., None, None, :] * offset  # (B, V, N, h, w, 2)
     size = pixels.new_tensor([W, H])
-    grid = ((grid_px + 0.5) / size * 2 - 1).to(images.dtype)  # align_corners=False normalised coordinates
+    # Centre and half-size of each crop in grid_sample's normalised coordinates (align_corners=False), then
+    # the per-sample grid in the images' dtype: the large (B, V, N, h, w, 2) tensor is built once, cheaply.
+    centre = ((pixels + 0.5) / size * 2 - 1).to(images.dtype)  # (B, V, N, 2)
+    radius = (half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None] / size * 2).to(images.dtype)
+    steps_u = torch.linspace(-1.0, 1.0, w, dtype=images.dtype, device=images.device) * (w - 1) / w
+    steps_v = torch.linspace(-1.0, 1.0, h, dtype=images.dtype, device=images.device) * (h - 1) / h
+    offset = torch.stack(torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]), -1)  # (h, w, 2)
+    grid = torch.addcmul(centre[..., None, None, :], radius[..., None, None, :], offset)  # (B, V, N, h, w, 2)
     sampled = F.grid_sample(images.reshape(b * v, c, H, W), grid.reshape(b * v, n * h, w, 2),
                             mode="bilinear", padding_mode="border", align_corners=False)  # (B*V, C, N*h, w)
     crops = sampled.reshape(b, v, c, n, h, w).permute(0, 3, 1, 2, 4, 5)  # (B, N, V, C, h, w)

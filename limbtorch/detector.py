@@ -19,7 +19,7 @@ from torch import Tensor
 from limbtorch._check import check_shape, check_tensor
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
-from limbtorch.carving import sample_candidates
+from limbtorch.carving import RayTable, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import EigenBank, EigenModel
 from limbtorch.pose import PoseTable, nearest_pose
@@ -42,6 +42,8 @@ class DetectorConfig:
         box_margin_m: growth of each limb's box (the span of its training centres) on every side.
         n_rays: rays per limb and frame for the carving search.
         step_m: step along each ray (the paper's 5 cm).
+        max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
+            search finds more; fixed so that scoring has a fixed cost and no host sync).
         top_k: proposals kept per limb and frame (the paper's 25).
         refine: score a 3x3x3 grid of offsets (step/3 apart) around each of the top-K and keep the best.
         background_per_frame: non-limb crops per training frame and limb for the background eigen model.
@@ -59,8 +61,9 @@ class DetectorConfig:
     grey: bool = True
     explained_variance: float = 0.8
     box_margin_m: float = 0.15
-    n_rays: int = 300
+    n_rays: int = 3000
     step_m: float = 0.05
+    max_candidates: int = 2048
     top_k: int = 25
     refine: bool = True
     background_per_frame: int = 12
@@ -79,8 +82,9 @@ class DetectorConfig:
         if not self.limbs or len(set(self.limbs)) != len(self.limbs):
             raise ValueError(f"limbs: expected distinct limb names, got {self.limbs}")
         positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "n_rays": self.n_rays,
-                    "top_k": self.top_k, "background_per_frame": self.background_per_frame,
-                    "frames_per_batch": self.frames_per_batch, "chunk_points": self.chunk_points}
+                    "top_k": self.top_k, "max_candidates": self.max_candidates,
+                    "background_per_frame": self.background_per_frame, "frames_per_batch": self.frames_per_batch,
+                    "chunk_points": self.chunk_points}
         for name, value in positive.items():
             if not value > 0:
                 raise ValueError(f"{name}: expected a positive value, got {value}")
@@ -146,6 +150,7 @@ class Detector:
         self.rig = rig
         self.background = background
         self.models = models
+        self._rays: RayTable | None = None
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -205,14 +210,22 @@ class Detector:
         images = to_float_images(frames, grey=self.config.grey)  # (B, V, C, H, W)
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
-        cand = sample_candidates(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m, gen)
-        scores, _ = self._score_points(images, cand.points, cand.valid)  # (B, L, N)
+        cand = sample_candidates(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m, gen,
+                                 rays=self._ray_table())
+        points, valid = pick_valid(cand.points, cand.valid, self.config.max_candidates, gen)  # (B, L, N, 3)
+        scores, _ = self._score_points(images, points, valid)  # (B, L, N)
         k = min(self.config.top_k, scores.shape[-1])
         top, idx = scores.topk(k, dim=-1)  # (B, L, K)
-        points = torch.gather(cand.points, 2, idx[..., None].expand(-1, -1, -1, 3))  # (B, L, K, 3)
+        points = torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3))  # (B, L, K, 3)
         if self.config.refine:
             points, top = self._refine(images, points, top)
         return self._with_pose(images, points, top)
+
+    def _ray_table(self) -> RayTable:
+        """Back-projected rays of every pixel of every view, computed once per detector (the search reuses them)."""
+        if self._rays is None:
+            self._rays = ray_table(self.rig)
+        return self._rays
 
     def _score_points(self, images: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         """Log ratios (B, L, N) (-inf where not valid) and crop vectors (B, L, N, D) of candidate points."""
@@ -318,6 +331,22 @@ class Detector:
         m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
              zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
         return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
+
+
+def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """A uniform random subset of at most ``k`` valid candidates per frame and limb, as fixed-size tensors.
+
+    Args:
+        points: (B, L, N, 3) candidates; valid: (B, L, N) bool.
+        k: subset size (min(k, N) kept).
+        generator: source of the random keys (on the points' device).
+
+    Returns:
+        points (B, L, k', 3) and valid (B, L, k'): the valid ones first, k' = min(k, N).
+    """
+    keys = torch.rand(valid.shape, generator=generator, device=valid.device).masked_fill(~valid, -1.0)
+    top, idx = keys.topk(min(k, keys.shape[-1]), dim=-1)  # (B, L, k')
+    return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
 
 
 def _generator(seed: int, device: torch.device) -> torch.Generator:

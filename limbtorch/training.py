@@ -19,8 +19,9 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
-from limbtorch.carving import sample_candidates
+from limbtorch.carving import RayTable, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.detector import pick_valid
 from limbtorch.eigen import EigenModel
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
@@ -104,6 +105,7 @@ def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Te
                       progress: bool) -> tuple[Tensor, Tensor]:
     """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none)."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
+    rays = ray_table(rig) if background is not None else None
     limb_out, bg_out = [], []
     step = config.frames_per_batch
     for start in tqdm(range(0, len(frames), step), desc="fit: crops", disable=not progress, unit="batch"):
@@ -115,7 +117,7 @@ def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Te
         vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
         points, valid = _background_points(raw, rig, boxes, ends[start : start + step].to(rig.device), background,
-                                           config, gen)  # (B, L, S, 3), (B, L, S)
+                                           config, gen, rays)  # (B, L, S, 3), (B, L, S)
         b, _, s, _ = points.shape
         bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
                                          extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points)
@@ -125,12 +127,12 @@ def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Te
 
 
 def _background_points(raw: Tensor, rig: Any, boxes: Tensor, ends: Tensor, background: BackgroundModel | None,
-                       config: Any, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+                       config: Any, gen: torch.Generator, rays: RayTable | None) -> tuple[Tensor, Tensor]:
     """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S)."""
     b, n_limbs = raw.shape[0], boxes.shape[0]
     if background is not None:
         masks = background.foreground(raw, prior_fg=config.fg_prior)
-        cand = sample_candidates(masks, rig, boxes, config.n_rays, config.step_m, gen)
+        cand = sample_candidates(masks, rig, boxes, config.n_rays, config.step_m, gen, rays=rays)
         points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
     else:
         n = config.n_rays * 4
@@ -140,7 +142,4 @@ def _background_points(raw: Tensor, rig: Any, boxes: Tensor, ends: Tensor, backg
     radius = boxes.new_tensor([max(limb(n).radius_proximal_m, limb(n).radius_distal_m) for n in config.limbs])
     clear = segment_distance(points, ends.to(points)) > (radius + config.background_clearance_m)[:, None]
     ok = valid & clear & torch.isfinite(ends).flatten(-2).all(-1)[..., None]
-    keys = torch.rand(ok.shape, generator=gen, device=ok.device).masked_fill(~ok, -1.0)  # random pick among ok
-    s = min(config.background_per_frame, keys.shape[-1])
-    top, idx = keys.topk(s, dim=-1)
-    return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
+    return pick_valid(points, ok, config.background_per_frame, gen)
