@@ -184,6 +184,32 @@ def test_trace_batched_matches_loop(cap):
         torch.testing.assert_close(batched.depth[mine], single.depth[o1])
 
 
+def test_culling_loses_no_pixel():
+    # Naive reference: every pixel against every part, nearest hit wins (no boxes, no 2D culling).
+    rig = make_rig(2, (36, 48), radius_m=3.5).to(dtype=torch.float32)
+    walk = walk_circle(2, 25.0, sample_subject(7), seed=7)
+    parts = body_parts(walk.joints.float(), walk.toes.float(), sample_subject(7), walk.scale)
+    rays = pixel_rays(rig)  # (V, H*W, 3)
+    hits = trace(parts, rig, rays)
+    b, p = parts.length.shape
+    v, hw = rays.shape[:2]
+    labels = torch.full((b, v, hw), -1, dtype=torch.int64)
+    labels[hits.frame, hits.view, hits.pixel] = hits.part
+    inv = parts.rotation.transpose(-1, -2) / parts.scale[..., :, None]  # (B, P, 3, 3)
+    o = torch.einsum("bpij,bvpj->bvpi", inv, rig.centers[None, :, None] - parts.origin[:, None])  # (B, V, P, 3)
+    d = torch.einsum("bpij,vnj->bvpni", inv, rays)  # (B, V, P, HW, 3)
+    stretch = d.norm(dim=-1)
+    o = o[:, :, :, None].expand_as(d)
+    size = lambda x: x[:, None, :, None].expand(b, v, p, hw).reshape(-1)  # noqa: E731
+    t, _ = intersect_rounded_cones(o.reshape(-1, 3), (d / stretch[..., None]).reshape(-1, 3), size(parts.length),
+                                   size(parts.radius[..., 0]), size(parts.radius[..., 1]))
+    depth = (t.reshape(b, v, p, hw) / stretch)
+    nearest = depth.min(2)
+    ref = torch.where(torch.isfinite(nearest.values), nearest.indices, -1)  # (B, V, HW)
+    assert (ref >= 0).sum() > 100
+    assert torch.equal(labels, ref)
+
+
 def _rounded_cone_sdf(p: torch.Tensor, length: float, r0: float, r1: float) -> torch.Tensor:
     """Signed distance to the rounded cone (iq's sdRoundCone), naive reference."""
     q = torch.stack([p[..., :2].norm(dim=-1), p[..., 2]], -1)

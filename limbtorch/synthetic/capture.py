@@ -98,7 +98,8 @@ class _Renderer:
         chan = torch.arange(3, device=pix.device)
         flat = ((hits.frame * v + hits.view)[:, None] * 3 + chan) * (h * w) + hits.pixel[:, None]  # (M, 3)
         noise_at = index[hits.frame][:, None] * _NOISE_STEP + chan * (h * w) + hits.pixel[:, None]  # (M, 3)
-        noise = self.bank[hits.view[:, None], noise_at]
+        noise = self.bank.view(-1).index_select(0, (hits.view[:, None] * self.bank_len + noise_at).flatten())
+        noise = noise.view(-1, 3)
         frames = self.empty(index)
         frames.view(-1)[flat] = (value + noise).clamp(0, 255).to(torch.uint8)
         return frames, labels

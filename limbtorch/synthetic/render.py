@@ -24,7 +24,7 @@ from limbtorch.synthetic.subject import Parts
 __all__ = ["Hits", "intersect_rounded_cones", "pixel_rays", "trace"]
 
 _RAY_GRID_PX = 4  # pixel rays are undistorted exactly every 4 px and interpolated in between (error ~1e-3 px)
-_MARGIN_PX = 2  # culling shapes are grown by this much: projected corners miss the lens curvature a little
+_MARGIN_PX = 0.5  # culling shapes are grown by this much (pixels): straight edges bend a little under distortion
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,60 @@ def pixel_rays(rig: CameraRig, step_px: int = _RAY_GRID_PX) -> Tensor:
     return dirs.permute(0, 2, 3, 1).reshape(rig.num_views, h * w, 3).contiguous()
 
 
+def _cone_terms(o: Tensor, length: Tensor, r0: Tensor, r1: Tensor) -> Tensor:
+    """(7, *) per-shape terms of the rounded-cone test that do not depend on the ray direction.
+
+    Rows: length, d2 = L^2 - (r0 - r1)^2, e = (r0 - r1) r0 - L o_z, k0, c0 = r0^2 - |o|^2, c1 = r1^2 - |o - b|^2,
+    and 0 (padding); ``o`` is (*, 3) the ray origin in the shape's frame (inputs broadcast).
+    """
+    oz = o[..., 2]
+    m5 = o.square().sum(-1)
+    rr = r0 - r1
+    m0 = length * length
+    m1 = length * oz
+    d2 = m0 - rr * rr
+    k0 = d2 * m5 - m1 * m1 + 2 * m1 * rr * r0 - m0 * r0 * r0
+    m7 = m5 - 2 * m1 + m0
+    return torch.stack(torch.broadcast_tensors(length, d2, rr * r0 - m1, k0, r0 * r0 - m5, r1 * r1 - m7,
+                                               torch.zeros_like(m5)))
+
+
+def _hit_distance(o: Tensor, d: Tensor, terms: Tensor) -> Tensor:
+    """(N,) first-hit ray parameter (inf on a miss) from origins (3, N), unit directions (3, N), terms (7, N)."""
+    length, d2, e, k0, c0, c1 = terms[:6]
+    m3 = o[0] * d[0] + o[1] * d[1] + o[2] * d[2]
+    m2 = length * d[2]
+    k2 = d2 - m2 * m2
+    k1 = d2 * m3 + m2 * e
+    h = k1 * k1 - k0 * k2
+    t_body = (-h.clamp_min(0).sqrt_() - k1).div_(k2)
+    y = t_body * m2 - e
+    on_body = (h >= 0) & (y > 0) & (y < d2) & (t_body > 0)
+    inf = torch.full_like(m3, float("inf"))
+    h0 = m3 * m3 + c0
+    t0 = torch.where(h0 > 0, -m3 - h0.clamp_min(0).sqrt_(), inf)
+    m6 = m3 - m2
+    h1 = m6 * m6 + c1
+    t1 = torch.where(h1 > 0, -m6 - h1.clamp_min(0).sqrt_(), inf)
+    t_cap = torch.minimum(t0, t1)
+    return torch.where(on_body, t_body, torch.where(t_cap > 0, t_cap, inf))
+
+
+def rounded_cone_normals(point: Tensor, length: Tensor, r0: Tensor, r1: Tensor) -> Tensor:
+    """(N, 3) unit outward normals at points (N, 3) on rounded cones (gradient of the signed distance)."""
+    radial = point[:, :2].norm(dim=-1)
+    b = (r0 - r1) / length
+    a = (1 - b * b).clamp_min(0).sqrt()
+    k = -b * radial + a * point[:, 2]
+    end = torch.zeros_like(point)
+    end[:, 2] = torch.where(k > a * length, length, 0.0)
+    n_cap = point - end
+    unit_xy = point[:, :2] / radial.clamp_min(1e-12)[:, None]
+    n_body = torch.cat([a[:, None] * unit_xy, b[:, None]], -1)
+    body = (k >= 0) & (k <= a * length)
+    return torch.nn.functional.normalize(torch.where(body[:, None], n_body, n_cap), dim=-1)
+
+
 def intersect_rounded_cones(origin: Tensor, direction: Tensor, length: Tensor, r0: Tensor, r1: Tensor
                             ) -> tuple[Tensor, Tensor]:
     """First hit of rays with rounded cones between (0, 0, 0) (radius r0) and (0, 0, length) (radius r1).
@@ -83,37 +137,9 @@ def intersect_rounded_cones(origin: Tensor, direction: Tensor, length: Tensor, r
         t: (N,) ray parameter of the first hit (> 0), ``inf`` on a miss.
         normal: (N, 3) unit outward normal at the hit (meaningless on a miss).
     """
-    oz, dz = origin[:, 2], direction[:, 2]
-    rr = r0 - r1
-    m0 = length * length
-    m1, m2 = length * oz, length * dz
-    m3 = (direction * origin).sum(-1)
-    m5 = (origin * origin).sum(-1)
-    m6 = m3 - length * dz  # (o - b) . d
-    m7 = m5 - 2 * length * oz + m0  # |o - b|^2
-    d2 = m0 - rr * rr
-    k2 = d2 - m2 * m2
-    k1 = d2 * m3 - m1 * m2 + m2 * rr * r0
-    k0 = d2 * m5 - m1 * m1 + 2 * m1 * rr * r0 - m0 * r0 * r0
-    h = k1 * k1 - k0 * k2
-    t_body = (-h.clamp_min(0).sqrt() - k1) / k2
-    y = m1 - r0 * rr + t_body * m2
-    on_body = (h >= 0) & (y > 0) & (y < d2) & (t_body > 0)
-    h0 = m3 * m3 - m5 + r0 * r0
-    h1 = m6 * m6 - m7 + r1 * r1
-    inf = torch.full_like(m3, float("inf"))
-    t0 = torch.where(h0 > 0, -m3 - h0.clamp_min(0).sqrt(), inf)
-    t1 = torch.where(h1 > 0, -m6 - h1.clamp_min(0).sqrt(), inf)
-    t_cap = torch.minimum(t0, t1)
-    t = torch.where(on_body, t_body, torch.where(t_cap > 0, t_cap, inf))  # (N,)
-    p = origin + torch.nan_to_num(t, posinf=0.0)[:, None] * direction  # (N, 3)
-    axis_pt = torch.zeros_like(p)
-    axis_pt[:, 2] = torch.where(t0 <= t1, 0.0, length)
-    n_cap = p - axis_pt
-    n_body = d2[:, None] * p
-    n_body[:, 2] -= length * torch.where(on_body, y, 0.0)
-    normal = torch.nn.functional.normalize(torch.where(on_body[:, None], n_body, n_cap), dim=-1)
-    return t, normal
+    t = _hit_distance(origin.T, direction.T, _cone_terms(origin, length, r0, r1))
+    point = origin + torch.nan_to_num(t, posinf=0.0)[:, None] * direction
+    return t, rounded_cone_normals(point, length, r0, r1)
 
 
 def _cells(parts: Parts, rig: CameraRig) -> tuple[Tensor, Tensor]:
@@ -193,53 +219,62 @@ def trace(parts: Parts, rig: CameraRig, rays: Tensor) -> Hits:
     uw = (torch.where(seen, boxes[..., 2], -1).amax(-1) - u0 + 1).clamp_min(0)
     area = uw * (torch.where(seen, boxes[..., 3], -1).amax(-1) - r0 + 1).clamp_min(0)  # (B, V)
     offset = torch.cumsum(area.flatten(), 0) - area.flatten()
-    rep = lambda x: x[..., None].expand(b, v, p).flatten()  # noqa: E731 -- (B, V) -> per cell
+    view = torch.arange(cells, device=counts.device) // p % v  # (C,)
+    per_cell = lambda x: x[..., None].expand(b, v, p).flatten()  # noqa: E731 -- (B, V) -> (C,)
     ints = torch.stack([torch.cumsum(counts, 0) - counts, boxes[..., 0].flatten(), boxes[..., 1].flatten(),
-                        width.flatten().clamp_min(1), rep(offset.reshape(b, v) - r0 * uw - u0), rep(uw)],
-                       -1)  # (C, 6): pair start, col0, row0, width, slot base, union width
-    pi = ints.index_select(0, cell)  # (N, 6)
-    local = torch.arange(cell.numel(), device=cell.device) - pi[:, 0]
-    row_off = torch.div(local, pi[:, 3], rounding_mode="floor")
-    col = pi[:, 1] + local - row_off * pi[:, 3]
-    row = pi[:, 2] + row_off
+                        width.flatten().clamp_min(1), per_cell(offset.reshape(b, v) - r0 * uw - u0), per_cell(uw),
+                        view * (h_pad * w_pad)])  # (7, C): pair start, col0, row0, width, slot base, union w, ray base
+    pi = ints.index_select(1, cell)  # (7, N)
+    local = torch.arange(cell.numel(), device=cell.device) - pi[0]
+    row_off = torch.div(local, pi[3], rounding_mode="floor")
+    col = pi[1] + local - row_off * pi[3]
+    row = pi[2] + row_off
 
     # Cull pixels outside each part's 2D capsule before the exact test.
-    pc = caps.reshape(cells, 6).index_select(0, cell)  # (N, 6)
-    du, dv = col.to(pc) - pc[:, 0], row.to(pc) - pc[:, 1]
-    w = ((du * pc[:, 2] + dv * pc[:, 3]) * pc[:, 4]).clamp_(0, 1)
-    inside = ((du - w * pc[:, 2]).square_() + (dv - w * pc[:, 3]).square_()) <= pc[:, 5]
+    pc = caps.reshape(cells, 6).T.contiguous().index_select(1, cell)  # (6, N)
+    du, dv = col.to(pc) - pc[0], row.to(pc) - pc[1]
+    w = ((du * pc[2] + dv * pc[3]) * pc[4]).clamp_(0, 1)
+    inside = ((du - w * pc[2]).square_() + (dv - w * pc[3]).square_()) <= pc[5]
     pair = inside.nonzero()[:, 0]  # (N',)
-    cell, col, row, pi = cell[pair], col[pair], row[pair], pi[pair]
+    cell, col, row = cell.index_select(0, pair), col.index_select(0, pair), row.index_select(0, pair)
+    pi = ints[4:].index_select(1, cell)  # (3, N'): slot base, union width, ray base
 
-    bvp = torch.arange(cells, device=counts.device)
-    fb, fp = bvp // (v * p), bvp % p
+    # Exact test in each part's local frame; per-cell terms gathered as rows.
     inv = parts.rotation.transpose(-1, -2) / parts.scale[..., :, None]  # (B, P, 3, 3) world -> local
     rel = rig.centers[None, :, None] - parts.origin[:, None]  # (B, V, P, 3)
     o_cell = torch.einsum("bpij,bvpj->bvpi", inv, rel)  # (B, V, P, 3) camera centre, local frame
-    floats = torch.cat([o_cell.reshape(cells, 3), inv[fb, fp].reshape(cells, 9), parts.length[fb, fp, None],
-                        parts.radius[fb, fp]], -1)  # (C, 15)
-    pf = floats.index_select(0, cell)  # (N', 15)
+    terms = _cone_terms(o_cell, parts.length[:, None], parts.radius[:, None, :, 0], parts.radius[:, None, :, 1])
+    mats = inv[:, None].expand(b, v, p, 3, 3).reshape(b, v, p, 9).permute(3, 0, 1, 2)  # (9, B, V, P)
+    table = torch.cat([o_cell.permute(3, 0, 1, 2), mats, terms]).reshape(19, cells)  # (19, C)
+    pf = table.index_select(1, cell)  # (19, N')
     pixel = row * w_pad + col  # (N',)
-    dirs = rays.reshape(-1, 3).index_select(0, (cell // p % v) * (h_pad * w_pad) + pixel)  # (N', 3) world
-    o = pf[:, 0:3]
-    d_local = (pf[:, 3:12].reshape(-1, 3, 3) * dirs[:, None, :]).sum(-1)  # (N', 3)
-    stretch = d_local.norm(dim=-1)  # (N',) local length of a unit world step
-    d_unit = d_local / stretch[:, None]
-    t_local, n_local = intersect_rounded_cones(o, d_unit, pf[:, 12], pf[:, 13], pf[:, 14])
-    depth = t_local / stretch  # (N',) metres along the unit world ray
+    ray = rays.reshape(-1, 3).T.contiguous().index_select(1, pi[2] + pixel)  # (3, N') world
+    m = pf[3:12]
+    d = torch.stack([m[0] * ray[0] + m[1] * ray[1] + m[2] * ray[2], m[3] * ray[0] + m[4] * ray[1] + m[5] * ray[2],
+                     m[6] * ray[0] + m[7] * ray[1] + m[8] * ray[2]])  # (3, N') local, not unit
+    inv_stretch = d.square().sum(0).rsqrt_()  # (N',) 1 / local length of a unit world step
+    d.mul_(inv_stretch)
+    t_local = _hit_distance(pf[0:3], d, pf[12:19])  # (N',)
+    depth = t_local * inv_stretch  # (N',) metres along the unit world ray
 
     # Nearest hit per pixel: scatter-min into the compact buffer; ties go to the last pair.
-    slot = pi[:, 4] + row * pi[:, 5] + col
+    slot = pi[0] + row * pi[1] + col
     hit = torch.isfinite(depth).nonzero()[:, 0]
-    slot, d_hit = slot[hit], depth[hit]
+    slot, d_hit = slot.index_select(0, hit), depth.index_select(0, hit)
     nearest = d_hit.new_full((int(area.sum()),), float("inf")).scatter_reduce_(0, slot, d_hit, "amin")
-    win = d_hit == nearest[slot]
-    best = torch.full_like(nearest, -1, dtype=torch.int64).scatter_reduce_(0, slot[win], hit[win], "amax")
-    keep = hit[best[slot] == hit]  # (M,) one winner per pixel
+    win = (d_hit == nearest.index_select(0, slot)).nonzero()[:, 0]
+    best = torch.full_like(nearest, -1, dtype=torch.int64).scatter_reduce_(0, slot.index_select(0, win),
+                                                                         hit.index_select(0, win), "amax")
+    keep = hit.index_select(0, (best.index_select(0, slot) == hit).nonzero()[:, 0])  # (M,) one winner per pixel
 
-    kc = cell[keep]
+    kc = cell.index_select(0, keep)
     kb, kp = kc // (v * p), kc % p
-    point = o[keep] + t_local[keep, None] * d_unit[keep]  # (M, 3)
-    normal = torch.einsum("mij,mj->mi", parts.rotation[kb, kp], n_local[keep] / parts.scale[kb, kp])
-    return Hits(frame=kb, view=(kc // p) % v, pixel=pixel[keep], part=kp, point=point,
-                normal=torch.nn.functional.normalize(normal, dim=-1), depth=depth[keep])
+    point = (pf[0:3].index_select(1, keep) + t_local.index_select(0, keep) * d.index_select(1, keep)).T  # (M, 3)
+    fp = kb * p + kp
+    length = parts.length.flatten().index_select(0, fp)
+    radius = parts.radius.reshape(-1, 2).index_select(0, fp)
+    n_local = rounded_cone_normals(point, length, radius[:, 0], radius[:, 1])
+    rot = parts.rotation.reshape(-1, 3, 3).index_select(0, fp)
+    normal = torch.einsum("mij,mj->mi", rot, n_local / parts.scale.reshape(-1, 3).index_select(0, fp))
+    return Hits(frame=kb, view=(kc // p) % v, pixel=pixel.index_select(0, keep), part=kp, point=point,
+                normal=torch.nn.functional.normalize(normal, dim=-1), depth=depth.index_select(0, keep))

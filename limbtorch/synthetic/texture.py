@@ -96,19 +96,23 @@ def albedo(part: Tensor, point: Tensor, length: Tensor, sub: Subject, scale: flo
         (N, 3) colours.
     """
     out = _c(point, sub.skin).expand(len(point), 3).clone()
-    for group, names in _GROUPS.items():  # a fixed list of materials
-        ids = torch.tensor([_PART[n] for n in names], device=part.device)
-        idx = torch.isin(part, ids).nonzero()[:, 0]
+    lut = torch.zeros(len(PART_NAMES), dtype=torch.int64)
+    for g, names in enumerate(_GROUPS.values()):
+        lut[[_PART[n] for n in names]] = g
+    group_of = lut.to(part.device).index_select(0, part)  # (N,)
+    for g, group in enumerate(_GROUPS):  # a fixed list of materials
+        idx = (group_of == g).nonzero()[:, 0]
         if idx.numel() == 0:
             continue
-        p, L = point[idx], length[idx]
+        p, L = point.index_select(0, idx), length.index_select(0, idx)
+        skin = _c(p, sub.skin).expand(len(p), 3)
         x, y, z = p.unbind(-1)
         angle = torch.atan2(y, x)  # around the axis; 0 = local e1 (forward for the torso, backward for limbs)
         around = angle * 0.12 * scale
         if group == "head":
             col = _head(p, sub)
         elif group == "skin":
-            col = out[idx] * (0.96 + 0.04 * hash01(torch.floor(z / 0.01), torch.floor(angle * 8), salt=24)
+            col = skin * (0.96 + 0.04 * hash01(torch.floor(z / 0.01), torch.floor(angle * 8), salt=24)
                               .to(p))[:, None]
         elif group == "torso":
             col = _shirt(p, sub, z, around)
@@ -121,17 +125,17 @@ def albedo(part: Tensor, point: Tensor, length: Tensor, sub: Subject, scale: flo
         elif group == "pelvis":
             col = _trousers(p, sub, x, torch.atan2(z, y))
         elif group == "upper_arm":
-            col = torch.where((z < sub.sleeve * L)[:, None], _shirt(p, sub, z, around), out[idx])
+            col = torch.where((z < sub.sleeve * L)[:, None], _shirt(p, sub, z, around), skin)
         elif group == "lower_arm":
             left = part[idx] == _PART["left_lower_arm"]
             watch = left & (z > L - 0.05 * scale) & (z < L - 0.02 * scale) if sub.watch else torch.zeros_like(left)
-            col = torch.where(watch[:, None], _c(p, (0.12, 0.12, 0.14)), out[idx])
+            col = torch.where(watch[:, None], _c(p, (0.12, 0.12, 0.14)), skin)
         elif group == "thigh":
             col = _trousers(p, sub, z, angle)
             if sub.shorts:
-                col = torch.where((z > 0.55 * L)[:, None], out[idx], col)
+                col = torch.where((z > 0.55 * L)[:, None], skin, col)
         elif group == "calf":
-            col = out[idx] if sub.shorts else _trousers(p, sub, z, angle)
+            col = skin if sub.shorts else _trousers(p, sub, z, angle)
             if sub.shorts:
                 col = torch.where((z > L - 0.07 * scale)[:, None], _c(p, (0.92, 0.92, 0.92)), col)
         else:  # feet: local e1 is up
@@ -140,5 +144,5 @@ def albedo(part: Tensor, point: Tensor, length: Tensor, sub: Subject, scale: flo
             laces = (x > 0.018 * scale) & (z > 0.3 * L) & (z < 0.8 * L) & (torch.floor(z / (0.015 * scale)) % 2 == 0)
             col = torch.where(sole[:, None], _c(p, sub.sole), col)
             col = torch.where(laces[:, None], _c(p, (0.9, 0.9, 0.9)), col)
-        out[idx] = col
+        out.index_copy_(0, idx, col.to(out.dtype))
     return out
