@@ -9,6 +9,10 @@ import torch
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
+# The suite is many small tensor ops: one intra-op thread is as fast on 2 cores and immune to oversubscription
+# (with other processes busy, 2 OpenMP threads made small ops 100x slower here). Benchmarks set their own.
+torch.set_num_threads(1)
+
 _DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 

@@ -1,0 +1,157 @@
+"""Detector: fit / propose / score / save / load on a tiny built-in capture, and every bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+import limbtorch as lt
+from limbtorch.detector import pick_valid
+
+_FRAMES, _TRAIN = 36, 30
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return lt.synthetic.make_capture(frames=_FRAMES, views=4, size=(96, 128), seed=0, background_frames=12)
+
+
+@pytest.fixture(scope="module")
+def detector(capture):
+    config = lt.DetectorConfig(n_rays=600, max_candidates=256, top_k=8, crop_size_px=(8, 8), background_per_frame=6)
+    return lt.Detector.fit(capture, range(_TRAIN), config, progress=False)
+
+
+def test_propose_shapes_order_and_determinism(capture, detector):
+    frames = capture.frames([_TRAIN, _TRAIN + 3])
+    props = detector.propose(frames)
+    b, n_limbs, k = 2, len(detector.limbs), detector.config.top_k
+    assert props.position.shape == (b, n_limbs, k, 3) and props.rotation.shape == (b, n_limbs, k, 3, 3)
+    assert props.limbs == lt.body.PAPER_LIMB_NAMES
+    assert props.valid.any(-1).all(), "every limb should have proposals on the person"
+    r = props.log_ratio
+    assert not torch.isnan(r).any() and (torch.isfinite(r) == props.valid).all()
+    assert (r[..., :-1] >= r[..., 1:]).all(), "proposals are sorted by log ratio"
+    assert torch.allclose(props.axis[props.valid].norm(dim=-1), torch.ones((), dtype=props.axis.dtype))
+    assert ((props.train_index >= 0) == props.valid).all() and (props.train_index < _TRAIN).all()
+    again = detector.propose(frames)
+    assert torch.equal(again.position, props.position) and torch.equal(again.log_ratio, props.log_ratio)
+    single = detector.propose(frames[0])  # (V, 3, H, W) is one frame
+    assert single.num_frames == 1
+
+
+def test_best_proposals_land_on_the_limbs(capture, detector):
+    # Test frames inside the training walk: the best head and calf proposals lie near the true limbs.
+    test = list(range(_TRAIN, _FRAMES))
+    props = detector.propose(capture.frames(test))
+    joints = capture.joints[test][:, [capture.joint_names.index(n) for n in lt.body.JOINT_NAMES]]
+    truth = lt.body.limb_poses(joints, detector.limbs).centre
+    err = (props.position[:, :, 0].double() - truth).norm(dim=-1)  # (B, L)
+    head = detector.limbs.index("head")
+    assert err[:, head].median() < 0.15, err[:, head]
+
+
+def test_masks_argument_and_empty_frame(capture, detector):
+    frames = capture.frames([_TRAIN])
+    empty = torch.zeros(1, 4, 96, 128, dtype=torch.bool)
+    props = detector.propose(frames, masks=empty)
+    assert not props.valid.any() and (props.log_ratio == -math.inf).all() and not props.position.isnan().any()
+    true = capture.true_masks([_TRAIN])
+    assert detector.propose(frames, masks=true).valid.any()
+
+
+def test_score_matches_proposals(capture, detector):
+    frames = capture.frames([_TRAIN])
+    props = detector.propose(frames, masks=capture.true_masks([_TRAIN]))
+    # Proposals carry the candidate point's score; score() at that point (no pose offset in default fits).
+    scores = detector.score(frames, "head", props.position[:, 0])
+    assert scores.shape == (1, detector.config.top_k)
+    valid = props.valid[0, 0]
+    torch.testing.assert_close(scores[0, valid].double(), props.log_ratio[0, 0, valid].double(), rtol=1e-4,
+                               atol=1e-2)
+    with pytest.raises(ValueError, match="limb_name"):
+        detector.score(frames, "tail", props.position[:, 0])
+
+
+def test_save_load_identical_and_refusals(capture, detector, tmp_path):
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    loaded = lt.Detector.load(path)
+    frames = capture.frames([_TRAIN + 1])
+    a, b = detector.propose(frames), loaded.propose(frames)
+    for field in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+    # Newer format version
+    tensors = load_file(str(path))
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata())
+    newer = tmp_path / "newer.safetensors"
+    save_file(tensors, str(newer), metadata={**meta, "format_version": "99"})
+    with pytest.raises(ValueError, match="newer.safetensors.*newer"):
+        lt.Detector.load(newer)
+    # Truncated
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="cut.safetensors"):
+        lt.Detector.load(cut)
+    # Foreign safetensors file
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"w": torch.zeros(3)}, str(foreign), metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="foreign.safetensors.*not a limbtorch"):
+        lt.Detector.load(foreign)
+    # Missing tensor
+    partial = tmp_path / "partial.safetensors"
+    save_file({k: v for k, v in tensors.items() if not k.startswith("pose.head")}, str(partial), metadata=meta)
+    with pytest.raises(ValueError, match="partial.safetensors"):
+        lt.Detector.load(partial)
+    assert json.loads(meta["limbs"]) == list(detector.limbs)
+
+
+def test_without_background_needs_masks(capture, detector):
+    bare = lt.Capture.from_tensors(capture.rig, capture.frames(list(range(12))),
+                                   joints=capture.joints[:12], joint_names=capture.joint_names)
+    det = lt.Detector.fit(bare, range(12), detector.config, progress=False)
+    assert det.background is None
+    with pytest.raises(ValueError, match="masks"):
+        det.propose(capture.frames([3]))
+    assert det.propose(capture.frames([3]), masks=capture.true_masks([3])).valid.any()
+    with_bg = det.with_background(detector.background)
+    assert with_bg.propose(capture.frames([3])).valid.any()
+
+
+def test_bad_inputs(capture, detector):
+    frames = capture.frames([_TRAIN])
+    with pytest.raises(ValueError, match="frames"):
+        detector.propose(frames[:, :3])
+    with pytest.raises(ValueError, match="frames"):
+        detector.propose(frames[..., :64])
+    with pytest.raises(TypeError, match="frames"):
+        detector.propose(frames.to(torch.int32))
+    with pytest.raises(ValueError, match="masks"):
+        detector.propose(frames, masks=torch.zeros(1, 4, 10, 10, dtype=torch.bool))
+    with pytest.raises(TypeError, match="masks"):
+        detector.propose(frames, masks=torch.zeros(1, 4, 96, 128))
+    with pytest.raises(ValueError, match="limb"):
+        lt.DetectorConfig(limbs=("head", "tail"))
+    with pytest.raises(ValueError, match="top_k"):
+        lt.DetectorConfig(top_k=0)
+    no_joints = lt.Capture.from_tensors(capture.rig, frames)
+    with pytest.raises(ValueError, match="joints"):
+        lt.Detector.fit(no_joints, [0], progress=False)
+    with pytest.raises(TypeError, match="background"):
+        detector.with_background("not a model")
+
+
+def test_pick_valid_keeps_valid_first():
+    g = torch.Generator().manual_seed(0)
+    points = torch.arange(30, dtype=torch.float64).reshape(1, 1, 10, 3)
+    valid = torch.tensor([[[False, True, False, True, True, False, False, False, False, True]]])
+    p, v = pick_valid(points, valid, 6, g)
+    assert v.tolist() == [[[True] * 4 + [False] * 2]]
+    assert sorted(p[0, 0, :4, 0].tolist()) == [3.0, 9.0, 12.0, 27.0]
