@@ -28,7 +28,9 @@ _DIST_SIZES = (4, 5, 8, 12)
 _MIN_DEPTH_M = 1e-6  # points closer than this to the camera plane are treated as behind it
 _RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
 _RADIUS_GRID_STEPS = 40_000
+_UNDISTORT_CHUNK = 1 << 16  # pixels undistorted at a time (cache-sized temporaries, ~3x faster on CPU)
 _NEWTON_ITERS = 12  # undistortion: Newton steps from the distorted point; quadratic convergence inside the fold
+_NEWTON_ITERS_FIRST = 5  # steps for every pixel; the rest only for pixels not yet converged
 _RAY_TOLERANCE_PX = 0.01  # a ray is valid when it reprojects onto its pixel this closely
 
 
@@ -248,25 +250,39 @@ class CameraRig:
         return view
 
     def _undistort(self, view: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
-        """Newton undistortion; returns (N, 2) normalised points and (N,) reprojection residual in pixels."""
+        """Newton undistortion; returns (N, 2) normalised points and (N,) reprojection residual in pixels.
+
+        Runs in chunks of ``_UNDISTORT_CHUNK`` pixels so the Newton temporaries stay in cache.
+        """
+        parts = [self._undistort_chunk(view[i : i + _UNDISTORT_CHUNK], pixels[i : i + _UNDISTORT_CHUNK])
+                 for i in range(0, max(view.shape[0], 1), _UNDISTORT_CHUNK)]
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+    def _undistort_chunk(self, view: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
         K, dist = self.K[view], self.dist[view]  # (N, 3, 3), (N, P)
         f, c = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1), K[:, :2, 2]  # (N, 2)
-        target = (pixels - c) / f  # (N, 2) distorted normalised coordinates
-        r_max = self.valid_radius[view][:, None] * (1 - 1e-6)  # (N, 1)
-        xy = target
-        for _ in range(_NEWTON_ITERS):
-            value, jac = _distort_with_jacobian(xy, dist)  # (N, 2), (N, 2, 2)
-            xy = xy - _solve_2x2(jac, value - target)  # (N, 2); a singular Jacobian gives a zero step
-            radius = xy.norm(dim=-1, keepdim=True)
-            xy = xy * torch.clamp(r_max / radius.clamp_min(1e-30), max=1.0)
-        residual = ((_distort_with_jacobian(xy, dist)[0] - target) * f).norm(dim=-1)  # (N,) pixels
+        t = (pixels - c) / f  # (N, 2) distorted normalised coordinates
+        coeffs = dist.unbind(-1)
+        r_max = self.valid_radius[view] * (1 - 1e-6)  # (N,)
+        x, y = _newton(t[:, 0], t[:, 1], t[:, 0], t[:, 1], coeffs, r_max, _NEWTON_ITERS_FIRST)
+        residual = _residual_px(x, y, t, coeffs, f)
+        # Most pixels have converged; iterate on the others only (one host sync, outside the detection path).
+        done_px = 1e-9 if t.dtype == torch.float64 else 1e-4  # what the dtype's rounding allows
+        slow = (residual > done_px).nonzero()[:, 0]
+        if slow.numel():
+            sub = tuple(k[slow] for k in coeffs)
+            xs, ys = _newton(x[slow], y[slow], t[slow, 0], t[slow, 1], sub, r_max[slow],
+                             _NEWTON_ITERS - _NEWTON_ITERS_FIRST)
+            x, y = x.index_put((slow,), xs), y.index_put((slow,), ys)
+            residual = residual.index_put((slow,), _residual_px(xs, ys, t[slow], sub, f[slow]))
         # Beyond the fold there is no solution and Newton can settle anywhere on the fold circle (even opposite
         # the pixel); the nearest reachable point is, up to the small tangential terms, the fold radius in the
         # pixel's own direction. Keep whichever of the two reprojects closer.
-        fallback = target * (r_max / target.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # (N, 2)
-        fallback_residual = ((_distort_with_jacobian(fallback, dist)[0] - target) * f).norm(dim=-1)  # (N,)
-        use = fallback_residual < residual  # (N,); False where either is NaN: the Newton result stays
-        return torch.where(use[:, None], fallback, xy), torch.where(use, fallback_residual, residual)
+        fold = t * (r_max / t.norm(dim=-1).clamp_min(1e-30))[:, None]  # (N, 2)
+        fold_residual = _residual_px(fold[:, 0], fold[:, 1], t, coeffs, f)
+        use = fold_residual < residual  # False where either is NaN: the Newton result stays
+        xy = torch.where(use[:, None], fold, torch.stack([x, y], -1))
+        return xy, torch.where(use, fold_residual, residual)
 
     def _check_operand(self, x: Tensor, name: str) -> None:
         check_tensor(x, name)
@@ -339,60 +355,78 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
     return R, -(R @ eye[..., None])[..., 0]
 
 
-def _distort_with_jacobian(xy: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
-    """Brown-Conrady distortion of normalised points and its 2x2 Jacobian.
+def _newton(x: Tensor, y: Tensor, tx: Tensor, ty: Tensor, coeffs: tuple[Tensor, ...], r_max: Tensor,
+            iters: int) -> tuple[Tensor, Tensor]:
+    """``iters`` Newton steps towards distort(x, y) = (tx, ty), kept inside the fold radius ``r_max``; all (N,)."""
+    for _ in range(iters):
+        xd, yd, j00, j01, j10, j11 = _distort_with_jacobian(x, y, coeffs)
+        ex, ey = xd - tx, yd - ty
+        det = j00 * j11 - j01 * j10  # a singular or non-finite Jacobian gives a zero step
+        dx = torch.nan_to_num((j11 * ex - j01 * ey) / det, nan=0.0, posinf=0.0, neginf=0.0)
+        dy = torch.nan_to_num((j00 * ey - j10 * ex) / det, nan=0.0, posinf=0.0, neginf=0.0)
+        x, y = x - dx, y - dy
+        shrink = torch.clamp(r_max / torch.hypot(x, y).clamp_min(1e-30), max=1.0)
+        x, y = x * shrink, y * shrink
+    return x, y
 
-    The same model as ``kornia.geometry.calibration.distort_points`` (without sensor tilt).
+
+def _residual_px(x: Tensor, y: Tensor, target: Tensor, coeffs: tuple[Tensor, ...], f: Tensor) -> Tensor:
+    """(N,) pixel distance between distort(x, y) and the (N, 2) normalised target, focal lengths f (N, 2)."""
+    xd, yd = _distort_with_jacobian(x, y, coeffs)[:2]
+    return torch.hypot((xd - target[:, 0]) * f[:, 0], (yd - target[:, 1]) * f[:, 1])
+
+
+def _distort_with_jacobian(x: Tensor, y: Tensor, coeffs: tuple[Tensor, ...]
+                           ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Brown-Conrady distortion of normalised points and its 2x2 Jacobian, componentwise.
+
+    The same model as ``kornia.geometry.calibration.distort_points`` (without sensor tilt); the rational
+    (k4-k6) and thin-prism (s1-s4) terms are computed only when the coefficient vector has them.
 
     Args:
-        xy: (N, 2) undistorted normalised coordinates.
-        dist: (N, P) coefficients, P in {5, 8, 12}.
+        x, y: (N,) undistorted normalised coordinates.
+        coeffs: P (N,) coefficient tensors, P in {5, 8, 12}: k1, k2, p1, p2, k3[, k4, k5, k6[, s1, s2, s3, s4]].
 
     Returns:
-        (N, 2) distorted normalised coordinates and (N, 2, 2) d(distorted)/d(xy).
+        xd, yd (N,) distorted normalised coordinates and j00, j01, j10, j11 (N,), d(xd, yd)/d(x, y).
     """
-    c = torch.nn.functional.pad(dist, (0, 12 - dist.shape[-1])).unbind(-1)
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = c
-    x, y = xy.unbind(-1)
+    k1, k2, p1, p2, k3 = coeffs[:5]
     r2 = x * x + y * y
     num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
-    g = num / den
-    dg = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
-    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
-    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
-    sx, sy = s1 + 2 * s2 * r2, s3 + 2 * s4 * r2
-    j00 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x + 2 * x * sx
-    j01 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * y * sx
-    j10 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y + 2 * x * sy
-    j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
-    jac = torch.stack([torch.stack([j00, j01], -1), torch.stack([j10, j11], -1)], -2)  # (N, 2, 2)
-    return torch.stack([xd, yd], -1), jac
-
-
-def _solve_2x2(jac: Tensor, rhs: Tensor) -> Tensor:
-    """Closed-form ``jac^{-1} rhs`` for (N, 2, 2) and (N, 2); rows with a singular or non-finite ``jac`` give 0.
-
-    ``torch.linalg.solve`` would raise for the whole batch if one Jacobian were singular.
-    """
-    a, b, c, d = jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1]
-    det = a * d - b * c  # (N,)
-    step = torch.stack([d * rhs[:, 0] - b * rhs[:, 1], a * rhs[:, 1] - c * rhs[:, 0]], -1) / det[:, None]  # (N, 2)
-    return torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    if len(coeffs) >= 8:
+        k4, k5, k6 = coeffs[5:8]
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        g = num / den
+        dg = (dnum * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
+    else:
+        g, dg = num, dnum
+    xy2 = 2 * x * y
+    xd = x * g + p1 * xy2 + p2 * (r2 + 2 * x * x)
+    yd = y * g + p1 * (r2 + 2 * y * y) + p2 * xy2
+    cross = xy2 * dg + 2 * p1 * x + 2 * p2 * y
+    j00 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
+    j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
+    j01, j10 = cross, cross
+    if len(coeffs) >= 12:
+        s1, s2, s3, s4 = coeffs[8:12]
+        xd = xd + r2 * (s1 + s2 * r2)
+        yd = yd + r2 * (s3 + s4 * r2)
+        sx, sy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)
+        j00, j01 = j00 + x * sx, j01 + y * sx
+        j10, j11 = j10 + x * sy, j11 + y * sy
+    return xd, yd, j00, j01, j10, j11
 
 
 def _fold_radius(dist: Tensor) -> Tensor:
     """(V,) first normalised radius r where d/dr [r g(r^2)] <= 0 (the radial model folds), inf if none."""
-    d = torch.nn.functional.pad(dist.detach().to(torch.float64), (0, 12 - dist.shape[-1]))
-    r = torch.linspace(0.0, _RADIUS_GRID_MAX, _RADIUS_GRID_STEPS + 1, dtype=torch.float64, device=d.device)
-    r = r[1:]  # (S,)
-    zeros = torch.zeros_like(r)
-    xy = torch.stack([r, zeros], -1).expand(d.shape[0], -1, -1)  # (V, S, 2) along the x axis
+    d = dist.detach().to(torch.float64)
+    r = torch.linspace(0.0, _RADIUS_GRID_MAX, _RADIUS_GRID_STEPS + 1, dtype=torch.float64, device=d.device)[1:]
     radial = d.clone()
     radial[:, 2:4] = 0  # tangential and thin prism do not decide the fold
     radial[:, 8:] = 0
-    _, jac = _distort_with_jacobian(xy.reshape(-1, 2), radial.repeat_interleave(r.numel(), 0))
-    slope = jac[:, 0, 0].reshape(d.shape[0], -1)  # (V, S) d r_d / d r along a ray
+    coeffs = tuple(c[:, None] for c in radial.unbind(-1))  # P (V, 1), broadcast against the (S,) radii
+    slope = _distort_with_jacobian(r.expand(d.shape[0], -1), torch.zeros_like(r), coeffs)[2]  # (V, S) dr_d/dr
     folds = slope <= 0
     first = torch.where(folds.any(1), folds.float().argmax(1), torch.full_like(folds[:, 0], -1, dtype=torch.long))
     prev = r[(first - 1).clamp_min(0)]
