@@ -233,8 +233,8 @@ def body_parts(joints: Tensor, toes: Tensor, subject: Subject, scale: float | No
     parts.append((j["pelvis"] + 0.07 * s * torso_axis, rot["torso"], (0.62, 1.0, 1.0),
                   (torso_len - 0.20 * s).clamp_min(0.1 * s), 0.140 * g * subject.hip_width, 0.165 * g * width))
     hips = j["left_hip"] - j["right_hip"]
-    parts.append((j["right_hip"], _frame(hips, rot["torso"][..., 0]), (1.0, 1.0, 1.0), hips.norm(dim=-1),
-                  0.105 * g, 0.105 * g))
+    parts.append((j["right_hip"], _frame(hips, rot["torso"][..., 0]), (1.0, 0.85, 1.0), hips.norm(dim=-1),
+                  0.095 * g, 0.095 * g))
     limb_parts = {"upper_arm": ("shoulder", "elbow"), "lower_arm": ("elbow", "wrist")}
     for part, (a, b) in limb_parts.items():
         for side in ("left", "right"):
