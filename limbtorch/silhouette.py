@@ -31,7 +31,7 @@ __all__ = ["BackgroundModel", "remove_small_blobs"]
 _FORMAT = "limbtorch-background"
 _VERSION = 1
 _DEFAULT_VAR_FLOOR = (2.0 / 255.0) ** 2  # std of 2 grey levels: noise-free pixels must not collapse to zero
-_DEFAULT_CHUNK_PIXELS = 1 << 14  # EM works on this many pixels at a time: (T, P, G) float64 for T=200 is ~80 MB
+_DEFAULT_CHUNK_PIXELS = 2048  # EM works on this many pixels at a time: its (P, G, T) temporaries stay in cache
 _FG_CHUNK_VALUES = 1 << 22  # foreground: frames per chunk so that (b, V, C, H, W) holds about this many values
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -68,11 +68,21 @@ class BackgroundModel:
             raise ValueError(f"means: expected C = 1 (grey) or 3 (colour) channels, got {dims['C']}")
         if not self.var_floor > 0:
             raise ValueError(f"var_floor: expected a positive variance, got {self.var_floor}")
-        # Precomputed for foreground(): scale = sqrt(1 / (2 var)) and per-component log constants.
-        scale = (0.5 / self.variances).sqrt()  # (V, G, C, H, W)
+        # Precomputed for foreground(): per-component log constants log w - 1/2 sum_c log(2 pi var), and the
+        # dominant component of each pixel as (x - mu) s = x s - mu s with s = sqrt(1 / (2 var)).
         const = self.weights.clamp_min(1e-30).log() - 0.5 * (self.variances.log() + _LOG_2PI).sum(2)  # (V, G, H, W)
-        object.__setattr__(self, "_scale", scale)
+        dom = self.weights.argmax(1, keepdim=True)  # (V, 1, H, W)
+        pick = dom[:, :, None].expand(-1, -1, self.channels, -1, -1)
+        dom_s = (0.5 / self.variances.gather(1, pick)[:, 0]).sqrt()  # (V, C, H, W)
         object.__setattr__(self, "_const", const)
+        object.__setattr__(self, "_dom_const", const.gather(1, dom)[:, 0])  # (V, H, W)
+        object.__setattr__(self, "_dom_s", dom_s)
+        object.__setattr__(self, "_dom_s_u8", dom_s / 255.0)
+        object.__setattr__(self, "_dom_ms", -(self.means.gather(1, pick)[:, 0] * dom_s))  # (V, C, H, W)
+        v, g, c, h, w = self.means.shape
+        rows = torch.cat([self.means.reshape(v, g * c, h * w), (0.5 / self.variances).reshape(v, g * c, h * w),
+                          const.reshape(v, g, h * w)], 1)  # (V, 2GC + G, H*W)
+        object.__setattr__(self, "_table", rows.permute(0, 2, 1).reshape(v * h * w, 2 * g * c + g).contiguous())
 
     # ------------------------------------------------------------------ properties
     @property
@@ -223,15 +233,37 @@ class BackgroundModel:
     def _component_logs(self, x: Tensor) -> Tensor:
         """(b, V, G, H, W) log w_g + log N(x | component g)."""
         x = self._values(x)[:, :, None]  # (b, V, 1, C, H, W)
-        d = (x - self.means).mul_(self._scale)  # (b, V, G, C, H, W)
-        return self._const - d.square_().sum(3)  # (b, V, G, H, W)
+        d = (x - self.means).square_().div_(self.variances)  # (b, V, G, C, H, W)
+        return self._const - 0.5 * d.sum(3)  # (b, V, G, H, W)
 
     def _log_density(self, x: Tensor) -> Tensor:
         return torch.logsumexp(self._component_logs(x), dim=2)  # (b, V, H, W)
 
     def _is_foreground(self, x: Tensor, log_tau: float) -> Tensor:
-        # fg iff sum_g exp(l_g) <= tau  <=>  sum_g exp(l_g - log tau) <= 1 (exp underflows harmlessly to 0)
-        return self._component_logs(x).sub_(log_tau).exp_().sum(2) <= 1.0  # (b, V, H, W)
+        """fg iff sum_g exp(l_g) <= tau (tau = prior odds times the uniform density 1)."""
+        if x.device.type != "cpu":  # accelerators: every component of every pixel
+            return torch.logsumexp(self._component_logs(x), dim=2) <= log_tau  # (b, V, H, W)
+        # CPU: a pixel whose dominant component alone exceeds tau is background; only the others (the
+        # foreground and the ambiguous, typically a few percent) get the full mixture. Same decisions.
+        scale = self._dom_s_u8 if x.dtype == torch.uint8 else self._dom_s
+        d = torch.addcmul(self._dom_ms, x.to(scale.dtype), scale)  # (b, V, C, H, W) = (x - mu) s
+        sel = (d.square_().sum(2) >= self._dom_const - log_tau).flatten().nonzero()[:, 0]  # (M,)
+        out = torch.zeros(x.shape[0], x.shape[1], *x.shape[3:], dtype=torch.bool, device=x.device)
+        if sel.numel():
+            out.view(-1)[sel] = self._mixture_at(x, sel) <= log_tau
+        return out
+
+    def _mixture_at(self, x: Tensor, sel: Tensor) -> Tensor:
+        """(M,) log p(x | background) at flat indices ``sel`` into (b, V, H, W)."""
+        g, c = self.components, self.channels
+        n_pix = self.image_size[0] * self.image_size[1]
+        frame_view, pix = sel // n_pix, sel % n_pix  # (M,)
+        flat = (frame_view[:, None] * c + torch.arange(c, device=sel.device)) * n_pix + pix[:, None]  # (M, C)
+        values = self._values(x.reshape(-1)[flat])  # (M, C)
+        params = self._table.index_select(0, sel % self._table.shape[0])  # (M, 2GC + G) one row per pixel
+        means, half_prec, const = params[:, :g * c], params[:, g * c:2 * g * c], params[:, 2 * g * c:]
+        d = (means.view(-1, g, c) - values[:, None]).square_().mul_(half_prec.view(-1, g, c))  # (M, G, C)
+        return torch.logsumexp(const - d.sum(2), 1)  # (M,)
 
     # ------------------------------------------------------------------ state
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> BackgroundModel:
@@ -334,10 +366,11 @@ def _fit_chunk(pixels: Tensor, components: int, iters: int, tol: float, var_floo
     feats = torch.cat([x.square(), x], -1).transpose(1, 2).contiguous()  # (P, 2C, T) sufficient statistics
     n_pix, n_frames, n_ch = x.shape
     if start_idx is None:  # hard assignment by brightness rank: frames sorted, split into G equal groups
-        rank = x.mean(-1).argsort(dim=1, stable=True).argsort(dim=1)  # (P, T) rank of each frame
-        group = rank * components // n_frames  # (P, T)
+        order = x.sum(-1).argsort(dim=1, stable=True)  # (P, T): order[p, k] = frame of brightness rank k
+        group = torch.arange(n_frames, device=x.device) * components // n_frames  # (T,) group of rank k
         resp = torch.zeros(n_pix, components, n_frames, dtype=dtype, device=x.device)
-        resp.scatter_(1, group[:, None], 1.0)  # (P, G, T)
+        onehot = (group == torch.arange(components, device=x.device)[:, None]).to(dtype)  # (G, T) by rank
+        resp.scatter_(2, order[:, None].expand(-1, components, -1), onehot.expand(n_pix, -1, -1))  # (P, G, T)
         params = _m_step(resp, feats, var_floor, None)
     else:  # means at G distinct random frames, shared spread, equal weights
         means = x.gather(1, start_idx[..., None].expand(-1, -1, n_ch))  # (P, G, C)

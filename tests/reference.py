@@ -31,7 +31,7 @@ def em_pixel(samples: Tensor, components: int, iters: int, tol: float, var_floor
              ) -> tuple[Tensor, Tensor, Tensor]:
     """EM for one pixel, frame by frame and component by component, in Python floats.
 
-    The same algorithm as ``BackgroundModel.fit`` (quantile initialisation: frames sorted by mean brightness,
+    The same algorithm as ``BackgroundModel.fit`` (quantile initialisation: frames sorted by brightness (channel sum),
     stable, split into G equal groups; E-step, then stop when the mean log-likelihood per frame improved by
     less than ``tol``, after which one more M-step is still applied).
 
@@ -43,7 +43,7 @@ def em_pixel(samples: Tensor, components: int, iters: int, tol: float, var_floor
     """
     x = samples.tolist()
     n_frames, n_ch = len(x), len(x[0])
-    brightness = samples.mean(-1)  # torch's mean, so ties sort the same way
+    brightness = samples.sum(-1)  # torch's sum, so ties sort the same way
     order = sorted(range(n_frames), key=lambda t: float(brightness[t]))
     resp = [[0.0] * components for _ in range(n_frames)]
     for rank, t in enumerate(order):
