@@ -147,7 +147,7 @@ def test_tiny_file_retargets_with_unit_guess(tmp_path):
 def test_bad_files(tmp_path):
     good = _tiny_bvh(3)
     cases = {
-        "truncated": (good.rsplit("\n", 3)[0], "truncated"),
+        "truncated": (good.rsplit("\n", 3)[0], r"truncated\.bvh:\d+: truncated"),
         "channel": (good.replace("Zrotation Xrotation Yrotation", "Zrotation Wrotation Yrotation", 1),
                     r"m\.bvh:\d+: unknown channels"),
         "offset": (good.replace("OFFSET 0 20 0", "OFFSET 0 x 0"), r":\d+: OFFSET is not numeric"),

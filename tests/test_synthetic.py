@@ -250,6 +250,18 @@ def test_intersection_matches_sdf_march(shape):
     torch.testing.assert_close(normal[hit], torch.nn.functional.normalize(grad, dim=-1), atol=1e-4, rtol=0)
 
 
+def test_tracing_inputs_are_checked():
+    with pytest.raises(ValueError, match="direction"):
+        intersect_rounded_cones(torch.zeros(3, 3), torch.zeros(2, 3), torch.ones(3), torch.ones(3), torch.ones(3))
+    with pytest.raises(ValueError, match="r1"):
+        intersect_rounded_cones(torch.zeros(3, 3), torch.zeros(3, 3), torch.ones(3), torch.ones(3), torch.ones(2))
+    rig = make_rig(1, (8, 8)).to(dtype=torch.float32)
+    walk = walk_circle(1, 25.0, sample_subject(0))
+    parts = body_parts(walk.joints.float(), walk.toes.float(), sample_subject(0), walk.scale)
+    with pytest.raises(ValueError, match="rays"):
+        trace(parts, rig, torch.zeros(1, 10, 3))
+
+
 def test_walk_circle_properties():
     sub = sample_subject(3)
     walk = walk_circle(250, 25.0, sub, radius_m=1.5, speed_mps=1.1, seed=3)

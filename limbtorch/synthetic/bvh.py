@@ -176,7 +176,7 @@ def _read_motion(lines: list[str], k: int, path: Path, width: int) -> tuple[Tens
         raise ValueError(f"{path}:{k + 1}: expected Frames >= 1 and Frame Time > 0, got {frames}, {frame_time}")
     rows = [(i, ln) for i, ln in enumerate(lines[k + 2:], start=k + 3) if ln.strip()]
     if len(rows) < frames:
-        raise ValueError(f"{path}: truncated: {frames} frames declared, {len(rows)} present")
+        raise ValueError(f"{path}:{len(lines)}: truncated: {frames} frames declared, {len(rows)} present")
     data = []
     for i, ln in rows[:frames]:
         data.append(_floats(ln.split(), width, f"a motion row of {width} channels", f"{path}:{i}"))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from limbtorch._check import check_shape
 from limbtorch.cameras import CameraRig
 from limbtorch.synthetic.subject import Parts
 
@@ -137,6 +138,10 @@ def intersect_rounded_cones(origin: Tensor, direction: Tensor, length: Tensor, r
         t: (N,) ray parameter of the first hit (> 0), ``inf`` on a miss.
         normal: (N, 3) unit outward normal at the hit (meaningless on a miss).
     """
+    dims = check_shape(origin, "N 3", "origin")
+    check_shape(direction, "N 3", "direction", dims)
+    for name, x in (("length", length), ("r0", r0), ("r1", r1)):
+        check_shape(x, "N", name, dims)
     t = _hit_distance(origin.T, direction.T, _cone_terms(origin, length, r0, r1))
     point = origin + torch.nan_to_num(t, posinf=0.0)[:, None] * direction
     return t, rounded_cone_normals(point, length, r0, r1)
@@ -204,6 +209,7 @@ def trace(parts: Parts, rig: CameraRig, rays: Tensor) -> Hits:
     b, p = parts.length.shape
     v = rig.num_views
     h_pad, w_pad = rig.max_image_size
+    check_shape(rays, f"{v} {h_pad * w_pad} 3", "rays")
     boxes, caps = _cells(parts, rig)  # (B, V, P, 4), (B, V, P, 6)
     width = (boxes[..., 2] - boxes[..., 0] + 1).clamp_min(0)
     height = (boxes[..., 3] - boxes[..., 1] + 1).clamp_min(0)
