@@ -51,6 +51,18 @@ def test_person_is_seen_with_parts(cap):
         assert PART_NAMES.index(name) in seen, name
 
 
+def test_true_limbs_follow_parts(cap):
+    parts = cap.true_parts([0, 3])
+    limbs = cap.true_limbs([0, 3])
+    assert limbs.shape == parts.shape and limbs.dtype == torch.int8
+    assert torch.equal(limbs >= 0, parts >= 0)
+    head = parts == PART_NAMES.index("head")
+    assert (limbs[head] == body.LIMB_NAMES.index("head")).all()
+    foot = parts == PART_NAMES.index("left_foot")
+    assert (limbs[foot] == body.LIMB_NAMES.index("left_calf")).all()
+    assert set(limbs.unique().tolist()) - {-1} <= set(range(len(body.LIMB_NAMES)))
+
+
 def test_deterministic_and_batch_independent(cap):
     again = make_capture(frames=5, views=3, size=SIZE, seed=0, background_frames=4)
     assert torch.equal(cap.frames(list(range(5))), again.frames(list(range(5))))

@@ -20,7 +20,7 @@ from limbtorch.capture import Capture
 from limbtorch.synthetic.motion import Motion, walk_circle
 from limbtorch.synthetic.render import pixel_rays, trace
 from limbtorch.synthetic.scene import lighting, make_rig, render_scene
-from limbtorch.synthetic.subject import PART_NAMES, Subject, body_parts, sample_subject
+from limbtorch.synthetic.subject import PART_LIMBS, PART_NAMES, Subject, body_parts, sample_subject
 from limbtorch.synthetic.texture import albedo
 
 __all__ = ["SyntheticCapture", "SyntheticFrames", "make_capture"]
@@ -154,7 +154,7 @@ class SyntheticCapture(Capture):
     """A ``Capture`` rendered by limbtorch, with exact ground truth.
 
     Beyond ``Capture``: ``subject`` (the person), ``motion`` (joints, toe tips, fps), ``toes`` (T, 2, 3),
-    ``part_names``, ``true_parts(i)`` and ``true_masks(i)``.
+    ``part_names``, ``true_parts(i)``, ``true_limbs(i)`` and ``true_masks(i)``.
     """
 
     def __init__(self, rig: CameraRig, renderer: _Renderer, frames: int, background_frames: int) -> None:
@@ -171,6 +171,13 @@ class SyntheticCapture(Capture):
     def true_parts(self, index: int | slice | Sequence[int]) -> Tensor:
         """(B, V, H, W) int8: index into ``part_names`` of the body part seen at each pixel, -1 where none."""
         return self._source.labels(self._indices(index, len(self), "index"))
+
+    def true_limbs(self, index: int | slice | Sequence[int]) -> Tensor:
+        """(B, V, H, W) int8: index into ``limbtorch.body.LIMB_NAMES`` of the limb seen at each pixel, -1 where
+        none (hands count with the lower arms, feet with the calves, neck and pelvis with the torso)."""
+        lut = torch.tensor([body.LIMB_NAMES.index(n) if n else -1 for n in PART_LIMBS] + [-1], dtype=torch.int8)
+        parts = self.true_parts(index).long()  # -1 picks the trailing -1
+        return lut.to(parts.device)[parts]
 
     def true_masks(self, index: int | slice | Sequence[int]) -> Tensor:
         """(B, V, H, W) bool: exact foreground (the person) of each view."""

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from limbtorch import body
 
-__all__ = ["PART_NAMES", "Parts", "Subject", "body_parts", "foot_spheres", "head_geometry", "place_head",
+__all__ = ["PART_LIMBS", "PART_NAMES", "Parts", "Subject", "body_parts", "foot_spheres", "head_geometry", "place_head",
            "sample_subject"]
 
 PART_NAMES: tuple[str, ...] = (
@@ -22,6 +22,13 @@ PART_NAMES: tuple[str, ...] = (
     "left_upper_arm", "right_upper_arm", "left_lower_arm", "right_lower_arm", "left_hand", "right_hand",
     "left_thigh", "right_thigh", "left_calf", "right_calf", "left_foot", "right_foot",
 )
+
+PART_LIMBS: tuple[str | None, ...] = (
+    "head", "head", "torso", "torso", "torso",
+    "left_upper_arm", "right_upper_arm", "left_lower_arm", "right_lower_arm", "left_lower_arm", "right_lower_arm",
+    "left_thigh", "right_thigh", "left_calf", "right_calf", "left_calf", "right_calf",
+)
+"""The ``limbtorch.body`` limb each part belongs to (hands count with the lower arms, feet with the calves)."""
 
 Color = tuple[float, float, float]
 
