@@ -39,6 +39,7 @@ def test_capture_shapes(cap):
     parts = cap.true_parts(1)
     assert parts.shape == (1, 3, *SIZE) and parts.dtype == torch.int8
     assert cap.toes.shape == (5, 2, 3) and cap.part_names == PART_NAMES
+    assert cap.frames([]).shape == (0, 3, 3, *SIZE) and cap.true_masks([]).shape == (0, 3, *SIZE)
 
 
 def test_person_is_seen_with_parts(cap):

@@ -106,48 +106,44 @@ class _Renderer:
 
 
 class SyntheticFrames:
-    """A ``FrameSource`` that renders frames on read (``offset`` shifts into the noise bank: background frames)."""
+    """A ``FrameSource`` that renders frames on read (``offset`` shifts into the noise bank: background frames).
+
+    The part labels of the last read are kept, so ``true_masks`` right after ``frames`` costs nothing.
+    """
 
     def __init__(self, renderer: _Renderer, length: int, *, offset: int = 0, person: bool = True) -> None:
         self._r, self._len, self._offset, self._person = renderer, int(length), int(offset), person
-        self._cache: tuple[tuple[int, ...], Tensor, Tensor | None] | None = None
+        self._labels: tuple[tuple[int, ...], Tensor] | None = None
 
     def __len__(self) -> int:
         return self._len
 
-    def render(self, indices: Sequence[int]) -> tuple[Tensor, Tensor | None]:
-        """Frames (B, V, 3, H, W) uint8 and, for frames with the person, labels (B, V, H, W) int8."""
-        key = tuple(int(i) for i in indices)
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1], self._cache[2]
+    def _chunks(self, key: tuple[int, ...]) -> list[Tensor]:
         device = self._r.rig.device
-        frames, labels = [], []
-        for start in range(0, len(key), _CHUNK_FRAMES):  # memory chunks
-            index = torch.tensor(key[start:start + _CHUNK_FRAMES], dtype=torch.int64, device=device)
-            if self._person:
-                f, lab = self._r.render(index)
-                frames.append(f)
-                labels.append(lab)
-            else:
-                frames.append(self._r.empty(index + self._offset))
-        out = torch.cat(frames) if frames else torch.zeros(0, dtype=torch.uint8, device=device)
-        lab = torch.cat(labels) if labels else None
-        self._cache = (key, out, lab)
-        return out, lab
+        return [torch.tensor(key[s:s + _CHUNK_FRAMES], dtype=torch.int64, device=device)
+                for s in range(0, len(key), _CHUNK_FRAMES)]  # memory chunks
 
     def read(self, indices: Sequence[int]) -> Tensor:
         """(B, V, 3, H, W) uint8 frames."""
-        return self.render(indices)[0]
+        key = tuple(int(i) for i in indices)
+        if not key:
+            h, w = self._r.rig.max_image_size
+            return torch.zeros(0, self._r.rig.num_views, 3, h, w, dtype=torch.uint8, device=self._r.rig.device)
+        if not self._person:
+            return torch.cat([self._r.empty(index + self._offset) for index in self._chunks(key)])
+        frames, labels = zip(*(self._r.render(index) for index in self._chunks(key)), strict=True)
+        self._labels = (key, torch.cat(labels))
+        return torch.cat(frames)  # type: ignore[arg-type]
 
     def labels(self, indices: Sequence[int]) -> Tensor:
-        """(B, V, H, W) int8 part index per pixel (-1: no part), without shading when not cached."""
+        """(B, V, H, W) int8 part index per pixel (-1: no part); traced without shading unless just read."""
         key = tuple(int(i) for i in indices)
-        if self._cache is not None and self._cache[0] == key and self._cache[2] is not None:
-            return self._cache[2]
-        device = self._r.rig.device
-        chunks = [self._r.render(torch.tensor(key[s:s + _CHUNK_FRAMES], dtype=torch.int64, device=device),
-                                 shade=False)[1] for s in range(0, len(key), _CHUNK_FRAMES)]
-        return torch.cat(chunks)
+        if not key:
+            h, w = self._r.rig.max_image_size
+            return torch.zeros(0, self._r.rig.num_views, h, w, dtype=torch.int8, device=self._r.rig.device)
+        if self._labels is not None and self._labels[0] == key:
+            return self._labels[1].clone()
+        return torch.cat([self._r.render(index, shade=False)[1] for index in self._chunks(key)])
 
 
 class SyntheticCapture(Capture):
