@@ -109,6 +109,15 @@ def test_true_masks_equal_difference_to_background(clean):
     masks = clean.true_masks(list(range(3)))
     assert not (differs & ~masks).any()  # outside the person: exactly the empty room
     assert (differs[masks]).float().mean() > 0.99  # the person's colours differ from the room's
+    assert torch.equal(clean.clean_background(), empty[0])
+
+
+def test_true_masks_against_the_clean_room_with_noise(cap):
+    frames = cap.frames([0, 1]).float()
+    diff = (frames - cap.clean_background().float()).abs().amax(2)  # (B, V, H, W)
+    masks = cap.true_masks([0, 1])
+    assert diff[~masks].max() <= 12  # sensor noise only (sigma 2, +-6 sigma)
+    assert (diff[masks] > 12).float().mean() > 0.9
 
 
 def test_sensor_noise_statistics():

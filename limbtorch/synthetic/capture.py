@@ -150,10 +150,11 @@ class SyntheticCapture(Capture):
     """A ``Capture`` rendered by limbtorch, with exact ground truth.
 
     Beyond ``Capture``: ``subject`` (the person), ``motion`` (joints, toe tips, fps), ``toes`` (T, 2, 3),
-    ``part_names``, ``true_parts(i)``, ``true_limbs(i)`` and ``true_masks(i)``.
+    ``part_names``, ``true_parts(i)``, ``true_limbs(i)``, ``true_masks(i)`` and ``clean_background()``.
     """
 
     def __init__(self, rig: CameraRig, renderer: _Renderer, frames: int, background_frames: int) -> None:
+        self._renderer = renderer
         self._source = SyntheticFrames(renderer, frames)
         bg = SyntheticFrames(renderer, background_frames, offset=frames, person=False) if background_frames else None
         motion = renderer.motion
@@ -163,6 +164,10 @@ class SyntheticCapture(Capture):
         self.motion: Motion = motion
         self.toes: Tensor = motion.toes.to(rig.device)
         self.part_names: tuple[str, ...] = PART_NAMES
+
+    def clean_background(self) -> Tensor:
+        """(V, 3, H, W) uint8: the empty room as each camera sees it without sensor noise or drift."""
+        return self._renderer.background.clamp(0, 255).to(torch.uint8)
 
     def true_parts(self, index: int | slice | Sequence[int]) -> Tensor:
         """(B, V, H, W) int8: index into ``part_names`` of the body part seen at each pixel, -1 where none."""
