@@ -54,12 +54,14 @@ class _Renderer:
         self.bank = bank.round().clamp(-127, 127).to(device=rig.device, dtype=torch.int16)  # (V, L)
 
     def _noise(self, index: Tensor) -> Tensor:
-        """(B, V, 3, H, W) int16 noise of global frame indices ``index`` (B,)."""
+        """(B, V, 3, H, W) int16 noise of global frame indices ``index`` (B,); read only (may alias the bank)."""
         v = self.rig.num_views
         h, w = self.rig.max_image_size
         first, last = int(index.min()), int(index.max())
         window = torch.as_strided(self.bank, (last - first + 1, v, 3, h, w),
                                   (_NOISE_STEP, self.bank_len, h * w, w, 1), first * _NOISE_STEP)
+        if last - first + 1 == index.numel() and bool((index[1:] > index[:-1]).all()):
+            return window  # consecutive frames: a view of the bank, no copy
         return window.index_select(0, index - first)
 
     def _gain(self, index: Tensor) -> Tensor:
@@ -71,12 +73,13 @@ class _Renderer:
 
     def empty(self, index: Tensor) -> Tensor:
         """(B, V, 3, H, W) uint8 frames of the empty room at global frame indices ``index``."""
-        noise = self._noise(index)
+        noise = self._noise(index)  # (B, V, 3, H, W) int16, possibly a strided view of the bank
+        out = torch.empty(noise.shape, dtype=torch.int16, device=noise.device)  # contiguous
         if self.drift == 0:
-            out = noise.add_(self.background[None])
+            torch.add(noise, self.background[None], out=out)
         else:
             lit = (self.scene[None] * self._gain(index)[:, None, None, None, None] * 255).round()
-            out = noise.add_(lit.to(torch.int16))
+            torch.add(noise, lit.to(torch.int16), out=out)
         return out.clamp_(0, 255).to(torch.uint8)
 
     def render(self, index: Tensor, *, shade: bool = True) -> tuple[Tensor | None, Tensor]:

@@ -70,6 +70,12 @@ def pixel_rays(rig: CameraRig, step_px: int = _RAY_GRID_PX) -> Tensor:
     return dirs.permute(0, 2, 3, 1).reshape(rig.num_views, h * w, 3).contiguous()
 
 
+def _unit(v: Tensor) -> Tensor:
+    """(N, 3) rows scaled to unit length (elementwise, cheaper than a norm reduction over 3 values)."""
+    n2 = v[:, 0].square() + v[:, 1].square() + v[:, 2].square()
+    return v * n2.clamp_min(1e-30).rsqrt()[:, None]
+
+
 def _cone_terms(o: Tensor, length: Tensor, r0: Tensor, r1: Tensor) -> Tensor:
     """(7, *) per-shape terms of the rounded-cone test that do not depend on the ray direction.
 
@@ -111,7 +117,7 @@ def _hit_distance(o: Tensor, d: Tensor, terms: Tensor) -> Tensor:
 
 def rounded_cone_normals(point: Tensor, length: Tensor, r0: Tensor, r1: Tensor) -> Tensor:
     """(N, 3) unit outward normals at points (N, 3) on rounded cones (gradient of the signed distance)."""
-    radial = point[:, :2].norm(dim=-1)
+    radial = (point[:, 0].square() + point[:, 1].square()).sqrt()
     b = (r0 - r1) / length
     a = (1 - b * b).clamp_min(0).sqrt()
     k = -b * radial + a * point[:, 2]
@@ -121,7 +127,7 @@ def rounded_cone_normals(point: Tensor, length: Tensor, r0: Tensor, r1: Tensor) 
     unit_xy = point[:, :2] / radial.clamp_min(1e-12)[:, None]
     n_body = torch.cat([a[:, None] * unit_xy, b[:, None]], -1)
     body = (k >= 0) & (k <= a * length)
-    return torch.nn.functional.normalize(torch.where(body[:, None], n_body, n_cap), dim=-1)
+    return _unit(torch.where(body[:, None], n_body, n_cap))
 
 
 def intersect_rounded_cones(origin: Tensor, direction: Tensor, length: Tensor, r0: Tensor, r1: Tensor
@@ -283,4 +289,4 @@ def trace(parts: Parts, rig: CameraRig, rays: Tensor) -> Hits:
     rot = parts.rotation.reshape(-1, 3, 3).index_select(0, fp)
     normal = torch.einsum("mij,mj->mi", rot, n_local / parts.scale.reshape(-1, 3).index_select(0, fp))
     return Hits(frame=kb, view=(kc // p) % v, pixel=pixel.index_select(0, keep), part=kp, point=point,
-                normal=torch.nn.functional.normalize(normal, dim=-1), depth=depth.index_select(0, keep))
+                normal=_unit(normal), depth=depth.index_select(0, keep))
