@@ -31,7 +31,7 @@ __all__ = ["BackgroundModel", "remove_small_blobs"]
 _FORMAT = "limbtorch-background"
 _VERSION = 1
 _DEFAULT_VAR_FLOOR = (2.0 / 255.0) ** 2  # std of 2 grey levels: noise-free pixels must not collapse to zero
-_DEFAULT_CHUNK_PIXELS = 2048  # EM works on this many pixels at a time: its (P, G, T) temporaries stay in cache
+_DEFAULT_CHUNK_PIXELS = 1 << 14  # pixels per EM step: big enough that per-operation overhead is small
 _FG_CHUNK_VALUES = 1 << 22  # foreground: frames per chunk so that (b, V, C, H, W) holds about this many values
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -149,10 +149,8 @@ class BackgroundModel:
             gen = generator if generator is not None else torch.Generator().manual_seed(0)
             keys = torch.rand(pixels.shape[0], n_frames, generator=gen, device=gen.device)  # (P, T)
             start_idx = keys.argsort(dim=1)[:, :components].to(x_all.device)  # (P, G) distinct frames
-        params = [_fit_chunk(pixels[s:s + chunk_pixels], components, iters, tol, var_floor,
-                             None if start_idx is None else start_idx[s:s + chunk_pixels], dtype)
-                  for s in range(0, pixels.shape[0], chunk_pixels)]
-        means, variances, weights = (torch.cat(p, 0) for p in zip(*params, strict=True))  # (P, G, C) ...
+        means, variances, weights = _fit_pixels(pixels, components, iters, tol, var_floor, start_idx, dtype,
+                                                chunk_pixels)  # (P, G, C), (P, G, C), (P, G)
 
         def grid(x: Tensor) -> Tensor:  # (P, G, ...) -> (V, G, ..., H, W)
             x = x.reshape(n_views, height, width, *x.shape[1:]).to(out_dtype)
@@ -357,44 +355,59 @@ def _check_fit_args(n_frames: int, components: int, iters: int, tol: float, var_
         raise ValueError(f"init: expected 'quantiles' or 'random', got {init!r}")
 
 
-def _fit_chunk(pixels: Tensor, components: int, iters: int, tol: float, var_floor: float,
-               start_idx: Tensor | None, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """EM for a chunk of pixels; returns means (P, G, C), variances (P, G, C), weights (P, G) in ``dtype``."""
-    x = pixels.to(dtype)  # (P, T, C)
+def _features(pixels: Tensor, dtype: torch.dtype) -> Tensor:
+    """(A, T, C) uint8 or float pixels -> (A, 2C, T) values squared and plain, in [0, 1], in ``dtype``."""
+    x = pixels.to(dtype)
     if pixels.dtype == torch.uint8:
         x = x.mul_(1.0 / 255.0)
-    feats = torch.cat([x.square(), x], -1).transpose(1, 2).contiguous()  # (P, 2C, T) sufficient statistics
-    n_pix, n_frames, n_ch = x.shape
+    return torch.cat([x.square(), x], -1).transpose(1, 2).contiguous()
+
+
+def _init(pixels: Tensor, components: int, var_floor: float, start_idx: Tensor | None, dtype: torch.dtype
+          ) -> tuple[Tensor, Tensor, Tensor]:
+    """Starting means (A, G, C), variances (A, G, C) and weights (A, G) of a chunk of pixels."""
+    feats = _features(pixels, dtype)  # (A, 2C, T)
+    n_pix, n_ch, n_frames = feats.shape[0], feats.shape[1] // 2, feats.shape[2]
+    x = feats[:, n_ch:]  # (A, C, T)
     if start_idx is None:  # hard assignment by brightness rank: frames sorted, split into G equal groups
-        order = x.sum(-1).argsort(dim=1, stable=True)  # (P, T): order[p, k] = frame of brightness rank k
+        order = x.sum(1).argsort(dim=1, stable=True)  # (A, T): order[p, k] = frame of brightness rank k
         group = torch.arange(n_frames, device=x.device) * components // n_frames  # (T,) group of rank k
-        resp = torch.zeros(n_pix, components, n_frames, dtype=dtype, device=x.device)
         onehot = (group == torch.arange(components, device=x.device)[:, None]).to(dtype)  # (G, T) by rank
-        resp.scatter_(2, order[:, None].expand(-1, components, -1), onehot.expand(n_pix, -1, -1))  # (P, G, T)
-        params = _m_step(resp, feats, var_floor, None)
-    else:  # means at G distinct random frames, shared spread, equal weights
-        means = x.gather(1, start_idx[..., None].expand(-1, -1, n_ch))  # (P, G, C)
-        var = x.var(1, unbiased=False).clamp_min(var_floor)[:, None].expand(-1, components, -1)  # (P, G, C)
-        params = (means, var.clone(), x.new_full((n_pix, components), 1.0 / components))
-    del x
-    prev = torch.full((n_pix,), -math.inf, dtype=dtype, device=feats.device)
-    active = torch.arange(n_pix, device=feats.device)
-    for _ in range(iters):  # EM iterations, each over the pixels that have not converged yet
-        sub_feats = feats if active.numel() == n_pix else feats[active]
-        sub = params if active.numel() == n_pix else tuple(p[active] for p in params)
-        resp, loglik = _e_step(sub_feats, *sub)  # (A, G, T), (A,)
-        new = _m_step(resp, sub_feats, var_floor, sub)
-        if active.numel() == n_pix:
-            params = new
-        else:
-            for p, q in zip(params, new, strict=True):
-                p[active] = q
-        done = (loglik - prev[active]) < tol
-        prev[active] = loglik
-        active = active[~done]
+        resp = torch.zeros(n_pix, components, n_frames, dtype=dtype, device=x.device)
+        resp.scatter_(2, order[:, None].expand(-1, components, -1), onehot.expand(n_pix, -1, -1))  # (A, G, T)
+        return _m_step(resp, feats, var_floor, None)
+    means = x.gather(2, start_idx[:, None].expand(-1, n_ch, -1)).transpose(1, 2)  # (A, G, C) at G frames
+    var = x.var(2, unbiased=False).clamp_min(var_floor)[:, None].expand(-1, components, -1)  # (A, G, C)
+    return means.contiguous(), var.contiguous(), x.new_full((n_pix, components), 1.0 / components)
+
+
+def _fit_pixels(pixels: Tensor, components: int, iters: int, tol: float, var_floor: float,
+                start_idx: Tensor | None, dtype: torch.dtype, chunk: int) -> tuple[Tensor, Tensor, Tensor]:
+    """EM for (P, T, C) pixels; returns means (P, G, C), variances (P, G, C), weights (P, G) in ``dtype``.
+
+    Each iteration visits only the pixels that have not converged yet, ``chunk`` at a time, so late iterations
+    (a few stubborn pixels) cost a few small operations instead of one pass per chunk of the image.
+    """
+    n_pix = pixels.shape[0]
+    parts = [_init(pixels[s:s + chunk], components, var_floor, None if start_idx is None else start_idx[s:s + chunk],
+                   dtype) for s in range(0, n_pix, chunk)]  # memory chunks
+    means, var, weights = (torch.cat(p) for p in zip(*parts, strict=True))
+    prev = torch.full((n_pix,), -math.inf, dtype=dtype, device=pixels.device)
+    active = torch.arange(n_pix, device=pixels.device)
+    for _ in range(iters):  # EM iterations over the pixels that have not converged yet
+        going = []
+        for s in range(0, active.numel(), chunk):  # memory chunks
+            idx = active[s:s + chunk]
+            feats = _features(pixels[idx], dtype)  # (A, 2C, T)
+            sub = (means[idx], var[idx], weights[idx])
+            resp, loglik = _e_step(feats, *sub)  # (A, G, T), (A,)
+            means[idx], var[idx], weights[idx] = _m_step(resp, feats, var_floor, sub)
+            going.append(~(loglik - prev[idx] < tol))
+            prev[idx] = loglik
+        active = active[torch.cat(going)]
         if active.numel() == 0:
             break
-    return params
+    return means, var, weights
 
 
 def _e_step(feats: Tensor, means: Tensor, var: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
