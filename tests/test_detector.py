@@ -10,6 +10,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 import limbtorch as lt
+import limbtorch.carving
+import limbtorch.crops
 from limbtorch.detector import pick_valid
 
 _FRAMES, _TRAIN = 36, 30
@@ -155,3 +157,19 @@ def test_pick_valid_keeps_valid_first():
     p, v = pick_valid(points, valid, 6, g)
     assert v.tolist() == [[[True] * 4 + [False] * 2]]
     assert sorted(p[0, 0, :4, 0].tolist()) == [3.0, 9.0, 12.0, 27.0]
+
+
+def test_batched_scores_equal_candidate_loop(capture, detector):
+    from tests.reference_detector import score_candidates_loop
+
+    frames = capture.frames([_TRAIN])
+    images = lt.crops.to_float_images(frames)
+    g = torch.Generator().manual_seed(0)
+    masks = capture.true_masks([_TRAIN])
+    cand = lt.carving.sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
+    points, valid = pick_valid(cand.points, cand.valid, 5, g)
+    batched, _ = detector._score_points(images, points, valid)
+    looped = score_candidates_loop(detector, images, points, valid)
+    assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
+    ok = torch.isfinite(looped)
+    torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)

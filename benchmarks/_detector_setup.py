@@ -1,0 +1,33 @@
+"""Shared inputs of the detector benchmarks: the built-in capture and a detector fitted on it, cached on disk.
+
+Fitting on 500 frames at 640x480 takes minutes, so a fitted model is kept in ``benchmarks/.cache/`` (git-ignored)
+under a name that holds every setting it depends on; delete the folder to refit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import limbtorch as lt
+
+__all__ = ["capture", "fitted_detector"]
+
+_CACHE = Path(__file__).resolve().parent / ".cache"
+
+
+def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:
+    """The built-in capture of subject ``seed``, 4 views."""
+    return lt.synthetic.make_capture(frames=frames, views=4, size=size, seed=seed)
+
+
+def fitted_detector(cap: lt.Capture, train: range, config: lt.DetectorConfig, key: str) -> lt.Detector:
+    """A detector fitted on ``train`` frames of ``cap``, loaded from the cache when fitted before."""
+    digest = hashlib.sha256(f"{key}|{list(train)}|{config.to_json()}|{lt.__version__}".encode()).hexdigest()[:12]
+    path = _CACHE / f"detector-{digest}.safetensors"
+    if path.exists():
+        return lt.Detector.load(path)
+    det = lt.Detector.fit(cap, train, config, progress=False)
+    _CACHE.mkdir(exist_ok=True)
+    det.save(path)
+    return det

@@ -1,0 +1,106 @@
+"""Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
+candidates per limb; the metric reports how many), against a naive reference that scores the same candidates
+one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
+machine's ceiling that two stages reach: crop sampling against a bare ``grid_sample`` of the same size, and
+eigen scoring (its matmul FLOPs) against a bare batched matmul of the same size.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+import limbtorch as lt
+from benchmarks._detector_setup import capture, fitted_detector
+from benchmarks.harness import Case, Metric
+from limbtorch.carving import sample_candidates
+from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.detector import pick_valid
+from tests.reference_detector import score_candidates_loop
+
+__all__ = ["cases"]
+
+_GROUP = "detector"
+
+
+def _stage_inputs(det, frames):
+    """Silhouettes, the carving search and the candidate subset of one frame, as ``propose`` makes them."""
+    gen = torch.Generator().manual_seed(det.config.seed)
+    masks = det.background.foreground(frames)
+    cand = sample_candidates(masks, det.rig, det.models.boxes, det.config.n_rays, det.config.step_m, gen,
+                             rays=det._ray_table())
+    points, valid = pick_valid(cand.points, cand.valid, det.config.max_candidates, gen)
+    return to_float_images(frames, grey=det.config.grey), points, valid
+
+
+def _naive_propose(det, frames, limit: int | None):
+    """The reference: the same stages, but the candidates scored one at a time (first ``limit`` per limb)."""
+    images, points, valid = _stage_inputs(det, frames)
+    if limit is not None:
+        points, valid = points[:, :, :limit], valid[:, :, :limit]
+    scores = score_candidates_loop(det, images, points, valid)  # (1, L, N)
+    return scores.topk(min(det.config.top_k, scores.shape[-1]), dim=-1)
+
+
+def _counts(det, frames) -> dict[str, float | str]:
+    _, _, valid = _stage_inputs(det, frames)
+    per_limb = valid.sum(-1)[0]
+    images, points, _ = _stage_inputs(det, frames)
+    batched, _ = det._score_points(images, points, valid)
+    subset = slice(0, 64)
+    looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset])
+    ok = torch.isfinite(looped)
+    agree = (batched[:, :, subset][ok] - looped[ok]).abs().max() / looped[ok].abs().max().clamp_min(1)
+    out = {f"scored_{n}": int(c) for n, c in zip(det.limbs, per_limb, strict=True)}
+    out.update(min_scored_per_limb=int(per_limb.min()), naive_vs_batched_max_rel_diff=float(agree))
+    return out
+
+
+def _flops_scoring(det, n: int) -> float:
+    limb_bank, bg_bank = det.models.banks
+    d = limb_bank.mean.shape[1]
+    m = limb_bank.basis.shape[2] + bg_bank.basis.shape[2]
+    return 2.0 * len(det.limbs) * n * d * m
+
+
+def cases(quick: bool) -> list[Case | Metric]:
+    """propose vs naive loop; crop and scoring stages vs bare kernels."""
+    cap = capture(seed=0)
+    det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0")
+    frames = cap.frames([550])
+    images, points, valid = _stage_inputs(det, frames)
+    b, n_limbs, n, _ = points.shape
+    extents = det.models.extents.repeat_interleave(n, 0)
+    flat = points.reshape(b, n_limbs * n, 3)
+    h, w = det.config.crop_size_px
+    views = det.rig.num_views
+    vectors, _ = crop_vectors(images, det.rig, flat, extents, (h, w), chunk_points=det.config.chunk_points)
+    vectors = vectors.reshape(b, n_limbs, n, -1)
+    bare_input = images.reshape(b * views, *images.shape[2:])
+    bare_grid = torch.rand(b * views, n_limbs * n * h, w, 2) * 2 - 1
+    limb_bank, bg_bank = det.models.banks
+    m = limb_bank.basis.shape[2] + bg_bank.basis.shape[2]
+    bare_a = torch.randn(n_limbs, n, vectors.shape[-1])
+    bare_b = torch.randn(n_limbs, vectors.shape[-1], m)
+    limit = 64 if quick else None
+    naive_items = n_limbs * (limit or n)
+    samples = b * views * n_limbs * n * h * w
+    params = {"views": views, "size": [480, 640], "limbs": n_limbs, "candidates_per_limb": n,
+              "crop_px": [h, w], "D": vectors.shape[-1]}
+    return [
+        Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
+        Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
+        Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
+             {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1),
+        Case(_GROUP, "bare_grid_sample", lambda: F.grid_sample(bare_input, bare_grid, align_corners=False),
+             {"samples": samples}, items=samples, repeats=5),
+        Case(_GROUP, "crop_stage", lambda: crop_vectors(images, det.rig, flat, extents, (h, w),
+                                                        chunk_points=det.config.chunk_points),
+             {"samples": samples}, reference="bare_grid_sample", items=samples, repeats=5),
+        Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_a, bare_b), {"flops": 2.0 * n_limbs * n * bare_a.shape[-1]
+                                                                          * m}, items=int(_flops_scoring(det, n)),
+             repeats=5),
+        Case(_GROUP, "scoring_stage", lambda: limb_bank.log_likelihood(vectors) - bg_bank.log_likelihood(vectors),
+             {"flops": _flops_scoring(det, n)}, reference="bare_matmul", items=int(_flops_scoring(det, n)),
+             repeats=5),
+    ]
