@@ -57,10 +57,9 @@ def _counts(det, frames) -> dict[str, float | str]:
 
 
 def _flops_scoring(det, n: int) -> float:
-    limb_bank, bg_bank = det.models.banks
-    d = limb_bank.mean.shape[1]
-    m = limb_bank.basis.shape[2] + bg_bank.basis.shape[2]
-    return 2.0 * len(det.limbs) * n * d * m
+    """Multiply-adds x 2 of the scoring matmul: (L, N, D) x (L, D, M1 + M2 + 2)."""
+    weights = det.models.ratio.weights
+    return 2.0 * len(det.limbs) * n * weights.shape[1] * weights.shape[2]
 
 
 def cases(quick: bool) -> list[Case | Metric]:
@@ -78,8 +77,7 @@ def cases(quick: bool) -> list[Case | Metric]:
     vectors = vectors.reshape(b, n_limbs, n, -1)
     bare_input = images.reshape(b * views, *images.shape[2:])
     bare_grid = torch.rand(b * views, n_limbs * n * h, w, 2) * 2 - 1
-    limb_bank, bg_bank = det.models.banks
-    m = limb_bank.basis.shape[2] + bg_bank.basis.shape[2]
+    m = det.models.ratio.weights.shape[2]
     bare_a = torch.randn(n_limbs, n, vectors.shape[-1])
     bare_b = torch.randn(n_limbs, vectors.shape[-1], m)
     limit = 64 if quick else None
@@ -97,10 +95,9 @@ def cases(quick: bool) -> list[Case | Metric]:
         Case(_GROUP, "crop_stage", lambda: crop_vectors(images, det.rig, flat, extents, (h, w),
                                                         chunk_points=det.config.chunk_points),
              {"samples": samples}, reference="bare_grid_sample", items=samples, repeats=5),
-        Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_a, bare_b), {"flops": 2.0 * n_limbs * n * bare_a.shape[-1]
-                                                                          * m}, items=int(_flops_scoring(det, n)),
-             repeats=5),
-        Case(_GROUP, "scoring_stage", lambda: limb_bank.log_likelihood(vectors) - bg_bank.log_likelihood(vectors),
+        Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_a, bare_b), {"flops": _flops_scoring(det, n)},
+             items=int(_flops_scoring(det, n)), repeats=5),
+        Case(_GROUP, "scoring_stage", lambda: det.models.ratio.log_ratio(vectors),
              {"flops": _flops_scoring(det, n)}, reference="bare_matmul", items=int(_flops_scoring(det, n)),
              repeats=5),
     ]

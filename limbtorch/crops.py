@@ -106,11 +106,10 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
     sampled = F.grid_sample(images.reshape(b * v, c, H, W), grid.reshape(b * v, n * h, w, 2),
                             mode="bilinear", padding_mode="border", align_corners=False)  # (B*V, C, N*h, w)
     crops = sampled.reshape(b, v, c, n, h, w).permute(0, 3, 1, 2, 4, 5)  # (B, N, V, C, h, w)
-    lo = crops.amin(dim=(-3, -2, -1), keepdim=True)
-    hi = crops.amax(dim=(-3, -2, -1), keepdim=True)
-    span = hi - lo
-    normalised = torch.where(span > _FLAT_EPS, (crops - lo) / span.clamp_min(_FLAT_EPS), torch.zeros_like(crops))
-    return Crops(normalised, valid.permute(0, 2, 1))
+    lo = crops.amin(dim=(-3, -2, -1), keepdim=True)  # (B, N, V, 1, 1, 1)
+    span = crops.amax(dim=(-3, -2, -1), keepdim=True) - lo
+    scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
+    return Crops((crops - lo) * scale, valid.permute(0, 2, 1))  # a flat crop normalises to zeros
 
 
 def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,

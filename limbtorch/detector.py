@@ -21,7 +21,7 @@ from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import RayTable, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
-from limbtorch.eigen import EigenBank, EigenModel
+from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.pose import PoseTable, nearest_pose
 from limbtorch.proposals import Proposals
 from limbtorch.silhouette import BackgroundModel
@@ -45,10 +45,12 @@ class DetectorConfig:
         max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
             search finds more; fixed so that scoring has a fixed cost and no host sync).
         top_k: proposals kept per limb and frame (the paper's 25).
-        refine: score a 3x3x3 grid of offsets (step/3 apart) around each of the top-K and keep the best.
+        refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
+            keep the best of each (the paper's suggested refinement below the step size; 0 = off).
         background_per_frame: non-limb crops per training frame and limb for the background eigen model.
         background_clearance_m: a background point lies this far outside the limb's surface, at least.
         background_components: Gaussians per pixel of the silhouette model.
+        background_fit_frames: background frames (evenly spread) the silhouette model is fitted on by EM.
         fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
         frames_per_batch: frames processed together (memory: frames x limbs x n_rays x steps crops).
         chunk_points: points per crop-sampling call (memory bound within a batch).
@@ -56,19 +58,20 @@ class DetectorConfig:
     """
 
     limbs: tuple[str, ...] = PAPER_LIMB_NAMES
-    crop_size_px: tuple[int, int] = (16, 16)
+    crop_size_px: tuple[int, int] = (12, 12)
     crop_scale: float = 1.2
     grey: bool = True
     explained_variance: float = 0.8
     box_margin_m: float = 0.15
-    n_rays: int = 3000
+    n_rays: int = 5000
     step_m: float = 0.05
     max_candidates: int = 2048
     top_k: int = 25
-    refine: bool = True
+    refine_top: int = 5
     background_per_frame: int = 12
     background_clearance_m: float = 0.05
     background_components: int = 3
+    background_fit_frames: int = 30
     fg_prior: float = 0.5
     frames_per_batch: int = 4
     chunk_points: int = 16384
@@ -81,9 +84,12 @@ class DetectorConfig:
             limb(name)  # ValueError for an unknown limb name
         if not self.limbs or len(set(self.limbs)) != len(self.limbs):
             raise ValueError(f"limbs: expected distinct limb names, got {self.limbs}")
+        if self.refine_top < 0:
+            raise ValueError(f"refine_top: expected a non-negative count, got {self.refine_top}")
         positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "n_rays": self.n_rays,
                     "top_k": self.top_k, "max_candidates": self.max_candidates,
-                    "background_per_frame": self.background_per_frame, "frames_per_batch": self.frames_per_batch,
+                    "background_per_frame": self.background_per_frame,
+                    "background_fit_frames": self.background_fit_frames, "frames_per_batch": self.frames_per_batch,
                     "chunk_points": self.chunk_points}
         for name, value in positive.items():
             if not value > 0:
@@ -126,9 +132,12 @@ class LimbModels:
     background: tuple[EigenModel, ...]
     poses: tuple[PoseTable, ...]
     banks: tuple[EigenBank, EigenBank] = field(init=False, repr=False)
+    ratio: RatioBank = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "banks", (EigenBank.stack(self.appearance), EigenBank.stack(self.background)))
+        banks = (EigenBank.stack(self.appearance), EigenBank.stack(self.background))
+        object.__setattr__(self, "banks", banks)
+        object.__setattr__(self, "ratio", RatioBank.pair(*banks))
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
         """A copy on ``device`` / in ``dtype``."""
@@ -217,7 +226,7 @@ class Detector:
         k = min(self.config.top_k, scores.shape[-1])
         top, idx = scores.topk(k, dim=-1)  # (B, L, K)
         points = torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3))  # (B, L, K, 3)
-        if self.config.refine:
+        if self.config.refine_top > 0:
             points, top = self._refine(images, points, top)
         return self._with_pose(images, points, top)
 
@@ -234,24 +243,26 @@ class Detector:
         vectors, inside = crop_vectors(images, self.rig, points.reshape(b, n_limbs * n, 3), extents,
                                        self.config.crop_size_px, chunk_points=self.config.chunk_points)
         vectors = vectors.reshape(b, n_limbs, n, -1)  # (B, L, N, D)
-        limb_bank, bg_bank = self.models.banks
-        ratio = limb_bank.log_likelihood(vectors) - bg_bank.log_likelihood(vectors)  # (B, L, N)
+        ratio = self.models.ratio.log_ratio(vectors)  # (B, L, N)
         ok = valid & inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
         return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), vectors
 
     def _refine(self, images: Tensor, points: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
-        """Best of a 3x3x3 grid of offsets (step/3 apart) around each valid point; re-sorted."""
-        b, n_limbs, k, _ = points.shape
+        """Best of a 3x3x3 grid of offsets (step/3 apart) around each of the first ``refine_top`` points."""
+        b, n_limbs, _, _ = points.shape
+        r = min(self.config.refine_top, points.shape[2])
         s = torch.tensor([-1.0, 0.0, 1.0], device=points.device, dtype=points.dtype) * self.config.step_m / 3
         offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # (27, 3)
-        grid = points[:, :, :, None] + offsets  # (B, L, K, 27, 3)
-        alive = torch.isfinite(scores)[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, K, 27)
+        grid = points[:, :, :r, None] + offsets  # (B, L, R, 27, 3)
+        alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
         grid_scores, _ = self._score_points(images, grid.reshape(b, n_limbs, -1, 3), alive.reshape(b, n_limbs, -1))
-        best, arg = grid_scores.reshape(b, n_limbs, k, -1).max(-1)  # (B, L, K)
+        best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
         refined = torch.gather(grid, 3, arg[..., None, None].expand(-1, -1, -1, 1, 3))[:, :, :, 0]
-        best = torch.where(torch.isfinite(scores), best, scores)
-        order = best.argsort(dim=-1, descending=True)  # (B, L, K)
-        return torch.gather(refined, 2, order[..., None].expand(-1, -1, -1, 3)), torch.gather(best, 2, order)
+        best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])
+        points = torch.cat([refined, points[:, :, r:]], 2)
+        scores = torch.cat([best, scores[:, :, r:]], 2)
+        order = scores.argsort(dim=-1, descending=True)  # (B, L, K)
+        return torch.gather(points, 2, order[..., None].expand(-1, -1, -1, 3)), torch.gather(scores, 2, order)
 
     def _with_pose(self, images: Tensor, points: Tensor, scores: Tensor) -> Proposals:
         """Proposals of scored points: nearest training pose per point, per limb."""

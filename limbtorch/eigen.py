@@ -17,7 +17,7 @@ from torch import Tensor
 
 from limbtorch._check import check_floating, check_shape, check_tensor
 
-__all__ = ["EigenBank", "EigenModel", "log_likelihood_ratio"]
+__all__ = ["EigenBank", "EigenModel", "RatioBank", "log_likelihood_ratio"]
 
 _RHO_FLOOR = 1e-12  # keeps rho positive when the data span the whole space (D - M residual variance zero)
 
@@ -188,3 +188,59 @@ class EigenBank:
         """A copy on ``device`` / in ``dtype``."""
         return EigenBank(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.inv_eigenvalues,
                                                                         self.rho, self.const)))
+
+
+@dataclass(frozen=True)
+class RatioBank:
+    """Log likelihood ratios of L (limb, background) model pairs in one matmul per batch.
+
+    With x~ = x - mu, y = phi^T x~ = phi^T x - phi^T mu and ||x~||^2 = ||x||^2 - 2 mu.x + ||mu||^2, both models'
+    DIFS and DFFS come from x @ [phi_limb | phi_bg | mu_limb | mu_bg] and ||x||^2, without forming x~.
+
+    weights: (L, D, M1 + M2 + 2) the stacked projections; offsets: (L, M1 + M2 + 2) their values at x = 0
+        (-phi^T mu, and for the mean columns ||mu||^2 / -2 so that ||x~||^2 = ||x||^2 - 2 (x.mu - ||mu||^2/2)).
+    inv_eigenvalues: (L, M1 + M2); sign: (L, M1 + M2) +1 for limb, -1 for background components.
+    rho: (L, 2); const: (L,) const_limb - const_bg; m1: M1.
+    """
+
+    weights: Tensor
+    offsets: Tensor
+    inv_eigenvalues: Tensor
+    rho: Tensor
+    const: Tensor
+    m1: int
+
+    @classmethod
+    def pair(cls, limb: EigenBank, background: EigenBank) -> RatioBank:
+        """Combine the limb and background banks (same L and D)."""
+        if limb.mean.shape != background.mean.shape:
+            raise ValueError(f"background: expected banks of one (L, D) = {tuple(limb.mean.shape)}, got "
+                             f"{tuple(background.mean.shape)}")
+        means = torch.stack([limb.mean, background.mean], -1)  # (L, D, 2)
+        weights = torch.cat([limb.basis, background.basis, means], -1)  # (L, D, M1 + M2 + 2)
+        proj_mean = torch.cat([torch.einsum("ld,ldm->lm", limb.mean, limb.basis),
+                               torch.einsum("ld,ldm->lm", background.mean, background.basis)], -1)
+        offsets = torch.cat([-proj_mean, -0.5 * means.square().sum(1)], -1)  # (L, M1 + M2 + 2)
+        return cls(weights, offsets, torch.cat([limb.inv_eigenvalues, background.inv_eigenvalues], -1),
+                   torch.stack([limb.rho, background.rho], -1), limb.const - background.const, limb.basis.shape[2])
+
+    def log_ratio(self, x: Tensor) -> Tensor:
+        """(*, L, N) log P(x | limb l) - log P(x | background l) of (*, L, N, D) vectors."""
+        check_shape(x, f"* {self.weights.shape[0]} N {self.weights.shape[1]}", "x")
+        proj = torch.einsum("...lnd,ldm->...lnm", x, self.weights) + self.offsets[:, None, :]  # (*, L, N, M+2)
+        y2 = proj[..., :-2].square()  # (*, L, N, M1 + M2)
+        norm2 = x.square().sum(-1)  # (*, L, N)
+        centred2 = norm2[..., None] - 2 * proj[..., -2:]  # (*, L, N, 2) ||x - mu||^2 of both models
+        m1 = self.m1
+        difs = torch.stack([(y2[..., :m1] * self.inv_eigenvalues[:, None, :m1]).sum(-1),
+                            (y2[..., m1:] * self.inv_eigenvalues[:, None, m1:]).sum(-1)], -1)  # (*, L, N, 2)
+        in_space = torch.stack([y2[..., :m1].sum(-1), y2[..., m1:].sum(-1)], -1)
+        dffs = (centred2 - in_space).clamp_min(0)
+        logp = -0.5 * (difs + dffs / self.rho[:, None, :])  # (*, L, N, 2)
+        return logp[..., 0] - logp[..., 1] + self.const[:, None]
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> RatioBank:
+        """A copy on ``device`` / in ``dtype``."""
+        return RatioBank(*(t.to(device=device, dtype=dtype) for t in (self.weights, self.offsets,
+                                                                        self.inv_eigenvalues, self.rho, self.const)),
+                         self.m1)

@@ -28,9 +28,6 @@ from limbtorch.silhouette import BackgroundModel
 
 __all__ = ["fit_detector", "fit_limb_boxes", "segment_distance"]
 
-_BACKGROUND_FIT_FRAMES = 100  # background frames the silhouette model is fitted on (evenly spread)
-
-
 def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
     """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``."""
     finite = torch.isfinite(centres).all(-1, keepdim=True)  # (T, L, 1)
@@ -68,8 +65,9 @@ def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *,
     extents = _crop_extents(poses.length, config)
     background = None
     if capture.has_background:
-        background = BackgroundModel.fit(capture.background(max_frames=_BACKGROUND_FIT_FRAMES).to(rig.device),
-                                         components=config.background_components)
+        frames_bg = capture.background(max_frames=config.background_fit_frames).to(rig.device)
+        background = BackgroundModel.fit(frames_bg, components=min(config.background_components, len(frames_bg)),
+                                         dtype=torch.float32)  # float32 EM: half the time, ample for [0, 1]
     gen = torch.Generator(device=rig.device).manual_seed(config.seed)
     limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, background,
                                                  config, gen, progress)

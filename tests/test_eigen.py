@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from limbtorch.eigen import EigenBank, EigenModel, log_likelihood_ratio
+from limbtorch.eigen import EigenBank, EigenModel, RatioBank, log_likelihood_ratio
 
 
 def _data(n: int = 200, d: int = 12, seed: int = 0) -> torch.Tensor:
@@ -128,3 +128,15 @@ def test_bank_equals_separate_models():
         bank.log_likelihood(x[:, :2])
     with pytest.raises(ValueError, match="models"):
         EigenBank.stack([models[0], EigenModel.fit(_data(d=5))])
+
+
+def test_ratio_bank_equals_difference_of_models():
+    limbs = [EigenModel.fit(_data(seed=s), explained_variance=v) for s, v in ((0, 0.5), (1, 0.8))]
+    bgs = [EigenModel.fit(_data(seed=s) * 2 - 1, explained_variance=v) for s, v in ((3, 0.9), (4, 0.6))]
+    bank = RatioBank.pair(EigenBank.stack(limbs), EigenBank.stack(bgs))
+    x = torch.stack([_data(n=7, seed=10 + i) for i in range(2)])[None]  # (1, L=2, N=7, D)
+    ratio = bank.log_ratio(x)
+    for i in range(2):
+        torch.testing.assert_close(ratio[0, i], limbs[i].log_likelihood(x[0, i]) - bgs[i].log_likelihood(x[0, i]))
+    with pytest.raises(ValueError, match="background"):
+        RatioBank.pair(EigenBank.stack(limbs), EigenBank.stack(bgs[:1]))
