@@ -202,7 +202,7 @@ class Detector:
                 largest image.
             masks: optional (B, V, H, W) bool silhouettes from elsewhere (then no background model is needed).
             generator: randomness of the carving search; default: a fresh generator seeded with
-                ``config.seed``, so the same frames give the same proposals.
+                ``config.seed``, so the same call (same frames, same batch) gives the same proposals.
 
         Returns:
             ``Proposals`` (B, L, K) sorted by log ratio; a frame without foreground gives valid all False.
