@@ -14,6 +14,7 @@ References:
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -216,7 +217,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     gen = torch.Generator().manual_seed(generator) if isinstance(generator, int) else generator
     if not isinstance(gen, torch.Generator):
         raise TypeError(f"generator: expected a torch.Generator or an int seed, got {type(generator).__name__}")
-    masks = masks & _valid_pixels(rig)
+    masks = _own_pixels(masks, rig)
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
         _check_positive(vox, "voxel_m")
@@ -288,8 +289,14 @@ def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel
     return Candidates(torch.nn.functional.pad(points, (0, 0, 0, pad)), torch.nn.functional.pad(valid, (0, pad)))
 
 
-def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float) -> Hull:
+def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, coarse: int = 8) -> Hull:
     """Dense carving: every voxel centre of a box tested against every view's silhouette.
+
+    Exact, but coarse-to-fine: cells of ``coarse``^3 voxels are first settled as a whole where a bound on how
+    far their voxel centres can project from the cell centre (depth, distortion slope) and a summed-area table
+    of each mask prove them all background in some view, or all foreground in every view; unsettled cells are
+    split in eight and tried again, down to single voxels along the silhouette boundaries, which are tested
+    exactly. ``coarse=1`` tests every voxel.
 
     Args:
         masks: (B, V, H, W) or (V, H, W) bool, (H, W) = ``rig.max_image_size``.
@@ -297,6 +304,7 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float) -> H
         box: (2, 3) [min_xyz, max_xyz], metres; the grid starts at min and covers the box
             (ceil(extent / voxel_m) voxels per axis).
         voxel_m: voxel side, metres.
+        coarse: voxels per cell side of the first pass, a power of two (the result does not depend on it).
 
     Returns:
         ``Hull`` with occupied (B, X, Y, Z) (B = 1 for (V, H, W) masks).
@@ -307,74 +315,140 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float) -> H
     check_shape(box, "2 3", "box")
     _check_boxes(box[None], "box")
     _check_positive(voxel_m, "voxel_m")
-    masks = masks & _valid_pixels(rig)
+    masks = _own_pixels(masks, rig)
     box = box.to(device=rig.device, dtype=rig.dtype)
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
-    hull = Hull(masks.new_zeros(masks.shape[0], *sizes), box[0].clone(), float(voxel_m))
-    centres = hull.centres().reshape(-1, 3)  # (X*Y*Z, 3)
-    occupied = _consistent_shared(centres, masks, rig)  # (B, X*Y*Z)
-    return Hull(occupied.reshape(masks.shape[0], *sizes), box[0].clone(), float(voxel_m))
+    if not isinstance(coarse, int) or coarse < 1 or coarse & (coarse - 1):
+        raise ValueError(f"coarse: expected a power of two (1, 2, 4, ...), got {coarse!r}")
+    occupied = _hull_occupancy(masks, rig, box[0], sizes, float(voxel_m), coarse)  # (B, X, Y, Z)
+    return Hull(occupied, box[0].clone(), float(voxel_m))
 
 
-def reproject_hull(hull: Hull, rig: CameraRig, *, subsamples: int | None = None) -> Tensor:
-    """Silhouettes of the hull in every view: the voxels drawn as solid cubes.
+def _hull_occupancy(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], voxel_m: float,
+                    coarse: int) -> Tensor:
+    """(B, X, Y, Z) occupancy, coarse to fine: cells of c^3 voxels (c = coarse, coarse / 2, ..., 2) settled by
+    ``_classify_cells`` where they can be; the unsettled ones split in eight; the last are tested voxel by
+    voxel. ``pending[b, m]`` says cell m is still open in frame b."""
+    b, dev = masks.shape[0], rig.device
+    occ = torch.zeros(b, sizes[0] * sizes[1] * sizes[2], dtype=torch.bool, device=dev)
+    limit = torch.tensor(sizes, device=dev)
+    sat, bounds = _summed_area(masks), _distortion_bounds(rig)
+    c = coarse
+    axes = [torch.arange(math.ceil(n / c), device=dev) for n in sizes]
+    ijk = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (M, 3) cell indices
+    pending = torch.ones(b, ijk.shape[0], dtype=torch.bool, device=dev)  # (B, M)
+    while c > 1:  # levels of the coarse-to-fine pass (log2(coarse) of them)
+        centres = origin + (ijk.to(rig.dtype) * c + (c - 1) / 2 + 0.5) * voxel_m  # (M, 3) mid voxel centres
+        state = _classify_cells(centres, math.sqrt(3) * (c - 1) / 2 * voxel_m, masks, sat, rig, bounds)  # (B, M)
+        frame, cell = ((state == _FULL) & pending).nonzero().unbind(-1)  # every voxel of these cells is in
+        vox = (ijk[cell, None] * c + _cube(c, dev)).reshape(-1, 3)  # (k*c^3, 3)
+        ok = (vox < limit).all(-1)
+        occ[frame.repeat_interleave(c ** 3)[ok], _flat(vox[ok], sizes)] = True
+        unsure = (state == _UNSURE) & pending  # (B, M)
+        keep = unsure.any(0)
+        ijk = (ijk[keep, None] * 2 + _cube(2, dev)).reshape(-1, 3)  # (8K, 3) children, half the size
+        pending = unsure[:, keep].repeat_interleave(8, dim=1)
+        c //= 2
+        inside = (ijk * c < limit).all(-1)
+        ijk, pending = ijk[inside], pending[:, inside]
+    if ijk.shape[0]:
+        exact = _consistent_shared(origin + (ijk.to(rig.dtype) + 0.5) * voxel_m, masks, rig)  # (B, n)
+        flat = _flat(ijk, sizes)
+        occ[:, flat] |= exact & pending
+    return occ.reshape(b, *sizes)
 
-    The surface voxels (occupied with an empty 26-neighbour or at the grid border; they hide the interior from
-    any camera outside the grid) are sampled ``subsamples`` times per axis and splatted to their nearest
-    pixels. The default picks the count so that samples land at most half a pixel apart.
+
+def _cube(c: int, device: torch.device) -> Tensor:
+    """(c^3, 3) int64 offsets of the voxels of a cell of side c."""
+    sub = torch.arange(c, device=device)
+    return torch.stack(torch.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _flat(ijk: Tensor, sizes: list[int]) -> Tensor:
+    """Flat index into (X, Y, Z) of (n, 3) voxel indices."""
+    return (ijk[:, 0] * sizes[1] + ijk[:, 1]) * sizes[2] + ijk[:, 2]
+
+
+def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
+    """Silhouettes of the hull in every view: each voxel drawn as the bounding rectangle of its projected cube.
+
+    Only surface voxels are drawn (occupied with an empty 26-neighbour, or at the grid border): from a camera
+    outside the grid they hide the interior. A voxel covers the pixels whose centres lie inside the bounding
+    rectangle of its 8 projected corners, and always the pixel of its centre; a corner that is not validly
+    projected (behind the camera, beyond the distortion's fold) leaves only the centre pixel.
 
     Args:
         hull: a ``Hull`` (B, X, Y, Z).
         rig: the V cameras.
-        subsamples: samples per voxel axis (default: automatic, at most 12).
 
     Returns:
         (B, V, H, W) bool, (H, W) = ``rig.max_image_size``.
     """
     if not isinstance(hull, Hull):
         raise TypeError(f"hull: expected a Hull, got {type(hull).__name__}")
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
     occ = hull.occupied.to(rig.device)
-    b, (h, w) = occ.shape[0], rig.max_image_size
+    n_views, (h, w) = rig.num_views, rig.max_image_size
     x = torch.nn.functional.pad(occ.to(torch.float32)[:, None], (1, 1, 1, 1, 1, 1))  # (B, 1, X+2, Y+2, Z+2)
     interior = -torch.nn.functional.max_pool3d(-x, 3, stride=1)[:, 0] > 0.5  # (B, X, Y, Z) all 27 occupied
     surface = (occ & ~interior).nonzero()  # (M, 4) frame, i, j, k (ragged: a picture helper)
-    out = torch.zeros(b, rig.num_views, h, w, dtype=torch.bool, device=rig.device)
+    out = torch.zeros(occ.shape[0], n_views, h, w, dtype=torch.bool, device=rig.device)
     if surface.shape[0] == 0:
         return out
     origin = hull.origin.to(device=rig.device, dtype=rig.dtype)
-    centres = origin + (surface[:, 1:].to(rig.dtype) + 0.5) * hull.voxel_m  # (M, 3)
-    if subsamples is None:
-        depth = rig.project(centres)[1]  # (V, M)
-        near = float(depth.masked_fill(depth <= hull.voxel_m, math.inf).amin().clamp_max(1e3))
-        focal = float(rig.K[:, :2, :2].abs().amax())
-        subsamples = min(12, max(1, math.ceil(2.0 * focal * hull.voxel_m / near)))
-    s = (torch.arange(subsamples, device=rig.device, dtype=rig.dtype) + 0.5) / subsamples - 0.5
-    offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3) * hull.voxel_m  # (k^3, 3)
-    per = max(1, _CHUNK_POINTS // offsets.shape[0])
-    for i in range(0, centres.shape[0], per):  # memory chunks
-        pts = (centres[i:i + per, None] + offsets).reshape(-1, 3)  # (m*k^3, 3)
-        frame = surface[i:i + per, 0].repeat_interleave(offsets.shape[0])
-        idx, ok = _pixel_index(pts, rig)  # (m*k^3, V)
-        flat = (frame[:, None] * rig.num_views + torch.arange(rig.num_views, device=rig.device)) * (h * w) + idx
-        out.view(-1)[flat[ok]] = True
+    corner = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=rig.device,
+                          dtype=rig.dtype)  # (8, 3)
+    grid = torch.cat([corner, corner.new_full((1, 3), 0.5)])  # (9, 3): corners, then the centre
+    per = max(1, _CHUNK_POINTS // 9)
+    for s in range(0, surface.shape[0], per):  # memory chunks
+        vox = surface[s:s + per]
+        pts = origin + (vox[:, None, 1:].to(rig.dtype) + grid) * hull.voxel_m  # (m, 9, 3)
+        u, v, ok = _project_uv(pts.reshape(-1, 3), rig)  # (m*9, V) each
+        u, v, ok = (t.reshape(-1, 9, n_views) for t in (u, v, ok))
+        good = ok[:, :8].all(1)  # (m, V) every corner projected
+        inf = torch.full_like(u[:, :8], math.inf)
+        lo_u = torch.where(good, torch.where(ok[:, :8], u[:, :8], inf).amin(1).ceil(), 1.0)  # (m, V) pixel cols
+        hi_u = torch.where(good, torch.where(ok[:, :8], u[:, :8], -inf).amax(1).floor(), 0.0)
+        lo_v = torch.where(good, torch.where(ok[:, :8], v[:, :8], inf).amin(1).ceil(), 1.0)
+        hi_v = torch.where(good, torch.where(ok[:, :8], v[:, :8], -inf).amax(1).floor(), 0.0)
+        size = rig.image_size.to(u.dtype)
+        lo_u, lo_v = lo_u.clamp(0, None), lo_v.clamp(0, None)
+        hi_u, hi_v = torch.minimum(hi_u, size[:, 1] - 1), torch.minimum(hi_v, size[:, 0] - 1)
+        base = (vox[:, 0, None] * n_views + torch.arange(n_views, device=rig.device)) * (h * w)  # (m, V)
+        span = int(max(float((hi_u - lo_u).amax()), float((hi_v - lo_v).amax()), 0.0)) + 1
+        steps = torch.arange(span, device=rig.device, dtype=u.dtype)
+        sub = max(1, _CHUNK_POINTS * 16 // (n_views * span * span))
+        for t in range(0, vox.shape[0], sub):  # memory chunks (voxels near a camera cover many pixels)
+            cols = lo_u[t:t + sub, :, None, None] + steps[None, :]  # (m', V, 1, k)
+            rows = lo_v[t:t + sub, :, None, None] + steps[:, None]  # (m', V, k, 1)
+            inside = (cols <= hi_u[t:t + sub, :, None, None]) & (rows <= hi_v[t:t + sub, :, None, None])
+            flat = base[t:t + sub, :, None, None] + rows.long() * w + cols.long()  # (m', V, k, k)
+            out.view(-1)[flat[inside]] = True
+        centre = torch.where(ok[:, 8], (v[:, 8] + 0.5).floor() * w + (u[:, 8] + 0.5).floor(), 0.0).long()
+        inside_c = ok[:, 8] & _inside_pixel(u[:, 8], v[:, 8], rig)
+        out.view(-1)[(base + centre)[inside_c]] = True
     return out
 
 
 # ---------------------------------------------------------------------- projection and lookup
-def _pixel_index(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
-    """Nearest-pixel index ``row * W + col`` (W = padded width) of points in every view, and validity.
-
-    The same model as ``CameraRig.project`` (OpenCV distortion, validity: in front, inside the monotonic
-    radius, inside the camera's own image), written out for speed: one matmul for all views, then the
-    distortion polynomial in place.
+def _project_uv(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixel coordinates (u, v) of points in every view and ``CameraRig.project``'s validity without the image
+    bounds (in front, inside the monotonic radius); the same model, written out for speed: one matmul for all
+    views, then the distortion polynomial.
 
     Args:
         points: (M, 3) world frame, rig dtype.
 
     Returns:
-        (M, V) int64 indices (0 where not valid) and (M, V) bool.
+        u (M, V), v (M, V) pixels and (M, V) bool.
     """
-    h, w = rig.max_image_size
+    u, v, z, r2 = _project_full(points, rig)
+    return u, v, (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square())
+
+
+def _project_full(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """u, v (pixels), depth z and squared normalised radius r2 of (M, 3) points in every view, each (M, V)."""
     xc = torch.addmm(rig.t.reshape(1, -1), points, rig.R.permute(2, 0, 1).reshape(3, -1))  # (M, V*3)
     xc = xc.view(-1, rig.num_views, 3)  # (M, V, 3)
     z = xc[..., 2]
@@ -384,11 +458,30 @@ def _pixel_index(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
     xd, yd = _distort(x, y, r2, rig.dist)
     u = torch.addcmul(rig.K[:, 0, 2], xd, rig.K[:, 0, 0])  # (M, V) pixels
     v = torch.addcmul(rig.K[:, 1, 2], yd, rig.K[:, 1, 1])
-    col, row = (u + 0.5).floor_(), (v + 0.5).floor_()
+    return u, v, z, r2
+
+
+def _inside_pixel(u: Tensor, v: Tensor, rig: CameraRig) -> Tensor:
+    """(M, V) bool: the nearest pixel ``floor(u + 0.5)``, ``floor(v + 0.5)`` lies in each camera's own image."""
+    col, row = (u + 0.5).floor(), (v + 0.5).floor()
     size = rig.image_size.to(u.dtype)
-    ok = (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square()) & (col >= 0) & (row >= 0)
-    ok &= (col < size[:, 1]) & (row < size[:, 0])
-    idx = torch.where(ok, row.long() * w + col.long(), 0)
+    return (col >= 0) & (row >= 0) & (col < size[:, 1]) & (row < size[:, 0])
+
+
+def _pixel_index(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
+    """Nearest-pixel index ``row * W + col`` (W = padded width) of points in every view, and validity
+    (``CameraRig.project``'s: in front, inside the monotonic radius, inside the camera's own image).
+
+    Args:
+        points: (M, 3) world frame, rig dtype.
+
+    Returns:
+        (M, V) int64 indices (0 where not valid) and (M, V) bool.
+    """
+    w = rig.max_image_size[1]
+    u, v, ok = _project_uv(points, rig)
+    ok &= _inside_pixel(u, v, rig)
+    idx = torch.where(ok, (v + 0.5).floor().long() * w + (u + 0.5).floor().long(), 0)
     return idx, ok
 
 
@@ -448,7 +541,107 @@ def _consistent_shared(points: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
     return torch.cat(out, 1)
 
 
+_EMPTY, _FULL, _UNSURE = 0, 1, 2
+
+
+def _summed_area(masks: Tensor) -> Tensor:
+    """(B, V, H+1, W+1) int32 summed-area tables of (B, V, H, W) masks (a zero row and column first)."""
+    b, v, h, w = masks.shape
+    sat = torch.zeros(b, v, h + 1, w + 1, dtype=torch.int32, device=masks.device)
+    sat[:, :, 1:, 1:] = masks
+    return sat.cumsum_(3).cumsum_(2)
+
+
+def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig,
+                    bounds: tuple[Tensor, Tensor]) -> Tensor:
+    """Settle balls of ``radius_m`` around (M, 3) centres against (B, V, H, W) masks, conservatively.
+
+    Each view bounds the distance in pixels between the projection of the centre and that of any point of
+    the ball (a point at depth z >= z_c - rho moves the normalised image point by at most
+    rho (1 + |q_c|) / (z_c - 2 rho), which the distortion stretches by at most its largest slope, times the
+    focal length), turns it into the rectangle of pixels those points can round to, and counts the mask's
+    foreground there with a summed-area table.
+
+    Returns:
+        (B, M) int8: _EMPTY (no point of the ball is foreground in some view), _FULL (every point is
+        foreground in every view), _UNSURE.
+    """
+    b, n_views, h, w = masks.shape
+    u, v, z, r2 = _project_full(centres, rig)  # (M, V)
+    slope, r_lim = bounds  # (V,), (V,) from _distortion_bounds
+    r = r2.clamp_min(0).sqrt()
+    dq = radius_m * (1 + r) / (z - 2 * radius_m).clamp_min(1e-12)  # (M, V) normalised displacement
+    sure = (z > 2 * radius_m + _MIN_DEPTH_M) & (r + dq <= r_lim)
+    reach = torch.where(sure, dq * slope * rig.K[:, :2, :2].diagonal(dim1=1, dim2=2).amax(-1) * 1.05 + 1e-6, 0.0)
+    big = float(4 * (h + w))  # rectangles are clipped: keep the arithmetic finite and exact
+    cols = [((u + s * reach).clamp(-big, big) + 0.5).floor().long() for s in (-1, 1)]  # (M, V) first, last
+    rows = [((v + s * reach).clamp(-big, big) + 0.5).floor().long() for s in (-1, 1)]
+    size = rig.image_size  # (V, 2)
+    c0, c1 = cols[0].clamp_min(0), torch.minimum(cols[1], size[:, 1] - 1)
+    r0, r1 = rows[0].clamp_min(0), torch.minimum(rows[1], size[:, 0] - 1)
+    nonempty = (c0 <= c1) & (r0 <= r1)
+    c0, c1, r0, r1 = (torch.where(nonempty, t, 0) for t in (c0, c1, r0, r1))
+    flat = sat.reshape(b, -1)
+    base = torch.arange(n_views, device=masks.device) * ((h + 1) * (w + 1))  # (V,)
+
+    def at(row: Tensor, col: Tensor) -> Tensor:  # (B, M, V) table entries
+        return flat[:, (base + row * (w + 1) + col).flatten()].reshape(b, *row.shape)
+
+    count = at(r1 + 1, c1 + 1) - at(r0, c1 + 1) - at(r1 + 1, c0) + at(r0, c0)  # (B, M, V)
+    count = torch.where(nonempty, count, 0)
+    whole = (cols[0] >= 0) & (rows[0] >= 0) & (cols[1] < size[:, 1]) & (rows[1] < size[:, 0])  # (M, V)
+    area = (cols[1] - cols[0] + 1) * (rows[1] - rows[0] + 1)
+    empty = (sure & (count == 0)).any(-1)  # (B, M)
+    full = (sure & whole & (count == area)).all(-1)
+    return torch.where(empty, _EMPTY, torch.where(full, _FULL, _UNSURE)).to(torch.int8)
+
+
+_BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _distortion_bounds (rigs are frozen)
+
+
+def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+    """Per view: the largest slope (spectral norm of the Jacobian) of the distortion within a radius r_lim of
+    the normalised image plane, and r_lim (the fold radius, or 1.5 x the image corners' radius if smaller)."""
+    if rig not in _BOUNDS:
+        _BOUNDS[rig] = _compute_bounds(rig)
+    return _BOUNDS[rig]
+
+
+def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+    h, w = rig.max_image_size
+    corners = torch.tensor([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]], dtype=rig.dtype,
+                           device=rig.device)
+    view = torch.arange(rig.num_views, device=rig.device).repeat_interleave(4)
+    r_img = rig.undistort(view, corners.repeat(rig.num_views, 1)).norm(dim=-1).reshape(-1, 4).amax(1)  # (V,)
+    r_lim = torch.minimum(rig.valid_radius, 1.5 * r_img)  # (V,)
+    rad = torch.linspace(0, 1, 129, dtype=rig.dtype, device=rig.device)
+    ang = torch.linspace(0, 2 * math.pi, 65, dtype=rig.dtype, device=rig.device)[:-1]
+    unit = torch.stack(torch.meshgrid(rad, ang, indexing="ij"), -1).reshape(-1, 2)  # (S, 2) radius, angle
+    xy = (r_lim[:, None, None] * unit[None, :, :1] * torch.stack([unit[:, 1].cos(), unit[:, 1].sin()], -1))
+    x, y = xy[..., 0].t().double(), xy[..., 1].t().double()  # (S, V)
+    dist, step = rig.dist.double(), 1e-5
+
+    def dd(dx: float, dy: float) -> tuple[Tensor, Tensor]:
+        xs, ys = x + dx, y + dy
+        return _distort(xs, ys, xs * xs + ys * ys, dist)
+
+    (ax, ay), (bx, by) = dd(step, 0), dd(-step, 0)
+    (cx, cy), (ex, ey) = dd(0, step), dd(0, -step)
+    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))  # (S, V)
+    sq = j00.square() + j01.square() + j10.square() + j11.square()
+    det = j00 * j11 - j01 * j10
+    norm = ((sq + (sq.square() - 4 * det.square()).clamp_min(0).sqrt()) / 2).sqrt()  # largest singular value
+    return (norm.amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples
+
+
 # ---------------------------------------------------------------------- validation
+def _own_pixels(masks: Tensor, rig: CameraRig) -> Tensor:
+    """Masks with the padding of smaller cameras cleared (unchanged when every camera has the largest size)."""
+    if all(size == rig.max_image_size for size in rig.sizes):
+        return masks
+    return masks & _valid_pixels(rig)
+
+
 def _valid_pixels(rig: CameraRig) -> Tensor:
     """(V, H, W) bool: the pixels of the padded frame inside each camera's own image."""
     h, w = rig.max_image_size

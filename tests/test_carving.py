@@ -307,6 +307,32 @@ def test_visual_hull_matches_loop_reference(dtype: torch.dtype, device: torch.de
     assert looped.any()
 
 
+@pytest.mark.parametrize("case", ["mild", "folding", "near_and_behind", "sizes"])
+def test_coarse_to_fine_hull_equals_dense(case: str) -> None:
+    # The coarse pass only settles what its bounds prove: the occupancy is the voxel-by-voxel one, exactly.
+    if case == "folding":  # Utrecht-like barrel distortion that folds before the image corners
+        rig = make_rig(4, (48, 64), k1=-0.37, focal=49.0)
+    elif case == "sizes":
+        rig = make_rig(3, (60, 80), sizes=[(60, 80), (44, 70), (60, 52)])
+    else:
+        rig = make_rig(4, (48, 64))
+    g = torch.Generator().manual_seed(11)
+    masks = sphere_masks(rig, torch.tensor([[0.1, -0.1, 1.0], [0.0, 0.0, 1.2]], dtype=torch.float64),
+                         torch.tensor([0.35, 0.5]))
+    masks[1] |= torch.rand(masks[1].shape, generator=g) < 0.05  # salt: isolated foreground pixels
+    box = torch.tensor([[-0.6, -0.7, 0.4], [0.7, 0.6, 1.7]], dtype=torch.float64)
+    if case == "near_and_behind":  # a box holding camera 0: voxels right at and behind it
+        c = rig.centers[0]
+        box = torch.stack([c - 0.6, c + 0.6])
+        masks[:] = True
+    dense = visual_hull(masks, rig, box, 0.03, coarse=1).occupied
+    for coarse in (2, 8):
+        assert torch.equal(visual_hull(masks, rig, box, 0.03, coarse=coarse).occupied, dense)
+    assert dense.any() or case == "near_and_behind"
+    with pytest.raises(ValueError, match="coarse"):
+        visual_hull(masks, rig, box, 0.03, coarse=3)
+
+
 def test_visual_hull_of_a_sphere() -> None:
     # The hull of a sphere seen by 8 cameras contains the sphere and stays close to it.
     rig = make_rig(8, (90, 120))
@@ -336,8 +362,20 @@ def test_hull_reprojection_matches_the_masks() -> None:
     covered = (drawn & masks).flatten(2).sum(-1) / masks.flatten(2).sum(-1)
     iou = (drawn & masks).flatten(2).sum(-1) / (drawn | masks).flatten(2).sum(-1)
     assert (covered == 1).all() and (iou > 0.75).all(), (covered, iou)
-    centres_only = reproject_hull(hull, rig, subsamples=1)  # voxel centres: exactly the silhouettes again
-    assert torch.equal(centres_only, masks)
+
+
+def test_reprojected_voxel_covers_its_projected_corners() -> None:
+    # One voxel near a camera covers a large rectangle: every pixel between its projected corners is drawn.
+    rig = make_rig(2, (60, 80))
+    centre = rig.centers[0] + 0.6 * rig.R[0, 2]  # 0.6 m in front of camera 0
+    hull = Hull(torch.ones(1, 1, 1, 1, dtype=torch.bool), centre - 0.05, 0.1)
+    drawn = reproject_hull(hull, rig)
+    corners = centre + 0.05 * torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)],
+                                           dtype=torch.float64)
+    px = rig.project(corners)[0][0]  # (8, 2) in camera 0
+    u0, u1 = math.ceil(float(px[:, 0].min())), math.floor(float(px[:, 0].max()))
+    v0, v1 = math.ceil(float(px[:, 1].min())), math.floor(float(px[:, 1].max()))
+    assert drawn[0, 0, v0:v1 + 1, u0:u1 + 1].all() and int(drawn[0, 0].sum()) == (u1 - u0 + 1) * (v1 - v0 + 1)
 
 
 def test_empty_hull() -> None:
