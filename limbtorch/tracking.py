@@ -235,9 +235,7 @@ def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
     vectors, inside = crop_vectors(images, rig, positions.reshape(b, n_limbs * n, 3).to(rig.dtype),
                                    models.extents.repeat_interleave(n, 0), cfg.crop_size_px,
                                    chunk_points=min(cfg.chunk_points, _SCORE_CHUNK))  # (B, L*N, D)
-    limb_bank, bg_bank = models.banks
-    vectors = vectors.reshape(b, n_limbs, n, -1)
-    ratio = limb_bank.log_likelihood(vectors) - bg_bank.log_likelihood(vectors)  # (B, L, N)
+    ratio = models.ratio.log_ratio(vectors.reshape(b, n_limbs, n, -1))  # (B, L, N)
     ok = inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
     return torch.where(ok, ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
 
