@@ -28,6 +28,8 @@ from limbtorch.silhouette import BackgroundModel
 
 __all__ = ["fit_detector", "fit_limb_boxes", "segment_distance"]
 
+_BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
+
 def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
     """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``."""
     finite = torch.isfinite(centres).all(-1, keepdim=True)  # (T, L, 1)
@@ -130,7 +132,8 @@ def _background_points(raw: Tensor, rig: Any, boxes: Tensor, ends: Tensor, backg
     b, n_limbs = raw.shape[0], boxes.shape[0]
     if background is not None:
         masks = background.foreground(raw, prior_fg=config.fg_prior)
-        cand = sample_candidates(masks, rig, boxes, config.n_rays, config.step_m, gen, rays=rays)
+        n_rays = max(config.n_rays // _BACKGROUND_RAY_SHARE, 1)  # a few points per frame are kept: fewer rays do
+        cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays)
         points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
     else:
         n = config.n_rays * 4
