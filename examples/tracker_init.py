@@ -138,7 +138,8 @@ def write_outputs(out: Path, err_mm: torch.Tensor, spread_mm: torch.Tensor, rows
         ax.fill_between(it, err_mm[:, k] - spread_mm[:, k], err_mm[:, k] + spread_mm[:, k], alpha=0.15)
     ax.axhline(100, color="grey", ls=":", lw=1)
     ax.set(xlabel="belief propagation iteration", ylabel="mean limb endpoint error (mm)", ylim=(0, None),
-           title=f"Initialisation from limbtorch proposals (mean ± s.e. of {info['runs']} runs x 2 frames)")
+           title=f"Initialisation from limbtorch proposals\nmean ± s.e. of {info['runs']} runs x 2 frames, "
+                 f"built-in capture at {info['image_size']}")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -158,6 +159,20 @@ def write_outputs(out: Path, err_mm: torch.Tensor, spread_mm: torch.Tensor, rows
     (out / "tracker_init.json").write_text(json.dumps({**info, "rows": rows, "error_mm": err_mm.tolist()}, indent=1))
 
 
+def run_settings(det: lt.Detector, model: tracking.BodyModel, frames: torch.Tensor, truth: torch.Tensor, *,
+                 runs: int, particles: int, iterations: int, seed: int) -> torch.Tensor:
+    """All settings x runs in one batch: (I, settings, B * runs, P) endpoint errors, mm; truth (B, P, 2, 3)."""
+    gen = torch.Generator(device=frames.device).manual_seed(seed)
+    props = det.propose(frames)
+    use = torch.tensor([[p in SETTINGS[n] for p in model.parts] for n in SETTINGS], device=frames.device)
+    use = use.repeat_interleave(runs, 0)  # (R, P): settings x runs
+    init = initial_particles(model, props, use, particles, gen)
+    evidence = make_evidence(det, model, frames, temperature=100.0, silhouette_weight=10.0)
+    _, _, ends = tracking.run_particle_bp(model, init, evidence, iterations=iterations, generator=gen)
+    err = (ends - truth[None, :, None]).norm(dim=-1).mean(-1) * 1000  # (I, B, R, P) mm
+    return err.unflatten(2, (len(SETTINGS), runs)).permute(0, 2, 1, 3, 4).flatten(2, 3).cpu()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Fit or load the detector, run the four settings together, write the figure and tables."""
     args = parse_args(argv)
@@ -166,37 +181,28 @@ def main(argv: list[str] | None = None) -> int:
     setup = QUICK if args.quick else FULL
     particles = args.particles or (100 if args.quick else 150)
     iterations = args.iterations or (15 if args.quick else 25)
-    first = setup["test"] if args.frame is None else args.frame
-    test = [first, first + 1]
+    test = [setup["test"], setup["test"] + 1] if args.frame is None else [args.frame, args.frame + 1]
     cap = lt.synthetic.make_capture(frames=setup["frames"], views=4, size=setup["size"], seed=0,
                                     background_frames=setup["background"], device=args.device)
     h, w = setup["size"]
-    path = args.model or Path("limbtorch-demo") / f"tracker-detector-{setup['frames']}x{h}x{w}.safetensors"
-    det = load_detector(cap, setup, path, args.device)
-    order = [cap.joint_names.index(n) for n in JOINT_NAMES]
-    joints = cap.joints[:, order]  # (T, J, 3)
-    model = tracking.fit_body_model(joints[: setup["train"]].float(), LIMB_NAMES,
-                                    box_margin_m=det.config.box_margin_m)
+    det = load_detector(cap, setup, args.model or Path("limbtorch-demo") / f"tracker-detector-{setup['frames']}x"
+                        f"{h}x{w}.safetensors", args.device)
+    joints = cap.joints[:, [cap.joint_names.index(n) for n in JOINT_NAMES]].float()  # (T, J, 3)
+    model = tracking.fit_body_model(joints[: setup["train"]], LIMB_NAMES, box_margin_m=det.config.box_margin_m)
     frames = cap.frames(test)  # (B, V, 3, H, W)
-
+    truth = limb_endpoints(joints[test], model.parts)  # (B, P, 2, 3)
     start, cpu = time.perf_counter(), time.process_time()
-    gen = torch.Generator(device=frames.device).manual_seed(args.seed)
-    props = det.propose(frames)
-    names = list(SETTINGS)
-    use = torch.tensor([[p in SETTINGS[n] for p in model.parts] for n in names], device=frames.device)
-    use = use.repeat_interleave(args.runs, 0)  # (R, P): settings x runs
-    init = initial_particles(model, props, use, particles, gen)
-    evidence = make_evidence(det, model, frames, temperature=100.0, silhouette_weight=10.0)
-    _, _, ends = tracking.run_particle_bp(model, init, evidence, iterations=iterations, generator=gen)
-    truth = limb_endpoints(joints[test].to(ends), model.parts)  # (B, P, 2, 3)
-    err = (ends - truth[None, :, None]).norm(dim=-1).mean((-2, -1)) * 1000  # (I, B, R) mm
-    err = err.unflatten(2, (len(names), args.runs)).permute(0, 2, 1, 3).flatten(2)  # (I, settings, B*runs)
+    err = run_settings(det, model, frames, truth, runs=args.runs, particles=particles, iterations=iterations,
+                       seed=args.seed)  # (I, settings, B*runs, P), on the CPU (so the device is done)
     seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
-    err_mm, spread_mm = err.mean(-1).cpu(), err.std(-1).cpu() / math.sqrt(err.shape[-1])
-    rows = summarise(err_mm, names)
+    total = err.mean(-1)  # (I, settings, B*runs)
+    err_mm, spread_mm = total.mean(-1), total.std(-1) / math.sqrt(total.shape[-1])
+    rows = summarise(err_mm, list(SETTINGS))
+    for row, parts in zip(rows, err[-1].mean(1), strict=True):  # (settings, P) final error per part
+        row["final_per_part_mm"] = dict(zip(model.parts, (round(float(x), 1) for x in parts), strict=True))
     info = {"capture": f"built-in, {setup['frames']} frames, {w}x{h}, detector fit on 0-{setup['train'] - 1}",
-            "frames": test, "runs": args.runs, "particles": particles, "iterations": iterations,
-            "inference_s": seconds, "inference_cpu_s": cpu, "device": str(frames.device),
+            "image_size": f"{w}x{h}", "frames": test, "runs": args.runs, "particles": particles,
+            "iterations": iterations, "inference_s": seconds, "inference_cpu_s": cpu, "device": str(frames.device),
             "threads": torch.get_num_threads()}
     write_outputs(args.output, err_mm, spread_mm, rows, info)
     print((args.output / "tracker_init.md").read_text())

@@ -10,8 +10,9 @@ Inference is particle belief propagation (Ihler & McAllester 2009) in the spirit
 Sigal et al. (2003, 2004): every part holds S particles; one iteration computes exact sum-product messages on the
 tree between the particle sets (importance-corrected by a kernel estimate of each set's proposal density), then
 redraws every part's particles from a mixture of its belief (resampled and jittered, with a shrinking kernel) and
-its neighbours' messages (a neighbour's particle, drawn by its cavity weight, places the part's joint). Everything
-is batched over (*, P, S): leading dims are frames and independent runs, P parts, S particles.
+its neighbours' messages (a neighbour's particle, drawn by its cavity weight, and a joint angle seen in training
+place the part at that neighbour's joint). Everything is batched over (*, P, S): leading dims are frames and
+independent runs, P parts, S particles; loops run only over tree levels and iterations.
 
 References:
     Sigal, Bhatia, Roth, Black, Isard. Tracking loose-limbed people. CVPR 2004.
@@ -205,6 +206,8 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
     dims: dict[str, int] = {"V": rig.num_views}
     check_shape(masks, "B V H W", "masks", dims)
     check_shape(segments, "B N 2 3", "segments", dims)
+    if masks.dtype != torch.bool:
+        raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
     t = torch.linspace(0, 1, samples, device=segments.device, dtype=segments.dtype)[:, None]  # (samples, 1)
     pts = segments[..., :1, :] + t * (segments[..., 1:, :] - segments[..., :1, :])  # (B, N, samples, 3)
     b, n = segments.shape[:2]
@@ -228,8 +231,10 @@ def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
     Returns:
         (B, L, N) log ratio; a large negative finite value (-1e6) where a position falls outside some view.
     """
-    check_shape(positions, f"{frames.shape[0]} {len(detector.limbs)} N 3", "positions")  # type: ignore[attr-defined]
     rig, models, cfg = detector.rig, detector.models, detector.config  # type: ignore[attr-defined]
+    dims = {"L": len(cfg.limbs), "V": rig.num_views}
+    check_shape(frames, f"B V 3 {rig.max_image_size[0]} {rig.max_image_size[1]}", "frames", dims)
+    check_shape(positions, "B L N 3", "positions", dims)
     images = to_float_images(frames.to(rig.device), grey=cfg.grey)  # (B, V, C, H, W)
     b, n_limbs, n, _ = positions.shape
     vectors, inside = crop_vectors(images, rig, positions.reshape(b, n_limbs * n, 3).to(rig.dtype),

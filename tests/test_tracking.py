@@ -150,6 +150,8 @@ def test_silhouette_coverage_matches_loop_and_bounds():
         tracking.silhouette_coverage(masks[:, :2], rig, seg)
     with pytest.raises(ValueError, match="segments"):
         tracking.silhouette_coverage(masks, rig, seg[..., :2])
+    with pytest.raises(TypeError, match="masks"):
+        tracking.silhouette_coverage(masks.to(torch.uint8), rig, seg)
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +175,10 @@ def test_score_limbs_matches_detector_score(small_detector):
     torch.testing.assert_close(got[finite].double(), want[finite].double(), rtol=1e-4, atol=1e-2)
     with pytest.raises(ValueError, match="positions"):
         tracking.score_limbs(det, frames, pos[:, :3])
+    with pytest.raises(ValueError, match="frames"):
+        tracking.score_limbs(det, frames[0], pos)
+    with pytest.raises(TypeError, match="positions"):
+        tracking.score_limbs(det, frames, pos.numpy())
 
 
 def _chain_model(joints):
