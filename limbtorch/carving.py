@@ -247,12 +247,17 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     offsets = torch.where(k % 2 == 1, (k + 1) // 2, -(k // 2)).to(rig.dtype) * step_m  # (S,) 0, +1, -1, +2, ...
     t = (0.5 * (t_near + t_far))[..., None] + offsets  # (B, L, R, S)
     inseg = (ok & hit)[..., None] & (t >= t_near[..., None]) & (t <= t_far[..., None])  # (B, L, R, S)
-    points = origins[..., None, :] + t[..., None] * dirs[..., None, :]  # (B, L, R, S, 3)
-    points = points.reshape(b, n_limbs * n_rays * n_steps, 3)  # (B, L*N, 3)
-    valid = _consistent(points, inseg.reshape(b, -1), masks, rig)  # (B, L*N)
-    points = torch.where(valid[..., None], points, points.new_zeros(()))
+    o, d = origins.permute(3, 0, 1, 2)[..., None], dirs.permute(3, 0, 1, 2)[..., None]  # (3, B, L, R, 1)
+    points = torch.addcmul(o, t, d).reshape(3, b, -1)  # (3, B, L*R*S) structure of arrays
+    valid = _consistent(points, inseg.reshape(b, -1), masks, rig)  # (B, L*R*S)
     n = n_rays * n_steps
-    return Candidates(points.reshape(b, n_limbs, n, 3), valid.reshape(b, n_limbs, n))
+    out = points.new_zeros(b * n_limbs * n, 3)
+    keep = valid.flatten().nonzero()[:, 0] if rig.device.type == "cpu" else None
+    if keep is not None:
+        out[keep] = points.reshape(3, -1)[:, keep].t()
+    else:
+        out = torch.where(valid.reshape(-1, 1), points.reshape(3, -1).t(), out)
+    return Candidates(out.reshape(b, n_limbs, n, 3), valid.reshape(b, n_limbs, n))
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -268,9 +273,13 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     cnt = counts[frame, view]  # (B, L, R)
     rank = torch.minimum((u_pix * cnt).long(), cnt - 1).clamp_min(0)  # (B, L, R) rank of the pixel in its view
     start = (counts.flatten().cumsum(0) - counts.flatten()).reshape(b, v)  # (B, V) foreground before each view
-    cum = masks.flatten().cumsum(0)  # (B*V*H*W,) running foreground count
-    flat = torch.searchsorted(cum, (start[frame, view] + rank + 1).flatten()).reshape(view.shape)
-    return view, (flat % (h * w)).clamp_max(h * w - 1), cnt > 0
+    target = (start[frame, view] + rank).flatten()  # (B*L*R,) global rank among all foreground pixels
+    if masks.device.type == "cpu":  # the list of foreground pixels (a host sync, cheap there)
+        fg = masks.flatten().nonzero()[:, 0]
+        flat = fg[target.clamp_max(max(fg.numel() - 1, 0))] if fg.numel() else torch.zeros_like(target)
+    else:  # no sync: inverse of the running count
+        flat = torch.searchsorted(masks.flatten().cumsum(0), target + 1)
+    return view, (flat.reshape(view.shape) % (h * w)).clamp_max(h * w - 1), cnt > 0
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
@@ -326,36 +335,55 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
 
 def _hull_occupancy(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], voxel_m: float,
                     coarse: int) -> Tensor:
-    """(B, X, Y, Z) occupancy, coarse to fine: cells of c^3 voxels (c = coarse, coarse / 2, ..., 2) settled by
-    ``_classify_cells`` where they can be; the unsettled ones split in eight; the last are tested voxel by
-    voxel. ``pending[b, m]`` says cell m is still open in frame b."""
+    """(B, X, Y, Z) occupancy of voxel centres: ``_settle`` the grid, then test what is left voxel by voxel."""
+    state, ijk, pending = _settle(masks, rig, origin, sizes, voxel_m, coarse, whole=False)  # (B, X*Y*Z), ...
+    occ = state == _FULL
+    if ijk.shape[0]:
+        pts = (origin[:, None] + (ijk.t().to(rig.dtype) + 0.5) * voxel_m).contiguous()  # (3, n)
+        exact = _consistent_shared(pts, masks, rig)  # (B, n)
+        occ[:, _flat(ijk, sizes)] |= exact & pending
+    return occ.reshape(masks.shape[0], *sizes)
+
+
+def _settle(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], cell_m: float, coarse: int, *,
+            whole: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Settle the cells of a grid (side ``cell_m``, min corner ``origin``) coarse to fine.
+
+    Blocks of c^3 cells (c = coarse, coarse / 2, ...) are classified by ``_classify_cells``; unsettled blocks
+    split in eight. ``whole=True``: a cell stands for every point inside it, and single cells are classified
+    too; ``whole=False``: a cell stands for its centre (a voxel), and the last level left open is c = 2.
+
+    Returns:
+        state (B, X*Y*Z) int8 (_EMPTY, _FULL; cells still open are _EMPTY there), the open cells ijk (n, 3)
+        int64 and pending (B, n) bool: cell n is open in frame b.
+    """
     b, dev = masks.shape[0], rig.device
-    occ = torch.zeros(b, sizes[0] * sizes[1] * sizes[2], dtype=torch.bool, device=dev)
+    state = torch.zeros(b, sizes[0] * sizes[1] * sizes[2], dtype=torch.int8, device=dev)
     limit = torch.tensor(sizes, device=dev)
     sat, bounds = _summed_area(masks), _distortion_bounds(rig)
     c = coarse
     axes = [torch.arange(math.ceil(n / c), device=dev) for n in sizes]
-    ijk = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (M, 3) cell indices
-    pending = torch.ones(b, ijk.shape[0], dtype=torch.bool, device=dev)  # (B, M)
-    while c > 1:  # levels of the coarse-to-fine pass (log2(coarse) of them)
-        centres = origin + (ijk.to(rig.dtype) * c + (c - 1) / 2 + 0.5) * voxel_m  # (M, 3) mid voxel centres
-        state = _classify_cells(centres, math.sqrt(3) * (c - 1) / 2 * voxel_m, masks, sat, rig, bounds)  # (B, M)
-        frame, cell = ((state == _FULL) & pending).nonzero().unbind(-1)  # every voxel of these cells is in
-        vox = (ijk[cell, None] * c + _cube(c, dev)).reshape(-1, 3)  # (k*c^3, 3)
-        ok = (vox < limit).all(-1)
-        occ[frame.repeat_interleave(c ** 3)[ok], _flat(vox[ok], sizes)] = True
-        unsure = (state == _UNSURE) & pending  # (B, M)
+    ijk = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (M, 3) block indices
+    pending = torch.ones(b, ijk.shape[0], dtype=torch.bool, device=dev)  # (B, M) block m open in frame b
+    while c >= (1 if whole else 2):  # levels of the coarse-to-fine pass (log2(coarse) of them)
+        centres = origin + (ijk.to(rig.dtype) * c + c / 2) * cell_m  # (M, 3) block centres
+        radius = math.sqrt(3) / 2 * (c if whole else c - 1) * cell_m
+        st = _classify_cells(centres, radius, masks, sat, rig, bounds)  # (B, M)
+        frame, cell = ((st == _FULL) & pending).nonzero().unbind(-1)  # every cell of these blocks is in
+        sub = (ijk[cell, None] * c + _cube(c, dev)).reshape(-1, 3)  # (k*c^3, 3)
+        ok = (sub < limit).all(-1)
+        state[frame.repeat_interleave(c ** 3)[ok], _flat(sub[ok], sizes)] = _FULL
+        unsure = (st == _UNSURE) & pending  # (B, M)
         keep = unsure.any(0)
-        ijk = (ijk[keep, None] * 2 + _cube(2, dev)).reshape(-1, 3)  # (8K, 3) children, half the size
-        pending = unsure[:, keep].repeat_interleave(8, dim=1)
+        ijk, pending = ijk[keep], unsure[:, keep]
+        if c == 1:
+            break
+        ijk = (ijk[:, None] * 2 + _cube(2, dev)).reshape(-1, 3)  # (8K, 3) children, half the size
+        pending = pending.repeat_interleave(8, dim=1)
         c //= 2
         inside = (ijk * c < limit).all(-1)
         ijk, pending = ijk[inside], pending[:, inside]
-    if ijk.shape[0]:
-        exact = _consistent_shared(origin + (ijk.to(rig.dtype) + 0.5) * voxel_m, masks, rig)  # (B, n)
-        flat = _flat(ijk, sizes)
-        occ[:, flat] |= exact & pending
-    return occ.reshape(b, *sizes)
+    return state, ijk, pending
 
 
 def _cube(c: int, device: torch.device) -> Tensor:
@@ -432,33 +460,35 @@ def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
 
 
 # ---------------------------------------------------------------------- projection and lookup
-def _project_uv(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
-    """Pixel coordinates (u, v) of points in every view and ``CameraRig.project``'s validity without the image
-    bounds (in front, inside the monotonic radius); the same model, written out for speed: one matmul for all
-    views, then the distortion polynomial.
+# The model of ``CameraRig.project`` (OpenCV distortion; valid = in front, inside the monotonic radius, inside
+# the camera's own image), written out for speed in a views x points layout: rows are views, so per-view
+# constants broadcast as (V, 1) and every operation runs over contiguous points.
+_R2_CAP = 1e8  # r2 fed to the polynomial is capped (points ~90 degrees off axis) so it stays finite
 
-    Args:
-        points: (M, 3) world frame, rig dtype.
 
-    Returns:
-        u (M, V), v (M, V) pixels and (M, V) bool.
-    """
-    u, v, z, r2 = _project_full(points, rig)
-    return u, v, (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square())
+def _project_soa(pts: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """u, v (pixels), depth z and squared normalised radius r2, each (V, M), of (3, M) world points."""
+    xc = torch.addmm(rig.t.reshape(-1, 1), rig.R.reshape(-1, 3), pts).view(rig.num_views, 3, -1)  # (V, 3, M)
+    z = xc[:, 2]
+    iz = z.clamp_min(_MIN_DEPTH_M).reciprocal()
+    x, y = xc[:, 0] * iz, xc[:, 1] * iz  # (V, M) normalised
+    r2 = torch.addcmul(x * x, y, y)
+    xd, yd = _distort(x, y, r2.clamp_max(_R2_CAP), rig.dist[..., None])
+    u = xd.mul_(rig.K[:, 0, 0, None]).add_(rig.K[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
+    v = yd.mul_(rig.K[:, 1, 1, None]).add_(rig.K[:, 1, 2, None])
+    return u, v, z, r2
 
 
 def _project_full(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """u, v (pixels), depth z and squared normalised radius r2 of (M, 3) points in every view, each (M, V)."""
-    xc = torch.addmm(rig.t.reshape(1, -1), points, rig.R.permute(2, 0, 1).reshape(3, -1))  # (M, V*3)
-    xc = xc.view(-1, rig.num_views, 3)  # (M, V, 3)
-    z = xc[..., 2]
-    iz = z.reciprocal()
-    x, y = xc[..., 0] * iz, xc[..., 1] * iz  # (M, V) normalised
-    r2 = x * x + y * y
-    xd, yd = _distort(x, y, r2, rig.dist)
-    u = torch.addcmul(rig.K[:, 0, 2], xd, rig.K[:, 0, 0])  # (M, V) pixels
-    v = torch.addcmul(rig.K[:, 1, 2], yd, rig.K[:, 1, 1])
-    return u, v, z, r2
+    """u, v, z, r2 of (M, 3) points, each (M, V)."""
+    out = _project_soa(points.t().contiguous(), rig)
+    return tuple(t.t() for t in out)  # type: ignore[return-value]
+
+
+def _project_uv(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
+    """u (M, V), v (M, V) pixels of (M, 3) points and validity without the image bounds (M, V)."""
+    u, v, z, r2 = _project_full(points, rig)
+    return u, v, (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square())
 
 
 def _inside_pixel(u: Tensor, v: Tensor, rig: CameraRig) -> Tensor:
@@ -468,77 +498,82 @@ def _inside_pixel(u: Tensor, v: Tensor, rig: CameraRig) -> Tensor:
     return (col >= 0) & (row >= 0) & (col < size[:, 1]) & (row < size[:, 0])
 
 
-def _pixel_index(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
-    """Nearest-pixel index ``row * W + col`` (W = padded width) of points in every view, and validity
-    (``CameraRig.project``'s: in front, inside the monotonic radius, inside the camera's own image).
-
-    Args:
-        points: (M, 3) world frame, rig dtype.
-
-    Returns:
-        (M, V) int64 indices (0 where not valid) and (M, V) bool.
-    """
-    w = rig.max_image_size[1]
-    u, v, ok = _project_uv(points, rig)
-    ok &= _inside_pixel(u, v, rig)
-    idx = torch.where(ok, (v + 0.5).floor().long() * w + (u + 0.5).floor().long(), 0)
-    return idx, ok
-
-
 def _distort(x: Tensor, y: Tensor, r2: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
-    """OpenCV's distortion of normalised (M, V) coordinates with (V, P) coefficients, P in {5, 8, 12}."""
-    k1, k2, p1, p2, k3 = dist[:, :5].unbind(-1)
-    radial = torch.addcmul(k2, k3, r2).mul_(r2).add_(k1).mul_(r2).add_(1.0)  # 1 + k1 r2 + k2 r4 + k3 r6
+    """OpenCV's distortion of normalised coordinates; ``dist[:, i]`` must broadcast against x (P in 5, 8, 12).
+
+    x_d = x a + p2 r2 and y_d = y a + p1 r2 with a = radial + 2 p1 y + 2 p2 x (OpenCV's tangential terms,
+    regrouped), plus the thin-prism terms.
+    """
+    k1, k2, p1, p2, k3 = dist[:, :5].unbind(1)
+    radial = (r2 * k3).add_(k2).mul_(r2).add_(k1).mul_(r2).add_(1.0)  # 1 + k1 r2 + k2 r4 + k3 r6
     if dist.shape[1] >= 8:
-        k4, k5, k6 = dist[:, 5:8].unbind(-1)
-        radial = radial / torch.addcmul(k5, k6, r2).mul_(r2).add_(k4).mul_(r2).add_(1.0)
-    xy2 = 2 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p2 * xy2 + p1 * (r2 + 2 * y * y)
+        k4, k5, k6 = dist[:, 5:8].unbind(1)
+        radial = radial / (r2 * k6).add_(k5).mul_(r2).add_(k4).mul_(r2).add_(1.0)
+    a = radial.addcmul_(y, 2 * p1).addcmul_(x, 2 * p2)
+    xd, yd = torch.addcmul(x * a, r2, p2), torch.addcmul(y * a, r2, p1)
     if dist.shape[1] >= 12:
-        s1, s2, s3, s4 = dist[:, 8:12].unbind(-1)
+        s1, s2, s3, s4 = dist[:, 8:12].unbind(1)
         r4 = r2 * r2
         xd, yd = xd + s1 * r2 + s2 * r4, yd + s3 * r2 + s4 * r4
     return xd, yd
 
 
-def _consistent(points: Tensor, candidate: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
-    """(B, N) bool: ``candidate`` and foreground in every view of its own frame; points (B, N, 3)."""
-    b, n = candidate.shape
-    out = torch.zeros_like(candidate)
-    if points.device.type == "cpu":  # compact: project only the candidates (a host sync, cheap on CPU)
-        sel = candidate.flatten().nonzero()[:, 0]  # (M,)
-        frame, flat_pts = sel // n, points.reshape(-1, 3)[sel]
-        out.view(-1)[sel] = _lookup(flat_pts, frame, masks, rig)
-        return out
-    frame = torch.arange(b, device=points.device).repeat_interleave(n)
-    return candidate & _lookup(points.reshape(-1, 3), frame, masks, rig).reshape(b, n)
+def _padded(masks: Tensor) -> Tensor:
+    """(B, V, H+2, W+2) masks with a ring of background, so clamped pixel indices need no bounds test."""
+    return torch.nn.functional.pad(masks, (1, 1, 1, 1))
 
 
-def _lookup(points: Tensor, frame: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
-    """(M,) bool: point m is foreground in every view of frame ``frame[m]``; in chunks."""
-    v, h, w = masks.shape[1:]
-    flat = masks.reshape(-1)
-    views = torch.arange(v, device=points.device) * (h * w)
+def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
+    """(V, M) int64 indices into one frame of ``padded`` (view offsets included) of the nearest pixels of
+    (3, M) points, and (V, M) bool validity apart from the image bounds (out-of-image points land on the ring
+    or in the padding of smaller cameras, both background)."""
+    hp, wp = padded.shape[-2:]
+    u, v, z, r2 = _project_soa(pts, rig)
+    ok = (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square()[:, None])
+    col = u.add_(1.5).clamp_(0, wp - 1).to(torch.int32)  # floor(u + 0.5) + 1: truncation = floor here
+    row = v.add_(1.5).clamp_(0, hp - 1).to(torch.int32)
+    views = torch.arange(rig.num_views, device=pts.device, dtype=torch.int32)[:, None] * (hp * wp)
+    return row.mul_(wp).add_(col).add_(views).long(), ok
+
+
+def _lookup(pts: Tensor, frame: Tensor, padded: Tensor, rig: CameraRig) -> Tensor:
+    """(M,) bool: point m of (3, M) is foreground in every view of frame ``frame[m]``; in chunks."""
+    flat, per_frame = padded.reshape(-1), padded[0].numel()
     out = []
-    for s in range(0, points.shape[0], _CHUNK_POINTS):  # memory chunks
-        idx, ok = _pixel_index(points[s:s + _CHUNK_POINTS], rig)  # (m, V)
-        base = frame[s:s + _CHUNK_POINTS, None] * (v * h * w) + views
-        out.append((flat[base + idx] & ok).all(-1))
-    return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=points.device)
+    for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
+        idx, ok = _pixel_index_soa(pts[:, s:s + _CHUNK_POINTS], padded, rig)  # (V, m)
+        fg = torch.take(flat, idx + frame[s:s + _CHUNK_POINTS] * per_frame) & ok
+        out.append(fg.view(torch.uint8).amin(0).bool())  # all views
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=pts.device)
 
 
-def _consistent_shared(points: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
-    """(B, N) bool: the same (N, 3) points tested against the masks of every frame (projected once)."""
-    b, v, h, w = masks.shape
-    flat = masks.reshape(b, -1)  # (B, V*H*W)
-    views = torch.arange(v, device=points.device) * (h * w)
+def _consistent_shared(pts: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
+    """(B, N) bool: the same (3, N) points tested against the masks of every frame (projected once)."""
+    padded = _padded(masks)
+    b, flat, per_frame = masks.shape[0], padded.reshape(-1), padded[0].numel()
+    frames = torch.arange(b, device=pts.device)[:, None, None] * per_frame  # (B, 1, 1)
     out = []
-    for s in range(0, points.shape[0], _CHUNK_POINTS):  # memory chunks
-        idx, ok = _pixel_index(points[s:s + _CHUNK_POINTS], rig)  # (m, V)
-        fg = flat[:, (idx + views).flatten()].reshape(b, -1, v)  # (B, m, V)
-        out.append((fg & ok).all(-1))
+    for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
+        idx, ok = _pixel_index_soa(pts[:, s:s + _CHUNK_POINTS], padded, rig)  # (V, m)
+        fg = torch.take(flat, idx + frames) & ok  # (B, V, m)
+        out.append(fg.view(torch.uint8).amin(1).bool())
     return torch.cat(out, 1)
+
+
+def _consistent(points: Tensor, candidate: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
+    """(B, N) bool: ``candidate`` and foreground in every view of its own frame; points (3, B, N).
+
+    On the CPU only the candidates are projected (a host sync, cheap there); accelerators take every point.
+    """
+    b, n = candidate.shape
+    padded = _padded(masks)
+    if points.device.type != "cpu":
+        frame = torch.arange(b, device=points.device).repeat_interleave(n)
+        return candidate & _lookup(points.reshape(3, -1), frame, padded, rig).reshape(b, n)
+    out = torch.zeros_like(candidate)
+    sel = candidate.flatten().nonzero()[:, 0]  # (M,)
+    out.view(-1)[sel] = _lookup(points.reshape(3, -1).index_select(1, sel), sel // n, padded, rig)
+    return out
 
 
 _EMPTY, _FULL, _UNSURE = 0, 1, 2
