@@ -49,8 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--model", type=Path, default=None, help="detector cache (fitted and saved when missing)")
     p.add_argument("--frame", type=int, default=None, help="first of the two test frames (default 550 / 130)")
     p.add_argument("--runs", type=int, default=5, help="independent runs per setting")
-    p.add_argument("--particles", type=int, default=None, help="particles per part (default 150 / 100)")
-    p.add_argument("--iterations", type=int, default=None, help="message-passing iterations (default 25 / 15)")
+    p.add_argument("--particles", type=int, default=None, help="particles per part (default 200 / 100)")
+    p.add_argument("--iterations", type=int, default=None, help="message-passing iterations (default 30 / 15)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -179,8 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     setup = QUICK if args.quick else FULL
-    particles = args.particles or (100 if args.quick else 150)
-    iterations = args.iterations or (15 if args.quick else 25)
+    particles = args.particles or (100 if args.quick else 200)
+    iterations = args.iterations or (15 if args.quick else 30)
     test = [setup["test"], setup["test"] + 1] if args.frame is None else [args.frame, args.frame + 1]
     cap = lt.synthetic.make_capture(frames=setup["frames"], views=4, size=setup["size"], seed=0,
                                     background_frames=setup["background"], device=args.device)
