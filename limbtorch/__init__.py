@@ -6,7 +6,7 @@ example (Bhatia, Sigal, Isard & Black 2004). ``Detector(...).propose(frames)`` r
 limb and frame.
 """
 
-from limbtorch import body, io, synthetic
+from limbtorch import body, io, synthetic, tracking
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector, DetectorConfig
@@ -29,5 +29,6 @@ __all__ = [
     "io",
     "read_calibration",
     "synthetic",
+    "tracking",
     "write_calibration",
 ]
