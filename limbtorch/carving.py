@@ -28,6 +28,7 @@ __all__ = ["Candidates", "Hull", "RayTable", "ray_box_intersect", "ray_table", "
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
 _RAY_TABLE_CHUNK = 1 << 16  # pixels back-projected at a time by ray_table
+_COMPACT_ON_CPU = True  # CPU: project only candidate points (a host sync); False = the accelerator path
 
 
 @dataclass(frozen=True)
@@ -252,7 +253,7 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     valid = _consistent(points, inseg.reshape(b, -1), masks, rig)  # (B, L*R*S)
     n = n_rays * n_steps
     out = points.new_zeros(b * n_limbs * n, 3)
-    keep = valid.flatten().nonzero()[:, 0] if rig.device.type == "cpu" else None
+    keep = valid.flatten().nonzero()[:, 0] if rig.device.type == "cpu" and _COMPACT_ON_CPU else None
     if keep is not None:
         out[keep] = points.reshape(3, -1)[:, keep].t()
     else:
@@ -274,7 +275,7 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     rank = torch.minimum((u_pix * cnt).long(), cnt - 1).clamp_min(0)  # (B, L, R) rank of the pixel in its view
     start = (counts.flatten().cumsum(0) - counts.flatten()).reshape(b, v)  # (B, V) foreground before each view
     target = (start[frame, view] + rank).flatten()  # (B*L*R,) global rank among all foreground pixels
-    if masks.device.type == "cpu":  # the list of foreground pixels (a host sync, cheap there)
+    if masks.device.type == "cpu" and _COMPACT_ON_CPU:  # the list of foreground pixels (a host sync, cheap there)
         fg = masks.flatten().nonzero()[:, 0]
         flat = fg[target.clamp_max(max(fg.numel() - 1, 0))] if fg.numel() else torch.zeros_like(target)
     else:  # no sync: inverse of the running count
@@ -567,7 +568,7 @@ def _consistent(points: Tensor, candidate: Tensor, masks: Tensor, rig: CameraRig
     """
     b, n = candidate.shape
     padded = _padded(masks)
-    if points.device.type != "cpu":
+    if points.device.type != "cpu" or not _COMPACT_ON_CPU:
         frame = torch.arange(b, device=points.device).repeat_interleave(n)
         return candidate & _lookup(points.reshape(3, -1), frame, padded, rig).reshape(b, n)
     out = torch.zeros_like(candidate)

@@ -26,7 +26,7 @@ from torch import Tensor
 
 from limbtorch._check import check_shape, check_tensor
 
-__all__ = ["BackgroundModel", "remove_small_blobs"]
+__all__ = ["BackgroundModel", "clean_masks", "remove_small_blobs"]
 
 _FORMAT = "limbtorch-background"
 _VERSION = 1
@@ -34,6 +34,8 @@ _DEFAULT_VAR_FLOOR = (2.0 / 255.0) ** 2  # std of 2 grey levels: noise-free pixe
 _DEFAULT_CHUNK_PIXELS = 1 << 14  # pixels per EM step: big enough that per-operation overhead is small
 _FG_CHUNK_VALUES = 1 << 22  # foreground: frames per chunk so that (b, V, C, H, W) holds about this many values
 _LOG_2PI = math.log(2.0 * math.pi)
+_COMPACT_ON_CPU = True  # CPU: full mixtures only where needed (a host sync); False = the accelerator path
+_SHADOW_TB = 16.0  # shadow test: squared Mahalanobis distance bound (MOG2's varThreshold default, 4 sigma)
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,8 +83,8 @@ class BackgroundModel:
         object.__setattr__(self, "_dom_ms", -(self.means.gather(1, pick)[:, 0] * dom_s))  # (V, C, H, W)
         v, g, c, h, w = self.means.shape
         rows = torch.cat([self.means.reshape(v, g * c, h * w), (0.5 / self.variances).reshape(v, g * c, h * w),
-                          const.reshape(v, g, h * w)], 1)  # (V, 2GC + G, H*W)
-        object.__setattr__(self, "_table", rows.permute(0, 2, 1).reshape(v * h * w, 2 * g * c + g).contiguous())
+                          const.reshape(v, g, h * w), self.weights.reshape(v, g, h * w)], 1)  # (V, 2GC + 2G, H*W)
+        object.__setattr__(self, "_table", rows.permute(0, 2, 1).reshape(v * h * w, -1).contiguous())
 
     # ------------------------------------------------------------------ properties
     @property
@@ -173,17 +175,20 @@ class BackgroundModel:
         x, _ = self._frames(frames)
         return torch.cat([self._log_density(c) for c in self._chunks(x)], 0)
 
-    def foreground(self, frames: Tensor, *, prior_fg: float = 0.5, open_px: int = 0, close_px: int = 0,
-                   min_blob_px: int = 0) -> Tensor:
+    def foreground(self, frames: Tensor, *, prior_fg: float = 0.5, shadow_tau: float | None = None,
+                   open_px: int = 0, close_px: int = 0, min_blob_px: int = 0) -> Tensor:
         """Foreground masks: P(fg) >= P(bg) with a uniform foreground likelihood over [0, 1]^C.
 
-        Clean-up (all off by default, in this order): morphological opening then closing with a square
+        Clean-up (all off by default; ``clean_masks``): morphological opening then closing with a square
         structuring element of side ``2 r + 1`` (``kornia.morphology``), then removal of 8-connected foreground
         blobs of fewer than ``min_blob_px`` pixels.
 
         Args:
             frames: (B, V, C, H, W) or one frame (V, C, H, W); grey models also take (B, V, H, W).
             prior_fg: prior probability of foreground, in (0, 1); the paper's rule is 0.5.
+            shadow_tau: None (off, the paper) or the darkest brightness ratio of a shadow, in (0, 1): foreground
+                pixels that are a darker copy (ratio in [tau, 1]) of one of their heavy background components,
+                within 4 standard deviations, become background (MOG2's shadow test; its default tau is 0.5).
             open_px: opening radius in pixels (removes specks), 0 = off.
             close_px: closing radius in pixels (fills pinholes), 0 = off.
             min_blob_px: remove blobs smaller than this many pixels, 0 = off.
@@ -193,17 +198,13 @@ class BackgroundModel:
         """
         if not 0 < prior_fg < 1:
             raise ValueError(f"prior_fg: expected a probability in (0, 1), got {prior_fg}")
-        for name, value in (("open_px", open_px), ("close_px", close_px), ("min_blob_px", min_blob_px)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
+        _check_cleanup(open_px, close_px, min_blob_px)
         x, _ = self._frames(frames)
         log_tau = math.log(prior_fg / (1.0 - prior_fg))  # log p_fg = 0: uniform density 1 on [0, 1]^C
-        masks = torch.cat([self._is_foreground(c, log_tau) for c in self._chunks(x)], 0)  # (B, V, H, W)
-        if open_px or close_px:
-            masks = _open_close(masks, open_px, close_px)
-        if min_blob_px:
-            masks = remove_small_blobs(masks, min_blob_px)
-        return masks
+        if shadow_tau is not None and not 0 < shadow_tau < 1:
+            raise ValueError(f"shadow_tau: expected None or a ratio in (0, 1), got {shadow_tau}")
+        masks = torch.cat([self._is_foreground(c, log_tau, shadow_tau) for c in self._chunks(x)], 0)  # (B, V, H, W)
+        return clean_masks(masks, open_px=open_px, close_px=close_px, min_blob_px=min_blob_px)
 
     def _frames(self, frames: Tensor) -> tuple[Tensor, bool]:
         x = check_tensor(frames, "frames")
@@ -237,31 +238,57 @@ class BackgroundModel:
     def _log_density(self, x: Tensor) -> Tensor:
         return torch.logsumexp(self._component_logs(x), dim=2)  # (b, V, H, W)
 
-    def _is_foreground(self, x: Tensor, log_tau: float) -> Tensor:
-        """fg iff sum_g exp(l_g) <= tau (tau = prior odds times the uniform density 1)."""
-        if x.device.type != "cpu":  # accelerators: every component of every pixel
-            return torch.logsumexp(self._component_logs(x), dim=2) <= log_tau  # (b, V, H, W)
-        # CPU: a pixel whose dominant component alone exceeds tau is background; only the others (the
-        # foreground and the ambiguous, typically a few percent) get the full mixture. Same decisions.
-        scale = self._dom_s_u8 if x.dtype == torch.uint8 else self._dom_s
-        d = torch.addcmul(self._dom_ms, x.to(scale.dtype), scale)  # (b, V, C, H, W) = (x - mu) s
-        sel = (d.square_().sum(2) >= self._dom_const - log_tau).flatten().nonzero()[:, 0]  # (M,)
-        out = torch.zeros(x.shape[0], x.shape[1], *x.shape[3:], dtype=torch.bool, device=x.device)
+    def _is_foreground(self, x: Tensor, log_tau: float, shadow_tau: float | None) -> Tensor:
+        """fg iff sum_g exp(l_g) <= tau (tau = prior odds times the uniform density 1), and not a shadow."""
+        b, (h, w) = x.shape[0], self.image_size
+        if x.device.type == "cpu" and _COMPACT_ON_CPU:
+            # A pixel whose dominant component alone exceeds tau is background; only the others (the foreground
+            # and the ambiguous, typically a few percent) get the full mixture. Same decisions.
+            scale = self._dom_s_u8 if x.dtype == torch.uint8 else self._dom_s
+            d = torch.addcmul(self._dom_ms, x.to(scale.dtype), scale)  # (b, V, C, H, W) = (x - mu) s
+            sel = (d.square_().sum(2) >= self._dom_const - log_tau).flatten().nonzero()[:, 0]  # (M,) a host sync
+        else:  # accelerators: every pixel, no sync
+            sel = torch.arange(b * self.num_views * h * w, device=x.device)
+        out = torch.zeros(b, self.num_views, h, w, dtype=torch.bool, device=x.device)
         if sel.numel():
-            out.view(-1)[sel] = self._mixture_at(x, sel) <= log_tau
+            values, params = self._gather(x, sel)
+            fg = self._log_density_at(values, params) <= log_tau
+            if shadow_tau is not None:
+                fg &= ~self._shadow_at(values, params, shadow_tau)
+            out.view(-1)[sel] = fg
         return out
 
-    def _mixture_at(self, x: Tensor, sel: Tensor) -> Tensor:
-        """(M,) log p(x | background) at flat indices ``sel`` into (b, V, H, W)."""
+    def _gather(self, x: Tensor, sel: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]:
+        """Values (M, C) in [0, 1] at flat indices ``sel`` into (b, V, H, W), and their pixels' parameters:
+        means (M, G, C), 1 / (2 var) (M, G, C), log constants (M, G), weights (M, G)."""
         g, c = self.components, self.channels
         n_pix = self.image_size[0] * self.image_size[1]
         frame_view, pix = sel // n_pix, sel % n_pix  # (M,)
         flat = (frame_view[:, None] * c + torch.arange(c, device=sel.device)) * n_pix + pix[:, None]  # (M, C)
         values = self._values(x.reshape(-1)[flat])  # (M, C)
-        params = self._table.index_select(0, sel % self._table.shape[0])  # (M, 2GC + G) one row per pixel
-        means, half_prec, const = params[:, :g * c], params[:, g * c:2 * g * c], params[:, 2 * g * c:]
-        d = (means.view(-1, g, c) - values[:, None]).square_().mul_(half_prec.view(-1, g, c))  # (M, G, C)
+        params = self._table.index_select(0, sel % self._table.shape[0])  # (M, 2GC + 2G) one row per pixel
+        return values, (params[:, :g * c].view(-1, g, c), params[:, g * c:2 * g * c].view(-1, g, c),
+                        params[:, 2 * g * c:2 * g * c + g], params[:, 2 * g * c + g:])
+
+    @staticmethod
+    def _log_density_at(values: Tensor, params: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        means, half_prec, const, _ = params
+        d = (means - values[:, None]).square_().mul_(half_prec)  # (M, G, C)
         return torch.logsumexp(const - d.sum(2), 1)  # (M,)
+
+    @staticmethod
+    def _shadow_at(values: Tensor, params: tuple[Tensor, Tensor, Tensor, Tensor], tau: float) -> Tensor:
+        """(M,) bool: a darker copy of a background component (MOG2's test, Prati et al. 2003): for some of the
+        heaviest components covering 90 % of the weight, x = a mu + e with tau <= a <= 1 and e within
+        4 standard deviations (squared Mahalanobis distance < 16 a^2)."""
+        means, half_prec, _, weights = params
+        den = means.square().sum(-1)  # (M, G)
+        a = (means * values[:, None]).sum(-1) / den.clamp_min(1e-12)
+        dist = (a[..., None] * means - values[:, None]).square_().mul_(half_prec).sum(-1) * 2  # (M, G)
+        order = weights.argsort(-1, descending=True)
+        heavy = weights.gather(-1, order)
+        eligible = torch.empty_like(heavy, dtype=torch.bool).scatter_(-1, order, heavy.cumsum(-1) - heavy < 0.9)
+        return (eligible & (den > 0) & (a >= tau) & (a <= 1) & (dist < _SHADOW_TB * a.square())).any(-1)
 
     # ------------------------------------------------------------------ state
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> BackgroundModel:
@@ -434,6 +461,38 @@ def _m_step(resp: Tensor, feats: Tensor, var_floor: float, old: tuple[Tensor, Te
         empty = (count < 1e-6)[..., None]
         means, var = torch.where(empty, old[0], means), torch.where(empty, old[1], var)
     return means.contiguous(), var, weights
+
+
+def clean_masks(masks: Tensor, *, open_px: int = 0, close_px: int = 0, min_blob_px: int = 0) -> Tensor:
+    """Clean up silhouettes (from ``foreground`` or elsewhere, e.g. OpenCV's subtractors), all off by default.
+
+    Morphological opening then closing with square structuring elements of side ``2 r + 1``
+    (``kornia.morphology``), then removal of 8-connected blobs of fewer than ``min_blob_px`` pixels.
+
+    Args:
+        masks: (B, V, H, W) bool.
+        open_px: opening radius in pixels (removes specks and thin lines), 0 = off.
+        close_px: closing radius in pixels (fills pinholes), 0 = off.
+        min_blob_px: remove blobs smaller than this many pixels, 0 = off.
+
+    Returns:
+        (B, V, H, W) bool.
+    """
+    check_shape(masks, "B V H W", "masks")
+    if masks.dtype != torch.bool:
+        raise TypeError(f"masks: expected a bool tensor, got dtype {masks.dtype}")
+    _check_cleanup(open_px, close_px, min_blob_px)
+    if open_px or close_px:
+        masks = _open_close(masks, open_px, close_px)
+    if min_blob_px:
+        masks = remove_small_blobs(masks, min_blob_px)
+    return masks
+
+
+def _check_cleanup(open_px: int, close_px: int, min_blob_px: int) -> None:
+    for name, value in (("open_px", open_px), ("close_px", close_px), ("min_blob_px", min_blob_px)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
 
 
 def _open_close(masks: Tensor, open_px: int, close_px: int) -> Tensor:

@@ -172,6 +172,17 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
     assert_close(cand.points.cpu()[both], points[both], atol=1e-9 if dtype == torch.float64 else 1e-4, rtol=0)
 
 
+def test_accelerator_path_gives_the_same_candidates_and_hull(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The CPU path compacts candidates (host syncs); accelerators evaluate every point. Same results.
+    import limbtorch.carving as carving
+
+    masks, rig, boxes = make_scene(frames=2)
+    a = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
+    monkeypatch.setattr(carving, "_COMPACT_ON_CPU", False)
+    b = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
+    assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points) and a.valid.any()
+
+
 def test_sample_candidates_table_equals_direct_rays() -> None:
     masks, rig, boxes = make_scene(frames=2)
     a = sample_candidates(masks, rig, boxes, 50, 0.05, torch.Generator().manual_seed(0))

@@ -203,6 +203,49 @@ def test_foreground_errors() -> None:
         model.log_likelihood(bg.numpy())
 
 
+def test_shadows() -> None:
+    # Background grey-green (0.4, 0.6, 0.5) with sigma 0.01: a copy at 70 % brightness is a shadow for tau 0.5
+    # (ratio in [0.5, 1], no colour change); 30 % is too dark; a colour change is foreground either way.
+    mean = torch.tensor([0.4, 0.6, 0.5], dtype=torch.float64)
+    model = BackgroundModel(mean.reshape(1, 1, 3, 1, 1).expand(1, 1, 3, 1, 4).contiguous(),
+                            torch.full((1, 1, 3, 1, 4), 1e-4, dtype=torch.float64),
+                            torch.ones(1, 1, 1, 4, dtype=torch.float64))
+    pixels = torch.stack([mean, 0.7 * mean, 0.3 * mean, torch.tensor([0.6, 0.3, 0.5], dtype=torch.float64)], -1)
+    frame = pixels.reshape(1, 1, 3, 1, 4)
+    assert model.foreground(frame).tolist() == [[[[False, True, True, True]]]]
+    assert model.foreground(frame, shadow_tau=0.5).tolist() == [[[[False, False, True, True]]]]
+    with pytest.raises(ValueError, match="shadow_tau"):
+        model.foreground(frame, shadow_tau=1.5)
+
+
+def test_accelerator_path_gives_the_same_masks(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The CPU path decides most pixels by their dominant component; accelerators evaluate every mixture.
+    import limbtorch.silhouette as silhouette
+
+    bg = make_background(frames=12, size=(9, 11), seed=9)
+    model = BackgroundModel.fit(bg)
+    g = torch.Generator().manual_seed(10)
+    frames = torch.where(torch.rand(3, 2, 1, 9, 11, generator=g) < 0.4,
+                         (bg[:3].float() * 0.7).to(torch.uint8), bg[:3])  # darker patches: shadows and not
+    frames[0, 0, :, :3] = 255
+    compact = [model.foreground(frames), model.foreground(frames, shadow_tau=0.5)]
+    monkeypatch.setattr(silhouette, "_COMPACT_ON_CPU", False)
+    dense = [model.foreground(frames), model.foreground(frames, shadow_tau=0.5)]
+    assert all(torch.equal(a, b) for a, b in zip(compact, dense, strict=True))
+    assert compact[0].any() and (compact[0] & ~compact[1]).any()  # some pixels are shadows
+
+
+def test_clean_masks_errors() -> None:
+    from limbtorch.silhouette import clean_masks
+
+    with pytest.raises(TypeError, match="masks"):
+        clean_masks(torch.zeros(1, 1, 4, 4))
+    with pytest.raises(ValueError, match="masks"):
+        clean_masks(torch.zeros(4, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="close_px"):
+        clean_masks(torch.zeros(1, 1, 4, 4, dtype=torch.bool), close_px=-2)
+
+
 # ---------------------------------------------------------------------- clean-up
 def test_clean_up_open_close_and_blobs() -> None:
     frames = torch.full((6, 1, 3, 20, 20), 100, dtype=torch.uint8)
