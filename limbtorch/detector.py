@@ -167,7 +167,7 @@ class Detector:
             progress: bool = True) -> Detector:
         """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints.
 
-        See ``limbtorch.training.fit_limb_models`` for the steps.
+        See ``limbtorch.training`` (``fit_detector``) for the steps.
         """
         from limbtorch.training import fit_detector
 
