@@ -315,3 +315,22 @@ def test_to_device_and_dtype(device: torch.device) -> None:
     assert torch.equal(moved.foreground(bg.to(device)).cpu(), model.foreground(bg))
     with pytest.raises(ValueError, match="variances"):
         BackgroundModel(model.means, model.variances.double(), model.weights)
+
+
+# ---------------------------------------------------------------------- the built-in capture
+def test_synthetic_capture_foreground_iou() -> None:
+    from limbtorch import body
+    from limbtorch.synthetic import make_capture
+
+    cap = make_capture(frames=60, views=4, size=(120, 160), seed=0, background_frames=30)
+    model = BackgroundModel.fit(cap.background())
+    idx = list(range(0, 60, 12))
+    truth, limbs = cap.true_masks(idx), cap.true_limbs(idx)
+    fg = model.foreground(cap.frames(idx))
+    iou = (fg & truth).flatten(2).sum(-1) / (fg | truth).flatten(2).sum(-1)  # (B, V)
+    # Measured at 640 x 480 (python -m benchmarks silhouette): >= 0.997 per view; here, 120 x 160: >= 0.98.
+    assert (iou >= 0.95).all(), iou
+    for k in range(len(body.LIMB_NAMES)):  # every limb region is found, not just the torso
+        region = limbs == k
+        if region.sum() > 20:
+            assert (fg & region).sum() / region.sum() >= 0.95, body.LIMB_NAMES[k]
