@@ -511,8 +511,10 @@ def _open_close(masks: Tensor, open_px: int, close_px: int) -> Tensor:
 def remove_small_blobs(masks: Tensor, min_px: int, *, max_iters: int = 10_000) -> Tensor:
     """Remove 8-connected foreground blobs smaller than ``min_px`` pixels from every image at once.
 
-    Connected components by min-label propagation (3 x 3 max-pooling of negated labels) with pointer jumping,
-    iterated until no label changes; blob sizes by ``bincount``.
+    Connected components by label propagation: every horizontal run of foreground starts with one label (the
+    index of its first pixel), then, until no label changes, each pixel takes the smallest label in its 3 x 3
+    neighbourhood, labels jump to their label's label (pointer jumping), and each run takes its smallest label.
+    Blob sizes by ``bincount``.
 
     Args:
         masks: (*, H, W) bool.
@@ -526,21 +528,27 @@ def remove_small_blobs(masks: Tensor, min_px: int, *, max_iters: int = 10_000) -
     if masks.dtype != torch.bool:
         raise TypeError(f"masks: expected a bool tensor, got dtype {masks.dtype}")
     h, w = masks.shape[-2:]
-    flat = masks.reshape(-1, 1, h, w)  # (I, 1, H, W)
-    n = flat.numel()
+    fg = masks.reshape(-1, 1, h, w)  # (I, 1, H, W)
+    n = fg.numel()
+    if n == 0:
+        return masks.clone()
     ftype = torch.float32 if n < (1 << 24) else torch.float64  # labels must be exact in the float type
-    idx = torch.arange(n, device=masks.device, dtype=torch.int64).reshape(flat.shape)
+    idx = torch.arange(n, device=masks.device, dtype=torch.int64).reshape(fg.shape)
+    left = torch.nn.functional.pad(fg[..., :-1], (1, 0))  # left neighbour is foreground
+    run = torch.where(fg & ~left, idx, 0).cummax(-1).values.reshape(-1)  # (n,) first pixel of each pixel's run
     big = float(n)
-    labels = torch.where(flat, idx.to(ftype), big)  # (I, 1, H, W)
+    labels = torch.where(fg, idx.to(ftype), big)  # (I, 1, H, W)
+    flat_fg = fg.reshape(-1)
     for _ in range(max_iters):  # propagation until a fixed point (a loop over iterations, not over data)
-        pooled = -torch.nn.functional.max_pool2d(-labels, 3, stride=1, padding=1)
-        new = torch.where(flat, torch.minimum(labels, pooled), big)
-        jump = new.reshape(-1).long().clamp_max(n - 1)
-        new = torch.where(flat, torch.minimum(new, new.reshape(-1)[jump].reshape(new.shape)), big)
+        new = torch.minimum(labels, -torch.nn.functional.max_pool2d(-labels, 3, stride=1, padding=1))
+        new = torch.where(fg, new, big).reshape(-1)  # (n,)
+        for _ in range(2):  # pointer jumping: a label's label is as good and smaller
+            new = torch.minimum(new, new[new.long().clamp_max(n - 1)])
+        least = torch.full_like(new, big).scatter_reduce_(0, run, new, "amin")  # smallest label of each run
+        new = torch.where(flat_fg, least[run], big).reshape(labels.shape)
         if torch.equal(new, labels):
             break
         labels = new
     lab = labels.reshape(-1).long().clamp_max(n - 1)
-    sizes = torch.bincount(lab[flat.reshape(-1)], minlength=n)  # (n,) pixels per root label
-    keep = flat.reshape(-1) & (sizes[lab] >= min_px)
-    return keep.reshape(masks.shape)
+    sizes = torch.bincount(lab[flat_fg], minlength=n)  # (n,) pixels per root label
+    return (flat_fg & (sizes[lab] >= min_px)).reshape(masks.shape)
