@@ -223,9 +223,11 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         vox = step_m if voxel_m is None else voxel_m
         _check_positive(vox, "voxel_m")
         return _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen)
-    if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device):
-        raise ValueError(f"rays: expected a ray table of this rig (V, H, W) = {tuple(masks.shape[1:])} on "
-                         f"{rig.device}, got {tuple(rays.directions.shape[:3])} on {rays.directions.device}")
+    if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device
+                             or rays.directions.dtype != rig.dtype):
+        raise ValueError(f"rays: expected a ray table of this rig, (V, H, W) = {tuple(masks.shape[1:])}, "
+                         f"{rig.dtype} on {rig.device}; got {tuple(rays.directions.shape[:3])}, "
+                         f"{rays.directions.dtype} on {rays.directions.device}")
     return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
 
 

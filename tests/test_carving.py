@@ -305,6 +305,10 @@ def test_sample_candidates_errors() -> None:
         sample_candidates(masks, rig, boxes, 10, 0.05, gen, sampler="hull", voxel_m=-1.0)
     with pytest.raises(TypeError, match="generator"):
         sample_candidates(masks, rig, boxes, 10, 0.05, "seed")
+    with pytest.raises(ValueError, match="rays"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, gen, rays=ray_table(make_rig(3)))
+    with pytest.raises(ValueError, match="max_steps"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, gen, max_steps=0)
 
 
 # ---------------------------------------------------------------------- dense hull
