@@ -145,7 +145,7 @@ class BackgroundModel:
         if x_all.is_floating_point() and x_all.numel() and (x_all.min() < 0 or x_all.max() > 1):
             raise ValueError("frames: expected float values in [0, 1] (or uint8), got values outside")
         out_dtype = torch.float32 if x_all.dtype == torch.uint8 else x_all.dtype
-        pixels = x_all.permute(1, 3, 4, 0, 2).reshape(-1, n_frames, n_ch)  # (P, T, C), P = V*H*W
+        pixels = x_all.permute(1, 3, 4, 2, 0).reshape(-1, n_ch, n_frames)  # (P, C, T), P = V*H*W
         start_idx = None
         if init == "random":
             gen = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -383,24 +383,27 @@ def _check_fit_args(n_frames: int, components: int, iters: int, tol: float, var_
 
 
 def _features(pixels: Tensor, dtype: torch.dtype) -> Tensor:
-    """(A, T, C) uint8 or float pixels -> (A, 2C, T) values squared and plain, in [0, 1], in ``dtype``."""
-    x = pixels.to(dtype)
+    """(A, C, T) uint8 or float pixels -> (A, 2C, T) values squared and plain, in [0, 1], in ``dtype``."""
+    n_ch = pixels.shape[1]
+    x = pixels.to(dtype)  # (A, C, T), converted contiguously (a strided converting copy is 3x slower)
     if pixels.dtype == torch.uint8:
-        x = x.mul_(1.0 / 255.0)
-    return torch.cat([x.square(), x], -1).transpose(1, 2).contiguous()
+        x.mul_(1.0 / 255.0)
+    feats = torch.empty(pixels.shape[0], 2 * n_ch, pixels.shape[2], dtype=dtype, device=pixels.device)
+    feats[:, n_ch:] = x
+    torch.mul(x, x, out=feats[:, :n_ch])
+    return feats
 
 
-def _init(pixels: Tensor, components: int, var_floor: float, start_idx: Tensor | None, dtype: torch.dtype
+def _init(feats: Tensor, components: int, var_floor: float, start_idx: Tensor | None
           ) -> tuple[Tensor, Tensor, Tensor]:
-    """Starting means (A, G, C), variances (A, G, C) and weights (A, G) of a chunk of pixels."""
-    feats = _features(pixels, dtype)  # (A, 2C, T)
+    """Starting means (A, G, C), variances (A, G, C) and weights (A, G) from (A, 2C, T) features."""
     n_pix, n_ch, n_frames = feats.shape[0], feats.shape[1] // 2, feats.shape[2]
     x = feats[:, n_ch:]  # (A, C, T)
     if start_idx is None:  # hard assignment by brightness rank: frames sorted, split into G equal groups
         order = x.sum(1).argsort(dim=1, stable=True)  # (A, T): order[p, k] = frame of brightness rank k
         group = torch.arange(n_frames, device=x.device) * components // n_frames  # (T,) group of rank k
-        onehot = (group == torch.arange(components, device=x.device)[:, None]).to(dtype)  # (G, T) by rank
-        resp = torch.zeros(n_pix, components, n_frames, dtype=dtype, device=x.device)
+        onehot = (group == torch.arange(components, device=x.device)[:, None]).to(feats.dtype)  # (G, T)
+        resp = feats.new_zeros(n_pix, components, n_frames)
         resp.scatter_(2, order[:, None].expand(-1, components, -1), onehot.expand(n_pix, -1, -1))  # (A, G, T)
         return _m_step(resp, feats, var_floor, None)
     means = x.gather(2, start_idx[:, None].expand(-1, n_ch, -1)).transpose(1, 2)  # (A, G, C) at G frames
@@ -410,31 +413,45 @@ def _init(pixels: Tensor, components: int, var_floor: float, start_idx: Tensor |
 
 def _fit_pixels(pixels: Tensor, components: int, iters: int, tol: float, var_floor: float,
                 start_idx: Tensor | None, dtype: torch.dtype, chunk: int) -> tuple[Tensor, Tensor, Tensor]:
-    """EM for (P, T, C) pixels; returns means (P, G, C), variances (P, G, C), weights (P, G) in ``dtype``.
+    """EM for (P, C, T) pixels; returns means (P, G, C), variances (P, G, C), weights (P, G) in ``dtype``.
 
-    Each iteration visits only the pixels that have not converged yet, ``chunk`` at a time, so late iterations
-    (a few stubborn pixels) cost a few small operations instead of one pass per chunk of the image.
+    Each pixel iterates until its own stopping rule. A chunk of ``chunk`` pixels iterates with its features
+    cached while at least a quarter of it is still going; the stragglers of all chunks then iterate together,
+    so late iterations are a few large operations rather than many tiny ones.
     """
-    n_pix = pixels.shape[0]
-    parts = [_init(pixels[s:s + chunk], components, var_floor, None if start_idx is None else start_idx[s:s + chunk],
-                   dtype) for s in range(0, n_pix, chunk)]  # memory chunks
-    means, var, weights = (torch.cat(p) for p in zip(*parts, strict=True))
-    prev = torch.full((n_pix,), -math.inf, dtype=dtype, device=pixels.device)
-    active = torch.arange(n_pix, device=pixels.device)
-    for _ in range(iters):  # EM iterations over the pixels that have not converged yet
-        going = []
-        for s in range(0, active.numel(), chunk):  # memory chunks
-            idx = active[s:s + chunk]
-            feats = _features(pixels[idx], dtype)  # (A, 2C, T)
-            sub = (means[idx], var[idx], weights[idx])
-            resp, loglik = _e_step(feats, *sub)  # (A, G, T), (A,)
-            means[idx], var[idx], weights[idx] = _m_step(resp, feats, var_floor, sub)
-            going.append(~(loglik - prev[idx] < tol))
-            prev[idx] = loglik
+    n_pix, n_ch = pixels.shape[:2]
+    means = torch.empty(n_pix, components, n_ch, dtype=dtype, device=pixels.device)
+    var, weights = torch.empty_like(means), means.new_empty(n_pix, components)
+    prev = means.new_full((n_pix,), -math.inf)
+    count = torch.zeros(n_pix, dtype=torch.int64, device=pixels.device)  # EM iterations done per pixel
+    stragglers = []
+    for s in range(0, n_pix, chunk):  # memory chunks
+        feats = _features(pixels[s:s + chunk], dtype)  # (A, 2C, T)
+        idx = torch.arange(s, s + feats.shape[0], device=pixels.device)
+        params = _init(feats, components, var_floor, None if start_idx is None else start_idx[s:s + chunk])
+        means[idx], var[idx], weights[idx] = params
+        while idx.numel() * 4 > min(chunk, n_pix - s) and iters > 0:  # EM iterations on the cached features
+            going = _em_step(feats, idx, means, var, weights, prev, count, var_floor, tol, iters)
+            idx, feats = idx[going], feats[going]
+        stragglers.append(idx if iters > 0 else idx[:0])
+    active = torch.cat(stragglers)
+    while active.numel():  # EM iterations over the stragglers of every chunk, recomputing their features
+        going = [_em_step(_features(pixels[a], dtype), a, means, var, weights, prev, count, var_floor, tol, iters)
+                 for a in active.split(chunk)]  # memory chunks
         active = active[torch.cat(going)]
-        if active.numel() == 0:
-            break
     return means, var, weights
+
+
+def _em_step(feats: Tensor, idx: Tensor, means: Tensor, var: Tensor, weights: Tensor, prev: Tensor,
+             count: Tensor, var_floor: float, tol: float, iters: int) -> Tensor:
+    """One EM iteration for pixels ``idx`` (features (A, 2C, T)), in place; returns (A,) bool: keep going."""
+    sub = (means[idx], var[idx], weights[idx])
+    resp, loglik = _e_step(feats, *sub)  # (A, G, T), (A,)
+    means[idx], var[idx], weights[idx] = _m_step(resp, feats, var_floor, sub)
+    count[idx] += 1
+    going = ~(loglik - prev[idx] < tol) & (count[idx] < iters)
+    prev[idx] = loglik
+    return going
 
 
 def _e_step(feats: Tensor, means: Tensor, var: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:

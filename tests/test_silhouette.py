@@ -49,6 +49,16 @@ def test_fit_matches_per_pixel_loop_reference() -> None:
         assert_close(model.weights[v, :, i, j], weights, atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("iters", [0, 1, 2])
+def test_fit_iteration_cap_matches_reference(iters: int) -> None:
+    bg = make_background(frames=9, views=1, size=(2, 3), seed=4)
+    model = BackgroundModel.fit(bg, iters=iters, tol=0.0)
+    x = bg.double() / 255
+    means, var, weights = reference.em_pixel(x[:, 0, :, 1, 2], 3, iters, 0.0, model.var_floor)
+    assert_close(model.means[0, :, :, 1, 2], means, atol=1e-5, rtol=0)
+    assert_close(model.weights[0, :, 1, 2], weights, atol=1e-5, rtol=0)
+
+
 def test_fit_does_not_depend_on_chunking_or_pixel_order() -> None:
     bg = make_background(frames=10, size=(5, 7), seed=2)
     a = BackgroundModel.fit(bg, chunk_pixels=1 << 14)
