@@ -124,6 +124,7 @@ class LimbModels:
     extents: (L, 2) crop (height_m, width_m).
     appearance: L eigen models of limb crops; background: L eigen models of non-limb crops.
     poses: L pose tables.
+    ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
     """
 
     boxes: Tensor
@@ -131,13 +132,11 @@ class LimbModels:
     appearance: tuple[EigenModel, ...]
     background: tuple[EigenModel, ...]
     poses: tuple[PoseTable, ...]
-    banks: tuple[EigenBank, EigenBank] = field(init=False, repr=False)
     ratio: RatioBank = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        banks = (EigenBank.stack(self.appearance), EigenBank.stack(self.background))
-        object.__setattr__(self, "banks", banks)
-        object.__setattr__(self, "ratio", RatioBank.pair(*banks))
+        ratio = RatioBank.pair(EigenBank.stack(self.appearance), EigenBank.stack(self.background))
+        object.__setattr__(self, "ratio", ratio)
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
         """A copy on ``device`` / in ``dtype``."""
