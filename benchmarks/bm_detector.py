@@ -13,9 +13,7 @@ import torch.nn.functional as F
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Case, Metric
-from limbtorch.carving import sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
-from limbtorch.detector import pick_valid
 from tests.reference_detector import score_candidates_loop
 
 __all__ = ["cases"]
@@ -27,9 +25,7 @@ def _stage_inputs(det, frames):
     """Silhouettes, the carving search and the candidate subset of one frame, as ``propose`` makes them."""
     gen = torch.Generator().manual_seed(det.config.seed)
     masks = det.background.foreground(frames)
-    cand = sample_candidates(masks, det.rig, det.models.boxes, det.config.n_rays, det.config.step_m, gen,
-                             rays=det._ray_table())
-    points, valid = pick_valid(cand.points, cand.valid, det.config.max_candidates, gen)
+    points, valid = det._candidates(masks, gen)
     return to_float_images(frames, grey=det.config.grey), points, valid
 
 

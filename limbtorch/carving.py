@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -27,8 +28,8 @@ __all__ = ["Candidates", "Hull", "RayTable", "ray_box_intersect", "ray_table", "
            "visual_hull"]
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
+_CHUNK_RAY_POINTS = 1 << 14  # ray steps per chunk of the ray sampler (x V views in cache)
 _RAY_TABLE_CHUNK = 1 << 16  # pixels back-projected at a time by ray_table
-_COMPACT_ON_CPU = True  # CPU: project only candidate points (a host sync); False = the accelerator path
 
 
 @dataclass(frozen=True)
@@ -135,8 +136,9 @@ def ray_table(rig: CameraRig) -> RayTable:
 def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Intersect half-lines ``origin + t * dir`` (t >= 0) with axis-aligned boxes (slab method).
 
-    Zero direction components are handled explicitly (no 0 * inf), a ray starting inside its box has
-    ``t_near = 0``, an all-zero direction hits (with t_near = t_far = 0) when its origin is inside, and a
+    Zero direction components (and subnormal ones, whose reciprocal overflows) are handled explicitly (no
+    0 * inf), a ray starting inside its box has ``t_near = 0``, an all-zero direction hits (with
+    t_near = t_far = 0) when its origin is inside, and a
     degenerate box (min > max on some axis) is never hit.
 
     Args:
@@ -156,8 +158,9 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
         if not x.is_floating_point():
             raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
     lo, hi = boxes[..., 0, :], boxes[..., 1, :]
-    zero = dirs == 0
-    inv = 1.0 / torch.where(zero, torch.ones_like(dirs), dirs)
+    inv = 1.0 / dirs
+    zero = ~torch.isfinite(inv)  # zero components, and subnormal ones whose reciprocal overflows: parallel
+    inv = torch.where(zero, torch.ones_like(inv), inv)
     t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3)
     inside = (origins >= lo) & (origins <= hi)  # a zero component: the slab is everything or nothing
     inf = torch.full_like(t1, math.inf)
@@ -211,8 +214,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         raise ValueError(f"sampler: expected 'rays' or 'hull', got {sampler!r}")
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
     if max_steps is None:
-        diag = float((boxes[:, 1] - boxes[:, 0]).norm(dim=-1).max())
-        max_steps = 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
+        max_steps = _steps_to_cover(boxes, step_m)
     elif not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive int, got {max_steps!r}")
     gen = torch.Generator().manual_seed(generator) if isinstance(generator, int) else generator
@@ -231,8 +233,66 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
 
 
+def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
+    """Steps from the midpoint outwards that cover every segment of (L, 2, 3) boxes: 1 + 2 floor(d / 2 step)
+    with d the longest box diagonal."""
+    diag = float((boxes[:, 1] - boxes[:, 0]).norm(dim=-1).max())
+    return 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
+
+
+def _search_compact(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
+                   generator: torch.Generator, rays: RayTable | None = None) -> tuple[Tensor, Tensor]:
+    """The valid candidates of ``sample_candidates(masks, rig, boxes, n_rays, step_m, generator, rays=rays)``,
+    compact rather than padded (what the detector consumes; inputs are not checked again).
+
+    Returns:
+        index (M,) int64 flat indices into (B * L, N) (N = R * S as in ``Candidates``), in no particular order,
+        and points (M, 3), metres.
+    """
+    boxes = boxes.to(device=rig.device, dtype=rig.dtype)
+    return _ray_search(_own_pixels(masks, rig), rig, boxes, n_rays, step_m, _steps_to_cover(boxes, step_m),
+                       generator, rays)
+
+
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
                     gen: torch.Generator, table: RayTable | None) -> Candidates:
+    """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
+    b, n_limbs = masks.shape[0], boxes.shape[0]
+    points = torch.zeros(b * n_limbs * n_rays, n_steps, 3, dtype=rig.dtype, device=rig.device)
+    valid = torch.zeros(b * n_limbs * n_rays, n_steps, dtype=torch.bool, device=rig.device)
+    for rays, pts, ok in _ray_chunks(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, by_length=False):
+        points[rays] = torch.where(ok[..., None], pts, 0.0)
+        valid[rays] = ok
+    return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
+
+
+def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
+                gen: torch.Generator, table: RayTable | None) -> tuple[Tensor, Tensor]:
+    """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads): flat indices (M,) into
+    (B * L, R * S), in no particular order, and their points (M, 3). Rays are walked by segment length, so
+    long boxes cost only the steps their segments hold."""
+    index, points = [], []
+    for rays, pts, ok in _ray_chunks(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, by_length=True):
+        ray, step = ok.nonzero().unbind(1)
+        index.append(rays[ray] * n_steps + step)  # type: ignore[index]
+        points.append(pts[ray, step])
+    if not index:
+        return torch.zeros(0, dtype=torch.int64, device=rig.device), torch.zeros(0, 3, dtype=rig.dtype,
+                                                                               device=rig.device)
+    return torch.cat(index), torch.cat(points)
+
+
+def _ray_chunks(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
+                gen: torch.Generator, table: RayTable | None, *, by_length: bool
+                ) -> Iterator[tuple[slice | Tensor, Tensor, Tensor]]:
+    """The ray sampler in chunks of rays whose steps fit in cache.
+
+    Draws the rays of every frame and limb, clips them to the limb boxes and yields, chunk by chunk, ray ids
+    (Rc,) into (B * L * R), the points of their first Sc steps (Rc, Sc, 3) (offsets 0, +1, -1, +2, ... times
+    ``step_m`` from the segment midpoint) and whether each is on the segment and foreground in every view
+    (Rc, Sc). Sc covers the longest segment of the chunk (at most S = ``n_steps``); ``by_length`` sorts the rays
+    by segment length first, so chunks waste few steps beyond the segments (rays in order otherwise).
+    """
     b, v, h, w = masks.shape
     n_limbs = boxes.shape[0]
     u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
@@ -246,21 +306,43 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
         dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
     origins = rig.centers[view]  # (B, L, R, 3)
     t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
+    # Step s (offset 0, +1, -1, +2, ...) can lie on the segment only for s < 1 + 2 floor(half / step); one more
+    # on each side absorbs rounding, the exact test decides.
+    half_steps = ((t_far - t_near) / (2 * step_m)).floor().clamp_max(n_steps).long()
+    count = torch.where(ok & hit, (3 + 2 * half_steps).clamp_max(n_steps), 0).flatten()  # (B*L*R,)
+    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     k = torch.arange(n_steps, device=rig.device)
-    offsets = torch.where(k % 2 == 1, (k + 1) // 2, -(k // 2)).to(rig.dtype) * step_m  # (S,) 0, +1, -1, +2, ...
-    t = (0.5 * (t_near + t_far))[..., None] + offsets  # (B, L, R, S)
-    inseg = (ok & hit)[..., None] & (t >= t_near[..., None]) & (t <= t_far[..., None])  # (B, L, R, S)
-    o, d = origins.permute(3, 0, 1, 2)[..., None], dirs.permute(3, 0, 1, 2)[..., None]  # (3, B, L, R, 1)
-    points = torch.addcmul(o, t, d).reshape(3, b, -1)  # (3, B, L*R*S) structure of arrays
-    valid = _consistent(points, inseg.reshape(b, -1), masks, rig)  # (B, L*R*S)
-    n = n_rays * n_steps
-    out = points.new_zeros(b * n_limbs * n, 3)
-    keep = valid.flatten().nonzero()[:, 0] if rig.device.type == "cpu" and _COMPACT_ON_CPU else None
-    if keep is not None:
-        out[keep] = points.reshape(3, -1)[:, keep].t()
-    else:
-        out = torch.where(valid.reshape(-1, 1), points.reshape(3, -1).t(), out)
-    return Candidates(out.reshape(b, n_limbs, n, 3), valid.reshape(b, n_limbs, n))
+    offsets = torch.where(k % 2 == 1, (k + 1) // 2, -(k // 2)).to(rig.dtype) * step_m  # (S,)
+    padded = _padded(masks)
+    flat, per_frame = padded.reshape(-1), padded[0].numel()
+    origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    mid, t_near, t_far = (0.5 * (t_near + t_far)).flatten(), t_near.flatten(), t_far.flatten()
+    for rays, width in _chunks(count, n_steps, by_length):
+        t = mid[rays, None] + offsets[:width]  # (Rc, Sc)
+        inseg = (t >= t_near[rays, None]) & (t <= t_far[rays, None])
+        o, d = origins[rays].t()[..., None], dirs[rays].t()[..., None]  # (3, Rc, 1)
+        pts = torch.addcmul(o, t, d).reshape(3, -1)  # (3, Rc*Sc)
+        idx, fine = _pixel_index_soa(pts, padded, rig)  # (V, Rc*Sc)
+        offset = (frame[rays] * per_frame)[:, None].expand(-1, width).reshape(1, -1)
+        fg = (torch.take(flat, idx + offset) & fine).view(torch.uint8).amin(0).bool().view(t.shape)
+        yield rays, pts.t().reshape(-1, width, 3), inseg & fg
+
+
+def _chunks(count: Tensor, n_steps: int, by_length: bool) -> Iterator[tuple[slice | Tensor, int]]:
+    """Chunks of rays of about ``_CHUNK_RAY_POINTS`` steps: (rays, Sc) with rays a slice in order, or (by length)
+    an index tensor of rays sorted by their step count ``count`` (R,), rays of no steps left out."""
+    if not by_length:
+        per = max(1, _CHUNK_RAY_POINTS // n_steps)
+        for start in range(0, count.numel(), per):
+            yield slice(start, start + per), n_steps
+        return
+    order = count.argsort(descending=True)
+    widths = count[order].tolist()
+    start = 0
+    while start < len(widths) and widths[start] > 0:
+        n = max(1, _CHUNK_RAY_POINTS // widths[start])
+        yield order[start:start + n], widths[start]
+        start += n
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -277,11 +359,8 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     rank = torch.minimum((u_pix * cnt).long(), cnt - 1).clamp_min(0)  # (B, L, R) rank of the pixel in its view
     start = (counts.flatten().cumsum(0) - counts.flatten()).reshape(b, v)  # (B, V) foreground before each view
     target = (start[frame, view] + rank).flatten()  # (B*L*R,) global rank among all foreground pixels
-    if masks.device.type == "cpu" and _COMPACT_ON_CPU:  # the list of foreground pixels (a host sync, cheap there)
-        fg = masks.flatten().nonzero()[:, 0]
-        flat = fg[target.clamp_max(max(fg.numel() - 1, 0))] if fg.numel() else torch.zeros_like(target)
-    else:  # no sync: inverse of the running count
-        flat = torch.searchsorted(masks.flatten().cumsum(0), target + 1)
+    fg = masks.flatten().nonzero()[:, 0]  # the list of foreground pixels
+    flat = fg[target.clamp_max(max(fg.numel() - 1, 0))] if fg.numel() else torch.zeros_like(target)
     return view, (flat.reshape(view.shape) % (h * w)).clamp_max(h * w - 1), cnt > 0
 
 
@@ -469,16 +548,19 @@ def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
 _R2_CAP = 1e8  # r2 fed to the polynomial is capped (points ~90 degrees off axis) so it stays finite
 
 
-def _project_soa(pts: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """u, v (pixels), depth z and squared normalised radius r2, each (V, M), of (3, M) world points."""
-    xc = torch.addmm(rig.t.reshape(-1, 1), rig.R.reshape(-1, 3), pts).view(rig.num_views, 3, -1)  # (V, 3, M)
+def _project_soa(pts: Tensor, rig: CameraRig, view: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """u, v (pixels), depth z and squared normalised radius r2, each (V, M) (or (1, M) into ``view`` alone),
+    of (3, M) world points."""
+    sel = slice(None) if view is None else slice(view, view + 1)
+    rot, trans, k, dist = rig.R[sel], rig.t[sel], rig.K[sel], rig.dist[sel]
+    xc = torch.addmm(trans.reshape(-1, 1), rot.reshape(-1, 3), pts).view(rot.shape[0], 3, -1)  # (V, 3, M)
     z = xc[:, 2]
     iz = z.clamp_min(_MIN_DEPTH_M).reciprocal()
     x, y = xc[:, 0] * iz, xc[:, 1] * iz  # (V, M) normalised
     r2 = torch.addcmul(x * x, y, y)
-    xd, yd = _distort(x, y, r2.clamp_max(_R2_CAP), rig.dist[..., None])
-    u = xd.mul_(rig.K[:, 0, 0, None]).add_(rig.K[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
-    v = yd.mul_(rig.K[:, 1, 1, None]).add_(rig.K[:, 1, 2, None])
+    xd, yd = _distort(x, y, r2.clamp_max(_R2_CAP), dist[..., None])
+    u = xd.mul_(k[:, 0, 0, None]).add_(k[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
+    v = yd.mul_(k[:, 1, 1, None]).add_(k[:, 1, 2, None])
     return u, v, z, r2
 
 
@@ -526,28 +608,19 @@ def _padded(masks: Tensor) -> Tensor:
     return torch.nn.functional.pad(masks, (1, 1, 1, 1))
 
 
-def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
+def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig, view: int | None = None) -> tuple[Tensor, Tensor]:
     """(V, M) int64 indices into one frame of ``padded`` (view offsets included) of the nearest pixels of
     (3, M) points, and (V, M) bool validity apart from the image bounds (out-of-image points land on the ring
-    or in the padding of smaller cameras, both background)."""
+    or in the padding of smaller cameras, both background); (1, M) for ``view`` alone."""
     hp, wp = padded.shape[-2:]
-    u, v, z, r2 = _project_soa(pts, rig)
-    ok = (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square()[:, None])
+    u, v, z, r2 = _project_soa(pts, rig, view)
+    radius = rig.valid_radius if view is None else rig.valid_radius[view:view + 1]
+    ok = (z > _MIN_DEPTH_M) & (r2 <= radius.square()[:, None])
     col = u.add_(1.5).clamp_(0, wp - 1).to(torch.int32)  # floor(u + 0.5) + 1: truncation = floor here
     row = v.add_(1.5).clamp_(0, hp - 1).to(torch.int32)
-    views = torch.arange(rig.num_views, device=pts.device, dtype=torch.int32)[:, None] * (hp * wp)
-    return row.mul_(wp).add_(col).add_(views).long(), ok
-
-
-def _lookup(pts: Tensor, frame: Tensor, padded: Tensor, rig: CameraRig) -> Tensor:
-    """(M,) bool: point m of (3, M) is foreground in every view of frame ``frame[m]``; in chunks."""
-    flat, per_frame = padded.reshape(-1), padded[0].numel()
-    out = []
-    for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
-        idx, ok = _pixel_index_soa(pts[:, s:s + _CHUNK_POINTS], padded, rig)  # (V, m)
-        fg = torch.take(flat, idx + frame[s:s + _CHUNK_POINTS] * per_frame) & ok
-        out.append(fg.view(torch.uint8).amin(0).bool())  # all views
-    return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=pts.device)
+    views = torch.arange(rig.num_views, device=pts.device, dtype=torch.int32)[:, None]
+    views = views if view is None else views[view:view + 1]
+    return row.mul_(wp).add_(col).add_(views * (hp * wp)).long(), ok
 
 
 def _consistent_shared(pts: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
@@ -561,22 +634,6 @@ def _consistent_shared(pts: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
         fg = torch.take(flat, idx + frames) & ok  # (B, V, m)
         out.append(fg.view(torch.uint8).amin(1).bool())
     return torch.cat(out, 1)
-
-
-def _consistent(points: Tensor, candidate: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
-    """(B, N) bool: ``candidate`` and foreground in every view of its own frame; points (3, B, N).
-
-    On the CPU only the candidates are projected (a host sync, cheap there); accelerators take every point.
-    """
-    b, n = candidate.shape
-    padded = _padded(masks)
-    if points.device.type != "cpu" or not _COMPACT_ON_CPU:
-        frame = torch.arange(b, device=points.device).repeat_interleave(n)
-        return candidate & _lookup(points.reshape(3, -1), frame, padded, rig).reshape(b, n)
-    out = torch.zeros_like(candidate)
-    sel = candidate.flatten().nonzero()[:, 0]  # (M,)
-    out.view(-1)[sel] = _lookup(points.reshape(3, -1).index_select(1, sel), sel // n, padded, rig)
-    return out
 
 
 _EMPTY, _FULL, _UNSURE = 0, 1, 2

@@ -16,7 +16,7 @@ from torch import Tensor
 from limbtorch._check import check_floating, check_same_device, check_shape
 from limbtorch.cameras import CameraRig
 
-__all__ = ["Crops", "extract_crops", "to_float_images", "crop_vectors"]
+__all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images"]
 
 _GREY_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma, as cv2.cvtColor(RGB2GRAY)
 _FLAT_EPS = 1e-6  # a crop whose range is below this is flat: it normalises to zeros
@@ -67,6 +67,50 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
         Bhatia, Sigal, Isard, Black. 3D Human Limb Detection using Space Carving and Multi-view Eigen Models.
         CVPR Workshops 2004, Sec. 3 (multi-view composite images).
     """
+    extent, (h, w) = _check(images, rig, points, extent_m, size_px)
+    b, v, c = images.shape[:3]
+    values, valid = _sample(images, rig, points.to(rig.dtype), extent, (h, w), points.shape[1])
+    return Crops(values.permute(1, 2, 0, 3).reshape(b, -1, v, c, h, w), valid.permute(0, 2, 1))
+
+
+def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
+                 size_px: tuple[int, int], *, chunk_points: int = 256) -> tuple[Tensor, Tensor]:
+    """Multi-view vectors of many points (``extract_crops(...).vectors()``), sampled in chunks of points.
+
+    Args:
+        images: (B, V, C, H, W) float images in [0, 1].
+        rig: the V cameras.
+        points: (B, N, 3) world frame, metres.
+        extent_m: (height_m, width_m) crop extent, or (N, 2) one per point.
+        size_px: (h, w) samples per crop.
+        chunk_points: points per sampling call (its sample grid, B * chunk * V * h * w * 2 floats, should stay
+            in cache).
+
+    Returns:
+        vectors: (B, N, D) with D = V * C * h * w; all_valid: (B, N) bool, inside every view.
+    """
+    views, valid = crop_views(images, rig, points, extent_m, size_px, chunk_points=chunk_points)
+    return views.permute(1, 2, 0, 3).flatten(2), valid
+
+
+def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
+               size_px: tuple[int, int], *, chunk_points: int = 256) -> tuple[Tensor, Tensor]:
+    """``crop_vectors`` stored view by view, the layout the eigen scorer reads without a transpose.
+
+    Returns:
+        views: (V, B, N, C * h * w): ``views[:, b, n].flatten()`` is the vector of point n;
+        all_valid: (B, N) bool, inside every view.
+    """
+    extent, size = _check(images, rig, points, extent_m, size_px)
+    if not isinstance(chunk_points, int) or chunk_points < 1:
+        raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
+    views, valid = _sample(images, rig, points.to(rig.dtype), extent, size, chunk_points)
+    return views, valid.all(1)
+
+
+def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
+           size_px: tuple[int, int]) -> tuple[Tensor, tuple[int, int]]:
+    """Validate the crop arguments; the extent as a (2,) or (N, 2) tensor in the rig's dtype, and (h, w)."""
     dims: dict[str, int] = {"V": rig.num_views}
     check_shape(images, "B V C H W", "images", dims)
     check_shape(points, "B N 3", "points", dims)
@@ -84,10 +128,12 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
         raise ValueError(f"extent_m: expected positive (height_m, width_m), got {extent_m}")
     if h < 2 or w < 2:
         raise ValueError(f"size_px: expected (h, w) of at least 2 samples each, got {size_px}")
-    return _sample(images, rig, points.to(rig.dtype), extent, (h, w))
+    return extent, (h, w)
 
 
-def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int]) -> Crops:
+def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
+            chunk: int) -> tuple[Tensor, Tensor]:
+    """Normalised crops (V, B, N, C * h * w) and validity (B, V, N); ``chunk`` points per grid_sample call."""
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
@@ -95,47 +141,30 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
     focal = torch.stack([rig.K[:, 0, 0], rig.K[:, 1, 1]], -1)  # (V, 2) fx, fy
     half = extent_m.flip(-1) / 2  # (2,) or (N, 2) half width, half height, metres
     size = pixels.new_tensor([W, H])
-    # Centre and half-size of each crop in grid_sample's normalised coordinates (align_corners=False), then
-    # the per-sample grid in the images' dtype: the large (B, V, N, h, w, 2) tensor is built once, cheaply.
+    # Centre and half-size of each crop in grid_sample's normalised coordinates (align_corners=False). The
+    # sample grid is affine in them: (u, v) of sample j = (cu + ru su_j, cv + rv sv_j), built chunk by chunk
+    # (so it stays in cache) as one (n, 4) x (4, h*w*2) product that writes grid_sample's interleaved layout.
     centre = ((pixels + 0.5) / size * 2 - 1).to(images.dtype)  # (B, V, N, 2)
     radius = (half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None] / size * 2).to(images.dtype)
+    coeffs = torch.stack([radius[..., 0], centre[..., 0], radius[..., 1], centre[..., 1]], -1)  # (B, V, N, 4)
     steps_u = torch.linspace(-1.0, 1.0, w, dtype=images.dtype, device=images.device) * (w - 1) / w
     steps_v = torch.linspace(-1.0, 1.0, h, dtype=images.dtype, device=images.device) * (h - 1) / h
-    offset = torch.stack(torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]), -1)  # (h, w, 2)
-    grid = torch.addcmul(centre[..., None, None, :], radius[..., None, None, :], offset)  # (B, V, N, h, w, 2)
-    sampled = F.grid_sample(images.reshape(b * v, c, H, W), grid.reshape(b * v, n * h, w, 2),
-                            mode="bilinear", padding_mode="border", align_corners=False)  # (B*V, C, N*h, w)
-    crops = sampled.reshape(b, v, c, n, h, w).permute(0, 3, 1, 2, 4, 5)  # (B, N, V, C, h, w)
-    lo = crops.amin(dim=(-3, -2, -1), keepdim=True)  # (B, N, V, 1, 1, 1)
-    span = crops.amax(dim=(-3, -2, -1), keepdim=True) - lo
-    scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
-    return Crops((crops - lo) * scale, valid.permute(0, 2, 1))  # a flat crop normalises to zeros
+    su, sv = (s.reshape(-1) for s in torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]))  # (h*w,)
+    zero, one = torch.zeros_like(su), torch.ones_like(su)
+    basis = torch.stack([torch.stack([su, zero], -1), torch.stack([one, zero], -1), torch.stack([zero, sv], -1),
+                         torch.stack([zero, one], -1)]).reshape(4, h * w * 2)  # rows: ru, cu, rv, cv
+    flat_images = images.reshape(b * v, c, H, W)
+    out = images.new_empty(v, b, n, c * h * w)
+    for s in range(0, n, chunk):  # cache-sized chunks
+        e = min(s + chunk, n)
+        grid = (coeffs[:, :, s:e].reshape(-1, 4) @ basis).reshape(b * v, (e - s) * h, w, 2)
+        sampled = F.grid_sample(flat_images, grid, mode="bilinear",
+                                padding_mode="border", align_corners=False)  # (B*V, C, n*h, w)
+        crops = sampled.reshape(b, v, c, e - s, h * w).transpose(2, 3).reshape(b, v, e - s, -1)  # (B, V, n, C*h*w)
+        lo = crops.amin(-1, keepdim=True)
+        span = crops.amax(-1, keepdim=True) - lo
+        scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
+        out[:, :, s:e] = ((crops - lo) * scale).transpose(0, 1)  # a flat crop normalises to zeros
+    return out, valid
 
 
-def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-                 size_px: tuple[int, int], *, chunk_points: int = 4096) -> tuple[Tensor, Tensor]:
-    """Multi-view vectors of many points, in chunks of ``chunk_points`` to bound memory.
-
-    Args:
-        images: (B, V, C, H, W) float images in [0, 1].
-        rig: the V cameras.
-        points: (B, N, 3) world frame, metres.
-        extent_m: (height_m, width_m) crop extent, or (N, 2) one per point.
-        size_px: (h, w) samples per crop.
-        chunk_points: points per sampling call (memory: B * chunk * V * C * h * w floats).
-
-    Returns:
-        vectors: (B, N, D) with D = V * C * h * w; all_valid: (B, N) bool, inside every view.
-    """
-    vectors, valid = [], []
-    for start in range(0, points.shape[1], chunk_points):
-        stop = start + chunk_points
-        extent = extent_m[start:stop] if isinstance(extent_m, Tensor) else extent_m
-        crops = extract_crops(images, rig, points[:, start:stop], extent, size_px)
-        vectors.append(crops.vectors())
-        valid.append(crops.valid.all(-1))
-    if not vectors:
-        d = rig.num_views * images.shape[2] * size_px[0] * size_px[1]
-        return images.new_zeros(points.shape[0], 0, d), torch.zeros(points.shape[0], 0, dtype=torch.bool,
-                                                                     device=points.device)
-    return torch.cat(vectors, 1), torch.cat(valid, 1)

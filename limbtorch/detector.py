@@ -19,8 +19,8 @@ from torch import Tensor
 from limbtorch._check import check_shape, check_tensor
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
-from limbtorch.carving import RayTable, ray_table, sample_candidates
-from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.carving import RayTable, _search_compact, _steps_to_cover, ray_table
+from limbtorch.crops import crop_vectors, crop_views, to_float_images
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.pose import PoseTable, nearest_pose
 from limbtorch.proposals import Proposals
@@ -53,7 +53,7 @@ class DetectorConfig:
         background_fit_frames: background frames (evenly spread) the silhouette model is fitted on by EM.
         fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
         frames_per_batch: frames processed together (memory: frames x limbs x n_rays x steps crops).
-        chunk_points: points per crop-sampling call (memory bound within a batch).
+        chunk_points: points per crop-sampling call (its sample grid should stay in cache; results do not depend on it).
         seed: seed of the generator used by ``fit`` and, by default, by ``propose``.
     """
 
@@ -74,7 +74,7 @@ class DetectorConfig:
     background_fit_frames: int = 30
     fg_prior: float = 0.5
     frames_per_batch: int = 4
-    chunk_points: int = 16384
+    chunk_points: int = 256
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -218,9 +218,7 @@ class Detector:
         images = to_float_images(frames, grey=self.config.grey)  # (B, V, C, H, W)
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
-        cand = sample_candidates(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m, gen,
-                                 rays=self._ray_table())
-        points, valid = pick_valid(cand.points, cand.valid, self.config.max_candidates, gen)  # (B, L, N, 3)
+        points, valid = self._candidates(masks, gen)  # (B, L, N, 3), (B, L, N)
         scores, _ = self._score_points(images, points, valid)  # (B, L, N)
         k = min(self.config.top_k, scores.shape[-1])
         top, idx = scores.topk(k, dim=-1)  # (B, L, K)
@@ -229,6 +227,16 @@ class Detector:
             points, top = self._refine(images, points, top)
         return self._with_pose(images, points, top)
 
+    def _candidates(self, masks: Tensor, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+        """The carving search, then a uniform random subset of at most ``max_candidates`` of its valid points per
+        frame and limb: points (B, L, N, 3) and valid (B, L, N), the valid ones first (N = max_candidates)."""
+        index, found = _search_compact(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m,
+                                       gen, self._ray_table())
+        b, n_limbs = masks.shape[0], len(self.limbs)
+        per_group = self.config.n_rays * _steps_to_cover(self.models.boxes, self.config.step_m)
+        return pick_compact(torch.div(index, per_group, rounding_mode="floor"), found, b * n_limbs,
+                            self.config.max_candidates, gen, shape=(b, n_limbs))
+
     def _ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, computed once per detector (the search reuses them)."""
         if self._rays is None:
@@ -236,15 +244,15 @@ class Detector:
         return self._rays
 
     def _score_points(self, images: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-        """Log ratios (B, L, N) (-inf where not valid) and crop vectors (B, L, N, D) of candidate points."""
+        """Log ratios (B, L, N) (-inf where not valid) and crop vectors (V, B, L, N, D / V) of candidate points."""
         b, n_limbs, n = valid.shape
         extents = self.models.extents.repeat_interleave(n, 0)  # (L*N, 2)
-        vectors, inside = crop_vectors(images, self.rig, points.reshape(b, n_limbs * n, 3), extents,
-                                       self.config.crop_size_px, chunk_points=self.config.chunk_points)
-        vectors = vectors.reshape(b, n_limbs, n, -1)  # (B, L, N, D)
-        ratio = self.models.ratio.log_ratio(vectors)  # (B, L, N)
+        views, inside = crop_views(images, self.rig, points.reshape(b, n_limbs * n, 3), extents,
+                                   self.config.crop_size_px, chunk_points=self.config.chunk_points)
+        views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
+        ratio = self.models.ratio.log_ratio_views(views)  # (B, L, N)
         ok = valid & inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
-        return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), vectors
+        return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), views
 
     def _refine(self, images: Tensor, points: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
         """Best of a 3x3x3 grid of offsets (step/3 apart) around each of the first ``refine_top`` points."""
@@ -265,7 +273,8 @@ class Detector:
 
     def _with_pose(self, images: Tensor, points: Tensor, scores: Tensor) -> Proposals:
         """Proposals of scored points: nearest training pose per point, per limb."""
-        _, vectors = self._score_points(images, points, torch.isfinite(scores))  # (B, L, K, D)
+        _, views = self._score_points(images, points, torch.isfinite(scores))  # (V, B, L, K, D / V)
+        vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
         valid = torch.isfinite(scores)
         axes, rotations, positions, index = [], [], [], []
         for i, (model, table) in enumerate(zip(self.models.appearance, self.models.poses, strict=True)):
@@ -357,6 +366,33 @@ def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator
     keys = torch.rand(valid.shape, generator=generator, device=valid.device).masked_fill(~valid, -1.0)
     top, idx = keys.topk(min(k, keys.shape[-1]), dim=-1)  # (B, L, k')
     return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
+
+
+def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator: torch.Generator, *,
+                 shape: tuple[int, ...] | None = None) -> tuple[Tensor, Tensor]:
+    """``pick_valid`` for candidates given as a list: a uniform random subset of at most ``k`` points per group.
+
+    Args:
+        group: (M,) int64 group of each point, in [0, n_groups); points: (M, 3).
+        n_groups: G; k: subset size per group.
+        generator: source of the random keys (on the points' device).
+        shape: optional shape to give the G groups (e.g. (B, L)).
+
+    Returns:
+        points (*shape, k, 3) and valid (*shape, k), the valid ones first.
+    """
+    key = torch.rand(group.shape, generator=generator, device=group.device, dtype=torch.float64) + group
+    order = key.argsort()  # by group, then at random within the group
+    group = group[order]
+    counts = torch.bincount(group, minlength=n_groups)  # (G,)
+    rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]
+    keep = rank < k
+    out = points.new_zeros(n_groups, k, 3)
+    valid = torch.zeros(n_groups, k, dtype=torch.bool, device=points.device)
+    out[group[keep], rank[keep]] = points[order[keep]]
+    valid[group[keep], rank[keep]] = True
+    shape = (n_groups,) if shape is None else shape
+    return out.reshape(*shape, k, 3), valid.reshape(*shape, k)
 
 
 def _generator(seed: int, device: torch.device) -> torch.Generator:

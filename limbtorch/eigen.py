@@ -227,9 +227,29 @@ class RatioBank:
     def log_ratio(self, x: Tensor) -> Tensor:
         """(*, L, N) log P(x | limb l) - log P(x | background l) of (*, L, N, D) vectors."""
         check_shape(x, f"* {self.weights.shape[0]} N {self.weights.shape[1]}", "x")
-        proj = torch.einsum("...lnd,ldm->...lnm", x, self.weights) + self.offsets[:, None, :]  # (*, L, N, M+2)
+        return self.log_ratio_views(x[None])
+
+    def log_ratio_views(self, views: Tensor) -> Tensor:
+        """``log_ratio`` of vectors stored in P blocks (the views of ``crops.crop_views``), (P, *, L, N, D / P):
+        block p holds entries [p D / P, (p + 1) D / P) of every vector. One matmul per block, no transpose."""
+        n_limbs, d, m = self.weights.shape
+        check_shape(views, f"P * {n_limbs} N _", "views")
+        p = views.shape[0]
+        if p * views.shape[-1] != d:
+            raise ValueError(f"views: expected blocks of D / P = {d} / {p} entries, got {views.shape[-1]}")
+        lead, n = views.shape[1:-3], views.shape[-2]
+        batch = math.prod(lead) * n_limbs
+        weights = self.weights.view(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
+        proj = views.new_empty(*lead, n_limbs, n, m)
+        proj.copy_(self.offsets[:, None, :].expand_as(proj))
+        proj = proj.view(batch, n, m)  # (*L, N, M + 2)
+        norm2 = views.new_zeros(batch, n)
+        for i in range(p):  # accumulate block by block inside the matmul
+            block = views[i].reshape(batch, n, -1)
+            proj.baddbmm_(block, weights[:, i])
+            norm2.add_(torch.linalg.vector_norm(block, dim=-1).square_())
+        proj, norm2 = proj.reshape(*lead, n_limbs, n, m), norm2.reshape(*lead, n_limbs, n)
         y2 = proj[..., :-2].square()  # (*, L, N, M1 + M2)
-        norm2 = x.square().sum(-1)  # (*, L, N)
         centred2 = norm2[..., None] - 2 * proj[..., -2:]  # (*, L, N, 2) ||x - mu||^2 of both models
         m1 = self.m1
         difs = torch.stack([(y2[..., :m1] * self.inv_eigenvalues[:, None, :m1]).sum(-1),

@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from limbtorch.cameras import CameraRig, look_at
@@ -121,6 +121,8 @@ def test_ray_box_broadcasts_and_matches_face_reference(dtype: torch.dtype, devic
 coord = st.floats(-3, 3, allow_nan=False, width=64)
 
 
+@example(o=(1.0, 0.0, 0.0), d=(-2.2e-311, 0.0, 0.0), lo=(0.0, 0.0, 0.0), ext=(0.0, 0.0, 0.0),
+         zero=(False, False, False))  # a subnormal component: its reciprocal overflows (found by hypothesis)
 @settings(max_examples=300, deadline=None)
 @given(o=st.tuples(coord, coord, coord), d=st.tuples(coord, coord, coord),
        lo=st.tuples(coord, coord, coord), ext=st.tuples(*[st.floats(0, 2, width=64)] * 3),
@@ -172,15 +174,21 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
     assert_close(cand.points.cpu()[both], points[both], atol=1e-9 if dtype == torch.float64 else 1e-4, rtol=0)
 
 
-def test_accelerator_path_gives_the_same_candidates_and_hull(monkeypatch: pytest.MonkeyPatch) -> None:
-    # The CPU path compacts candidates (host syncs); accelerators evaluate every point. Same results.
+def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Rays are walked in chunks (in order for the padded layout, by segment length for the compact search the
+    # detector uses); neither the chunk size nor the order changes the candidates.
     import limbtorch.carving as carving
 
     masks, rig, boxes = make_scene(frames=2)
     a = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
-    monkeypatch.setattr(carving, "_COMPACT_ON_CPU", False)
+    monkeypatch.setattr(carving, "_CHUNK_RAY_POINTS", 37)
     b = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
     assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points) and a.valid.any()
+    n_steps = a.valid.shape[-1] // 60
+    index, points = carving._ray_search(masks, rig, boxes, 60, 0.05, n_steps, torch.Generator().manual_seed(1), None)
+    order = index.argsort()
+    assert torch.equal(index[order], a.valid.flatten().nonzero()[:, 0])
+    assert torch.equal(points[order], a.points.reshape(-1, 3)[a.valid.flatten()])
 
 
 def test_sample_candidates_table_equals_direct_rays() -> None:

@@ -12,7 +12,7 @@ from safetensors.torch import load_file, save_file
 import limbtorch as lt
 import limbtorch.carving
 import limbtorch.crops
-from limbtorch.detector import pick_valid
+from limbtorch.detector import pick_compact, pick_valid
 
 _FRAMES, _TRAIN = 36, 30
 
@@ -157,6 +157,22 @@ def test_pick_valid_keeps_valid_first():
     p, v = pick_valid(points, valid, 6, g)
     assert v.tolist() == [[[True] * 4 + [False] * 2]]
     assert sorted(p[0, 0, :4, 0].tolist()) == [3.0, 9.0, 12.0, 27.0]
+
+
+def test_pick_compact_takes_a_uniform_subset_per_group():
+    g = torch.Generator().manual_seed(0)
+    group = torch.tensor([2, 0, 2, 2, 0, 2, 2])  # group 1 has none, group 2 more than k
+    points = torch.arange(21, dtype=torch.float64).reshape(7, 3)
+    p, v = pick_compact(group, points, 3, 4, g, shape=(1, 3))
+    assert p.shape == (1, 3, 4, 3) and v.tolist() == [[[True, True, False, False], [False] * 4, [True] * 4]]
+    assert sorted(p[0, 0, :2, 0].tolist()) == [3.0, 12.0] and (p[0, 1] == 0).all()
+    assert set(p[0, 2, :, 0].tolist()) <= {0.0, 6.0, 9.0, 15.0, 18.0}
+    # Uniform: over many draws each of the five points of group 2 is kept 4/5 of the time.
+    kept = torch.zeros(7)
+    for _ in range(2000):
+        p, _ = pick_compact(group, points, 3, 4, g)
+        kept += torch.isin(points[:, 0], p[2, :, 0]).double()
+    assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()
 
 
 def test_batched_scores_equal_candidate_loop(capture, detector):
