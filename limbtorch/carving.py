@@ -28,7 +28,7 @@ __all__ = ["Candidates", "Hull", "RayTable", "ray_box_intersect", "ray_table", "
            "visual_hull"]
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
-_CHUNK_RAY_POINTS = 1 << 14  # ray steps per chunk of the ray sampler (x V views in cache)
+_CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler
 _RAY_TABLE_CHUNK = 1 << 16  # pixels back-projected at a time by ray_table
 
 
@@ -258,40 +258,26 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
                     gen: torch.Generator, table: RayTable | None) -> Candidates:
     """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
     b, n_limbs = masks.shape[0], boxes.shape[0]
-    points = torch.zeros(b * n_limbs * n_rays, n_steps, 3, dtype=rig.dtype, device=rig.device)
-    valid = torch.zeros(b * n_limbs * n_rays, n_steps, dtype=torch.bool, device=rig.device)
-    for rays, pts, ok in _ray_chunks(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, by_length=False):
-        points[rays] = torch.where(ok[..., None], pts, 0.0)
-        valid[rays] = ok
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
+    points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
+    valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
+    points[index] = found
+    valid[index] = True
     return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
 
 
 def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
                 gen: torch.Generator, table: RayTable | None) -> tuple[Tensor, Tensor]:
-    """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads): flat indices (M,) into
-    (B * L, R * S), in no particular order, and their points (M, 3). Rays are walked by segment length, so
-    long boxes cost only the steps their segments hold."""
-    index, points = [], []
-    for rays, pts, ok in _ray_chunks(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, by_length=True):
-        ray, step = ok.nonzero().unbind(1)
-        index.append(rays[ray] * n_steps + step)  # type: ignore[index]
-        points.append(pts[ray, step])
-    if not index:
-        return torch.zeros(0, dtype=torch.int64, device=rig.device), torch.zeros(0, 3, dtype=rig.dtype,
-                                                                               device=rig.device)
-    return torch.cat(index), torch.cat(points)
+    """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
+    Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
+    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only
+    the steps inside a conservative bound of the frame's visual hull are made (``_hull_bounds``: no step
+    outside it can be foreground in every view), rays in chunks of similar length that stay in cache, and
+    each step is tested a view at a time on the survivors of the views before.
 
-def _ray_chunks(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                gen: torch.Generator, table: RayTable | None, *, by_length: bool
-                ) -> Iterator[tuple[slice | Tensor, Tensor, Tensor]]:
-    """The ray sampler in chunks of rays whose steps fit in cache.
-
-    Draws the rays of every frame and limb, clips them to the limb boxes and yields, chunk by chunk, ray ids
-    (Rc,) into (B * L * R), the points of their first Sc steps (Rc, Sc, 3) (offsets 0, +1, -1, +2, ... times
-    ``step_m`` from the segment midpoint) and whether each is on the segment and foreground in every view
-    (Rc, Sc). Sc covers the longest segment of the chunk (at most S = ``n_steps``); ``by_length`` sorts the rays
-    by segment length first, so chunks waste few steps beyond the segments (rays in order otherwise).
+    Returns:
+        index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
     """
     b, v, h, w = masks.shape
     n_limbs = boxes.shape[0]
@@ -306,36 +292,49 @@ def _ray_chunks(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
         dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
     origins = rig.centers[view]  # (B, L, R, 3)
     t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
-    # Step s (offset 0, +1, -1, +2, ...) can lie on the segment only for s < 1 + 2 floor(half / step); one more
-    # on each side absorbs rounding, the exact test decides.
-    half_steps = ((t_far - t_near) / (2 * step_m)).floor().clamp_max(n_steps).long()
-    count = torch.where(ok & hit, (3 + 2 * half_steps).clamp_max(n_steps), 0).flatten()  # (B*L*R,)
+    mid = 0.5 * (t_near + t_far)
+    hull, nonempty = _hull_bounds(masks, rig, boxes, step_m)  # (B, 2, 3), (B,)
+    clipped = torch.stack([torch.maximum(boxes[:, 0], hull[:, None, 0]), torch.minimum(boxes[:, 1], hull[:, None, 1])],
+                          2)  # (B, L, 2, 3)
+    t_lo, t_hi, inside = ray_box_intersect(origins, dirs, clipped[:, :, None])  # (B, L, R)
+    # The offsets k whose points can lie in the clipped segment (one more each side absorbs rounding; the
+    # exact tests decide), within the S steps: s = 2k - 1 (k > 0) or -2k (k <= 0) below S.
+    k_lo = torch.maximum(((t_lo - mid) / step_m).ceil() - 1, mid.new_tensor(-((n_steps - 1) // 2))).long()
+    k_hi = torch.minimum(((t_hi - mid) / step_m).floor() + 1, mid.new_tensor(n_steps // 2)).long()
+    live = ok & hit & inside & nonempty[:, None, None]
+    count = torch.where(live, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
-    k = torch.arange(n_steps, device=rig.device)
-    offsets = torch.where(k % 2 == 1, (k + 1) // 2, -(k // 2)).to(rig.dtype) * step_m  # (S,)
     padded = _padded(masks)
     flat, per_frame = padded.reshape(-1), padded[0].numel()
     origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-    mid, t_near, t_far = (0.5 * (t_near + t_far)).flatten(), t_near.flatten(), t_far.flatten()
-    for rays, width in _chunks(count, n_steps, by_length):
-        t = mid[rays, None] + offsets[:width]  # (Rc, Sc)
-        inseg = (t >= t_near[rays, None]) & (t <= t_far[rays, None])
+    mid, t_near, t_far, k_lo = mid.flatten(), t_near.flatten(), t_far.flatten(), k_lo.flatten()
+    index, points = [], []
+    for rays, width in _chunks(count):
+        k = k_lo[rays, None] + torch.arange(width, device=rig.device)  # (Rc, Sc)
+        t = mid[rays, None] + k.to(rig.dtype) * step_m
+        made = (k < (k_lo + count)[rays, None]) & (t >= t_near[rays, None]) & (t <= t_far[rays, None])
         o, d = origins[rays].t()[..., None], dirs[rays].t()[..., None]  # (3, Rc, 1)
         pts = torch.addcmul(o, t, d).reshape(3, -1)  # (3, Rc*Sc)
-        idx, fine = _pixel_index_soa(pts, padded, rig)  # (V, Rc*Sc)
-        offset = (frame[rays] * per_frame)[:, None].expand(-1, width).reshape(1, -1)
-        fg = (torch.take(flat, idx + offset) & fine).view(torch.uint8).amin(0).bool().view(t.shape)
-        yield rays, pts.t().reshape(-1, width, 3), inseg & fg
+        alive = made.flatten().nonzero()[:, 0]
+        sub = pts.index_select(1, alive)
+        offset = (frame[rays] * per_frame).repeat_interleave(width).index_select(0, alive)
+        for view_i in range(v):  # most points fail in the first views: test only the survivors
+            idx, fine = _pixel_index_soa(sub, padded, rig, view_i)  # (1, m)
+            keep = (torch.take(flat, idx[0] + offset) & fine[0]).nonzero()[:, 0]
+            alive, sub, offset = alive.index_select(0, keep), sub.index_select(1, keep), offset.index_select(0, keep)
+        kk = k.flatten().index_select(0, alive)
+        step = torch.where(kk > 0, 2 * kk - 1, -2 * kk)
+        ray = rays.index_select(0, torch.div(alive, width, rounding_mode="floor"))
+        index.append(ray * n_steps + step)
+        points.append(sub.t())
+    if not index:
+        return torch.zeros(0, dtype=torch.int64, device=rig.device), origins.new_zeros(0, 3)
+    return torch.cat(index), torch.cat(points)
 
 
-def _chunks(count: Tensor, n_steps: int, by_length: bool) -> Iterator[tuple[slice | Tensor, int]]:
-    """Chunks of rays of about ``_CHUNK_RAY_POINTS`` steps: (rays, Sc) with rays a slice in order, or (by length)
-    an index tensor of rays sorted by their step count ``count`` (R,), rays of no steps left out."""
-    if not by_length:
-        per = max(1, _CHUNK_RAY_POINTS // n_steps)
-        for start in range(0, count.numel(), per):
-            yield slice(start, start + per), n_steps
-        return
+def _chunks(count: Tensor) -> Iterator[tuple[Tensor, int]]:
+    """Rays (an index tensor) sorted by their step count ``count`` (R,), in chunks of about
+    ``_CHUNK_RAY_POINTS`` steps, with the steps Sc of the chunk's longest; rays of no steps are left out."""
     order = count.argsort(descending=True)
     widths = count[order].tolist()
     start = 0
@@ -343,6 +342,28 @@ def _chunks(count: Tensor, n_steps: int, by_length: bool) -> Iterator[tuple[slic
         n = max(1, _CHUNK_RAY_POINTS // widths[start])
         yield order[start:start + n], widths[start]
         start += n
+
+
+def _hull_bounds(masks: Tensor, rig: CameraRig, boxes: Tensor, step_m: float) -> tuple[Tensor, Tensor]:
+    """Per frame, a box (B, 2, 3) that holds every point of the union of ``boxes`` that is foreground in every
+    view, and whether there can be any (B,): the cells ``_settle`` leaves full or open (cells of about two
+    steps, at least 1/64 of the union), grown by one cell."""
+    union = torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)])  # (2, 3)
+    extent = union[1] - union[0]
+    cell = max(2 * step_m, float(extent.max()) / 64, 1e-6)
+    sizes = [max(1, math.ceil(float(e) / cell - 1e-6)) for e in extent]
+    state, ijk, pending = _settle(masks, rig, union[0], sizes, cell, 8, whole=True)  # (B, X*Y*Z), (n, 3), (B, n)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(s, device=rig.device) for s in sizes], indexing="ij"),
+                       -1).reshape(-1, 3)  # (X*Y*Z, 3)
+    cells = torch.cat([grid, ijk]).to(rig.dtype)  # every cell, then the open ones
+    keep = torch.cat([state == _FULL, pending], 1)  # (B, X*Y*Z + n)
+    inf = torch.tensor(math.inf, dtype=rig.dtype, device=rig.device)
+    lo = torch.where(keep[..., None], cells, inf).amin(1)  # (B, 3) cell indices
+    hi = torch.where(keep[..., None], cells, -inf).amax(1)
+    nonempty = keep.any(1)
+    lo = torch.where(nonempty[:, None], union[0] + (lo - 1) * cell, union[0])
+    hi = torch.where(nonempty[:, None], union[0] + (hi + 2) * cell, union[0])
+    return torch.stack([lo, hi], 1), nonempty
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -40,12 +40,17 @@ class Crops:
 
 def to_float_images(frames: Tensor, *, grey: bool = True) -> Tensor:
     """uint8 or float frames (*, 3, H, W) -> float32 images in [0, 1], (*, 1, H, W) grey or (*, 3, H, W)."""
-    images = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames
-    check_floating(images, "frames")
-    if grey and images.shape[-3] == 3:
-        w = images.new_tensor(_GREY_WEIGHTS)
-        images = torch.einsum("...chw,c->...hw", images, w)[..., None, :, :]
-    return images
+    if frames.dtype == torch.uint8:
+        if grey and frames.shape[-3] == 3:  # luma straight from the bytes: one pass, no float RGB copy
+            r, g, b = frames.unbind(-3)
+            w = [frames.new_tensor(c / 255.0, dtype=torch.float32) for c in _GREY_WEIGHTS]
+            return torch.addcmul(torch.addcmul(r * w[0], g, w[1]), b, w[2])[..., None, :, :]
+        return frames.float() / 255.0
+    check_floating(frames, "frames")
+    if grey and frames.shape[-3] == 3:
+        w = frames.new_tensor(_GREY_WEIGHTS)
+        return torch.einsum("...chw,c->...hw", frames, w)[..., None, :, :]
+    return frames
 
 
 def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,

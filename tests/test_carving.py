@@ -145,7 +145,8 @@ def test_ray_box_fuzz(o, d, lo, ext, zero) -> None:
     mid = [o[a] + 0.5 * (rn + rf) * d[a] for a in range(3)]
     robust = rh and rf - rn > 1e-6 and all(box[0, a] + 1e-6 < mid[a] < box[1, a] - 1e-6 for a in range(3))
     if robust:  # a hit through the interior (not grazing a face or an edge) must be found
-        assert bool(hit) and abs(float(t_near) - rn) < 1e-6 and abs(float(t_far) - rf) < 1e-6
+        tol = 1e-6 * max(1.0, abs(rf))  # relative for huge t (a near-zero direction component)
+        assert bool(hit) and abs(float(t_near) - rn) < tol and abs(float(t_far) - rf) < tol
 
 
 def test_ray_box_errors() -> None:
