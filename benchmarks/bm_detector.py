@@ -1,8 +1,9 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
 candidates per limb; the metric reports how many), against a naive reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
-machine's ceiling that two stages reach: crop sampling against a bare ``grid_sample`` of the same size, and
-eigen scoring (its matmul FLOPs) against a bare batched matmul of the same size.
+machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
+(``crop_views``) against a bare ``grid_sample`` of the same size, and eigen scoring
+(``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import torch.nn.functional as F
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Case, Metric
-from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.crops import crop_views, to_float_images
 from tests.reference_detector import score_candidates_loop
 
 __all__ = ["cases"]
@@ -52,6 +53,18 @@ def _counts(det, frames) -> dict[str, float | str]:
     return out
 
 
+def _local_grid(batch: int, crops: int, size: tuple[int, int]) -> torch.Tensor:
+    """A grid_sample grid (batch, crops * h, w, 2) of h x w lattices around random centres, 1-3 px apart at
+    640 x 480: the access pattern of the crops (a uniform random grid would measure cache misses instead)."""
+    h, w = size
+    g = torch.Generator().manual_seed(0)
+    centre = torch.rand(batch, crops, 1, 1, 2, generator=g) * 1.8 - 0.9
+    spacing = (torch.rand(batch, crops, 1, 1, 1, generator=g) * 2 + 1) * 2 / 640
+    lattice = torch.stack(torch.meshgrid(torch.arange(w) - (w - 1) / 2, torch.arange(h) - (h - 1) / 2,
+                                         indexing="xy"), -1)  # (h, w, 2)
+    return (centre + spacing * lattice).reshape(batch, crops * h, w, 2)
+
+
 def _flops_scoring(det, n: int) -> float:
     """Multiply-adds x 2 of the scoring matmul: (L, N, D) x (L, D, M1 + M2 + 2)."""
     weights = det.models.ratio.weights
@@ -61,7 +74,7 @@ def _flops_scoring(det, n: int) -> float:
 def cases(quick: bool) -> list[Case | Metric]:
     """propose vs naive loop; crop and scoring stages vs bare kernels."""
     cap = capture(seed=0)
-    det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0")
+    det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
     frames = cap.frames([550])
     images, points, valid = _stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
@@ -69,18 +82,19 @@ def cases(quick: bool) -> list[Case | Metric]:
     flat = points.reshape(b, n_limbs * n, 3)
     h, w = det.config.crop_size_px
     views = det.rig.num_views
-    vectors, _ = crop_vectors(images, det.rig, flat, extents, (h, w), chunk_points=det.config.chunk_points)
-    vectors = vectors.reshape(b, n_limbs, n, -1)
+    crop_views_of_points, _ = crop_views(images, det.rig, flat, extents, (h, w), chunk_points=det.config.chunk_points)
+    blocks = crop_views_of_points.reshape(views, b, n_limbs, n, -1)  # (V, B, L, N, D / V), as propose scores
+    d = views * blocks.shape[-1]
     bare_input = images.reshape(b * views, *images.shape[2:])
-    bare_grid = torch.rand(b * views, n_limbs * n * h, w, 2) * 2 - 1
+    bare_grid = _local_grid(b * views, n_limbs * n, (h, w))
     m = det.models.ratio.weights.shape[2]
-    bare_a = torch.randn(n_limbs, n, vectors.shape[-1])
-    bare_b = torch.randn(n_limbs, vectors.shape[-1], m)
+    bare_a = torch.randn(n_limbs, n, d)
+    bare_b = torch.randn(n_limbs, d, m)
     limit = 64 if quick else None
     naive_items = n_limbs * (limit or n)
     samples = b * views * n_limbs * n * h * w
     params = {"views": views, "size": [480, 640], "limbs": n_limbs, "candidates_per_limb": n,
-              "crop_px": [h, w], "D": vectors.shape[-1]}
+              "crop_px": [h, w], "D": d}
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
@@ -88,12 +102,12 @@ def cases(quick: bool) -> list[Case | Metric]:
              {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1),
         Case(_GROUP, "bare_grid_sample", lambda: F.grid_sample(bare_input, bare_grid, align_corners=False),
              {"samples": samples}, items=samples, repeats=5),
-        Case(_GROUP, "crop_stage", lambda: crop_vectors(images, det.rig, flat, extents, (h, w),
-                                                        chunk_points=det.config.chunk_points),
+        Case(_GROUP, "crop_stage", lambda: crop_views(images, det.rig, flat, extents, (h, w),
+                                                      chunk_points=det.config.chunk_points),
              {"samples": samples}, reference="bare_grid_sample", items=samples, repeats=5),
         Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_a, bare_b), {"flops": _flops_scoring(det, n)},
              items=int(_flops_scoring(det, n)), repeats=5),
-        Case(_GROUP, "scoring_stage", lambda: det.models.ratio.log_ratio(vectors),
+        Case(_GROUP, "scoring_stage", lambda: det.models.ratio.log_ratio_views(blocks),
              {"flops": _flops_scoring(det, n)}, reference="bare_matmul", items=int(_flops_scoring(det, n)),
              repeats=5),
     ]

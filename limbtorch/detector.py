@@ -35,7 +35,9 @@ class DetectorConfig:
 
     Attributes:
         limbs: limb names to detect (``limbtorch.body.LIMB_NAMES``), the paper's seven by default.
-        crop_size_px: (h, w) samples of each view's crop (all limbs share it, so they score in one batch).
+        crop_size_px: (h, w) samples of each view's crop (all limbs share it, so they score in one batch). Crop
+            and scoring cost grow with h * w; on the built-in capture (12, 12) scored 2.25x the samples for
+            median errors 0.5-4 mm smaller (subject 0: 6-13 mm instead of 7-16 mm).
         crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
         grey: crops from luma (True) or RGB (False).
         explained_variance: share of variance the eigen models keep (the paper's 80 %).
@@ -58,7 +60,7 @@ class DetectorConfig:
     """
 
     limbs: tuple[str, ...] = PAPER_LIMB_NAMES
-    crop_size_px: tuple[int, int] = (12, 12)
+    crop_size_px: tuple[int, int] = (8, 8)
     crop_scale: float = 1.2
     grey: bool = True
     explained_variance: float = 0.8
