@@ -271,10 +271,9 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
-    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only
-    the steps inside a conservative bound of the frame's visual hull are made (``_hull_bounds``: no step
-    outside it can be foreground in every view), rays in chunks of similar length that stay in cache, and
-    each step is tested a view at a time on the survivors of the views before.
+    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only the
+    steps on each segment are made, rays in chunks of similar length that stay in cache, and each step is
+    tested a view at a time on the survivors of the views before (most fail in the first views).
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -293,36 +292,33 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     origins = rig.centers[view]  # (B, L, R, 3)
     t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
     mid = 0.5 * (t_near + t_far)
-    hull, nonempty = _hull_bounds(masks, rig, boxes, step_m)  # (B, 2, 3), (B,)
-    clipped = torch.stack([torch.maximum(boxes[:, 0], hull[:, None, 0]), torch.minimum(boxes[:, 1], hull[:, None, 1])],
-                          2)  # (B, L, 2, 3)
-    t_lo, t_hi, inside = ray_box_intersect(origins, dirs, clipped[:, :, None])  # (B, L, R)
-    # The offsets k whose points can lie in the clipped segment (one more each side absorbs rounding; the
-    # exact tests decide), within the S steps: s = 2k - 1 (k > 0) or -2k (k <= 0) below S.
-    k_lo = torch.maximum(((t_lo - mid) / step_m).ceil() - 1, mid.new_tensor(-((n_steps - 1) // 2))).long()
-    k_hi = torch.minimum(((t_hi - mid) / step_m).floor() + 1, mid.new_tensor(n_steps // 2)).long()
-    live = ok & hit & inside & nonempty[:, None, None]
-    count = torch.where(live, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
-    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
+    # The offsets k whose points can lie on the segment (one more each side absorbs rounding; the exact tests
+    # decide), within the S steps: s = 2k - 1 (k > 0) or -2k (k <= 0) below S.
+    k_lo = torch.maximum(((t_near - mid) / step_m).ceil() - 1, mid.new_tensor(-((n_steps - 1) // 2))).long()
+    k_hi = torch.minimum(((t_far - mid) / step_m).floor() + 1, mid.new_tensor(n_steps // 2)).long()
+    count = torch.where(ok & hit, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
+    # Per ray, as rows (structure of arrays, one gather per chunk): mid, t_near, t_far, first k, end k, o, d.
+    k_end = k_lo + count.view_as(k_lo)
+    per_ray = torch.cat([torch.stack([mid, t_near, t_far, k_lo.to(mid.dtype), k_end.to(mid.dtype)]),
+                         origins.permute(3, 0, 1, 2), dirs.permute(3, 0, 1, 2)]).reshape(11, -1)  # (11, B*L*R)
     padded = _padded(masks)
     flat, per_frame = padded.reshape(-1), padded[0].numel()
-    origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
-    mid, t_near, t_far, k_lo = mid.flatten(), t_near.flatten(), t_far.flatten(), k_lo.flatten()
+    frame_offset = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays) * per_frame  # (B*L*R,)
     index, points = [], []
     for rays, width in _chunks(count):
-        k = k_lo[rays, None] + torch.arange(width, device=rig.device)  # (Rc, Sc)
-        t = mid[rays, None] + k.to(rig.dtype) * step_m
-        made = (k < (k_lo + count)[rays, None]) & (t >= t_near[rays, None]) & (t <= t_far[rays, None])
-        o, d = origins[rays].t()[..., None], dirs[rays].t()[..., None]  # (3, Rc, 1)
-        pts = torch.addcmul(o, t, d).reshape(3, -1)  # (3, Rc*Sc)
+        mid_c, near, far, first, end, *od = per_ray.index_select(1, rays)[..., None]  # each (Rc, 1)
+        k = first + torch.arange(width, device=rig.device, dtype=mid.dtype)  # (Rc, Sc), small exact integers
+        t = mid_c + k * step_m
+        made = (k < end) & (t >= near) & (t <= far)
+        pts = torch.addcmul(torch.stack(od[:3]), t, torch.stack(od[3:])).reshape(3, -1)  # (3, Rc*Sc)
         alive = made.flatten().nonzero()[:, 0]
         sub = pts.index_select(1, alive)
-        offset = (frame[rays] * per_frame).repeat_interleave(width).index_select(0, alive)
+        offset = frame_offset.index_select(0, rays).repeat_interleave(width).index_select(0, alive)
         for view_i in range(v):  # most points fail in the first views: test only the survivors
             idx, fine = _pixel_index_soa(sub, padded, rig, view_i)  # (1, m)
             keep = (torch.take(flat, idx[0] + offset) & fine[0]).nonzero()[:, 0]
             alive, sub, offset = alive.index_select(0, keep), sub.index_select(1, keep), offset.index_select(0, keep)
-        kk = k.flatten().index_select(0, alive)
+        kk = k.flatten().index_select(0, alive).long()
         step = torch.where(kk > 0, 2 * kk - 1, -2 * kk)
         ray = rays.index_select(0, torch.div(alive, width, rounding_mode="floor"))
         index.append(ray * n_steps + step)
@@ -342,28 +338,6 @@ def _chunks(count: Tensor) -> Iterator[tuple[Tensor, int]]:
         n = max(1, _CHUNK_RAY_POINTS // widths[start])
         yield order[start:start + n], widths[start]
         start += n
-
-
-def _hull_bounds(masks: Tensor, rig: CameraRig, boxes: Tensor, step_m: float) -> tuple[Tensor, Tensor]:
-    """Per frame, a box (B, 2, 3) that holds every point of the union of ``boxes`` that is foreground in every
-    view, and whether there can be any (B,): the cells ``_settle`` leaves full or open (cells of about two
-    steps, at least 1/64 of the union), grown by one cell."""
-    union = torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)])  # (2, 3)
-    extent = union[1] - union[0]
-    cell = max(2 * step_m, float(extent.max()) / 64, 1e-6)
-    sizes = [max(1, math.ceil(float(e) / cell - 1e-6)) for e in extent]
-    state, ijk, pending = _settle(masks, rig, union[0], sizes, cell, 8, whole=True)  # (B, X*Y*Z), (n, 3), (B, n)
-    grid = torch.stack(torch.meshgrid(*[torch.arange(s, device=rig.device) for s in sizes], indexing="ij"),
-                       -1).reshape(-1, 3)  # (X*Y*Z, 3)
-    cells = torch.cat([grid, ijk]).to(rig.dtype)  # every cell, then the open ones
-    keep = torch.cat([state == _FULL, pending], 1)  # (B, X*Y*Z + n)
-    inf = torch.tensor(math.inf, dtype=rig.dtype, device=rig.device)
-    lo = torch.where(keep[..., None], cells, inf).amin(1)  # (B, 3) cell indices
-    hi = torch.where(keep[..., None], cells, -inf).amax(1)
-    nonempty = keep.any(1)
-    lo = torch.where(nonempty[:, None], union[0] + (lo - 1) * cell, union[0])
-    hi = torch.where(nonempty[:, None], union[0] + (hi + 2) * cell, union[0])
-    return torch.stack([lo, hi], 1), nonempty
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
