@@ -28,7 +28,8 @@ __all__ = ["Candidates", "Hull", "RayTable", "ray_box_intersect", "ray_table", "
            "visual_hull"]
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
-_CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler
+_CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler on the CPU (cache-sized)
+_ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
 _RAY_TABLE_CHUNK = 1 << 16  # pixels back-projected at a time by ray_table
 
 
@@ -159,7 +160,7 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
             raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
     lo, hi = boxes[..., 0, :], boxes[..., 1, :]
     inv = 1.0 / dirs
-    zero = ~torch.isfinite(inv)  # zero components, and subnormal ones whose reciprocal overflows: parallel
+    zero = (dirs == 0) | torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
     inv = torch.where(zero, torch.ones_like(inv), inv)
     t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3)
     inside = (origins >= lo) & (origins <= hi)  # a zero component: the slab is everything or nothing
@@ -241,17 +242,17 @@ def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
 
 
 def _search_compact(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
-                   generator: torch.Generator, rays: RayTable | None = None) -> tuple[Tensor, Tensor]:
+                    generator: torch.Generator, rays: RayTable | None = None) -> tuple[Tensor, Tensor]:
     """The valid candidates of ``sample_candidates(masks, rig, boxes, n_rays, step_m, generator, rays=rays)``,
     compact rather than padded (what the detector consumes; inputs are not checked again).
 
     Returns:
-        index (M,) int64 flat indices into (B * L, N) (N = R * S as in ``Candidates``), in no particular order,
-        and points (M, 3), metres.
+        group (M,) int64: frame * L + limb of each candidate, in no particular order, and points (M, 3), metres.
     """
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
-    return _ray_search(_own_pixels(masks, rig), rig, boxes, n_rays, step_m, _steps_to_cover(boxes, step_m),
-                       generator, rays)
+    n_steps = _steps_to_cover(boxes, step_m)
+    index, points = _ray_search(_own_pixels(masks, rig), rig, boxes, n_rays, step_m, n_steps, generator, rays)
+    return torch.div(index, n_rays * n_steps, rounding_mode="floor"), points
 
 
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
@@ -272,8 +273,10 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
     segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only the
-    steps on each segment are made, rays in chunks of similar length that stay in cache, and each step is
-    tested a view at a time on the survivors of the views before (most fail in the first views).
+    steps on each segment are made, rays in chunks of one source view and similar length that stay in cache,
+    and each step is tested a view at a time on the survivors of the views before (most fail in the first).
+    The ray's own view is not tested: a point on the ray of a foreground pixel, in front of that camera, projects
+    back onto that pixel (the ray table's rays reproject within 0.01 px).
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -299,22 +302,23 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     count = torch.where(ok & hit, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
     # Per ray, as rows (structure of arrays, one gather per chunk): mid, t_near, t_far, first k, end k, o, d.
     k_end = k_lo + count.view_as(k_lo)
-    per_ray = torch.cat([torch.stack([mid, t_near, t_far, k_lo.to(mid.dtype), k_end.to(mid.dtype)]),
-                         origins.permute(3, 0, 1, 2), dirs.permute(3, 0, 1, 2)]).reshape(11, -1)  # (11, B*L*R)
+    depth = (rig.R[view][..., 2, :] * dirs).sum(-1)  # (B, L, R) depth per unit t in the ray's own camera
+    per_ray = torch.cat([torch.stack([mid, t_near, t_far, k_lo.to(mid.dtype), k_end.to(mid.dtype), depth]),
+                         origins.permute(3, 0, 1, 2), dirs.permute(3, 0, 1, 2)]).reshape(12, -1)  # (12, B*L*R)
     padded = _padded(masks)
     flat, per_frame = padded.reshape(-1), padded[0].numel()
     frame_offset = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays) * per_frame  # (B*L*R,)
     index, points = [], []
-    for rays, width in _chunks(count):
-        mid_c, near, far, first, end, *od = per_ray.index_select(1, rays)[..., None]  # each (Rc, 1)
+    for rays, width, own in _chunks(count, view.flatten(), v):
+        mid_c, near, far, first, end, dz, *od = per_ray.index_select(1, rays)[..., None]  # each (Rc, 1)
         k = first + torch.arange(width, device=rig.device, dtype=mid.dtype)  # (Rc, Sc), small exact integers
         t = mid_c + k * step_m
-        made = (k < end) & (t >= near) & (t <= far)
+        made = (k < end) & (t >= near) & (t <= far) & (t * dz > _MIN_DEPTH_M)  # in front of the own camera
         pts = torch.addcmul(torch.stack(od[:3]), t, torch.stack(od[3:])).reshape(3, -1)  # (3, Rc*Sc)
         alive = made.flatten().nonzero()[:, 0]
         sub = pts.index_select(1, alive)
         offset = frame_offset.index_select(0, rays).repeat_interleave(width).index_select(0, alive)
-        for view_i in range(v):  # most points fail in the first views: test only the survivors
+        for view_i in (i for i in range(v) if i != own):  # most points fail early: test only the survivors
             idx, fine = _pixel_index_soa(sub, padded, rig, view_i)  # (1, m)
             keep = (torch.take(flat, idx[0] + offset) & fine[0]).nonzero()[:, 0]
             alive, sub, offset = alive.index_select(0, keep), sub.index_select(1, keep), offset.index_select(0, keep)
@@ -328,16 +332,22 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     return torch.cat(index), torch.cat(points)
 
 
-def _chunks(count: Tensor) -> Iterator[tuple[Tensor, int]]:
-    """Rays (an index tensor) sorted by their step count ``count`` (R,), in chunks of about
-    ``_CHUNK_RAY_POINTS`` steps, with the steps Sc of the chunk's longest; rays of no steps are left out."""
-    order = count.argsort(descending=True)
+def _chunks(count: Tensor, own_view: Tensor, n_views: int) -> Iterator[tuple[Tensor, int, int]]:
+    """Rays grouped by the view they come from, each group sorted by step count ``count`` (R,), in chunks of
+    about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on accelerators): (rays (Rc,), steps Sc of the
+    chunk's longest, their view). Rays of no steps are left out."""
+    order = count.argsort(descending=True, stable=True)
+    order = order[own_view[order].argsort(stable=True)]  # by view, longest first within each
     widths = count[order].tolist()
-    start = 0
-    while start < len(widths) and widths[start] > 0:
-        n = max(1, _CHUNK_RAY_POINTS // widths[start])
-        yield order[start:start + n], widths[start]
-        start += n
+    sizes = torch.bincount(own_view, minlength=n_views).tolist()
+    per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+    end = 0
+    for view, size in enumerate(sizes):
+        start, end = end, end + size
+        while start < end and widths[start] > 0:
+            n = min(max(1, per // widths[start]), end - start)
+            yield order[start:start + n], widths[start], view
+            start += n
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:

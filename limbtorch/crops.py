@@ -20,6 +20,7 @@ __all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_ima
 
 _GREY_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma, as cv2.cvtColor(RGB2GRAY)
 _FLAT_EPS = 1e-6  # a crop whose range is below this is flat: it normalises to zeros
+_ACCELERATOR_CHUNK = 1 << 14  # least points per grid_sample call off the CPU (the CPU chunk is cache-sized)
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
     """
     extent, (h, w) = _check(images, rig, points, extent_m, size_px)
     b, v, c = images.shape[:3]
-    values, valid = _sample(images, rig, points.to(rig.dtype), extent, (h, w), points.shape[1])
+    values, valid = _sample(images, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]))
     return Crops(values.permute(1, 2, 0, 3).reshape(b, -1, v, c, h, w), valid.permute(0, 2, 1))
 
 
@@ -88,8 +89,8 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
         points: (B, N, 3) world frame, metres.
         extent_m: (height_m, width_m) crop extent, or (N, 2) one per point.
         size_px: (h, w) samples per crop.
-        chunk_points: points per sampling call (its sample grid, B * chunk * V * h * w * 2 floats, should stay
-            in cache).
+        chunk_points: points per sampling call on the CPU (its sample grid, B * chunk * V * h * w * 2 floats,
+            should stay in cache); accelerators take at least 16,384 at a time.
 
     Returns:
         vectors: (B, N, D) with D = V * C * h * w; all_valid: (B, N) bool, inside every view.
@@ -160,6 +161,7 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
                          torch.stack([zero, one], -1)]).reshape(4, h * w * 2)  # rows: ru, cu, rv, cv
     flat_images = images.reshape(b * v, c, H, W)
     out = images.new_empty(v, b, n, c * h * w)
+    chunk = chunk if images.device.type == "cpu" else max(chunk, _ACCELERATOR_CHUNK)  # few large launches there
     for s in range(0, n, chunk):  # cache-sized chunks
         e = min(s + chunk, n)
         grid = (coeffs[:, :, s:e].reshape(-1, 4) @ basis).reshape(b * v, (e - s) * h, w, 2)

@@ -19,7 +19,7 @@ from torch import Tensor
 from limbtorch._check import check_shape, check_tensor
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
-from limbtorch.carving import RayTable, _search_compact, _steps_to_cover, ray_table
+from limbtorch.carving import RayTable, _search_compact, ray_table
 from limbtorch.crops import crop_vectors, crop_views, to_float_images
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.pose import PoseTable, nearest_pose
@@ -45,7 +45,7 @@ class DetectorConfig:
         n_rays: rays per limb and frame for the carving search.
         step_m: step along each ray (the paper's 5 cm).
         max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
-            search finds more; fixed so that scoring has a fixed cost and no host sync).
+            search finds more; fixed so that scoring has a fixed cost).
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -54,8 +54,10 @@ class DetectorConfig:
         background_components: Gaussians per pixel of the silhouette model.
         background_fit_frames: background frames (evenly spread) the silhouette model is fitted on by EM.
         fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
-        frames_per_batch: frames processed together (memory: frames x limbs x n_rays x steps crops).
-        chunk_points: points per crop-sampling call (its sample grid should stay in cache; results do not depend on it).
+        frames_per_batch: frames processed together (memory: their images, and frames x limbs x
+            max_candidates crops).
+        chunk_points: points per crop-sampling call on the CPU (its sample grid should stay in cache; results
+            do not depend on it up to rounding).
         seed: seed of the generator used by ``fit`` and, by default, by ``propose``.
     """
 
@@ -232,12 +234,10 @@ class Detector:
     def _candidates(self, masks: Tensor, gen: torch.Generator) -> tuple[Tensor, Tensor]:
         """The carving search, then a uniform random subset of at most ``max_candidates`` of its valid points per
         frame and limb: points (B, L, N, 3) and valid (B, L, N), the valid ones first (N = max_candidates)."""
-        index, found = _search_compact(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m,
+        group, found = _search_compact(masks, self.rig, self.models.boxes, self.config.n_rays, self.config.step_m,
                                        gen, self._ray_table())
         b, n_limbs = masks.shape[0], len(self.limbs)
-        per_group = self.config.n_rays * _steps_to_cover(self.models.boxes, self.config.step_m)
-        return pick_compact(torch.div(index, per_group, rounding_mode="floor"), found, b * n_limbs,
-                            self.config.max_candidates, gen, shape=(b, n_limbs))
+        return pick_compact(group, found, b * n_limbs, self.config.max_candidates, gen, shape=(b, n_limbs))
 
     def _ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, computed once per detector (the search reuses them)."""
@@ -383,8 +383,9 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
     Returns:
         points (*shape, k, 3) and valid (*shape, k), the valid ones first.
     """
-    key = torch.rand(group.shape, generator=generator, device=group.device, dtype=torch.float64) + group
-    order = key.argsort()  # by group, then at random within the group
+    key = torch.rand(group.shape, generator=generator, device=group.device)
+    order = key.argsort(stable=True)  # at random, then by group (stable): random order within each group
+    order = order[group[order].argsort(stable=True)]
     group = group[order]
     counts = torch.bincount(group, minlength=n_groups)  # (G,)
     rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]

@@ -239,15 +239,15 @@ class RatioBank:
             raise ValueError(f"views: expected blocks of D / P = {d} / {p} entries, got {views.shape[-1]}")
         lead, n = views.shape[1:-3], views.shape[-2]
         batch = math.prod(lead) * n_limbs
-        weights = self.weights.view(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
+        weights = self.weights.reshape(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
         proj = views.new_empty(*lead, n_limbs, n, m)
         proj.copy_(self.offsets[:, None, :].expand_as(proj))
         proj = proj.view(batch, n, m)  # (*L, N, M + 2)
-        norm2 = views.new_zeros(batch, n)
+        norm2 = views.new_zeros(batch, n)  # (out of place below: autograd keeps every term)
         for i in range(p):  # accumulate block by block inside the matmul
             block = views[i].reshape(batch, n, -1)
             proj.baddbmm_(block, weights[:, i])
-            norm2.add_(torch.linalg.vector_norm(block, dim=-1).square_())
+            norm2 = norm2 + block.square().sum(-1)
         proj, norm2 = proj.reshape(*lead, n_limbs, n, m), norm2.reshape(*lead, n_limbs, n)
         y2 = proj[..., :-2].square()  # (*, L, N, M1 + M2)
         centred2 = norm2[..., None] - 2 * proj[..., -2:]  # (*, L, N, 2) ||x - mu||^2 of both models

@@ -149,6 +149,13 @@ def test_ray_box_fuzz(o, d, lo, ext, zero) -> None:
         assert bool(hit) and abs(float(t_near) - rn) < tol and abs(float(t_far) - rf) < tol
 
 
+def test_ray_box_nan_direction_never_hits() -> None:
+    box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
+    t_near, t_far, hit = ray_box_intersect(torch.full((3,), 0.5, dtype=torch.float64),
+                                           torch.tensor([math.nan, 1.0, 0.0], dtype=torch.float64), box)
+    assert not bool(hit) and float(t_near) == 0 and float(t_far) == 0
+
+
 def test_ray_box_errors() -> None:
     with pytest.raises(ValueError, match="boxes"):
         ray_box_intersect(torch.zeros(3), torch.ones(3), torch.zeros(3, 3))
@@ -176,8 +183,8 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
 
 
 def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
-    # Rays are walked in chunks (in order for the padded layout, by segment length for the compact search the
-    # detector uses); neither the chunk size nor the order changes the candidates.
+    # Rays are walked in chunks sorted by segment length; neither the chunk size nor the order changes the
+    # candidates, and the detector's compact search holds exactly the padded layout's valid points.
     import limbtorch.carving as carving
 
     masks, rig, boxes = make_scene(frames=2)
@@ -185,11 +192,12 @@ def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: p
     monkeypatch.setattr(carving, "_CHUNK_RAY_POINTS", 37)
     b = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
     assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points) and a.valid.any()
-    n_steps = a.valid.shape[-1] // 60
-    index, points = carving._ray_search(masks, rig, boxes, 60, 0.05, n_steps, torch.Generator().manual_seed(1), None)
-    order = index.argsort()
-    assert torch.equal(index[order], a.valid.flatten().nonzero()[:, 0])
-    assert torch.equal(points[order], a.points.reshape(-1, 3)[a.valid.flatten()])
+    group, points = carving._search_compact(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
+    counts = torch.bincount(group, minlength=a.valid.shape[0] * a.valid.shape[1])
+    assert torch.equal(counts, a.valid.flatten(0, 1).sum(-1))  # per frame and limb
+    for g in range(counts.numel()):  # the same points (unique rows come sorted)
+        want = a.points.flatten(0, 1)[g][a.valid.flatten(0, 1)[g]]
+        assert torch.equal(torch.unique(points[group == g], dim=0), torch.unique(want, dim=0))
 
 
 def test_sample_candidates_table_equals_direct_rays() -> None:

@@ -152,3 +152,12 @@ def test_per_point_extents_equal_separate_calls():
     for n in range(4):
         alone = extract_crops(images, rig, points[:, n : n + 1], tuple(extents[n].tolist()), (4, 3)).values
         torch.testing.assert_close(joint[:, n : n + 1], alone)
+
+
+def test_no_points_give_empty_crops():
+    rig = _rig()
+    images = torch.rand(1, 3, 1, 60, 80, dtype=torch.float64)
+    crops = extract_crops(images, rig, torch.zeros(1, 0, 3, dtype=torch.float64), (0.2, 0.2), (3, 3))
+    assert crops.values.shape == (1, 0, 3, 1, 3, 3) and crops.valid.shape == (1, 0, 3)
+    vectors, valid = crop_vectors(images, rig, torch.zeros(1, 0, 3, dtype=torch.float64), (0.2, 0.2), (3, 3))
+    assert vectors.shape == (1, 0, 27) and valid.shape == (1, 0)

@@ -175,6 +175,22 @@ def test_pick_compact_takes_a_uniform_subset_per_group():
     assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()
 
 
+def test_candidates_are_the_searchs_valid_points(capture, detector):
+    # With room for all of them, the detector's candidates per frame and limb are exactly the valid points of
+    # sample_candidates with the same draws (two frames: groups must not mix frames or limbs).
+    det = detector.with_config(n_rays=40, max_candidates=40 * 200)
+    masks = capture.true_masks([_TRAIN, _TRAIN + 3])
+    points, valid = det._candidates(masks, torch.Generator().manual_seed(4))
+    cand = lt.carving.sample_candidates(masks, det.rig, det.models.boxes, 40, det.config.step_m,
+                                        torch.Generator().manual_seed(4), rays=det._ray_table())
+    assert cand.valid.sum(-1).max() <= points.shape[2] and valid.sum() == cand.valid.sum() > 0
+    for b in range(2):
+        for limb in range(len(det.limbs)):
+            got = torch.unique(points[b, limb][valid[b, limb]], dim=0)
+            torch.testing.assert_close(got, torch.unique(cand.points[b, limb][cand.valid[b, limb]], dim=0),
+                                       rtol=0, atol=0)
+
+
 def test_batched_scores_equal_candidate_loop(capture, detector):
     from tests.reference_detector import score_candidates_loop
 

@@ -140,3 +140,18 @@ def test_ratio_bank_equals_difference_of_models():
         torch.testing.assert_close(ratio[0, i], limbs[i].log_likelihood(x[0, i]) - bgs[i].log_likelihood(x[0, i]))
     with pytest.raises(ValueError, match="background"):
         RatioBank.pair(EigenBank.stack(limbs), EigenBank.stack(bgs[:1]))
+
+
+def test_ratio_bank_views_blocks_and_gradients():
+    limbs = [EigenModel.fit(_data(seed=s), explained_variance=v) for s, v in ((0, 0.5), (1, 0.8))]
+    bgs = [EigenModel.fit(_data(seed=s) * 2 - 1, explained_variance=v) for s, v in ((3, 0.9), (4, 0.6))]
+    bank = RatioBank.pair(EigenBank.stack(limbs), EigenBank.stack(bgs))
+    x = torch.stack([_data(n=5, seed=20 + i) for i in range(2)])[None]  # (1, L=2, N=5, D)
+    d = x.shape[-1]
+    for p in (q for q in (2, 3, 4) if d % q == 0):  # D split in P blocks, stored block-major
+        blocks = x.reshape(*x.shape[:-1], p, d // p).movedim(-2, 0).contiguous()  # (P, 1, L, N, D / P)
+        torch.testing.assert_close(bank.log_ratio_views(blocks), bank.log_ratio(x))
+    with pytest.raises(ValueError, match="views"):
+        bank.log_ratio_views(x[None, ..., :-1])
+    xg = x.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda v: bank.log_ratio(v), (xg,))
