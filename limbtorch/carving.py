@@ -286,8 +286,9 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
     view, pixel, ok = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each
     if table is not None:
-        dirs = table.directions[view, pixel // w, pixel % w]  # (B, L, R, 3)
-        ok = ok & table.valid[view, pixel // w, pixel % w]
+        flat_pixel = (view * (h * w) + pixel).flatten()  # (B*L*R,) into the table's (V*H*W) pixels
+        dirs = table.directions.reshape(-1, 3).index_select(0, flat_pixel).reshape(b, n_limbs, n_rays, 3)
+        ok = ok & table.valid.reshape(-1).index_select(0, flat_pixel).reshape(ok.shape)
     else:
         pix = torch.stack([pixel % w, pixel // w], -1).to(rig.dtype).reshape(-1, 2)  # (B*L*R, 2) (u, v)
         _, dirs, good = rig.rays(view.reshape(-1), pix, return_valid=True)
@@ -336,8 +337,8 @@ def _chunks(count: Tensor, own_view: Tensor, n_views: int) -> Iterator[tuple[Ten
     """Rays grouped by the view they come from, each group sorted by step count ``count`` (R,), in chunks of
     about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on accelerators): (rays (Rc,), steps Sc of the
     chunk's longest, their view). Rays of no steps are left out."""
-    order = count.argsort(descending=True, stable=True)
-    order = order[own_view[order].argsort(stable=True)]  # by view, longest first within each
+    longest = int(count.max()) if count.numel() else 0
+    order = (own_view * (longest + 1) + (longest - count)).argsort(stable=True)  # by view, longest first in each
     widths = count[order].tolist()
     sizes = torch.bincount(own_view, minlength=n_views).tolist()
     per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS

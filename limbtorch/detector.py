@@ -383,9 +383,8 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
     Returns:
         points (*shape, k, 3) and valid (*shape, k), the valid ones first.
     """
-    key = torch.rand(group.shape, generator=generator, device=group.device)
-    order = key.argsort(stable=True)  # at random, then by group (stable): random order within each group
-    order = order[group[order].argsort(stable=True)]
+    key = torch.randint(0, 1 << 40, group.shape, generator=generator, device=group.device)
+    order = (group * (1 << 40) + key).argsort(stable=True)  # by group, at random within each
     group = group[order]
     counts = torch.bincount(group, minlength=n_groups)  # (G,)
     rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]
