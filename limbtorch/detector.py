@@ -223,13 +223,13 @@ class Detector:
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
         points, valid = self._candidates(masks, gen)  # (B, L, N, 3), (B, L, N)
-        scores, _ = self._score_points(images, points, valid)  # (B, L, N)
+        scores, views = self._score_points(images, points, valid)  # (B, L, N), (V, B, L, N, D / V)
         k = min(self.config.top_k, scores.shape[-1])
         top, idx = scores.topk(k, dim=-1)  # (B, L, K)
-        points = torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3))  # (B, L, K, 3)
+        points, views = _take(points, idx), _take_views(views, idx)  # (B, L, K, 3), (V, B, L, K, D / V)
         if self.config.refine_top > 0:
-            points, top = self._refine(images, points, top)
-        return self._with_pose(images, points, top)
+            points, top, views = self._refine(images, points, top, views)
+        return self._with_pose(points, top, views)
 
     def _candidates(self, masks: Tensor, gen: torch.Generator) -> tuple[Tensor, Tensor]:
         """The carving search, then a uniform random subset of at most ``max_candidates`` of its valid points per
@@ -256,26 +256,28 @@ class Detector:
         ok = valid & inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
         return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), views
 
-    def _refine(self, images: Tensor, points: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
-        """Best of a 3x3x3 grid of offsets (step/3 apart) around each of the first ``refine_top`` points."""
+    def _refine(self, images: Tensor, points: Tensor, scores: Tensor, views: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Best of a 3x3x3 grid of offsets (step/3 apart) around each of the first ``refine_top`` points; points,
+        scores and crop vectors (V, B, L, K, D / V) of the result, sorted by score."""
         b, n_limbs, _, _ = points.shape
         r = min(self.config.refine_top, points.shape[2])
         s = torch.tensor([-1.0, 0.0, 1.0], device=points.device, dtype=points.dtype) * self.config.step_m / 3
         offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # (27, 3)
-        grid = points[:, :, :r, None] + offsets  # (B, L, R, 27, 3)
+        grid = (points[:, :, :r, None] + offsets).reshape(b, n_limbs, -1, 3)  # (B, L, R*27, 3)
         alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
-        grid_scores, _ = self._score_points(images, grid.reshape(b, n_limbs, -1, 3), alive.reshape(b, n_limbs, -1))
+        grid_scores, grid_views = self._score_points(images, grid, alive.reshape(b, n_limbs, -1))
         best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
-        refined = torch.gather(grid, 3, arg[..., None, None].expand(-1, -1, -1, 1, 3))[:, :, :, 0]
+        pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
         best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])
-        points = torch.cat([refined, points[:, :, r:]], 2)
+        points = torch.cat([_take(grid, pick), points[:, :, r:]], 2)
+        views = torch.cat([_take_views(grid_views, pick), views[:, :, :, r:]], 3)
         scores = torch.cat([best, scores[:, :, r:]], 2)
         order = scores.argsort(dim=-1, descending=True)  # (B, L, K)
-        return torch.gather(points, 2, order[..., None].expand(-1, -1, -1, 3)), torch.gather(scores, 2, order)
+        return _take(points, order), torch.gather(scores, 2, order), _take_views(views, order)
 
-    def _with_pose(self, images: Tensor, points: Tensor, scores: Tensor) -> Proposals:
-        """Proposals of scored points: nearest training pose per point, per limb."""
-        _, views = self._score_points(images, points, torch.isfinite(scores))  # (V, B, L, K, D / V)
+    def _with_pose(self, points: Tensor, scores: Tensor, views: Tensor) -> Proposals:
+        """Proposals of scored points and their crop vectors (V, B, L, K, D / V): nearest training pose per
+        point, per limb."""
         vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
         valid = torch.isfinite(scores)
         axes, rotations, positions, index = [], [], [], []
@@ -395,6 +397,16 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
     valid[group[keep], rank[keep]] = True
     shape = (n_groups,) if shape is None else shape
     return out.reshape(*shape, k, 3), valid.reshape(*shape, k)
+
+
+def _take(points: Tensor, idx: Tensor) -> Tensor:
+    """points (B, L, N, 3) at idx (B, L, K) -> (B, L, K, 3)."""
+    return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, points.shape[-1]))
+
+
+def _take_views(views: Tensor, idx: Tensor) -> Tensor:
+    """Crop vectors (V, B, L, N, D / V) at idx (B, L, K) -> (V, B, L, K, D / V)."""
+    return torch.gather(views, 3, idx[None, ..., None].expand(views.shape[0], -1, -1, -1, views.shape[-1]))
 
 
 def _generator(seed: int, device: torch.device) -> torch.Generator:
