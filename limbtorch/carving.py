@@ -301,9 +301,10 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     k_lo = torch.maximum(((t_near - mid) / step_m).ceil() - 1, mid.new_tensor(-((n_steps - 1) // 2))).long()
     k_hi = torch.minimum(((t_far - mid) / step_m).floor() + 1, mid.new_tensor(n_steps // 2)).long()
     count = torch.where(ok & hit, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
-    # Per ray, as rows (structure of arrays, one gather per chunk): mid, t_near, t_far, first k, end k, o, d.
+    # Per ray, as rows (structure of arrays, one gather per chunk): mid, t_near, t_far, first k, end k, depth
+    # per unit t in its own camera, origin, direction.
     k_end = k_lo + count.view_as(k_lo)
-    depth = (rig.R[view][..., 2, :] * dirs).sum(-1)  # (B, L, R) depth per unit t in the ray's own camera
+    depth = (rig.R[view][..., 2, :] * dirs).sum(-1)  # (B, L, R)
     per_ray = torch.cat([torch.stack([mid, t_near, t_far, k_lo.to(mid.dtype), k_end.to(mid.dtype), depth]),
                          origins.permute(3, 0, 1, 2), dirs.permute(3, 0, 1, 2)]).reshape(12, -1)  # (12, B*L*R)
     padded = _padded(masks)
