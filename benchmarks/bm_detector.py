@@ -40,9 +40,8 @@ def _naive_propose(det, frames, limit: int | None):
 
 
 def _counts(det, frames) -> dict[str, float | str]:
-    _, _, valid = _stage_inputs(det, frames)
+    images, points, valid = _stage_inputs(det, frames)
     per_limb = valid.sum(-1)[0]
-    images, points, _ = _stage_inputs(det, frames)
     batched, _ = det._score_points(images, points, valid)
     subset = slice(0, 64)
     looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset])

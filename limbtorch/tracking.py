@@ -33,7 +33,7 @@ from torch import Tensor
 from limbtorch._check import check_floating, check_shape, check_tensor
 from limbtorch.body import JOINT_NAMES, LIMB_NAMES, joint_index, limb, limb_poses
 from limbtorch.cameras import CameraRig
-from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.crops import to_float_images
 from limbtorch.training import fit_limb_boxes
 
 __all__ = [
@@ -42,7 +42,6 @@ __all__ = [
     "uniform_particles", "run_particle_bp",
 ]
 
-_SCORE_CHUNK = 2048  # points per crop call in score_limbs: a cache-sized sample grid, fewer page faults
 
 
 @dataclass(frozen=True)
@@ -231,18 +230,14 @@ def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
     Returns:
         (B, L, N) log ratio; a large negative finite value (-1e6) where a position falls outside some view.
     """
-    rig, models, cfg = detector.rig, detector.models, detector.config  # type: ignore[attr-defined]
+    rig, cfg = detector.rig, detector.config  # type: ignore[attr-defined]
     dims = {"L": len(cfg.limbs), "V": rig.num_views}
     check_shape(frames, f"B V 3 {rig.max_image_size[0]} {rig.max_image_size[1]}", "frames", dims)
     check_shape(positions, "B L N 3", "positions", dims)
     images = to_float_images(frames.to(rig.device), grey=cfg.grey)  # (B, V, C, H, W)
-    b, n_limbs, n, _ = positions.shape
-    vectors, inside = crop_vectors(images, rig, positions.reshape(b, n_limbs * n, 3).to(rig.dtype),
-                                   models.extents.repeat_interleave(n, 0), cfg.crop_size_px,
-                                   chunk_points=min(cfg.chunk_points, _SCORE_CHUNK))  # (B, L*N, D)
-    ratio = models.ratio.log_ratio(vectors.reshape(b, n_limbs, n, -1))  # (B, L, N)
-    ok = inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
-    return torch.where(ok, ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
+    everywhere = torch.ones(positions.shape[:-1], dtype=torch.bool, device=rig.device)
+    ratio, _ = detector._score_points(images, positions.to(rig.dtype), everywhere)  # type: ignore[attr-defined]
+    return torch.where(torch.isfinite(ratio), ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
 
 
 def kernel_log_density(model: BodyModel, particles: Particles, bandwidth_m: Tensor | float) -> Tensor:
