@@ -262,8 +262,8 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
-    points[index] = found
-    valid[index] = True
+    points.index_copy_(0, index, found)
+    valid.index_fill_(0, index, True)
     return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
 
 
@@ -272,11 +272,9 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
-    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only the
-    steps on each segment are made, rays in chunks of one source view and similar length that stay in cache,
-    and each step is tested a view at a time on the survivors of the views before (most fail in the first).
-    The ray's own view is not tested: a point on the ray of a foreground pixel, in front of that camera, projects
-    back onto that pixel (the ray table's rays reproject within 0.01 px).
+    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only
+    the steps on each segment are made (``_step_range``), in cache-sized chunks of rays of one frame and one
+    source view (``_chunks``), each tested by ``_walk_chunk``.
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -293,63 +291,229 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
         pix = torch.stack([pixel % w, pixel // w], -1).to(rig.dtype).reshape(-1, 2)  # (B*L*R, 2) (u, v)
         _, dirs, good = rig.rays(view.reshape(-1), pix, return_valid=True)
         dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
-    origins = rig.centers[view]  # (B, L, R, 3)
+    own = view.flatten()
+    origins = rig.centers.index_select(0, own).reshape(dirs.shape)  # (B, L, R, 3)
     t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
-    mid = 0.5 * (t_near + t_far)
-    # The offsets k whose points can lie on the segment (one more each side absorbs rounding; the exact tests
-    # decide), within the S steps: s = 2k - 1 (k > 0) or -2k (k <= 0) below S.
-    k_lo = torch.maximum(((t_near - mid) / step_m).ceil() - 1, mid.new_tensor(-((n_steps - 1) // 2))).long()
-    k_hi = torch.minimum(((t_far - mid) / step_m).floor() + 1, mid.new_tensor(n_steps // 2)).long()
-    count = torch.where(ok & hit, (k_hi - k_lo + 1).clamp_min(0), 0).flatten()  # (B*L*R,) steps made per ray
-    # Per ray, as rows (structure of arrays, one gather per chunk): mid, t_near, t_far, first k, end k, depth
-    # per unit t in its own camera, origin, direction.
-    k_end = k_lo + count.view_as(k_lo)
-    depth = (rig.R[view][..., 2, :] * dirs).sum(-1)  # (B, L, R)
-    per_ray = torch.cat([torch.stack([mid, t_near, t_far, k_lo.to(mid.dtype), k_end.to(mid.dtype), depth]),
-                         origins.permute(3, 0, 1, 2), dirs.permute(3, 0, 1, 2)]).reshape(12, -1)  # (12, B*L*R)
-    padded = _padded(masks)
-    flat, per_frame = padded.reshape(-1), padded[0].numel()
-    frame_offset = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays) * per_frame  # (B*L*R,)
+    depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
+    mid, first, count = _step_range(t_near, t_far, depth, step_m, n_steps)
+    count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long().flatten()  # (B*L*R,) steps per ray
+    # Per ray, as rows (one gather per chunk): mid, first k, step count, direction.
+    per_ray = torch.cat([torch.stack([mid, first, count.view_as(mid).to(mid.dtype)]),
+                         dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
+    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
+    padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     index, points = [], []
-    for rays, width, own in _chunks(count, view.flatten(), v):
-        mid_c, near, far, first, end, dz, *od = per_ray.index_select(1, rays)[..., None]  # each (Rc, 1)
-        k = first + torch.arange(width, device=rig.device, dtype=mid.dtype)  # (Rc, Sc), small exact integers
-        t = mid_c + k * step_m
-        made = (k < end) & (t >= near) & (t <= far) & (t * dz > _MIN_DEPTH_M)  # in front of the own camera
-        pts = torch.addcmul(torch.stack(od[:3]), t, torch.stack(od[3:])).reshape(3, -1)  # (3, Rc*Sc)
-        alive = made.flatten().nonzero()[:, 0]
-        sub = pts.index_select(1, alive)
-        offset = frame_offset.index_select(0, rays).repeat_interleave(width).index_select(0, alive)
-        for view_i in (i for i in range(v) if i != own):  # most points fail early: test only the survivors
-            idx, fine = _pixel_index_soa(sub, padded, rig, view_i)  # (1, m)
-            keep = (torch.take(flat, idx[0] + offset) & fine[0]).nonzero()[:, 0]
-            alive, sub, offset = alive.index_select(0, keep), sub.index_select(1, keep), offset.index_select(0, keep)
-        kk = k.flatten().index_select(0, alive).long()
-        step = torch.where(kk > 0, 2 * kk - 1, -2 * kk)
-        ray = rays.index_select(0, torch.div(alive, width, rounding_mode="floor"))
+    for f, cam, chunks in _groups(count, frame * v + own, v):
+        ray, step, pts = _walk_group(per_ray, chunks, cam, padded[f], rig, step_m)
         index.append(ray * n_steps + step)
-        points.append(sub.t())
+        points.append(pts)
     if not index:
-        return torch.zeros(0, dtype=torch.int64, device=rig.device), origins.new_zeros(0, 3)
+        return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
     return torch.cat(index), torch.cat(points)
 
 
-def _chunks(count: Tensor, own_view: Tensor, n_views: int) -> Iterator[tuple[Tensor, int, int]]:
-    """Rays grouped by the view they come from, each group sorted by step count ``count`` (R,), in chunks of
-    about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on accelerators): (rays (Rc,), steps Sc of the
-    chunk's longest, their view). Rays of no steps are left out."""
+def _step_range(t_near: Tensor, t_far: Tensor, depth: Tensor, step_m: float, n_steps: int
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """Per ray, the steps on its segment: the midpoint ``mid`` of [t_near, t_far] and the offsets
+    k = first, ..., first + count - 1 whose points t = k * step_m + mid (computed so, as ``_walk_chunk`` does)
+    lie in [t_near, t_far], in front of the own camera (t * depth > the minimum depth; depth > 0 assumed)
+    and within the S steps (s = 2k - 1 for k > 0, -2k for k <= 0, s < S).
+
+    Returns mid, first and count (float, integer-valued; count may be negative), each shaped like t_near.
+    """
+    mid = 0.5 * (t_near + t_far)
+    lo = torch.maximum(t_near, _MIN_DEPTH_M / depth)
+    first = ((lo - mid) / step_m).ceil() - 1  # the estimates are at most one step off the exact ends
+    last = ((t_far - mid) / step_m).floor() + 1
+    for _ in range(2):
+        t = first * step_m + mid
+        first = first + ((t < t_near) | (t * depth <= _MIN_DEPTH_M)).to(mid.dtype)
+        last = last - (last * step_m + mid > t_far).to(mid.dtype)
+    first = first.clamp_min(-((n_steps - 1) // 2))
+    return mid, first, last.clamp_max(n_steps // 2) - first + 1
+
+
+def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
+    """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
+    ``count`` (R,) and cut in chunks of about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on
+    accelerators). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether
+    the counts differ)]; rays of no steps are left out."""
     longest = int(count.max()) if count.numel() else 0
-    order = (own_view * (longest + 1) + (longest - count)).argsort(stable=True)  # by view, longest first in each
-    widths = count[order].tolist()
-    sizes = torch.bincount(own_view, minlength=n_views).tolist()
+    key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
+    order = _argsort_small(key, int(group.max()) * (longest + 1) + longest + 1 if count.numel() else 1)
+    widths = count.index_select(0, order).tolist()
+    sizes = torch.bincount(group).tolist()
     per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
     end = 0
-    for view, size in enumerate(sizes):
-        start, end = end, end + size
+    for g, size in enumerate(sizes):
+        start, end, chunks = end, end + size, []
         while start < end and widths[start] > 0:
             n = min(max(1, per // widths[start]), end - start)
-            yield order[start:start + n], widths[start], view
+            chunks.append((order[start:start + n], widths[start], widths[start + n - 1] != widths[start]))
             start += n
+        if chunks:
+            yield g // n_views, g % n_views, chunks
+
+
+def _argsort_small(key: Tensor, bound: int) -> Tensor:
+    """A stable argsort of (R,) int64 keys in [0, bound): as int16 (or int32) keys, padded to 2^15 keys with
+    ``bound`` (torch's CPU sort takes a radix sort for that many small integers: 4x faster than int64 keys
+    of 20,000 rays, which it sorts by comparison)."""
+    small = torch.int16 if bound < 2 ** 15 else torch.int32 if bound < 2 ** 31 else torch.int64
+    n = key.numel()
+    if key.device.type == "cpu" and n < 2 ** 15:
+        key = torch.cat([key, key.new_full((2 ** 15 - n,), bound)])
+    return key.to(small).argsort(stable=True)[:n]
+
+
+def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
+                step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
+
+    The first other view tests each chunk's steps at once (``_first_view``); the next views test only the
+    survivors of the views before, all chunks together. The own view is not tested: a point on the ray of a
+    foreground pixel, in front of that camera, projects back onto that pixel (the ray table's rays reproject
+    within 0.01 px). Points are tested in each camera's frame as a + t b, a the own camera's centre there and
+    b the direction, without forming world points first.
+
+    Args:
+        per_ray: (6, R) mid, first k, step count (see ``_step_range``) and direction (3 rows) of every ray.
+        chunks: from ``_groups``.
+        own: the rays' camera.
+        flat: (V, (H+2)*(W+2)) the frame's padded masks, flattened.
+
+    Returns:
+        ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
+    """
+    cams = _view_constants(rig)
+    others = [j for j in range(rig.num_views) if j != own]
+    found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
+             for rays, width, ragged in chunks]
+    ray, col, t = (torch.cat(x) for x in zip(*found, strict=True))  # (m,) each: ray, offset from its first k, t
+    d = per_ray[3:].index_select(1, ray)  # (3, m)
+    for j in others[1:]:
+        keep = _on_foreground(t, cams.centres[own][j], rig.R[j] @ d, cams.views[j], flat[j])
+        sel = keep.nonzero()[:, 0]
+        ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
+    real = (col < per_ray[2].index_select(0, ray)).nonzero()[:, 0]  # not a stand-in for steps past the end
+    ray, col, t, d = (x.index_select(-1, real) for x in (ray, col, t, d))
+    k = per_ray[1].index_select(0, ray).long() + col
+    step = torch.where(k > 0, 2 * k - 1, -2 * k)
+    pts = torch.addcmul(rig.centers[own][:, None], t[None], d)  # (3, M)
+    return ray, step, pts.t()
+
+
+def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: list[int],
+                flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
+    view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
+    Returns ray (m,) int64 index into R, col (m,) int64 offset from its first k, and t (m,)."""
+    chunk = per_ray.index_select(1, rays)  # (6, Rc)
+    mid, first, count = chunk[:3, :, None]  # (Rc, 1) each
+    k = first + torch.arange(width, device=chunk.device, dtype=chunk.dtype)  # (Rc, Sc)
+    t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
+    if first_view:
+        j = first_view[0]
+        cams = _view_constants(rig)
+        keep = _on_foreground(t, cams.centres[own][j], (rig.R[j] @ chunk[3:])[:, :, None], cams.views[j], flat[j])
+        alive = keep.view(-1).nonzero()[:, 0]  # flat into (Rc * Sc)
+    else:
+        alive = torch.arange(t.numel(), device=t.device)
+    row = torch.div(alive, width, rounding_mode="floor")
+    return rays.index_select(0, row), alive - row * width, t.view(-1).index_select(0, alive)
+
+
+def _on_foreground(t: Tensor, a: tuple[float, float, float], b: Tensor, cam: _ViewConstants, flat: Tensor
+                   ) -> Tensor:
+    """Whether the points a + t b, in one camera's frame (a 3 floats, b (3, ...) broadcasting against t),
+    are valid there (``CameraRig.project``'s validity) and round to foreground pixels of its padded mask
+    ``flat`` ((H+2)*(W+2),). Returns bool shaped like t."""
+    z = (t * b[2]).add_(a[2])
+    ok = z > _MIN_DEPTH_M
+    iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
+    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
+    r2 = (x * x).addcmul_(y, y)
+    ok &= r2 <= cam.radius2
+    xd, yd = _distort_scalar(x, y, r2.clamp_max_(_R2_CAP), cam.dist)
+    col = xd.mul_(cam.fx).add_(cam.cx + 1.5).clamp_(0, cam.wp - 1).floor_()  # floor(u + 0.5) + 1 on the ring
+    row = yd.mul_(cam.fy).add_(cam.cy + 1.5).clamp_(0, cam.hp - 1).floor_()
+    if cam.hp * cam.wp <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
+        idx = row.mul_(cam.wp).add_(col).to(torch.int32)
+    else:
+        idx = row.to(torch.int64).mul_(cam.wp).add_(col.to(torch.int64))
+    return flat.index_select(0, idx.view(-1)).view_as(idx) & ok
+
+
+def _distort_scalar(x: Tensor, y: Tensor, r2: Tensor, c: tuple[float, ...]) -> tuple[Tensor, Tensor]:
+    """``_distort`` of one view with its P coefficients ``c`` as floats, skipping the terms that are zero;
+    x and y are overwritten."""
+    a = _one_plus_poly(r2, (c[0], c[1], c[4]))  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
+    if len(c) >= 8 and any(c[5:8]):
+        q = _one_plus_poly(r2, c[5:8]).reciprocal_()
+        a = q if a is None else a.mul_(q)
+    p1, p2 = c[2], c[3]
+    if p1 or p2:
+        a = (torch.ones_like(x) if a is None else a).add_(y, alpha=2 * p1).add_(x, alpha=2 * p2)
+    if a is not None:
+        x, y = x.mul_(a), y.mul_(a)
+    if p2:
+        x.add_(r2, alpha=p2)
+    if p1:
+        y.add_(r2, alpha=p1)
+    if len(c) >= 12 and any(c[8:12]):
+        r4 = r2 * r2
+        x.add_(r2, alpha=c[8]).add_(r4, alpha=c[9])
+        y.add_(r2, alpha=c[10]).add_(r4, alpha=c[11])
+    return x, y
+
+
+def _one_plus_poly(r2: Tensor, coeffs: tuple[float, ...]) -> Tensor | None:
+    """1 + c_1 r2 + c_2 r2^2 + ... (a new tensor, Horner's scheme), or None when every c_i is 0."""
+    n = max((i + 1 for i, c in enumerate(coeffs) if c), default=0)
+    if n == 0:
+        return None
+    out = r2 * coeffs[n - 1]
+    for c in reversed(coeffs[:n - 1]):
+        out.add_(c).mul_(r2)
+    return out.add_(1.0)
+
+
+@dataclass(frozen=True)
+class _ViewConstants:
+    """One camera's projection constants as floats (fx, fy, cx, cy pixels; dist its P coefficients; radius2
+    the squared valid radius) and the padded mask size hp, wp."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, ...]
+    radius2: float
+    hp: int
+    wp: int
+
+
+@dataclass(frozen=True)
+class _RigConstants:
+    """Per view ``_ViewConstants``; centres[s][j] = camera s's centre in camera j's frame (3 floats)."""
+
+    views: list[_ViewConstants]
+    centres: list[list[tuple[float, float, float]]]
+
+
+_CONSTANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _RigConstants (rigs are frozen)
+
+
+def _view_constants(rig: CameraRig) -> _RigConstants:
+    """The rig's projection constants as floats (read from the device once per rig)."""
+    if rig not in _CONSTANTS:
+        h, w = rig.max_image_size
+        k, dist, radius = rig.K.tolist(), rig.dist.tolist(), rig.valid_radius.tolist()
+        views = [_ViewConstants(k[j][0][0], k[j][1][1], k[j][0][2], k[j][1][2], tuple(dist[j]), radius[j] ** 2,
+                                h + 2, w + 2) for j in range(rig.num_views)]
+        centres = (torch.einsum("jab,sb->sja", rig.R, rig.centers) + rig.t).tolist()  # (V, V, 3)
+        _CONSTANTS[rig] = _RigConstants(views, [[tuple(c) for c in row] for row in centres])
+    return _CONSTANTS[rig]
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -359,16 +523,17 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     the drawn view has no foreground).
     """
     b, v, h, w = masks.shape
-    counts = masks.flatten(2).sum(-1)  # (B, V)
+    fg = masks.flatten().nonzero()[:, 0]  # (F,) the foreground pixels of every frame and view, in order
+    start = torch.searchsorted(fg, torch.arange(b * v + 1, device=masks.device) * (h * w))  # (B*V+1,)
+    counts = start[1:] - start[:-1]  # (B*V,) foreground pixels per frame and view
     view = (u_view * v).long().clamp_max(v - 1)  # (B, L, R); u_* are float64 uniforms in [0, 1)
-    frame = torch.arange(b, device=masks.device)[:, None, None]
-    cnt = counts[frame, view]  # (B, L, R)
-    rank = torch.minimum((u_pix * cnt).long(), cnt - 1).clamp_min(0)  # (B, L, R) rank of the pixel in its view
-    start = (counts.flatten().cumsum(0) - counts.flatten()).reshape(b, v)  # (B, V) foreground before each view
-    target = (start[frame, view] + rank).flatten()  # (B*L*R,) global rank among all foreground pixels
-    fg = masks.flatten().nonzero()[:, 0]  # the list of foreground pixels
-    flat = fg[target.clamp_max(max(fg.numel() - 1, 0))] if fg.numel() else torch.zeros_like(target)
-    return view, (flat.reshape(view.shape) % (h * w)).clamp_max(h * w - 1), cnt > 0
+    key = (torch.arange(b, device=masks.device)[:, None, None] * v + view).flatten()  # (B*L*R,) frame * V + view
+    cnt = counts.index_select(0, key)
+    rank = torch.minimum((u_pix.flatten() * cnt).long(), cnt - 1).clamp_min(0)  # rank of the pixel in its view
+    target = start.index_select(0, key) + rank  # (B*L*R,) global rank among all foreground pixels
+    flat = fg.index_select(0, target.clamp_max(max(fg.numel() - 1, 0))) if fg.numel() else torch.zeros_like(target)
+    pixel = (flat - key * (h * w)).clamp(0, h * w - 1)
+    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape)
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
@@ -555,11 +720,9 @@ def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
 _R2_CAP = 1e8  # r2 fed to the polynomial is capped (points ~90 degrees off axis) so it stays finite
 
 
-def _project_soa(pts: Tensor, rig: CameraRig, view: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """u, v (pixels), depth z and squared normalised radius r2, each (V, M) (or (1, M) into ``view`` alone),
-    of (3, M) world points."""
-    sel = slice(None) if view is None else slice(view, view + 1)
-    rot, trans, k, dist = rig.R[sel], rig.t[sel], rig.K[sel], rig.dist[sel]
+def _project_soa(pts: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """u, v (pixels), depth z and squared normalised radius r2, each (V, M), of (3, M) world points."""
+    rot, trans, k, dist = rig.R, rig.t, rig.K, rig.dist
     xc = torch.addmm(trans.reshape(-1, 1), rot.reshape(-1, 3), pts).view(rot.shape[0], 3, -1)  # (V, 3, M)
     z = xc[:, 2]
     iz = z.clamp_min(_MIN_DEPTH_M).reciprocal()
@@ -615,18 +778,16 @@ def _padded(masks: Tensor) -> Tensor:
     return torch.nn.functional.pad(masks, (1, 1, 1, 1))
 
 
-def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig, view: int | None = None) -> tuple[Tensor, Tensor]:
+def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
     """(V, M) int64 indices into one frame of ``padded`` (view offsets included) of the nearest pixels of
     (3, M) points, and (V, M) bool validity apart from the image bounds (out-of-image points land on the ring
-    or in the padding of smaller cameras, both background); (1, M) for ``view`` alone."""
+    or in the padding of smaller cameras, both background)."""
     hp, wp = padded.shape[-2:]
-    u, v, z, r2 = _project_soa(pts, rig, view)
-    radius = rig.valid_radius if view is None else rig.valid_radius[view:view + 1]
-    ok = (z > _MIN_DEPTH_M) & (r2 <= radius.square()[:, None])
+    u, v, z, r2 = _project_soa(pts, rig)
+    ok = (z > _MIN_DEPTH_M) & (r2 <= rig.valid_radius.square()[:, None])
     col = u.add_(1.5).clamp_(0, wp - 1).to(torch.int32)  # floor(u + 0.5) + 1: truncation = floor here
     row = v.add_(1.5).clamp_(0, hp - 1).to(torch.int32)
     views = torch.arange(rig.num_views, device=pts.device, dtype=torch.int32)[:, None]
-    views = views if view is None else views[view:view + 1]
     return row.mul_(wp).add_(col).add_(views * (hp * wp)).long(), ok
 
 
