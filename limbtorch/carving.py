@@ -110,10 +110,13 @@ class RayTable:
     Attributes:
         directions: (V, H, W, 3) unit ray directions, world frame ((H, W) = the rig's ``max_image_size``).
         valid: (V, H, W) bool: inside the camera's own image and the ray reprojects onto its pixel.
+        normalized: (V, H, W, 2) the rays in their camera's frame as undistorted normalised coordinates
+            (x / z, y / z).
     """
 
     directions: Tensor
     valid: Tensor
+    normalized: Tensor
 
 
 def ray_table(rig: CameraRig) -> RayTable:
@@ -131,7 +134,9 @@ def ray_table(rig: CameraRig) -> RayTable:
         dirs.append(d)
         ok.append(good)
     inside = _valid_pixels(rig)  # (V, H, W)
-    return RayTable(torch.cat(dirs).reshape(v, h, w, 3), torch.cat(ok).reshape(v, h, w) & inside)
+    directions = torch.cat(dirs).reshape(v, h, w, 3)
+    cam = torch.einsum("vab,vhwb->vhwa", rig.R, directions)  # (V, H, W, 3)
+    return RayTable(directions, torch.cat(ok).reshape(v, h, w) & inside, cam[..., :2] / cam[..., 2:])
 
 
 def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -282,7 +287,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     b, v, h, w = masks.shape
     n_limbs = boxes.shape[0]
     u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
-    view, pixel, ok = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each
+    view, pixel, ok, fg = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,)
     if table is not None:
         flat_pixel = (view * (h * w) + pixel).flatten()  # (B*L*R,) into the table's (V*H*W) pixels
         dirs = table.directions.reshape(-1, 3).index_select(0, flat_pixel).reshape(b, n_limbs, n_rays, 3)
@@ -295,12 +300,17 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     origins = rig.centers.index_select(0, own).reshape(dirs.shape)  # (B, L, R, 3)
     t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
     depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
-    mid, first, count = _step_range(t_near, t_far, depth, step_m, n_steps)
+    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
+    lo, hi = t_near, t_far
+    boxes_2d = _silhouette_boxes(masks, rig, table, fg) if table is not None else None
+    if boxes_2d is not None:  # only the part of each segment that projects into every view's silhouette box
+        cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d)
+        lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
+    mid, first, count = _step_range(t_near, t_far, lo, hi, depth, step_m, n_steps)
     count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long().flatten()  # (B*L*R,) steps per ray
     # Per ray, as rows (one gather per chunk): mid, first k, step count, direction.
     per_ray = torch.cat([torch.stack([mid, first, count.view_as(mid).to(mid.dtype)]),
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
-    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     index, points = [], []
     for f, cam, chunks in _groups(count, frame * v + own, v):
@@ -312,25 +322,90 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     return torch.cat(index), torch.cat(points)
 
 
-def _step_range(t_near: Tensor, t_far: Tensor, depth: Tensor, step_m: float, n_steps: int
+def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Tensor, step_m: float, n_steps: int
                 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Per ray, the steps on its segment: the midpoint ``mid`` of [t_near, t_far] and the offsets
-    k = first, ..., first + count - 1 whose points t = k * step_m + mid (computed so, as ``_walk_chunk`` does)
-    lie in [t_near, t_far], in front of the own camera (t * depth > the minimum depth; depth > 0 assumed)
-    and within the S steps (s = 2k - 1 for k > 0, -2k for k <= 0, s < S).
+    """Per ray, the steps to make: the midpoint ``mid`` of its segment [t_near, t_far] and the offsets
+    k = first, ..., first + count - 1 whose points t = k * step_m + mid (computed so, as ``_first_view``
+    does) lie in [lo, hi] (within the segment), in front of the own camera (t * depth > the minimum depth;
+    depth > 0 assumed) and within the S steps (s = 2k - 1 for k > 0, -2k for k <= 0, s < S).
 
     Returns mid, first and count (float, integer-valued; count may be negative), each shaped like t_near.
     """
     mid = 0.5 * (t_near + t_far)
-    lo = torch.maximum(t_near, _MIN_DEPTH_M / depth)
-    first = ((lo - mid) / step_m).ceil() - 1  # the estimates are at most one step off the exact ends
-    last = ((t_far - mid) / step_m).floor() + 1
+    first = ((torch.maximum(lo, _MIN_DEPTH_M / depth) - mid) / step_m).ceil() - 1  # at most a step off
+    last = ((hi - mid) / step_m).floor() + 1
     for _ in range(2):
         t = first * step_m + mid
-        first = first + ((t < t_near) | (t * depth <= _MIN_DEPTH_M)).to(mid.dtype)
-        last = last - (last * step_m + mid > t_far).to(mid.dtype)
+        first = first + ((t < lo) | (t * depth <= _MIN_DEPTH_M)).to(mid.dtype)
+        last = last - (last * step_m + mid > hi).to(mid.dtype)
     first = first.clamp_min(-((n_steps - 1) // 2))
     return mid, first, last.clamp_max(n_steps // 2) - first + 1
+
+
+_CULL_AREA = 0.5  # rays are clipped to the views' silhouette boxes when one covers less of its image than this
+
+
+def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor) -> Tensor | None:
+    """Per frame and view, a box [x_lo, x_hi, y_lo, y_hi] in undistorted normalised coordinates that holds
+    every point whose nearest pixel is foreground: the box of the foreground pixel centres' rays (the ray
+    table) widened by ``_pixel_margin`` at their largest radius. (B, V, 4); NaN for the views not to clip by
+    (no foreground, a foreground pixel of no valid ray, or no slope bound that far out). None when no box
+    covers less than ``_CULL_AREA`` of its image's (clipping would gain little).
+
+    Args:
+        masks: (B, V, H, W) bool; fg: (F,) their foreground pixels, flat, in order (``_draw_pixels``).
+    """
+    b, v, h, w = masks.shape
+    key = torch.div(fg, h * w, rounding_mode="floor")  # (F,) frame * V + view
+    cell = fg - torch.div(key, v, rounding_mode="floor") * (v * h * w)  # (F,) into the table's V*H*W pixels
+    xy = table.normalized.reshape(-1, 2).index_select(0, cell)  # (F, 2)
+    bad = (~table.valid.reshape(-1).index_select(0, cell)).to(xy.dtype)  # (F,)
+    values = torch.stack([xy[:, 0], -xy[:, 0], xy[:, 1], -xy[:, 1], -bad, -xy.square().sum(1)], 1)  # (F, 6)
+    low = torch.full((b * v, 6), math.inf, dtype=xy.dtype, device=xy.device)
+    low.scatter_reduce_(0, key[:, None].expand(-1, 6), values, "amin")  # (B*V, 6): minima of these
+    margin = _pixel_margin(rig, (-low[:, 5]).clamp_min(0).sqrt().view(b, v)).view(-1, 1)  # (B*V, 1)
+    widen = margin * xy.new_tensor([-1.0, 1.0, -1.0, 1.0])  # (B*V, 4)
+    box = torch.stack([low[:, 0], -low[:, 1], low[:, 2], -low[:, 3]], 1) + widen  # (B*V, 4)
+    corners = table.normalized[:, :: h - 1 or 1, :: w - 1 or 1].flatten(1, 2)  # (V, 4, 2) image corners
+    image = (corners.amax(1) - corners.amin(1)).prod(-1).repeat(b)  # (B*V,) the images' normalised areas
+    area = (box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2])
+    if not bool((area < _CULL_AREA * image).any()):  # NaN or inf areas never qualify
+        return None
+    unusable = (low[:, 4] < 0) | (low[:, 0] == math.inf) | ~margin[:, 0].isfinite()  # bad ray, none, no bound
+    return box.masked_fill_(unusable[:, None], math.nan).reshape(b, v, 4)
+
+
+def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -> tuple[Tensor, Tensor]:
+    """For (B, M) rays from the centres of cameras ``own`` along (B, M, 3) ``dirs``: the interval [lo, hi]
+    of t whose points lie inside the (B, V, 4) undistorted boxes of every other view (NaN boxes are left
+    out), widened by 0.1 mm + 1e-4 |t| against rounding; empty intervals have lo > hi. Returns (B, M) each.
+
+    In a camera's frame the ray is a + t b; for z > 0 each box side is alpha + beta t >= 0 (e.g.
+    x - x_lo z >= 0), alpha from the centre a (per frame, source and view), beta from b (per ray). Points
+    with z <= 0 fail the exact test anyway, so the sides alone bound the interval. A side with beta > 0
+    bounds t below by -alpha / beta, one with beta < 0 above; sides left out get alpha = 1, beta = 0.
+    """
+    n_views, (b, m) = rig.num_views, own.shape
+    usable = ~boxes_2d[..., 0].isnan()  # (B, V)
+    x_lo, x_hi, y_lo, y_hi = boxes_2d.nan_to_num(0.0).permute(2, 1, 0)[..., None]  # (V, B, 1) each
+
+    def sides(x: Tensor, y: Tensor, z: Tensor) -> Tensor:  # (4, V, B, *): x - x_lo z, x_hi z - x, y - ..
+        return torch.stack([x - x_lo * z, x_hi * z - x, y - y_lo * z, y_hi * z - y])
+
+    a = (torch.einsum("jab,sb->jas", rig.R, rig.centers) + rig.t[..., None])[:, :, None]  # (V, 3, 1, V_own)
+    alpha = sides(*a.unbind(1))  # (4, V, B, V_own)
+    other = (torch.arange(n_views, device=own.device)[:, None, None] != torch.arange(n_views, device=own.device))
+    alpha = alpha.masked_fill_(~(other & usable.t()[..., None]), 1.0)  # (4, V, B, V_own)
+    alpha = torch.gather(alpha, 3, own[None, None].expand(4, n_views, b, m))  # (4, V, B, M)
+    use = (torch.arange(n_views, device=own.device)[:, None, None] != own) & usable.t()[..., None]  # (V, B, M)
+    bb = (rig.R.reshape(-1, 3) @ dirs.reshape(-1, 3).t()).view(n_views, 3, b, m) * use[:, None]  # (V, 3, B, M)
+    beta = sides(*bb.unbind(1))  # (4, V, B, M)
+    beta += torch.copysign(beta.new_tensor(1e-30), beta)  # never zero: beta = +-0 gives +-huge cuts
+    cut = alpha.div_(beta).neg_()
+    bound = torch.copysign(beta.new_tensor(math.inf), beta)  # +inf: a lower bound; -inf: an upper bound
+    lo = torch.minimum(cut, bound).amax((0, 1))  # (B, M)
+    hi = torch.maximum(cut, bound).amin((0, 1))
+    return lo - (1e-4 + 1e-4 * lo.abs()), hi + (1e-4 + 1e-4 * hi.abs())
 
 
 def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
@@ -385,20 +460,23 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     Returns:
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
-    cams = _view_constants(rig)
-    others = [j for j in range(rig.num_views) if j != own]
+    others = tuple(j for j in range(rig.num_views) if j != own)
     found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
              for rays, width, ragged in chunks]
     ray, col, t = (torch.cat(x) for x in zip(*found, strict=True))  # (m,) each: ray, offset from its first k, t
     d = per_ray[3:].index_select(1, ray)  # (3, m)
-    for j in others[1:]:
-        keep = _on_foreground(t, cams.centres[own][j], rig.R[j] @ d, cams.views[j], flat[j])
+    # Not a stand-in for steps past the ray's end, and foreground in the other views (few fail there: no
+    # compaction in between).
+    keep = col < per_ray[2].index_select(0, ray) if any(ragged for _, _, ragged in chunks) else None
+    if len(others) > 1:  # the other views at once
+        views = _view_set(rig, own, others[1:])
+        fg = _on_foreground(t, (views.rotation @ d).transpose(0, 1), views, flat.view(-1)).all(0)  # (m,)
+        keep = fg if keep is None else keep.logical_and_(fg)
+    if keep is not None:
         sel = keep.nonzero()[:, 0]
         ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
-    real = (col < per_ray[2].index_select(0, ray)).nonzero()[:, 0]  # not a stand-in for steps past the end
-    ray, col, t, d = (x.index_select(-1, real) for x in (ray, col, t, d))
-    k = per_ray[1].index_select(0, ray).long() + col
-    step = torch.where(k > 0, 2 * k - 1, -2 * k)
+    k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
+    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()  # s = 2k - 1 (k > 0), -2k (k <= 0)
     pts = torch.addcmul(rig.centers[own][:, None], t[None], d)  # (3, M)
     return ray, step, pts.t()
 
@@ -407,120 +485,141 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
                 flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
     """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
     view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
-    Returns ray (m,) int64 index into R, col (m,) int64 offset from its first k, and t (m,)."""
+    Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,)."""
     chunk = per_ray.index_select(1, rays)  # (6, Rc)
     mid, first, count = chunk[:3, :, None]  # (Rc, 1) each
     k = first + torch.arange(width, device=chunk.device, dtype=chunk.dtype)  # (Rc, Sc)
     t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
     if first_view:
-        j = first_view[0]
-        cams = _view_constants(rig)
-        keep = _on_foreground(t, cams.centres[own][j], (rig.R[j] @ chunk[3:])[:, :, None], cams.views[j], flat[j])
+        view = _view_set(rig, own, first_view)
+        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, :, None], view, flat.view(-1))
         alive = keep.view(-1).nonzero()[:, 0]  # flat into (Rc * Sc)
     else:
         alive = torch.arange(t.numel(), device=t.device)
     row = torch.div(alive, width, rounding_mode="floor")
-    return rays.index_select(0, row), alive - row * width, t.view(-1).index_select(0, alive)
+    return rays.index_select(0, row), (alive - row * width).to(t.dtype), t.view(-1).index_select(0, alive)
 
 
-def _on_foreground(t: Tensor, a: tuple[float, float, float], b: Tensor, cam: _ViewConstants, flat: Tensor
-                   ) -> Tensor:
-    """Whether the points a + t b, in one camera's frame (a 3 floats, b (3, ...) broadcasting against t),
-    are valid there (``CameraRig.project``'s validity) and round to foreground pixels of its padded mask
-    ``flat`` ((H+2)*(W+2),). Returns bool shaped like t."""
+def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, flat: Tensor) -> Tensor:
+    """Whether the points a + t b in the frames of n cameras (a = ``views.centre``, b (3, ...) directions
+    there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
+    validity) and round to foreground pixels of the frame's padded masks ``flat`` (V*(H+2)*(W+2),). Returns
+    bool of the broadcast shape."""
+    a = views.centre
     z = (t * b[2]).add_(a[2])
-    ok = z > _MIN_DEPTH_M
+    ok = z > views.min_depth
     iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
     x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
     r2 = (x * x).addcmul_(y, y)
-    ok &= r2 <= cam.radius2
-    xd, yd = _distort_scalar(x, y, r2.clamp_max_(_R2_CAP), cam.dist)
-    col = xd.mul_(cam.fx).add_(cam.cx + 1.5).clamp_(0, cam.wp - 1).floor_()  # floor(u + 0.5) + 1 on the ring
-    row = yd.mul_(cam.fy).add_(cam.cy + 1.5).clamp_(0, cam.hp - 1).floor_()
-    if cam.hp * cam.wp <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
-        idx = row.mul_(cam.wp).add_(col).to(torch.int32)
+    ok &= r2 <= views.radius2
+    xd, yd = _distort_views(x, y, r2.clamp_max_(_R2_CAP), views)
+    col = xd.mul_(views.fx).add_(views.cx).clamp_(0, views.wp - 1).floor_()  # floor(u + 0.5) + 1: the ring is 0
+    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_().add_(views.row_offset)  # into the frame
+    if flat.numel() <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
+        idx = row.mul_(views.wp).add_(col).to(torch.int32)
     else:
-        idx = row.to(torch.int64).mul_(cam.wp).add_(col.to(torch.int64))
+        idx = row.to(torch.int64).mul_(views.wp).add_(col.to(torch.int64))
     return flat.index_select(0, idx.view(-1)).view_as(idx) & ok
 
 
-def _distort_scalar(x: Tensor, y: Tensor, r2: Tensor, c: tuple[float, ...]) -> tuple[Tensor, Tensor]:
-    """``_distort`` of one view with its P coefficients ``c`` as floats, skipping the terms that are zero;
-    x and y are overwritten."""
-    a = _one_plus_poly(r2, (c[0], c[1], c[4]))  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
+def _distort_views(x: Tensor, y: Tensor, r2: Tensor, views: _ViewSet) -> tuple[Tensor, Tensor]:
+    """``_distort`` with the views' coefficients, skipping the terms that are zero in all of them; x and y
+    are overwritten."""
+    c, ct = views.dist, views.dist_t
+    a = _one_plus_poly(r2, c, ct, (0, 1, 4), views.one)  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
     if len(c) >= 8 and any(c[5:8]):
-        q = _one_plus_poly(r2, c[5:8]).reciprocal_()
+        q = _one_plus_poly(r2, c, ct, (5, 6, 7), views.one).reciprocal_()
         a = q if a is None else a.mul_(q)
-    p1, p2 = c[2], c[3]
-    if p1 or p2:
-        a = (torch.ones_like(x) if a is None else a).add_(y, alpha=2 * p1).add_(x, alpha=2 * p2)
+    if c[2] or c[3]:
+        a = (torch.ones_like(x) if a is None else a).addcmul_(y, views.two_p1).addcmul_(x, views.two_p2)
     if a is not None:
         x, y = x.mul_(a), y.mul_(a)
-    if p2:
-        x.add_(r2, alpha=p2)
-    if p1:
-        y.add_(r2, alpha=p1)
+    if c[3]:
+        x.addcmul_(r2, ct[3])
+    if c[2]:
+        y.addcmul_(r2, ct[2])
     if len(c) >= 12 and any(c[8:12]):
         r4 = r2 * r2
-        x.add_(r2, alpha=c[8]).add_(r4, alpha=c[9])
-        y.add_(r2, alpha=c[10]).add_(r4, alpha=c[11])
+        x.addcmul_(r2, ct[8]).addcmul_(r4, ct[9])
+        y.addcmul_(r2, ct[10]).addcmul_(r4, ct[11])
     return x, y
 
 
-def _one_plus_poly(r2: Tensor, coeffs: tuple[float, ...]) -> Tensor | None:
-    """1 + c_1 r2 + c_2 r2^2 + ... (a new tensor, Horner's scheme), or None when every c_i is 0."""
-    n = max((i + 1 for i, c in enumerate(coeffs) if c), default=0)
+def _one_plus_poly(r2: Tensor, c: tuple[float, ...], ct: tuple[Tensor, ...], terms: tuple[int, ...], one: Tensor
+                   ) -> Tensor | None:
+    """1 + ct[terms[0]] r2 + ct[terms[1]] r2^2 + ... (a new tensor, Horner's scheme), or None when those
+    coefficients are all zero (``c``: their largest magnitudes)."""
+    n = max((i + 1 for i, term in enumerate(terms) if c[term]), default=0)
     if n == 0:
         return None
-    out = r2 * coeffs[n - 1]
-    for c in reversed(coeffs[:n - 1]):
-        out.add_(c).mul_(r2)
-    return out.add_(1.0)
+    out = r2 * ct[terms[n - 1]]
+    for term in reversed(terms[:n - 1]):
+        out.add_(ct[term]).mul_(r2)
+    return out.add_(one)
 
 
 @dataclass(frozen=True)
-class _ViewConstants:
-    """One camera's projection constants as floats (fx, fy, cx, cy pixels; dist its P coefficients; radius2
-    the squared valid radius) and the padded mask size hp, wp."""
+class _ViewSet:
+    """Projection constants of n views, for rays from one source camera, as (n, 1) tensors of the rig's dtype
+    and device (a Python float operand costs a conversion per operation).
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    Attributes:
+        centre: (3, n, 1) the source camera's centre in each view's frame, metres.
+        rotation: (n, 3, 3) the views' rotations (world to camera).
+        fx, fy, cx, cy: focal lengths and principal points plus 1.5 (pixels; floor(u + 0.5) + 1 on the padded
+            masks).
+        radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
+        row_offset: the view's first row in the frame's stacked padded masks.
+        min_depth, one: 0-dim.
+        dist: per coefficient, the largest magnitude over the views (0: the term is skipped); dist_t the
+            coefficients, (n, 1) each.
+        hp, wp: the padded mask size.
+    """
+
+    centre: Tensor
+    rotation: Tensor
+    fx: Tensor
+    fy: Tensor
+    cx: Tensor
+    cy: Tensor
+    radius2: Tensor
+    two_p1: Tensor
+    two_p2: Tensor
+    row_offset: Tensor
+    min_depth: Tensor
+    one: Tensor
     dist: tuple[float, ...]
-    radius2: float
+    dist_t: tuple[Tensor, ...]
     hp: int
     wp: int
 
 
-@dataclass(frozen=True)
-class _RigConstants:
-    """Per view ``_ViewConstants``; centres[s][j] = camera s's centre in camera j's frame (3 floats)."""
-
-    views: list[_ViewConstants]
-    centres: list[list[tuple[float, float, float]]]
+_VIEW_SETS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> {(own, views): _ViewSet}
 
 
-_CONSTANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _RigConstants (rigs are frozen)
-
-
-def _view_constants(rig: CameraRig) -> _RigConstants:
-    """The rig's projection constants as floats (read from the device once per rig)."""
-    if rig not in _CONSTANTS:
+def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
+    """The constants of ``views`` for rays from camera ``own`` (read from the device once per rig)."""
+    cache = _VIEW_SETS.setdefault(rig, {})
+    if (own, views) not in cache:
         h, w = rig.max_image_size
-        k, dist, radius = rig.K.tolist(), rig.dist.tolist(), rig.valid_radius.tolist()
-        views = [_ViewConstants(k[j][0][0], k[j][1][1], k[j][0][2], k[j][1][2], tuple(dist[j]), radius[j] ** 2,
-                                h + 2, w + 2) for j in range(rig.num_views)]
-        centres = (torch.einsum("jab,sb->sja", rig.R, rig.centers) + rig.t).tolist()  # (V, V, 3)
-        _CONSTANTS[rig] = _RigConstants(views, [[tuple(c) for c in row] for row in centres])
-    return _CONSTANTS[rig]
+        sel = torch.tensor(views, device=rig.device)
+        k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
+        col = dict(device=rig.device, dtype=rig.dtype)
+        centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
+        one = torch.ones((), **col)
+        cache[(own, views)] = _ViewSet(
+            centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
+            k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
+            (sel[:, None] * (h + 2)).to(rig.dtype), one * _MIN_DEPTH_M, one,
+            tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
+    return cache[(own, views)]
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Uniform view, then uniform foreground pixel of it, by inverse CDF over all masks at once.
 
     Returns view (B, L, R) int64, flat pixel index (B, L, R) int64 in [0, H*W), ok (B, L, R) bool (False when
-    the drawn view has no foreground).
+    the drawn view has no foreground) and the foreground pixels (F,) int64, flat into (B, V, H, W), in order.
     """
     b, v, h, w = masks.shape
     fg = masks.flatten().nonzero()[:, 0]  # (F,) the foreground pixels of every frame and view, in order
@@ -533,7 +632,7 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     target = start.index_select(0, key) + rank  # (B*L*R,) global rank among all foreground pixels
     flat = fg.index_select(0, target.clamp_max(max(fg.numel() - 1, 0))) if fg.numel() else torch.zeros_like(target)
     pixel = (flat - key * (h * w)).clamp(0, h * w - 1)
-    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape)
+    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape), fg
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
@@ -816,7 +915,7 @@ def _summed_area(masks: Tensor) -> Tensor:
 
 
 def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig,
-                    bounds: tuple[Tensor, Tensor]) -> Tensor:
+                    bounds: tuple[Tensor, Tensor, Tensor]) -> Tensor:
     """Settle balls of ``radius_m`` around (M, 3) centres against (B, V, H, W) masks, conservatively.
 
     Each view bounds the distance in pixels between the projection of the centre and that of any point of
@@ -831,7 +930,7 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
     """
     b, n_views, h, w = masks.shape
     u, v, z, r2 = _project_full(centres, rig)  # (M, V)
-    slope, r_lim = bounds  # (V,), (V,) from _distortion_bounds
+    slope, r_lim, _ = bounds  # (V,), (V,) from _distortion_bounds
     r = r2.clamp_min(0).sqrt()
     dq = radius_m * (1 + r) / (z - 2 * radius_m).clamp_min(1e-12)  # (M, V) normalised displacement
     sure = (z > 2 * radius_m + _MIN_DEPTH_M) & (r + dq <= r_lim)
@@ -862,15 +961,32 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
 _BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _distortion_bounds (rigs are frozen)
 
 
-def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
     """Per view: the largest slope (spectral norm of the Jacobian) of the distortion within a radius r_lim of
-    the normalised image plane, and r_lim (the fold radius, or 1.5 x the image corners' radius if smaller)."""
+    the normalised image plane (V,), r_lim (V,) (the fold radius, or 1.5 x the image corners' radius if
+    smaller) and the smallest slope (smallest singular value) within radius k r_lim / 128 (V, 129)."""
     if rig not in _BOUNDS:
         _BOUNDS[rig] = _compute_bounds(rig)
     return _BOUNDS[rig]
 
 
-def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+def _pixel_margin(rig: CameraRig, radius: Tensor) -> Tensor:
+    """(B, V) an upper bound on how far, in undistorted normalised coordinates, a point of the square of a
+    pixel whose ray is within ``radius`` (B, V) of the axis lies from that ray: half the square's diagonal
+    in normalised units over the distortion's smallest slope within that radius (``_distortion_bounds``),
+    plus 10 %; inf beyond r_lim or where the slope reaches 0 (the fold)."""
+    k = rig.K
+    half_diagonal = 0.5 * (k[:, 0, 0].reciprocal().square() + k[:, 1, 1].reciprocal().square()).sqrt()
+    skew = 1 + (k[:, 0, 1] / k[:, 1, 1]).abs()
+    _, r_lim, smallest = _distortion_bounds(rig)  # (V,), (V, 129)
+    bins = smallest.shape[1] - 1
+    ring = (radius * 1.01 / r_lim * bins).ceil().nan_to_num(bins + 1).clamp(0, bins + 1).long()  # (B, V)
+    slope = torch.cat([smallest, smallest.new_zeros(rig.num_views, 1)], 1)  # beyond r_lim: no bound
+    slope = torch.gather(slope.expand(radius.shape[0], -1, -1), 2, ring[..., None])[..., 0]  # (B, V)
+    return 1.1 * half_diagonal * skew / slope
+
+
+def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
     h, w = rig.max_image_size
     corners = torch.tensor([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]], dtype=rig.dtype,
                            device=rig.device)
@@ -893,8 +1009,11 @@ def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
     j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))  # (S, V)
     sq = j00.square() + j01.square() + j10.square() + j11.square()
     det = j00 * j11 - j01 * j10
-    norm = ((sq + (sq.square() - 4 * det.square()).clamp_min(0).sqrt()) / 2).sqrt()  # largest singular value
-    return (norm.amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples
+    root = (sq.square() - 4 * det.square()).clamp_min(0).sqrt()
+    largest, smallest = ((sq + root) / 2).sqrt(), ((sq - root) / 2).clamp_min(0).sqrt()  # singular values
+    # 5 % for the gaps between samples; the smallest slope within each sampled radius (V, 129)
+    within = smallest.reshape(rad.numel(), ang.numel(), -1).amin(1).cummin(0).values.t()
+    return (largest.amax(0) * 1.05).to(rig.dtype), r_lim, (within * 0.95).to(rig.dtype)
 
 
 # ---------------------------------------------------------------------- validation

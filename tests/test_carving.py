@@ -208,6 +208,71 @@ def test_sample_candidates_table_equals_direct_rays() -> None:
     assert_close(a.points, b.points, atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("k1", [-0.1, -0.35, 0.2])
+def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pytest.MonkeyPatch, k1: float) -> None:
+    # With a ray table, each ray's steps are first clipped to the part of its segment that projects into every
+    # other view's silhouette box (in undistorted coordinates, widened by a pixel margin); the exact tests then
+    # give the same candidates as without the clipping, for barrel and pincushion distortion, an empty view
+    # and several frames.
+    import limbtorch.carving as carving
+
+    rig = make_rig(4, (60, 80), k1=k1)
+    g = torch.Generator().manual_seed(4)
+    centres = torch.tensor([0.0, 0.0, 1.0]) + 0.3 * (torch.rand(3, 3, generator=g) - 0.5)
+    masks = sphere_masks(rig, centres.double(), torch.tensor([0.15, 0.25, 0.2], dtype=torch.float64))
+    masks[2, 1] = False
+    boxes = torch.tensor([[[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]], [[-0.3, -0.3, 0.6], [0.3, 0.3, 1.4]]],
+                         dtype=torch.float64)
+    table = ray_table(rig)
+    _, _, _, fg = carving._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
+                                       torch.zeros(3, 1, 1, dtype=torch.float64))
+    assert carving._silhouette_boxes(masks, rig, table, fg) is not None  # the clipping is on here
+    clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
+    monkeypatch.setattr(carving, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
+    assert carving._silhouette_boxes(masks, rig, table, fg) is None
+    plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
+    assert torch.equal(clipped.valid, plain.valid) and torch.equal(clipped.points, plain.points)
+    assert clipped.valid[:2].any() and not clipped.valid[2].any()
+
+
+def test_box_interval_holds_every_point_inside_the_boxes() -> None:
+    # Brute force: points on a fine grid of t that lie in front of and inside every other view's box lie in
+    # [lo, hi].
+    import limbtorch.carving as carving
+
+    rig = make_rig(3, (60, 80))
+    g = torch.Generator().manual_seed(7)
+    own = torch.randint(0, 3, (1, 400), generator=g)
+    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) - rig.centers[own[0]].float()
+                                         + 0.6 * torch.randn(400, 3, generator=g), dim=-1).double()[None]
+    lo_xy = -0.3 + 0.3 * torch.rand(1, 3, 2, generator=g, dtype=torch.float64)
+    boxes_2d = torch.stack([lo_xy[..., 0], lo_xy[..., 0] + 0.2, lo_xy[..., 1], lo_xy[..., 1] + 0.2], -1)
+    boxes_2d[0, 2] = math.nan  # left out
+    lo, hi = carving._box_interval(rig, own, dirs, boxes_2d)
+    t = torch.linspace(0, 8, 4001, dtype=torch.float64)
+    pts = rig.centers[own[0]][:, None] + t[:, None] * dirs[0][:, None]  # (R, T, 3)
+    cam = torch.einsum("vab,rtb->vrta", rig.R, pts) + rig.t[:, None, None]  # (V, R, T, 3)
+    xy = cam[..., :2] / cam[..., 2:]
+    box = boxes_2d[0][:, None, None]  # (V, 1, 1, 4)
+    inside = ((cam[..., 2] > 0) & (xy[..., 0] >= box[..., 0]) & (xy[..., 0] <= box[..., 1])
+              & (xy[..., 1] >= box[..., 2]) & (xy[..., 1] <= box[..., 3]))
+    inside[2] = True
+    inside |= torch.arange(3)[:, None, None] == own[0][None, :, None]  # the own view is not a condition
+    ok = inside.all(0)  # (R, T)
+    assert ok.any() and (~ok).any()
+    assert ((t >= lo[0][:, None]) & (t <= hi[0][:, None]) | ~ok).all()
+    assert (lo[0] > hi[0]).any() or (hi[0] - lo[0] < 8).any()  # it does clip
+
+
+def test_ray_table_normalized_coordinates() -> None:
+    rig = make_rig(2, (60, 80))
+    table = ray_table(rig)
+    pix = torch.tensor([[0.0, 0.0], [40.0, 30.0], [79.0, 59.0]], dtype=torch.float64)
+    for v in range(2):
+        want = rig.undistort(torch.full((3,), v), pix)
+        assert_close(table.normalized[v, pix[:, 1].long(), pix[:, 0].long()], want, atol=1e-9, rtol=0)
+
+
 def test_candidates_are_silhouette_consistent_and_inside_boxes() -> None:
     masks, rig, boxes = make_scene(frames=3)
     cand = sample_candidates(masks, rig, boxes, 200, 0.05, torch.Generator().manual_seed(2))
