@@ -232,7 +232,8 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         _check_positive(vox, "voxel_m")
         return _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen)
     if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device
-                             or rays.directions.dtype != rig.dtype):
+                             or rays.directions.dtype != rig.dtype or rays.normalized.shape[:3] != masks.shape[1:]
+                             or rays.normalized.dtype != rig.dtype or rays.normalized.device != rig.device):
         raise ValueError(f"rays: expected a ray table of this rig, (V, H, W) = {tuple(masks.shape[1:])}, "
                          f"{rig.dtype} on {rig.device}; got {tuple(rays.directions.shape[:3])}, "
                          f"{rays.directions.dtype} on {rays.directions.device}")
@@ -277,9 +278,11 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
-    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). Only
-    the steps on each segment are made (``_step_range``), in cache-sized chunks of rays of one frame and one
-    source view (``_chunks``), each tested by ``_walk_chunk``.
+    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). With
+    a ray table each segment is first cut to the part that projects into every other view's silhouette box
+    (``_silhouette_boxes``, ``_box_interval``: only steps that would fail are left out). Only the steps left
+    on each segment are made (``_step_range``), in cache-sized chunks of rays of one frame and one source view
+    (``_groups``), tested by ``_walk_group``.
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -405,7 +408,7 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     bound = torch.copysign(beta.new_tensor(math.inf), beta)  # +inf: a lower bound; -inf: an upper bound
     lo = torch.minimum(cut, bound).amax((0, 1))  # (B, M)
     hi = torch.maximum(cut, bound).amin((0, 1))
-    return lo - (1e-4 + 1e-4 * lo.abs()), hi + (1e-4 + 1e-4 * hi.abs())
+    return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf
 
 
 def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
@@ -481,7 +484,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     return ray, step, pts.t()
 
 
-def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: list[int],
+def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: tuple[int, ...],
                 flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
     """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
     view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
@@ -566,7 +569,7 @@ class _ViewSet:
     Attributes:
         centre: (3, n, 1) the source camera's centre in each view's frame, metres.
         rotation: (n, 3, 3) the views' rotations (world to camera).
-        fx, fy, cx, cy: focal lengths and principal points plus 1.5 (pixels; floor(u + 0.5) + 1 on the padded
+        fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
             masks).
         radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
         row_offset: the view's first row in the frame's stacked padded masks.
@@ -915,7 +918,7 @@ def _summed_area(masks: Tensor) -> Tensor:
 
 
 def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig,
-                    bounds: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+                    bounds: tuple[Tensor, Tensor]) -> Tensor:
     """Settle balls of ``radius_m`` around (M, 3) centres against (B, V, H, W) masks, conservatively.
 
     Each view bounds the distance in pixels between the projection of the centre and that of any point of
@@ -930,7 +933,7 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
     """
     b, n_views, h, w = masks.shape
     u, v, z, r2 = _project_full(centres, rig)  # (M, V)
-    slope, r_lim, _ = bounds  # (V,), (V,) from _distortion_bounds
+    slope, r_lim = bounds  # (V,), (V,) from _distortion_bounds
     r = r2.clamp_min(0).sqrt()
     dq = radius_m * (1 + r) / (z - 2 * radius_m).clamp_min(1e-12)  # (M, V) normalised displacement
     sure = (z > 2 * radius_m + _MIN_DEPTH_M) & (r + dq <= r_lim)
@@ -961,32 +964,90 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
 _BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _distortion_bounds (rigs are frozen)
 
 
-def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
+def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
     """Per view: the largest slope (spectral norm of the Jacobian) of the distortion within a radius r_lim of
-    the normalised image plane (V,), r_lim (V,) (the fold radius, or 1.5 x the image corners' radius if
-    smaller) and the smallest slope (smallest singular value) within radius k r_lim / 128 (V, 129)."""
+    the normalised image plane, and r_lim (the fold radius, or 1.5 x the image corners' radius if smaller)."""
     if rig not in _BOUNDS:
         _BOUNDS[rig] = _compute_bounds(rig)
     return _BOUNDS[rig]
 
 
 def _pixel_margin(rig: CameraRig, radius: Tensor) -> Tensor:
-    """(B, V) an upper bound on how far, in undistorted normalised coordinates, a point of the square of a
-    pixel whose ray is within ``radius`` (B, V) of the axis lies from that ray: half the square's diagonal
-    in normalised units over the distortion's smallest slope within that radius (``_distortion_bounds``),
-    plus 10 %; inf beyond r_lim or where the slope reaches 0 (the fold)."""
+    """(B, V) how far, in undistorted normalised coordinates, a valid point whose nearest pixel is a given
+    one can lie from that pixel centre's ray, for pixels whose rays are within ``radius`` (B, V) of the axis;
+    inf where no bound holds.
+
+    With f the distortion, q_c the centre's ray and q the point: |f(q) - f(q_c)| <= delta, half the pixel
+    square's diagonal (normalised), and along the segment from q_c to q (inside radius max |q|, |q_c|)
+    (q - q_c) . (f(q) - f(q_c)) >= lambda |q - q_c|^2, lambda the smallest eigenvalue of the symmetric part of
+    f's Jacobian there, so |q - q_c| <= delta / lambda. A point in ring k of ``_clip_bounds`` can be that far
+    only if the ring's inner radius minus ``radius`` is below delta / lambda_k and the ring's smallest |f| is
+    within delta of the pixels' largest |f|; the margin is the largest bound of such rings, plus 10 %.
+    """
     k = rig.K
-    half_diagonal = 0.5 * (k[:, 0, 0].reciprocal().square() + k[:, 1, 1].reciprocal().square()).sqrt()
-    skew = 1 + (k[:, 0, 1] / k[:, 1, 1]).abs()
-    _, r_lim, smallest = _distortion_bounds(rig)  # (V,), (V, 129)
-    bins = smallest.shape[1] - 1
-    ring = (radius * 1.01 / r_lim * bins).ceil().nan_to_num(bins + 1).clamp(0, bins + 1).long()  # (B, V)
-    slope = torch.cat([smallest, smallest.new_zeros(rig.num_views, 1)], 1)  # beyond r_lim: no bound
-    slope = torch.gather(slope.expand(radius.shape[0], -1, -1), 2, ring[..., None])[..., 0]  # (B, V)
-    return 1.1 * half_diagonal * skew / slope
+    delta = 0.5 * (k[:, 0, 0].reciprocal().square() + k[:, 1, 1].reciprocal().square()).sqrt()
+    delta = (delta * (1 + (k[:, 0, 1] / k[:, 1, 1]).abs()))[:, None]  # (V, 1)
+    inner, lam, low, high = _clip_bounds(rig)  # (V, K) each
+    radius = radius[..., None]  # (B, V, 1)
+    reach_d = torch.where(inner <= radius, high, 0.0).amax(-1, keepdim=True) + delta  # (B, V, 1) largest |f(q)|
+    reach = delta / lam  # (V, K); inf where lambda is 0
+    reachable = (inner < radius + reach) & (low <= reach_d)  # (B, V, K)
+    return torch.where(reachable, reach, 0.0).amax(-1) * 1.1
 
 
-def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
+_CLIP: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _clip_bounds (rigs are frozen)
+
+
+def _clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per view, rings k of the undistorted normalised plane (radii between inner[k] and the next ring's,
+    up to the valid radius or 20, as far as ``CameraRig`` checks the distortion), each (V, K): inner; lambda,
+    the smallest eigenvalue of the symmetric part of the distortion's Jacobian within the ring's outer
+    radius (less 5 % for the gaps between samples; 0 when not positive); low and high, bounds on |f| in the
+    ring (its samples' extremes -+ 1.05 x their largest slope x the ring cell's diagonal)."""
+    if rig not in _CLIP:
+        _CLIP[rig] = _compute_clip_bounds(rig)
+    return _CLIP[rig]
+
+
+def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    _, r_lim = _distortion_bounds(rig)
+    dist, r_lim = rig.dist.double(), r_lim.double()
+    outer = torch.maximum(torch.minimum(rig.valid_radius.double(), torch.full_like(r_lim, 20.0)), r_lim)
+    unit = torch.linspace(0, 1, 257, dtype=torch.float64, device=rig.device)
+    radii = torch.cat([r_lim[:, None] * unit, r_lim[:, None] + (outer - r_lim)[:, None] * unit[1:]], 1)  # (V, R)
+    n_ang = 128
+    ang = torch.arange(n_ang, dtype=torch.float64, device=rig.device) * (2 * math.pi / n_ang)
+    x, y = radii[..., None] * ang.cos(), radii[..., None] * ang.sin()  # (V, R, A)
+    step = 1e-6
+
+    def f(dx: float, dy: float) -> tuple[Tensor, Tensor]:
+        xs, ys = x + dx, y + dy
+        return _distort(xs, ys, xs * xs + ys * ys, dist[:, :, None, None])  # (V, P, 1, 1)
+
+    (ax, ay), (bx, by), (cx, cy), (ex, ey) = f(step, 0), f(-step, 0), f(0, step), f(0, -step)
+    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))
+    sym = (j00 + j11) / 2 - (((j00 - j11) / 2).square() + ((j01 + j10) / 2).square()).sqrt()  # (V, R, A)
+    sq = j00.square() + j01.square() + j10.square() + j11.square()
+    slope = ((sq + (sq.square() - 4 * (j00 * j11 - j01 * j10).square()).clamp_min(0).sqrt()) / 2).sqrt()
+    xd, yd = f(0, 0)
+    size = (xd.square() + yd.square()).sqrt()  # (V, R, A)
+    # Ring k spans radii[k] .. radii[k + 1] (the last ring is its outer circle alone).
+    nxt = torch.cat([radii[:, 1:], radii[:, -1:]], 1)
+    diagonal = ((nxt - radii).square() + (nxt * (2 * math.pi / n_ang)).square()).sqrt()  # (V, R)
+
+    def pair(t: Tensor, how: str) -> Tensor:  # (V, R): over a ring's samples and the next ring's
+        t = t.amin(-1) if how == "min" else t.amax(-1)
+        t2 = torch.cat([t[:, 1:], t[:, -1:]], 1)
+        return torch.minimum(t, t2) if how == "min" else torch.maximum(t, t2)
+
+    gap = 1.05 * pair(slope, "max") * diagonal
+    lam = pair(sym, "min").cummin(1).values
+    lam = torch.where(lam > 0, 0.95 * lam, 0.0)
+    low, high = pair(size, "min") - gap, pair(size, "max") + gap
+    return tuple(t.to(rig.dtype) for t in (radii, lam, low, high))  # type: ignore[return-value]
+
+
+def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
     h, w = rig.max_image_size
     corners = torch.tensor([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]], dtype=rig.dtype,
                            device=rig.device)
@@ -1009,11 +1070,8 @@ def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor]:
     j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))  # (S, V)
     sq = j00.square() + j01.square() + j10.square() + j11.square()
     det = j00 * j11 - j01 * j10
-    root = (sq.square() - 4 * det.square()).clamp_min(0).sqrt()
-    largest, smallest = ((sq + root) / 2).sqrt(), ((sq - root) / 2).clamp_min(0).sqrt()  # singular values
-    # 5 % for the gaps between samples; the smallest slope within each sampled radius (V, 129)
-    within = smallest.reshape(rad.numel(), ang.numel(), -1).amin(1).cummin(0).values.t()
-    return (largest.amax(0) * 1.05).to(rig.dtype), r_lim, (within * 0.95).to(rig.dtype)
+    largest = ((sq + (sq.square() - 4 * det.square()).clamp_min(0).sqrt()) / 2).sqrt()  # largest singular value
+    return (largest.amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples
 
 
 # ---------------------------------------------------------------------- validation

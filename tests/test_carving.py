@@ -235,6 +235,55 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     assert clipped.valid[:2].any() and not clipped.valid[2].any()
 
 
+def _clipped_and_plain(monkeypatch: pytest.MonkeyPatch, masks: torch.Tensor, rig: CameraRig, box: torch.Tensor,
+                       n_rays: int, step: float) -> tuple[Candidates, Candidates]:
+    import limbtorch.carving as carving
+
+    table = ray_table(rig)
+    clipped = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
+    monkeypatch.setattr(carving, "_CULL_AREA", 0.0)
+    plain = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
+    return clipped, plain
+
+
+def test_clipping_near_a_distortion_fold_keeps_every_candidate(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Found in review: strong barrel distortion folding just inside the image corners; points on one foreground
+    # pixel of view 0 near the fold lie farther from its centre's ray than a margin taken at the pixel's radius.
+    rig = make_rig(4, (60, 80), k1=-0.45)
+    masks = torch.zeros(1, 4, 60, 80, dtype=torch.bool)
+    masks[0, 0, 19, 79] = True
+    masks[0, 1, 15, 3] = True
+    masks[0, 2:] = True
+    d = ray_table(rig).directions[1, 15, 3]
+    a, b = rig.centers[1] + 1.30 * d, rig.centers[1] + 1.45 * d
+    box = torch.stack([torch.minimum(a, b) - 0.005, torch.maximum(a, b) + 0.005])[None]
+    clipped, plain = _clipped_and_plain(monkeypatch, masks, rig, box, 64, 0.001)
+    _, ref = reference.carve_rays_loop(masks, rig, box, 64, 0.001, torch.Generator().manual_seed(0),
+                                       plain.valid.shape[-1] // 64)
+    assert torch.equal(plain.valid, ref) and ref.sum() > 100
+    assert torch.equal(clipped.valid, plain.valid)
+
+
+def test_clipping_with_a_lens_that_is_not_one_to_one_keeps_every_candidate(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Found in review: strong tangential terms send points at undistorted radius ~2 back into the image (the
+    # radial model never folds, so they are valid), far from the silhouette's rays.
+    v = 4
+    ang = torch.arange(v, dtype=torch.float64) * 2 * math.pi / v + 0.3
+    eye = torch.stack([3 * ang.cos(), 3 * ang.sin(), torch.full_like(ang, 1.6)], -1)
+    eye[0] = torch.tensor([0.2, 0.1, 1.3], dtype=torch.float64)  # camera 0 close to the subject
+    R, t = look_at(eye, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(v, 3),
+                   torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    K = torch.tensor([[72.0, 0, 39.5], [0, 72.0, 29.5], [0, 0, 1]], dtype=torch.float64).expand(v, 3, 3).clone()
+    dist = torch.tensor([-0.2, 0.02, 0.02, -0.03, 0.0], dtype=torch.float64).expand(v, 5).clone()
+    rig = CameraRig(K, dist, R, t, torch.tensor([[60, 80]] * v))
+    masks = sphere_masks(rig, torch.tensor([[0.15, 0.05, 1.25]], dtype=torch.float64),
+                         torch.tensor([0.12], dtype=torch.float64))
+    p = torch.tensor([0.1037, 0.1402, 1.2892], dtype=torch.float64)
+    clipped, plain = _clipped_and_plain(monkeypatch, masks, rig, torch.stack([p - 0.03, p + 0.03])[None], 400, 0.005)
+    assert plain.valid.sum() > 10
+    assert torch.equal(clipped.valid, plain.valid)
+
+
 def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     # Brute force: points on a fine grid of t that lie in front of and inside every other view's box lie in
     # [lo, hi].
