@@ -13,6 +13,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from collections.abc import Iterator
@@ -268,7 +269,7 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
-    points.index_copy_(0, index, found)
+    points.scatter_(0, index[:, None].expand(-1, 3), found)  # faster than index_copy_ here
     valid.index_fill_(0, index, True)
     return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
 
@@ -473,7 +474,8 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     keep = col < per_ray[2].index_select(0, ray) if any(ragged for _, _, ragged in chunks) else None
     if len(others) > 1:  # the other views at once
         views = _view_set(rig, own, others[1:])
-        fg = _on_foreground(t, (views.rotation @ d).transpose(0, 1), views, flat.view(-1)).all(0)  # (m,)
+        fg = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
+                                                               flat.view(-1)).unbind(0))  # (m,); .all(0) is slower
         keep = fg if keep is None else keep.logical_and_(fg)
     if keep is not None:
         sel = keep.nonzero()[:, 0]
