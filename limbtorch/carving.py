@@ -360,8 +360,10 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
         masks: (B, V, H, W) bool; fg: (F,) their foreground pixels, flat, in order (``_draw_pixels``).
     """
     b, v, h, w = masks.shape
-    key = torch.div(fg, h * w, rounding_mode="floor")  # (F,) frame * V + view
-    cell = fg - torch.div(key, v, rounding_mode="floor") * (v * h * w)  # (F,) into the table's V*H*W pixels
+    groups = torch.arange(b * v, device=fg.device)  # frame * V + view
+    counts = torch.searchsorted(fg, torch.arange(b * v + 1, device=fg.device) * (h * w)).diff()  # (B*V,)
+    key = torch.repeat_interleave(groups, counts, output_size=fg.numel())  # (F,) frame * V + view (no division)
+    cell = fg - torch.repeat_interleave(groups // v * (v * h * w), counts, output_size=fg.numel())  # (F,) in V*H*W
     xy = table.normalized.reshape(-1, 2).index_select(0, cell)  # (F, 2)
     bad = (~table.valid.reshape(-1).index_select(0, cell)).to(xy.dtype)  # (F,)
     values = torch.stack([xy[:, 0], -xy[:, 0], xy[:, 1], -xy[:, 1], -bad, -xy.square().sum(1)], 1)  # (F, 6)
@@ -475,7 +477,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     if len(others) > 1:  # the other views at once
         views = _view_set(rig, own, others[1:])
         fg = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
-                                                               flat.view(-1)).unbind(0))  # (m,); .all(0) is slower
+                                                               flat).unbind(0))  # (m,); .all(0) is slower
         keep = fg if keep is None else keep.logical_and_(fg)
     if keep is not None:
         sel = keep.nonzero()[:, 0]
@@ -497,7 +499,7 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
     t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
     if first_view:
         view = _view_set(rig, own, first_view)
-        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, :, None], view, flat.view(-1))
+        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, :, None], view, flat)
         alive = keep.view(-1).nonzero()[:, 0]  # flat into (Rc * Sc)
     else:
         alive = torch.arange(t.numel(), device=t.device)
@@ -505,11 +507,11 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
     return rays.index_select(0, row), (alive - row * width).to(t.dtype), t.view(-1).index_select(0, alive)
 
 
-def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, flat: Tensor) -> Tensor:
+def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tensor:
     """Whether the points a + t b in the frames of n cameras (a = ``views.centre``, b (3, ...) directions
     there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
-    validity) and round to foreground pixels of the frame's padded masks ``flat`` (V*(H+2)*(W+2),). Returns
-    bool of the broadcast shape."""
+    validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)). Returns bool of
+    the broadcast shape."""
     a = views.centre
     z = (t * b[2]).add_(a[2])
     ok = z > views.min_depth
@@ -519,7 +521,12 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, flat: Tensor) -> Tenso
     ok &= r2 <= views.radius2
     xd, yd = _distort_views(x, y, r2.clamp_max_(_R2_CAP), views)
     col = xd.mul_(views.fx).add_(views.cx).clamp_(0, views.wp - 1).floor_()  # floor(u + 0.5) + 1: the ring is 0
-    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_().add_(views.row_offset)  # into the frame
+    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_()
+    if len(views.views) == 1:
+        flat = masks[views.views[0]]  # ((H+2)*(W+2),)
+    else:
+        flat = masks.view(-1)  # (V*(H+2)*(W+2),) of the frame
+        row.add_(views.row_offset)
     if flat.numel() <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
         idx = row.mul_(views.wp).add_(col).to(torch.int32)
     else:
@@ -569,6 +576,7 @@ class _ViewSet:
     and device (a Python float operand costs a conversion per operation).
 
     Attributes:
+        views: the n views.
         centre: (3, n, 1) the source camera's centre in each view's frame, metres.
         rotation: (n, 3, 3) the views' rotations (world to camera).
         fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
@@ -581,6 +589,7 @@ class _ViewSet:
         hp, wp: the padded mask size.
     """
 
+    views: tuple[int, ...]
     centre: Tensor
     rotation: Tensor
     fx: Tensor
@@ -613,7 +622,7 @@ def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
         centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
         one = torch.ones((), **col)
         cache[(own, views)] = _ViewSet(
-            centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
+            views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
             k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
             (sel[:, None] * (h + 2)).to(rig.dtype), one * _MIN_DEPTH_M, one,
             tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
