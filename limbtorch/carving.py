@@ -466,7 +466,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     Returns:
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
-    others = tuple(j for j in range(rig.num_views) if j != own)
+    others = _view_order(rig)[own]
     found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
              for rays, width, ragged in chunks]
     ray, col, t = (torch.cat(x) for x in zip(*found, strict=True))  # (m,) each: ray, offset from its first k, t
@@ -606,6 +606,21 @@ class _ViewSet:
     dist_t: tuple[Tensor, ...]
     hp: int
     wp: int
+
+
+_ORDERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _view_order
+
+
+def _view_order(rig: CameraRig) -> list[tuple[int, ...]]:
+    """Per source camera, the other cameras, the most nearly perpendicular first (the smallest |cos| between
+    optical axes): the first is tested on every step, and a view facing the source (or facing away) rejects
+    the fewest (the carving benchmark's rays from camera 2: 30 k survivors of camera 1's test, 53 k of camera
+    0's, which faces it)."""
+    if rig not in _ORDERS:
+        cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
+        _ORDERS[rig] = [tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
+                        for s in range(rig.num_views)]
+    return _ORDERS[rig]
 
 
 _VIEW_SETS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> {(own, views): _ViewSet}
