@@ -185,11 +185,12 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
 def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
     # Rays are walked in chunks sorted by segment length; neither the chunk size nor the order changes the
     # candidates, and the detector's compact search holds exactly the padded layout's valid points.
+    import limbtorch._ray_walk as ray_walk
     import limbtorch.carving as carving
 
     masks, rig, boxes = make_scene(frames=2)
     a = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
-    monkeypatch.setattr(carving, "_CHUNK_RAY_POINTS", 37)
+    monkeypatch.setattr(ray_walk, "_CHUNK_RAY_POINTS", 37)
     b = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
     assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points) and a.valid.any()
     group, points = carving._search_compact(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
@@ -214,6 +215,7 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     # other view's silhouette box (in undistorted coordinates, widened by a pixel margin); the exact tests then
     # give the same candidates as without the clipping, for barrel and pincushion distortion, an empty view
     # and several frames.
+    import limbtorch._lens as lens
     import limbtorch.carving as carving
 
     rig = make_rig(4, (60, 80), k1=k1)
@@ -226,10 +228,10 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     table = ray_table(rig)
     _, _, _, fg = carving._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
                                        torch.zeros(3, 1, 1, dtype=torch.float64))
-    assert carving._silhouette_boxes(masks, rig, table, fg) is not None  # the clipping is on here
+    assert lens._silhouette_boxes(masks, rig, table, fg) is not None  # the clipping is on here
     clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
-    monkeypatch.setattr(carving, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
-    assert carving._silhouette_boxes(masks, rig, table, fg) is None
+    monkeypatch.setattr(lens, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
+    assert lens._silhouette_boxes(masks, rig, table, fg) is None
     plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
     assert torch.equal(clipped.valid, plain.valid) and torch.equal(clipped.points, plain.points)
     assert clipped.valid[:2].any() and not clipped.valid[2].any()
@@ -237,11 +239,11 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
 
 def _clipped_and_plain(monkeypatch: pytest.MonkeyPatch, masks: torch.Tensor, rig: CameraRig, box: torch.Tensor,
                        n_rays: int, step: float) -> tuple[Candidates, Candidates]:
-    import limbtorch.carving as carving
+    import limbtorch._lens as lens
 
     table = ray_table(rig)
     clipped = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
-    monkeypatch.setattr(carving, "_CULL_AREA", 0.0)
+    monkeypatch.setattr(lens, "_CULL_AREA", 0.0)
     plain = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
     return clipped, plain
 
@@ -287,7 +289,7 @@ def test_clipping_with_a_lens_that_is_not_one_to_one_keeps_every_candidate(monke
 def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     # Brute force: points on a fine grid of t that lie in front of and inside every other view's box lie in
     # [lo, hi].
-    import limbtorch.carving as carving
+    import limbtorch._lens as lens
 
     rig = make_rig(3, (60, 80))
     g = torch.Generator().manual_seed(7)
@@ -297,7 +299,7 @@ def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     lo_xy = -0.3 + 0.3 * torch.rand(1, 3, 2, generator=g, dtype=torch.float64)
     boxes_2d = torch.stack([lo_xy[..., 0], lo_xy[..., 0] + 0.2, lo_xy[..., 1], lo_xy[..., 1] + 0.2], -1)
     boxes_2d[0, 2] = math.nan  # left out
-    lo, hi = carving._box_interval(rig, own, dirs, boxes_2d)
+    lo, hi = lens._box_interval(rig, own, dirs, boxes_2d)
     t = torch.linspace(0, 8, 4001, dtype=torch.float64)
     pts = rig.centers[own[0]][:, None] + t[:, None] * dirs[0][:, None]  # (R, T, 3)
     cam = torch.einsum("vab,rtb->vrta", rig.R, pts) + rig.t[:, None, None]  # (V, R, T, 3)

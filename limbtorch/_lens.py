@@ -1,0 +1,221 @@
+"""Bounds on a camera's distortion, and the silhouette boxes the ray sampler clips its rays to.
+
+``_distortion_bounds``: how far projections can move (the dense hull's coarse-to-fine pass). ``_pixel_margin``:
+how far a valid point whose nearest pixel is a given one can lie from that pixel centre's ray, which widens
+``_silhouette_boxes`` (each view's foreground in undistorted normalised coordinates); ``_box_interval`` cuts a
+ray to the part that lies in every other view's box, so the exact tests never see steps that would fail.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from limbtorch.cameras import CameraRig
+
+if TYPE_CHECKING:
+    from limbtorch.carving import RayTable
+
+_CULL_AREA = 0.5  # rays are clipped to the views' silhouette boxes when one covers less of its image than this
+
+
+def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor) -> Tensor | None:
+    """Per frame and view, a box [x_lo, x_hi, y_lo, y_hi] in undistorted normalised coordinates that holds
+    every point whose nearest pixel is foreground: the box of the foreground pixel centres' rays (the ray
+    table) widened by ``_pixel_margin`` at their largest radius. (B, V, 4); NaN for the views not to clip by
+    (no foreground, a foreground pixel of no valid ray, or no slope bound that far out). None when no box
+    covers less than ``_CULL_AREA`` of its image's (clipping would gain little).
+
+    Args:
+        masks: (B, V, H, W) bool; fg: (F,) their foreground pixels, flat, in order (``_draw_pixels``).
+    """
+    b, v, h, w = masks.shape
+    groups = torch.arange(b * v, device=fg.device)  # frame * V + view
+    counts = torch.searchsorted(fg, torch.arange(b * v + 1, device=fg.device) * (h * w)).diff()  # (B*V,)
+    key = torch.repeat_interleave(groups, counts, output_size=fg.numel())  # (F,) frame * V + view (no division)
+    cell = fg - torch.repeat_interleave(groups // v * (v * h * w), counts, output_size=fg.numel())  # (F,) in V*H*W
+    xy = table.normalized.reshape(-1, 2).index_select(0, cell)  # (F, 2)
+    bad = (~table.valid.reshape(-1).index_select(0, cell)).to(xy.dtype)  # (F,)
+    values = torch.stack([xy[:, 0], -xy[:, 0], xy[:, 1], -xy[:, 1], -bad, -xy.square().sum(1)], 1)  # (F, 6)
+    low = torch.full((b * v, 6), math.inf, dtype=xy.dtype, device=xy.device)
+    low.scatter_reduce_(0, key[:, None].expand(-1, 6), values, "amin")  # (B*V, 6): minima of these
+    margin = _pixel_margin(rig, (-low[:, 5]).clamp_min(0).sqrt().view(b, v)).view(-1, 1)  # (B*V, 1)
+    widen = margin * xy.new_tensor([-1.0, 1.0, -1.0, 1.0])  # (B*V, 4)
+    box = torch.stack([low[:, 0], -low[:, 1], low[:, 2], -low[:, 3]], 1) + widen  # (B*V, 4)
+    corners = table.normalized[:, :: h - 1 or 1, :: w - 1 or 1].flatten(1, 2)  # (V, 4, 2) image corners
+    image = (corners.amax(1) - corners.amin(1)).prod(-1).repeat(b)  # (B*V,) the images' normalised areas
+    area = (box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2])
+    if not bool((area < _CULL_AREA * image).any()):  # NaN or inf areas never qualify
+        return None
+    unusable = (low[:, 4] < 0) | (low[:, 0] == math.inf) | ~margin[:, 0].isfinite()  # bad ray, none, no bound
+    return box.masked_fill_(unusable[:, None], math.nan).reshape(b, v, 4)
+
+
+def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -> tuple[Tensor, Tensor]:
+    """For (B, M) rays from the centres of cameras ``own`` along (B, M, 3) ``dirs``: the interval [lo, hi]
+    of t whose points lie inside the (B, V, 4) undistorted boxes of every other view (NaN boxes are left
+    out), widened by 0.1 mm + 1e-4 |t| against rounding; empty intervals have lo > hi. Returns (B, M) each.
+
+    In a camera's frame the ray is a + t b; for z > 0 each box side is alpha + beta t >= 0 (e.g.
+    x - x_lo z >= 0), alpha from the centre a (per frame, source and view), beta from b (per ray). Points
+    with z <= 0 fail the exact test anyway, so the sides alone bound the interval. A side with beta > 0
+    bounds t below by -alpha / beta, one with beta < 0 above; sides left out get alpha = 1, beta = 0.
+    """
+    n_views, (b, m) = rig.num_views, own.shape
+    usable = ~boxes_2d[..., 0].isnan()  # (B, V)
+    x_lo, x_hi, y_lo, y_hi = boxes_2d.nan_to_num(0.0).permute(2, 1, 0)[..., None]  # (V, B, 1) each
+
+    def sides(x: Tensor, y: Tensor, z: Tensor) -> Tensor:  # (4, V, B, *): x - x_lo z, x_hi z - x, y - ..
+        return torch.stack([x - x_lo * z, x_hi * z - x, y - y_lo * z, y_hi * z - y])
+
+    a = (torch.einsum("jab,sb->jas", rig.R, rig.centers) + rig.t[..., None])[:, :, None]  # (V, 3, 1, V_own)
+    alpha = sides(*a.unbind(1))  # (4, V, B, V_own)
+    other = (torch.arange(n_views, device=own.device)[:, None, None] != torch.arange(n_views, device=own.device))
+    alpha = alpha.masked_fill_(~(other & usable.t()[..., None]), 1.0)  # (4, V, B, V_own)
+    alpha = torch.gather(alpha, 3, own[None, None].expand(4, n_views, b, m))  # (4, V, B, M)
+    use = (torch.arange(n_views, device=own.device)[:, None, None] != own) & usable.t()[..., None]  # (V, B, M)
+    bb = (rig.R.reshape(-1, 3) @ dirs.reshape(-1, 3).t()).view(n_views, 3, b, m) * use[:, None]  # (V, 3, B, M)
+    beta = sides(*bb.unbind(1))  # (4, V, B, M)
+    beta += torch.copysign(beta.new_tensor(1e-30), beta)  # never zero: beta = +-0 gives +-huge cuts
+    cut = alpha.div_(beta).neg_()
+    bound = torch.copysign(beta.new_tensor(math.inf), beta)  # +inf: a lower bound; -inf: an upper bound
+    lo = torch.minimum(cut, bound).amax((0, 1))  # (B, M)
+    hi = torch.maximum(cut, bound).amin((0, 1))
+    return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf
+
+
+def _distort(x: Tensor, y: Tensor, r2: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV's distortion of normalised coordinates; ``dist[:, i]`` must broadcast against x (P in 5, 8, 12).
+
+    x_d = x a + p2 r2 and y_d = y a + p1 r2 with a = radial + 2 p1 y + 2 p2 x (OpenCV's tangential terms,
+    regrouped), plus the thin-prism terms.
+    """
+    k1, k2, p1, p2, k3 = dist[:, :5].unbind(1)
+    radial = (r2 * k3).add_(k2).mul_(r2).add_(k1).mul_(r2).add_(1.0)  # 1 + k1 r2 + k2 r4 + k3 r6
+    if dist.shape[1] >= 8:
+        k4, k5, k6 = dist[:, 5:8].unbind(1)
+        radial = radial / (r2 * k6).add_(k5).mul_(r2).add_(k4).mul_(r2).add_(1.0)
+    a = radial.addcmul_(y, 2 * p1).addcmul_(x, 2 * p2)
+    xd, yd = torch.addcmul(x * a, r2, p2), torch.addcmul(y * a, r2, p1)
+    if dist.shape[1] >= 12:
+        s1, s2, s3, s4 = dist[:, 8:12].unbind(1)
+        r4 = r2 * r2
+        xd, yd = xd + s1 * r2 + s2 * r4, yd + s3 * r2 + s4 * r4
+    return xd, yd
+
+
+_BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _distortion_bounds (rigs are frozen)
+
+
+def _distortion_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+    """Per view: the largest slope (spectral norm of the Jacobian) of the distortion within a radius r_lim of
+    the normalised image plane, and r_lim (the fold radius, or 1.5 x the image corners' radius if smaller)."""
+    if rig not in _BOUNDS:
+        _BOUNDS[rig] = _compute_bounds(rig)
+    return _BOUNDS[rig]
+
+
+def _pixel_margin(rig: CameraRig, radius: Tensor) -> Tensor:
+    """(B, V) how far, in undistorted normalised coordinates, a valid point whose nearest pixel is a given
+    one can lie from that pixel centre's ray, for pixels whose rays are within ``radius`` (B, V) of the axis;
+    inf where no bound holds.
+
+    With f the distortion, q_c the centre's ray and q the point: |f(q) - f(q_c)| <= delta, half the pixel
+    square's diagonal (normalised), and along the segment from q_c to q (inside radius max |q|, |q_c|)
+    (q - q_c) . (f(q) - f(q_c)) >= lambda |q - q_c|^2, lambda the smallest eigenvalue of the symmetric part of
+    f's Jacobian there, so |q - q_c| <= delta / lambda. A point in ring k of ``_clip_bounds`` can be that far
+    only if the ring's inner radius minus ``radius`` is below delta / lambda_k and the ring's smallest |f| is
+    within delta of the pixels' largest |f|; the margin is the largest bound of such rings, plus 10 %.
+    """
+    k = rig.K
+    delta = 0.5 * (k[:, 0, 0].reciprocal().square() + k[:, 1, 1].reciprocal().square()).sqrt()
+    delta = (delta * (1 + (k[:, 0, 1] / k[:, 1, 1]).abs()))[:, None]  # (V, 1)
+    inner, lam, low, high = _clip_bounds(rig)  # (V, K) each
+    radius = radius[..., None]  # (B, V, 1)
+    reach_d = torch.where(inner <= radius, high, 0.0).amax(-1, keepdim=True) + delta  # (B, V, 1) largest |f(q)|
+    reach = delta / lam  # (V, K); inf where lambda is 0
+    reachable = (inner < radius + reach) & (low <= reach_d)  # (B, V, K)
+    return torch.where(reachable, reach, 0.0).amax(-1) * 1.1
+
+
+_CLIP: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _clip_bounds (rigs are frozen)
+
+
+def _clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per view, rings k of the undistorted normalised plane (radii between inner[k] and the next ring's,
+    up to the valid radius or 20, as far as ``CameraRig`` checks the distortion), each (V, K): inner; lambda,
+    the smallest eigenvalue of the symmetric part of the distortion's Jacobian within the ring's outer
+    radius (less 5 % for the gaps between samples; 0 when not positive); low and high, bounds on |f| in the
+    ring (its samples' extremes -+ 1.05 x their largest slope x the ring cell's diagonal)."""
+    if rig not in _CLIP:
+        _CLIP[rig] = _compute_clip_bounds(rig)
+    return _CLIP[rig]
+
+
+def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    _, r_lim = _distortion_bounds(rig)
+    dist, r_lim = rig.dist.double(), r_lim.double()
+    outer = torch.maximum(torch.minimum(rig.valid_radius.double(), torch.full_like(r_lim, 20.0)), r_lim)
+    unit = torch.linspace(0, 1, 257, dtype=torch.float64, device=rig.device)
+    radii = torch.cat([r_lim[:, None] * unit, r_lim[:, None] + (outer - r_lim)[:, None] * unit[1:]], 1)  # (V, R)
+    n_ang = 128
+    ang = torch.arange(n_ang, dtype=torch.float64, device=rig.device) * (2 * math.pi / n_ang)
+    x, y = radii[..., None] * ang.cos(), radii[..., None] * ang.sin()  # (V, R, A)
+    step = 1e-6
+
+    def f(dx: float, dy: float) -> tuple[Tensor, Tensor]:
+        xs, ys = x + dx, y + dy
+        return _distort(xs, ys, xs * xs + ys * ys, dist[:, :, None, None])  # (V, P, 1, 1)
+
+    (ax, ay), (bx, by), (cx, cy), (ex, ey) = f(step, 0), f(-step, 0), f(0, step), f(0, -step)
+    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))
+    sym = (j00 + j11) / 2 - (((j00 - j11) / 2).square() + ((j01 + j10) / 2).square()).sqrt()  # (V, R, A)
+    sq = j00.square() + j01.square() + j10.square() + j11.square()
+    slope = ((sq + (sq.square() - 4 * (j00 * j11 - j01 * j10).square()).clamp_min(0).sqrt()) / 2).sqrt()
+    xd, yd = f(0, 0)
+    size = (xd.square() + yd.square()).sqrt()  # (V, R, A)
+    # Ring k spans radii[k] .. radii[k + 1] (the last ring is its outer circle alone).
+    nxt = torch.cat([radii[:, 1:], radii[:, -1:]], 1)
+    diagonal = ((nxt - radii).square() + (nxt * (2 * math.pi / n_ang)).square()).sqrt()  # (V, R)
+
+    def pair(t: Tensor, how: str) -> Tensor:  # (V, R): over a ring's samples and the next ring's
+        t = t.amin(-1) if how == "min" else t.amax(-1)
+        t2 = torch.cat([t[:, 1:], t[:, -1:]], 1)
+        return torch.minimum(t, t2) if how == "min" else torch.maximum(t, t2)
+
+    gap = 1.05 * pair(slope, "max") * diagonal
+    lam = pair(sym, "min").cummin(1).values
+    lam = torch.where(lam > 0, 0.95 * lam, 0.0)
+    low, high = pair(size, "min") - gap, pair(size, "max") + gap
+    return tuple(t.to(rig.dtype) for t in (radii, lam, low, high))  # type: ignore[return-value]
+
+
+def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
+    h, w = rig.max_image_size
+    corners = torch.tensor([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]], dtype=rig.dtype,
+                           device=rig.device)
+    view = torch.arange(rig.num_views, device=rig.device).repeat_interleave(4)
+    r_img = rig.undistort(view, corners.repeat(rig.num_views, 1)).norm(dim=-1).reshape(-1, 4).amax(1)  # (V,)
+    r_lim = torch.minimum(rig.valid_radius, 1.5 * r_img)  # (V,)
+    rad = torch.linspace(0, 1, 129, dtype=rig.dtype, device=rig.device)
+    ang = torch.linspace(0, 2 * math.pi, 65, dtype=rig.dtype, device=rig.device)[:-1]
+    unit = torch.stack(torch.meshgrid(rad, ang, indexing="ij"), -1).reshape(-1, 2)  # (S, 2) radius, angle
+    xy = (r_lim[:, None, None] * unit[None, :, :1] * torch.stack([unit[:, 1].cos(), unit[:, 1].sin()], -1))
+    x, y = xy[..., 0].t().double(), xy[..., 1].t().double()  # (S, V)
+    dist, step = rig.dist.double(), 1e-5
+
+    def dd(dx: float, dy: float) -> tuple[Tensor, Tensor]:
+        xs, ys = x + dx, y + dy
+        return _distort(xs, ys, xs * xs + ys * ys, dist)
+
+    (ax, ay), (bx, by) = dd(step, 0), dd(-step, 0)
+    (cx, cy), (ex, ey) = dd(0, step), dd(0, -step)
+    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))  # (S, V)
+    sq = j00.square() + j01.square() + j10.square() + j11.square()
+    det = j00 * j11 - j01 * j10
+    largest = ((sq + (sq.square() - 4 * det.square()).clamp_min(0).sqrt()) / 2).sqrt()  # largest singular value
+    return (largest.amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples

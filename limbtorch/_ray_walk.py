@@ -1,0 +1,275 @@
+"""The ray sampler's inner loop: per-ray step ranges, chunks of rays of one frame and source camera, and the
+tests of their steps against the other views (``carving._ray_search`` drives it).
+
+A step passes a view when its point, a + t b in that camera's frame, is valid there (``CameraRig.project``'s
+validity) and rounds to a foreground pixel of the view's padded mask. Steps are tested in camera coordinates,
+a view at a time on dense (rays, steps) blocks for the first view and on the survivors for the rest; each
+view's constants are 0-dim or (n, 1) tensors of the rig's dtype (a Python float operand costs a conversion per
+operation).
+"""
+
+from __future__ import annotations
+
+import functools
+import weakref
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
+
+_CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler on the CPU (cache-sized)
+_ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
+_R2_CAP = 1e8  # r2 fed to the distortion polynomial is capped (points ~90 degrees off axis) so it stays finite
+
+
+def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Tensor, step_m: float, n_steps: int
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """Per ray, the steps to make: the midpoint ``mid`` of its segment [t_near, t_far] and the offsets
+    k = first, ..., first + count - 1 whose points t = k * step_m + mid (computed so, as ``_first_view``
+    does) lie in [lo, hi] (within the segment), in front of the own camera (t * depth > the minimum depth;
+    depth > 0 assumed) and within the S steps (s = 2k - 1 for k > 0, -2k for k <= 0, s < S).
+
+    Returns mid, first and count (float, integer-valued; count may be negative), each shaped like t_near.
+    """
+    mid = 0.5 * (t_near + t_far)
+    first = ((torch.maximum(lo, _MIN_DEPTH_M / depth) - mid) / step_m).ceil() - 1  # at most a step off
+    last = ((hi - mid) / step_m).floor() + 1
+    for _ in range(2):
+        t = first * step_m + mid
+        first = first + ((t < lo) | (t * depth <= _MIN_DEPTH_M)).to(mid.dtype)
+        last = last - (last * step_m + mid > hi).to(mid.dtype)
+    first = first.clamp_min(-((n_steps - 1) // 2))
+    return mid, first, last.clamp_max(n_steps // 2) - first + 1
+
+
+def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
+    """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
+    ``count`` (R,) and cut in chunks of about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on
+    accelerators). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether
+    the counts differ)]; rays of no steps are left out."""
+    longest = int(count.max()) if count.numel() else 0
+    key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
+    order = _argsort_small(key, int(group.max()) * (longest + 1) + longest + 1 if count.numel() else 1)
+    widths = count.index_select(0, order).tolist()
+    sizes = torch.bincount(group).tolist()
+    per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+    end = 0
+    for g, size in enumerate(sizes):
+        start, end, chunks = end, end + size, []
+        while start < end and widths[start] > 0:
+            n = min(max(1, per // widths[start]), end - start)
+            chunks.append((order[start:start + n], widths[start], widths[start + n - 1] != widths[start]))
+            start += n
+        if chunks:
+            yield g // n_views, g % n_views, chunks
+
+
+def _argsort_small(key: Tensor, bound: int) -> Tensor:
+    """A stable argsort of (R,) int64 keys in [0, bound): as int16 (or int32) keys, padded to 2^15 keys with
+    ``bound`` (torch's CPU sort takes a radix sort for that many small integers: 4x faster than int64 keys
+    of 20,000 rays, which it sorts by comparison)."""
+    small = torch.int16 if bound < 2 ** 15 else torch.int32 if bound < 2 ** 31 else torch.int64
+    n = key.numel()
+    if key.device.type == "cpu" and n < 2 ** 15:
+        key = torch.cat([key, key.new_full((2 ** 15 - n,), bound)])
+    return key.to(small).argsort(stable=True)[:n]
+
+
+def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
+                step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
+
+    The first other view tests each chunk's steps at once (``_first_view``); the next views test only the
+    survivors of the views before, all chunks together. The own view is not tested: a point on the ray of a
+    foreground pixel, in front of that camera, projects back onto that pixel (the ray table's rays reproject
+    within 0.01 px). Points are tested in each camera's frame as a + t b, a the own camera's centre there and
+    b the direction, without forming world points first.
+
+    Args:
+        per_ray: (6, R) mid, first k, step count (see ``_step_range``) and direction (3 rows) of every ray.
+        chunks: from ``_groups``.
+        own: the rays' camera.
+        flat: (V, (H+2)*(W+2)) the frame's padded masks, flattened.
+
+    Returns:
+        ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
+    """
+    others = _view_order(rig)[own]
+    found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
+             for rays, width, ragged in chunks]
+    ray, col, t = (torch.cat(x) for x in zip(*found, strict=True))  # (m,) each: ray, offset from its first k, t
+    d = per_ray[3:].index_select(1, ray)  # (3, m)
+    # Not a stand-in for steps past the ray's end, and foreground in the other views (few fail there: no
+    # compaction in between).
+    keep = col < per_ray[2].index_select(0, ray) if any(ragged for _, _, ragged in chunks) else None
+    if len(others) > 1:  # the other views at once
+        views = _view_set(rig, own, others[1:])
+        fg = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
+                                                               flat).unbind(0))  # (m,); .all(0) is slower
+        keep = fg if keep is None else keep.logical_and_(fg)
+    if keep is not None:
+        sel = keep.nonzero()[:, 0]
+        ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
+    k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
+    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()  # s = 2k - 1 (k > 0), -2k (k <= 0)
+    pts = torch.addcmul(rig.centers[own][:, None], t[None], d)  # (3, M)
+    return ray, step, pts.t()
+
+
+def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: tuple[int, ...],
+                flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
+    view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
+    Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,)."""
+    chunk = per_ray.index_select(1, rays)  # (6, Rc)
+    mid, first, count = chunk[:3, :, None]  # (Rc, 1) each
+    k = first + torch.arange(width, device=chunk.device, dtype=chunk.dtype)  # (Rc, Sc)
+    t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
+    if first_view:
+        view = _view_set(rig, own, first_view)
+        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, :, None], view, flat)
+        alive = keep.view(-1).nonzero()[:, 0]  # flat into (Rc * Sc)
+    else:
+        alive = torch.arange(t.numel(), device=t.device)
+    row = torch.div(alive, width, rounding_mode="floor")
+    return rays.index_select(0, row), (alive - row * width).to(t.dtype), t.view(-1).index_select(0, alive)
+
+
+def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tensor:
+    """Whether the points a + t b in the frames of n cameras (a = ``views.centre``, b (3, ...) directions
+    there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
+    validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)). Returns bool of
+    the broadcast shape."""
+    a = views.centre
+    z = (t * b[2]).add_(a[2])
+    ok = z > views.min_depth
+    iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
+    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
+    r2 = (x * x).addcmul_(y, y)
+    ok &= r2 <= views.radius2
+    xd, yd = _distort_views(x, y, r2.clamp_max_(_R2_CAP), views)
+    col = xd.mul_(views.fx).add_(views.cx).clamp_(0, views.wp - 1).floor_()  # floor(u + 0.5) + 1: the ring is 0
+    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_()
+    if len(views.views) == 1:
+        flat = masks[views.views[0]]  # ((H+2)*(W+2),)
+    else:
+        flat = masks.view(-1)  # (V*(H+2)*(W+2),) of the frame
+        row.add_(views.row_offset)
+    if flat.numel() <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
+        idx = row.mul_(views.wp).add_(col).to(torch.int32)
+    else:
+        idx = row.to(torch.int64).mul_(views.wp).add_(col.to(torch.int64))
+    return flat.index_select(0, idx.view(-1)).view_as(idx) & ok
+
+
+def _distort_views(x: Tensor, y: Tensor, r2: Tensor, views: _ViewSet) -> tuple[Tensor, Tensor]:
+    """``_distort`` with the views' coefficients, skipping the terms that are zero in all of them; x and y
+    are overwritten."""
+    c, ct = views.dist, views.dist_t
+    a = _one_plus_poly(r2, c, ct, (0, 1, 4), views.one)  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
+    if len(c) >= 8 and any(c[5:8]):
+        q = _one_plus_poly(r2, c, ct, (5, 6, 7), views.one).reciprocal_()
+        a = q if a is None else a.mul_(q)
+    if c[2] or c[3]:
+        a = (torch.ones_like(x) if a is None else a).addcmul_(y, views.two_p1).addcmul_(x, views.two_p2)
+    if a is not None:
+        x, y = x.mul_(a), y.mul_(a)
+    if c[3]:
+        x.addcmul_(r2, ct[3])
+    if c[2]:
+        y.addcmul_(r2, ct[2])
+    if len(c) >= 12 and any(c[8:12]):
+        r4 = r2 * r2
+        x.addcmul_(r2, ct[8]).addcmul_(r4, ct[9])
+        y.addcmul_(r2, ct[10]).addcmul_(r4, ct[11])
+    return x, y
+
+
+def _one_plus_poly(r2: Tensor, c: tuple[float, ...], ct: tuple[Tensor, ...], terms: tuple[int, ...], one: Tensor
+                   ) -> Tensor | None:
+    """1 + ct[terms[0]] r2 + ct[terms[1]] r2^2 + ... (a new tensor, Horner's scheme), or None when those
+    coefficients are all zero (``c``: their largest magnitudes)."""
+    n = max((i + 1 for i, term in enumerate(terms) if c[term]), default=0)
+    if n == 0:
+        return None
+    out = r2 * ct[terms[n - 1]]
+    for term in reversed(terms[:n - 1]):
+        out.add_(ct[term]).mul_(r2)
+    return out.add_(one)
+
+
+@dataclass(frozen=True)
+class _ViewSet:
+    """Projection constants of n views, for rays from one source camera, as (n, 1) tensors of the rig's dtype
+    and device (a Python float operand costs a conversion per operation).
+
+    Attributes:
+        views: the n views.
+        centre: (3, n, 1) the source camera's centre in each view's frame, metres.
+        rotation: (n, 3, 3) the views' rotations (world to camera).
+        fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
+            masks).
+        radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
+        row_offset: the view's first row in the frame's stacked padded masks.
+        min_depth, one: 0-dim.
+        dist: per coefficient, the largest magnitude over the views (0: the term is skipped); dist_t the
+            coefficients, (n, 1) each.
+        hp, wp: the padded mask size.
+    """
+
+    views: tuple[int, ...]
+    centre: Tensor
+    rotation: Tensor
+    fx: Tensor
+    fy: Tensor
+    cx: Tensor
+    cy: Tensor
+    radius2: Tensor
+    two_p1: Tensor
+    two_p2: Tensor
+    row_offset: Tensor
+    min_depth: Tensor
+    one: Tensor
+    dist: tuple[float, ...]
+    dist_t: tuple[Tensor, ...]
+    hp: int
+    wp: int
+
+
+_ORDERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _view_order
+
+
+def _view_order(rig: CameraRig) -> list[tuple[int, ...]]:
+    """Per source camera, the other cameras, the most nearly perpendicular first (the smallest |cos| between
+    optical axes): the first is tested on every step, and a view facing the source (or facing away) rejects
+    the fewest (the carving benchmark's rays from camera 2: 30 k survivors of camera 1's test, 53 k of camera
+    0's, which faces it)."""
+    if rig not in _ORDERS:
+        cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
+        _ORDERS[rig] = [tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
+                        for s in range(rig.num_views)]
+    return _ORDERS[rig]
+
+
+_VIEW_SETS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> {(own, views): _ViewSet}
+
+
+def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
+    """The constants of ``views`` for rays from camera ``own`` (read from the device once per rig)."""
+    cache = _VIEW_SETS.setdefault(rig, {})
+    if (own, views) not in cache:
+        h, w = rig.max_image_size
+        sel = torch.tensor(views, device=rig.device)
+        k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
+        col = dict(device=rig.device, dtype=rig.dtype)
+        centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
+        one = torch.ones((), **col)
+        cache[(own, views)] = _ViewSet(
+            views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
+            k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
+            (sel[:, None] * (h + 2)).to(rig.dtype), one * _MIN_DEPTH_M, one,
+            tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
+    return cache[(own, views)]
