@@ -3,7 +3,8 @@
 ``_distortion_bounds``: how far projections can move (the dense hull's coarse-to-fine pass). ``_pixel_margin``:
 how far a valid point whose nearest pixel is a given one can lie from that pixel centre's ray, which widens
 ``_silhouette_boxes`` (each view's foreground in undistorted normalised coordinates); ``_box_interval`` cuts a
-ray to the part that lies in every other view's box, so the exact tests never see steps that would fail.
+ray to the part that lies in every other view's box, so the exact tests are spared steps that would fail
+(under the sampling assumption stated in ``_pixel_margin``).
 """
 
 from __future__ import annotations
@@ -129,7 +130,10 @@ def _pixel_margin(rig: CameraRig, radius: Tensor) -> Tensor:
     (q - q_c) . (f(q) - f(q_c)) >= lambda |q - q_c|^2, lambda the smallest eigenvalue of the symmetric part of
     f's Jacobian there, so |q - q_c| <= delta / lambda. A point in ring k of ``_clip_bounds`` can be that far
     only if the ring's inner radius minus ``radius`` is below delta / lambda_k and the ring's smallest |f| is
-    within delta of the pixels' largest |f|; the margin is the largest bound of such rings, plus 10 %.
+    within delta of the pixels' largest |f|; the margin is the largest bound of such rings, plus 10 %. The
+    rings cover every valid point (the valid radius is finite, else lambda is 0); lambda and |f| are sampled
+    (1,025 rings to r_lim, 64 angles), so the bound assumes the Jacobian does not dip between rings. K's skew,
+    which the projection ignores, only widens delta.
     """
     k = rig.K
     delta = 0.5 * (k[:, 0, 0].reciprocal().square() + k[:, 1, 1].reciprocal().square()).sqrt()
@@ -138,8 +142,8 @@ def _pixel_margin(rig: CameraRig, radius: Tensor) -> Tensor:
     radius = radius[..., None]  # (B, V, 1)
     reach_d = torch.where(inner <= radius, high, 0.0).amax(-1, keepdim=True) + delta  # (B, V, 1) largest |f(q)|
     reach = delta / lam  # (V, K); inf where lambda is 0
-    reachable = (inner < radius + reach) & (low <= reach_d)  # (B, V, K)
-    return torch.where(reachable, reach, 0.0).amax(-1) * 1.1
+    reachable = ~(inner >= radius + reach) & ~(low > reach_d)  # (B, V, K); NaN bounds count as reachable
+    return (torch.where(reachable, reach, 0.0).amax(-1) * 1.1).nan_to_num(nan=math.inf, posinf=math.inf)
 
 
 _CLIP: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _clip_bounds (rigs are frozen)
@@ -147,10 +151,11 @@ _CLIP: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _clip_b
 
 def _clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per view, rings k of the undistorted normalised plane (radii between inner[k] and the next ring's,
-    up to the valid radius or 20, as far as ``CameraRig`` checks the distortion), each (V, K): inner; lambda,
-    the smallest eigenvalue of the symmetric part of the distortion's Jacobian within the ring's outer
-    radius (less 5 % for the gaps between samples; 0 when not positive); low and high, bounds on |f| in the
-    ring (its samples' extremes -+ 1.05 x their largest slope x the ring cell's diagonal)."""
+    up to the valid radius), each (V, K): inner; lambda, the smallest eigenvalue of the symmetric part of the
+    distortion's Jacobian within the ring's outer radius, as sampled (less 5 %; 0 when not positive, and 0
+    everywhere for a view whose valid radius is infinite, as ``CameraRig`` accepts points at any radius
+    there, or whose r_lim is not finite); low and high, estimates of the extremes of |f| in the ring (its
+    samples' extremes -+ 1.05 x their largest slope x the ring cell's diagonal)."""
     if rig not in _CLIP:
         _CLIP[rig] = _compute_clip_bounds(rig)
     return _CLIP[rig]
@@ -158,11 +163,13 @@ def _clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     _, r_lim = _distortion_bounds(rig)
-    dist, r_lim = rig.dist.double(), r_lim.double()
-    outer = torch.maximum(torch.minimum(rig.valid_radius.double(), torch.full_like(r_lim, 20.0)), r_lim)
-    unit = torch.linspace(0, 1, 257, dtype=torch.float64, device=rig.device)
-    radii = torch.cat([r_lim[:, None] * unit, r_lim[:, None] + (outer - r_lim)[:, None] * unit[1:]], 1)  # (V, R)
-    n_ang = 128
+    dist, r_lim, valid = rig.dist.double(), r_lim.double(), rig.valid_radius.double()
+    covered = valid.isfinite() & r_lim.isfinite() & (r_lim > 0)  # rings can hold every valid point
+    r_lim = torch.where(covered, r_lim, 1.0)
+    outer = torch.where(covered, torch.maximum(valid, r_lim), 1.0)
+    inside, beyond = (torch.linspace(0, 1, n, dtype=torch.float64, device=rig.device) for n in (1025, 513))
+    radii = torch.cat([r_lim[:, None] * inside, r_lim[:, None] + (outer - r_lim)[:, None] * beyond[1:]], 1)  # (V, R)
+    n_ang = 64
     ang = torch.arange(n_ang, dtype=torch.float64, device=rig.device) * (2 * math.pi / n_ang)
     x, y = radii[..., None] * ang.cos(), radii[..., None] * ang.sin()  # (V, R, A)
     step = 1e-6
@@ -189,7 +196,7 @@ def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor
 
     gap = 1.05 * pair(slope, "max") * diagonal
     lam = pair(sym, "min").cummin(1).values
-    lam = torch.where(lam > 0, 0.95 * lam, 0.0)
+    lam = torch.where((lam > 0) & covered[:, None], 0.95 * lam, 0.0)
     low, high = pair(size, "min") - gap, pair(size, "max") + gap
     return tuple(t.to(rig.dtype) for t in (radii, lam, low, high))  # type: ignore[return-value]
 

@@ -47,8 +47,9 @@ class CameraRig:
         names: V camera names, in camera order.
 
     Derived (not fields): ``valid_radius`` (V,), the normalised undistorted radius beyond which the radial
-    distortion folds back on itself (``inf`` when it never does within ~87 degrees); points beyond it are
-    never valid, since the polynomial would map them back into the image.
+    distortion folds back on itself (``inf`` when it does not within r = 20, ~87 degrees: the model is not
+    checked farther out, and points at any radius are then valid); points beyond it are never valid, since
+    the polynomial would map them back into the image.
     """
 
     K: Tensor
@@ -144,7 +145,7 @@ class CameraRig:
 
     @property
     def valid_radius(self) -> Tensor:
-        """(V,) normalised undistorted radius where the distortion stops being monotonic (inf if never)."""
+        """(V,) normalised undistorted radius where the distortion stops being monotonic (inf if not by r = 20)."""
         return self._valid_radius.to(self.K)  # type: ignore[attr-defined]
 
     @property

@@ -209,16 +209,17 @@ def test_sample_candidates_table_equals_direct_rays() -> None:
     assert_close(a.points, b.points, atol=1e-9, rtol=0)
 
 
-@pytest.mark.parametrize("k1", [-0.1, -0.35, 0.2])
+@pytest.mark.parametrize("k1", [-0.2, -0.35])
 def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pytest.MonkeyPatch, k1: float) -> None:
     # With a ray table, each ray's steps are first clipped to the part of its segment that projects into every
     # other view's silhouette box (in undistorted coordinates, widened by a pixel margin); the exact tests then
-    # give the same candidates as without the clipping, for barrel and pincushion distortion, an empty view
-    # and several frames.
+    # give the same candidates as without the clipping, for mild and strong barrel distortion (both fold), an
+    # empty view and several frames.
     import limbtorch._lens as lens
     import limbtorch.carving as carving
 
     rig = make_rig(4, (60, 80), k1=k1)
+    assert rig.valid_radius.isfinite().all()
     g = torch.Generator().manual_seed(4)
     centres = torch.tensor([0.0, 0.0, 1.0]) + 0.3 * (torch.rand(3, 3, generator=g) - 0.5)
     masks = sphere_masks(rig, centres.double(), torch.tensor([0.15, 0.25, 0.2], dtype=torch.float64))
@@ -284,6 +285,19 @@ def test_clipping_with_a_lens_that_is_not_one_to_one_keeps_every_candidate(monke
     clipped, plain = _clipped_and_plain(monkeypatch, masks, rig, torch.stack([p - 0.03, p + 0.03])[None], 400, 0.005)
     assert plain.valid.sum() > 10
     assert torch.equal(clipped.valid, plain.valid)
+
+
+def test_no_clipping_by_a_lens_valid_at_every_radius() -> None:
+    # Found in review: a lens that does not fold by r = 20 (valid radius inf) can still bring points from farther
+    # out back into the image (here k3 = -1e-9 folds at r ~ 23), so such views get no silhouette box.
+    import limbtorch._lens as lens
+
+    rig = make_rig(2, (60, 80), k1=0.0)
+    odd = CameraRig(rig.K, torch.tensor([[0.0, 0.0, 0.0, 0.0, -1e-9], [-0.2, 0.0, 0.0, 0.0, 0.0]],
+                                        dtype=torch.float64), rig.R, rig.t, rig.image_size)
+    assert not odd.valid_radius[0].isfinite() and odd.valid_radius[1].isfinite()
+    margin = lens._pixel_margin(odd, torch.full((1, 2), 0.2, dtype=torch.float64))
+    assert margin[0, 0] == math.inf and margin[0, 1] < 0.1
 
 
 def test_box_interval_holds_every_point_inside_the_boxes() -> None:
