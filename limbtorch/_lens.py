@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from limbtorch.cameras import CameraRig
+from limbtorch.cameras import CameraRig, _distort_with_jacobian
 
 if TYPE_CHECKING:
     from limbtorch.carving import RayTable
@@ -24,7 +24,8 @@ if TYPE_CHECKING:
 _CULL_AREA = 0.5  # rays are clipped to the views' silhouette boxes when one covers less of its image than this
 
 
-def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor) -> Tensor | None:
+def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor, counts: Tensor
+                      ) -> Tensor | None:
     """Per frame and view, a box [x_lo, x_hi, y_lo, y_hi] in undistorted normalised coordinates that holds
     every point whose nearest pixel is foreground: the box of the foreground pixel centres' rays (the ray
     table) widened by ``_pixel_margin`` at their largest radius. (B, V, 4); NaN for the views not to clip by
@@ -32,11 +33,11 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
     covers less than ``_CULL_AREA`` of its image's (clipping would gain little).
 
     Args:
-        masks: (B, V, H, W) bool; fg: (F,) their foreground pixels, flat, in order (``_draw_pixels``).
+        masks: (B, V, H, W) bool; fg: (F,) their foreground pixels, flat, in order, and counts (B*V,) per
+            frame and view (``_draw_pixels``).
     """
     b, v, h, w = masks.shape
     groups = torch.arange(b * v, device=fg.device)  # frame * V + view
-    counts = torch.searchsorted(fg, torch.arange(b * v + 1, device=fg.device) * (h * w)).diff()  # (B*V,)
     key = torch.repeat_interleave(groups, counts, output_size=fg.numel())  # (F,) frame * V + view (no division)
     cell = fg - torch.repeat_interleave(groups // v * (v * h * w), counts, output_size=fg.numel())  # (F,) in V*H*W
     xy = table.normalized.reshape(-1, 2).index_select(0, cell)  # (F, 2)
@@ -90,23 +91,58 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
 
 
 def _distort(x: Tensor, y: Tensor, r2: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
-    """OpenCV's distortion of normalised coordinates; ``dist[:, i]`` must broadcast against x (P in 5, 8, 12).
+    """OpenCV's distortion of normalised coordinates; ``dist[:, i]`` must broadcast against x (P in 5, 8, 12);
+    x and y are overwritten."""
+    coeffs = dist.unbind(1)
+    return _distort_terms(x, y, r2, present=(1.0,) * len(coeffs), coeffs=coeffs, two_p1=2 * coeffs[2],
+                          two_p2=2 * coeffs[3], one=1.0)
+
+
+def _distort_terms(x: Tensor, y: Tensor, r2: Tensor, *, present: tuple[float, ...], coeffs: tuple[Tensor, ...],
+                   two_p1: Tensor, two_p2: Tensor, one: Tensor | float) -> tuple[Tensor, Tensor]:
+    """The distortion with coefficient tensors ``coeffs`` (P, each broadcasting against x), skipping the
+    terms whose ``present`` entry is 0; x and y are overwritten.
 
     x_d = x a + p2 r2 and y_d = y a + p1 r2 with a = radial + 2 p1 y + 2 p2 x (OpenCV's tangential terms,
     regrouped), plus the thin-prism terms.
     """
-    k1, k2, p1, p2, k3 = dist[:, :5].unbind(1)
-    radial = (r2 * k3).add_(k2).mul_(r2).add_(k1).mul_(r2).add_(1.0)  # 1 + k1 r2 + k2 r4 + k3 r6
-    if dist.shape[1] >= 8:
-        k4, k5, k6 = dist[:, 5:8].unbind(1)
-        radial = radial / (r2 * k6).add_(k5).mul_(r2).add_(k4).mul_(r2).add_(1.0)
-    a = radial.addcmul_(y, 2 * p1).addcmul_(x, 2 * p2)
-    xd, yd = torch.addcmul(x * a, r2, p2), torch.addcmul(y * a, r2, p1)
-    if dist.shape[1] >= 12:
-        s1, s2, s3, s4 = dist[:, 8:12].unbind(1)
+    c, ct = present, coeffs
+    a = _one_plus_poly(r2, c, ct, (0, 1, 4), one)  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
+    if len(c) >= 8 and any(c[5:8]):
+        den = _one_plus_poly(r2, c, ct, (5, 6, 7), one)
+        a = den.reciprocal_() if a is None else a.div_(den)
+    if c[2] or c[3]:
+        a = (torch.ones_like(x) if a is None else a).addcmul_(y, two_p1).addcmul_(x, two_p2)
+    if a is not None:
+        x, y = x.mul_(a), y.mul_(a)
+    if c[3]:
+        x.addcmul_(r2, ct[3])
+    if c[2]:
+        y.addcmul_(r2, ct[2])
+    if len(c) >= 12 and any(c[8:12]):
         r4 = r2 * r2
-        xd, yd = xd + s1 * r2 + s2 * r4, yd + s3 * r2 + s4 * r4
-    return xd, yd
+        x.add_(ct[8] * r2).add_(ct[9] * r4)
+        y.add_(ct[10] * r2).add_(ct[11] * r4)
+    return x, y
+
+
+def _one_plus_poly(r2: Tensor, c: tuple[float, ...], ct: tuple[Tensor, ...], terms: tuple[int, ...],
+                   one: Tensor | float) -> Tensor | None:
+    """1 + ct[terms[0]] r2 + ct[terms[1]] r2^2 + ... (a new tensor, Horner's scheme), or None when those
+    coefficients are all absent (``c`` zero there)."""
+    n = max((i + 1 for i, term in enumerate(terms) if c[term]), default=0)
+    if n == 0:
+        return None
+    out = r2 * ct[terms[n - 1]]
+    for term in reversed(terms[:n - 1]):
+        out.add_(ct[term]).mul_(r2)
+    return out.add_(one)
+
+
+def _largest_slope(j00: Tensor, j01: Tensor, j10: Tensor, j11: Tensor) -> Tensor:
+    """The largest singular value of 2x2 Jacobians given componentwise."""
+    sq = j00.square() + j01.square() + j10.square() + j11.square()
+    return ((sq + (sq.square() - 4 * (j00 * j11 - j01 * j10).square()).clamp_min(0).sqrt()) / 2).sqrt()
 
 
 _BOUNDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _distortion_bounds (rigs are frozen)
@@ -163,7 +199,7 @@ def _clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     _, r_lim = _distortion_bounds(rig)
-    dist, r_lim, valid = rig.dist.double(), r_lim.double(), rig.valid_radius.double()
+    dist, r_lim, valid = rig.dist.double(), r_lim.double(), rig.valid_radius.double()  # (V, P), (V,), (V,)
     covered = valid.isfinite() & r_lim.isfinite() & (r_lim > 0)  # rings can hold every valid point
     r_lim = torch.where(covered, r_lim, 1.0)
     outer = torch.where(covered, torch.maximum(valid, r_lim), 1.0)
@@ -172,18 +208,9 @@ def _compute_clip_bounds(rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor
     n_ang = 64
     ang = torch.arange(n_ang, dtype=torch.float64, device=rig.device) * (2 * math.pi / n_ang)
     x, y = radii[..., None] * ang.cos(), radii[..., None] * ang.sin()  # (V, R, A)
-    step = 1e-6
-
-    def f(dx: float, dy: float) -> tuple[Tensor, Tensor]:
-        xs, ys = x + dx, y + dy
-        return _distort(xs, ys, xs * xs + ys * ys, dist[:, :, None, None])  # (V, P, 1, 1)
-
-    (ax, ay), (bx, by), (cx, cy), (ex, ey) = f(step, 0), f(-step, 0), f(0, step), f(0, -step)
-    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))
+    xd, yd, j00, j01, j10, j11 = _distort_with_jacobian(x, y, tuple(dist[:, :, None, None].unbind(1)))
     sym = (j00 + j11) / 2 - (((j00 - j11) / 2).square() + ((j01 + j10) / 2).square()).sqrt()  # (V, R, A)
-    sq = j00.square() + j01.square() + j10.square() + j11.square()
-    slope = ((sq + (sq.square() - 4 * (j00 * j11 - j01 * j10).square()).clamp_min(0).sqrt()) / 2).sqrt()
-    xd, yd = f(0, 0)
+    slope = _largest_slope(j00, j01, j10, j11)
     size = (xd.square() + yd.square()).sqrt()  # (V, R, A)
     # Ring k spans radii[k] .. radii[k + 1] (the last ring is its outer circle alone).
     nxt = torch.cat([radii[:, 1:], radii[:, -1:]], 1)
@@ -213,16 +240,5 @@ def _compute_bounds(rig: CameraRig) -> tuple[Tensor, Tensor]:
     unit = torch.stack(torch.meshgrid(rad, ang, indexing="ij"), -1).reshape(-1, 2)  # (S, 2) radius, angle
     xy = (r_lim[:, None, None] * unit[None, :, :1] * torch.stack([unit[:, 1].cos(), unit[:, 1].sin()], -1))
     x, y = xy[..., 0].t().double(), xy[..., 1].t().double()  # (S, V)
-    dist, step = rig.dist.double(), 1e-5
-
-    def dd(dx: float, dy: float) -> tuple[Tensor, Tensor]:
-        xs, ys = x + dx, y + dy
-        return _distort(xs, ys, xs * xs + ys * ys, dist)
-
-    (ax, ay), (bx, by) = dd(step, 0), dd(-step, 0)
-    (cx, cy), (ex, ey) = dd(0, step), dd(0, -step)
-    j00, j10, j01, j11 = ((p - q) / (2 * step) for p, q in ((ax, bx), (ay, by), (cx, ex), (cy, ey)))  # (S, V)
-    sq = j00.square() + j01.square() + j10.square() + j11.square()
-    det = j00 * j11 - j01 * j10
-    largest = ((sq + (sq.square() - 4 * det.square()).clamp_min(0).sqrt()) / 2).sqrt()  # largest singular value
-    return (largest.amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples
+    _, _, *jacobian = _distort_with_jacobian(x, y, tuple(rig.dist.double().unbind(1)))  # (S, V) each
+    return (_largest_slope(*jacobian).amax(0) * 1.05).to(rig.dtype), r_lim  # 5 % for the gaps between samples

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from limbtorch._lens import _distort_terms
 from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
 
 _CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler on the CPU (cache-sized)
@@ -150,7 +151,8 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tens
     x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
     r2 = (x * x).addcmul_(y, y)
     ok &= r2 <= views.radius2
-    xd, yd = _distort_views(x, y, r2.clamp_max_(_R2_CAP), views)
+    xd, yd = _distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
+                            two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
     col = xd.mul_(views.fx).add_(views.cx).clamp_(0, views.wp - 1).floor_()  # floor(u + 0.5) + 1: the ring is 0
     row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_()
     if len(views.views) == 1:
@@ -163,42 +165,6 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tens
     else:
         idx = row.to(torch.int64).mul_(views.wp).add_(col.to(torch.int64))
     return flat.index_select(0, idx.view(-1)).view_as(idx) & ok
-
-
-def _distort_views(x: Tensor, y: Tensor, r2: Tensor, views: _ViewSet) -> tuple[Tensor, Tensor]:
-    """``_distort`` with the views' coefficients, skipping the terms that are zero in all of them; x and y
-    are overwritten."""
-    c, ct = views.dist, views.dist_t
-    a = _one_plus_poly(r2, c, ct, (0, 1, 4), views.one)  # 1 + k1 r2 + k2 r4 + k3 r6, or None when 1
-    if len(c) >= 8 and any(c[5:8]):
-        q = _one_plus_poly(r2, c, ct, (5, 6, 7), views.one).reciprocal_()
-        a = q if a is None else a.mul_(q)
-    if c[2] or c[3]:
-        a = (torch.ones_like(x) if a is None else a).addcmul_(y, views.two_p1).addcmul_(x, views.two_p2)
-    if a is not None:
-        x, y = x.mul_(a), y.mul_(a)
-    if c[3]:
-        x.addcmul_(r2, ct[3])
-    if c[2]:
-        y.addcmul_(r2, ct[2])
-    if len(c) >= 12 and any(c[8:12]):
-        r4 = r2 * r2
-        x.addcmul_(r2, ct[8]).addcmul_(r4, ct[9])
-        y.addcmul_(r2, ct[10]).addcmul_(r4, ct[11])
-    return x, y
-
-
-def _one_plus_poly(r2: Tensor, c: tuple[float, ...], ct: tuple[Tensor, ...], terms: tuple[int, ...], one: Tensor
-                   ) -> Tensor | None:
-    """1 + ct[terms[0]] r2 + ct[terms[1]] r2^2 + ... (a new tensor, Horner's scheme), or None when those
-    coefficients are all zero (``c``: their largest magnitudes)."""
-    n = max((i + 1 for i, term in enumerate(terms) if c[term]), default=0)
-    if n == 0:
-        return None
-    out = r2 * ct[terms[n - 1]]
-    for term in reversed(terms[:n - 1]):
-        out.add_(ct[term]).mul_(r2)
-    return out.add_(one)
 
 
 @dataclass(frozen=True)

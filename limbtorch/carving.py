@@ -289,7 +289,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     b, v, h, w = masks.shape
     n_limbs = boxes.shape[0]
     u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
-    view, pixel, ok, fg = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,)
+    view, pixel, ok, fg, counts = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,), (B*V,)
     if table is not None:
         flat_pixel = (view * (h * w) + pixel).flatten()  # (B*L*R,) into the table's (V*H*W) pixels
         dirs = table.directions.reshape(-1, 3).index_select(0, flat_pixel).reshape(b, n_limbs, n_rays, 3)
@@ -304,7 +304,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     lo, hi = t_near, t_far
-    boxes_2d = _silhouette_boxes(masks, rig, table, fg) if table is not None else None
+    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None else None
     if boxes_2d is not None:  # only the part of each segment that projects into every view's silhouette box
         cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d)
         lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
@@ -324,11 +324,12 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     return torch.cat(index), torch.cat(points)
 
 
-def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Uniform view, then uniform foreground pixel of it, by inverse CDF over all masks at once.
 
     Returns view (B, L, R) int64, flat pixel index (B, L, R) int64 in [0, H*W), ok (B, L, R) bool (False when
-    the drawn view has no foreground) and the foreground pixels (F,) int64, flat into (B, V, H, W), in order.
+    the drawn view has no foreground), the foreground pixels (F,) int64, flat into (B, V, H, W), in order, and
+    their count per frame and view (B*V,).
     """
     b, v, h, w = masks.shape
     fg = masks.flatten().nonzero()[:, 0]  # (F,) the foreground pixels of every frame and view, in order
@@ -341,7 +342,7 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     target = start.index_select(0, key) + rank  # (B*L*R,) global rank among all foreground pixels
     flat = fg.index_select(0, target.clamp_max(max(fg.numel() - 1, 0))) if fg.numel() else torch.zeros_like(target)
     pixel = (flat - key * (h * w)).clamp(0, h * w - 1)
-    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape), fg
+    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape), fg, counts
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
@@ -529,15 +530,14 @@ def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
 
 def _project_soa(pts: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """u, v (pixels), depth z and squared normalised radius r2, each (V, M), of (3, M) world points."""
-    rot, trans, k, dist = rig.R, rig.t, rig.K, rig.dist
-    xc = torch.addmm(trans.reshape(-1, 1), rot.reshape(-1, 3), pts).view(rot.shape[0], 3, -1)  # (V, 3, M)
+    xc = torch.addmm(rig.t.reshape(-1, 1), rig.R.reshape(-1, 3), pts).view(rig.num_views, 3, -1)  # (V, 3, M)
     z = xc[:, 2]
     iz = z.clamp_min(_MIN_DEPTH_M).reciprocal()
     x, y = xc[:, 0] * iz, xc[:, 1] * iz  # (V, M) normalised
     r2 = torch.addcmul(x * x, y, y)
-    xd, yd = _distort(x, y, r2.clamp_max(_R2_CAP), dist[..., None])
-    u = xd.mul_(k[:, 0, 0, None]).add_(k[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
-    v = yd.mul_(k[:, 1, 1, None]).add_(k[:, 1, 2, None])
+    xd, yd = _distort(x, y, r2.clamp_max(_R2_CAP), rig.dist[..., None])
+    u = xd.mul_(rig.K[:, 0, 0, None]).add_(rig.K[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
+    v = yd.mul_(rig.K[:, 1, 1, None]).add_(rig.K[:, 1, 2, None])
     return u, v, z, r2
 
 

@@ -227,12 +227,12 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     boxes = torch.tensor([[[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]], [[-0.3, -0.3, 0.6], [0.3, 0.3, 1.4]]],
                          dtype=torch.float64)
     table = ray_table(rig)
-    _, _, _, fg = carving._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
-                                       torch.zeros(3, 1, 1, dtype=torch.float64))
-    assert lens._silhouette_boxes(masks, rig, table, fg) is not None  # the clipping is on here
+    _, _, _, fg, counts = carving._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
+                                               torch.zeros(3, 1, 1, dtype=torch.float64))
+    assert lens._silhouette_boxes(masks, rig, table, fg, counts) is not None  # the clipping is on here
     clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
     monkeypatch.setattr(lens, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
-    assert lens._silhouette_boxes(masks, rig, table, fg) is None
+    assert lens._silhouette_boxes(masks, rig, table, fg, counts) is None
     plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
     assert torch.equal(clipped.valid, plain.valid) and torch.equal(clipped.points, plain.points)
     assert clipped.valid[:2].any() and not clipped.valid[2].any()
