@@ -83,8 +83,8 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
                 step_m: float) -> tuple[Tensor, Tensor, Tensor]:
     """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
 
-    The first other view tests each chunk's steps at once (``_first_view``); the next views test only the
-    survivors of the views before, all chunks together. The own view is not tested: a point on the ray of a
+    The first other view (``_view_order``) tests each chunk's steps at once (``_first_view``); the remaining
+    views test its survivors, all chunks and views in one pass. The own view is not tested: a point on the ray of a
     foreground pixel, in front of that camera, projects back onto that pixel (the ray table's rays reproject
     within 0.01 px). Points are tested in each camera's frame as a + t b, a the own camera's centre there and
     b the direction, without forming world points first.
