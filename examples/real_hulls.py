@@ -3,7 +3,8 @@
 Utrecht (4 cameras): a background mixture fitted on ``background.avi``, silhouettes of frames spread through
 ``video.avi``, the visual hull at 2 cm, and its reprojection into every view, for both calibrations and with
 OpenCV MOG2 silhouettes alongside; the IoU of reprojection and silhouette per view and frame. Middlebury dino:
-the README's silhouette recipe, the dense carving and its bounding box against the README's tight box.
+the README's silhouette recipe, the dense carving and its bounding box against the README's tight box, and the
+same hull cut at the tight box's bottom and carved again from its own silhouettes (what the views cannot see).
 
 Pictures (``--out``, default ``out/real_hulls``): ``utrecht_<calibration>_<masks>.png`` (per view: the frame,
 silhouette only in red, hull reprojection only in blue, both in green) and ``dino_hull.png``.
@@ -14,6 +15,7 @@ Run: ``python examples/real_hulls.py [--out DIR] [--background-frames 30] [--fra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import warnings
 from pathlib import Path
@@ -130,10 +132,17 @@ def dino(out: Path) -> dict:
     print(f"dino: hull box {bounds[0].tolist()}\n  min faces off by {diff[0].tolist()} mm\n  max faces off by "
           f"{diff[1].tolist()} mm")
     drawn = reproject_hull(hull, rig)
+    # The ring looks down on the dino, so the slab under it is hidden in every view: cut the hull at the tight
+    # box's bottom, carve the cut hull's own silhouettes, and the slab comes back.
+    cut = dataclasses.replace(hull, occupied=hull.occupied & (hull.centres()[..., 1] - 0.0005 >= tight[0, 1]))
+    recarved = visual_hull(reproject_hull(cut, rig)[0], rig, box, 0.001)
+    recarved_mm = float(recarved.bounds()[0][0, 0, 1] - tight[0, 1]) * 1000
+    print(f"  the hull cut at the tight bottom, carved from its own silhouettes: min y off by {recarved_mm:.1f} mm")
     pick = [0, len(names) // 3, 2 * len(names) // 3]
     cv2.imwrite(str(out / "dino_hull.png"), overlay(images[pick], masks[pick], drawn[0, pick])[::2, ::2])
     return {"bounds": bounds[0].tolist(), "min_face_mm": diff[0].tolist(), "max_face_mm": diff[1].tolist(),
-            "iou_per_view": iou(drawn, masks[None])[0].tolist()}
+            "iou_per_view": iou(drawn, masks[None])[0].tolist(),
+            "recarved_cut_min_y_mm": recarved_mm}
 
 
 def main() -> None:

@@ -8,6 +8,7 @@ Middlebury dino: the README's silhouette recipe and the dense carving's bounding
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -99,3 +100,11 @@ def test_dino_hull_bounding_box() -> None:
     others = [(i, j) for i in range(2) for j in range(3) if (i, j) != bottom]
     assert all(float(off_mm[i, j]) <= 5.0 for i, j in others), off_mm
     assert float(off_mm[bottom]) <= 10.0 and math.isfinite(float(off_mm[bottom]))
+    # No silhouette-based carving from these views can do better: cut the hull at the tight box's bottom, draw
+    # the cut hull's silhouettes and carve them again; the hull grows the same slab back, since those voxels
+    # project inside the cut hull's silhouette in every view.
+    centres_y = hull.centres()[..., 1]
+    cut = dataclasses.replace(hull, occupied=hull.occupied & (centres_y - 0.0005 >= tight[0, 1]))
+    assert float(cut.bounds()[0][0, 0, 1]) >= float(tight[0, 1])
+    again = visual_hull(reproject_hull(cut, rig)[0], rig, torch.stack([tight[0] - 0.03, tight[1] + 0.03]), 0.001)
+    assert float((again.bounds()[0][0, 0, 1] - bounds[0, 0, 1]).abs()) <= 0.001 + 1e-9
