@@ -28,7 +28,7 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
                       ) -> Tensor | None:
     """Per frame and view, a box [x_lo, x_hi, y_lo, y_hi] in undistorted normalised coordinates that holds
     every point whose nearest pixel is foreground: the box of the foreground pixel centres' rays (the ray
-    table) widened by ``_pixel_margin`` at their largest radius. (B, V, 4); NaN for the views not to clip by
+    table) widened by ``_pixel_margin`` out to the box's corners. (B, V, 4); NaN for the views not to clip by
     (no foreground, a foreground pixel of no valid ray, or no slope bound that far out). None when no box
     covers less than ``_CULL_AREA`` of its image's (clipping would gain little).
 
@@ -37,24 +37,41 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
             frame and view (``_draw_pixels``).
     """
     b, v, h, w = masks.shape
-    groups = torch.arange(b * v, device=fg.device)  # frame * V + view
-    key = torch.repeat_interleave(groups, counts, output_size=fg.numel())  # (F,) frame * V + view (no division)
-    cell = fg - torch.repeat_interleave(groups // v * (v * h * w), counts, output_size=fg.numel())  # (F,) in V*H*W
-    xy = table.normalized.reshape(-1, 2).index_select(0, cell)  # (F, 2)
-    bad = (~table.valid.reshape(-1).index_select(0, cell)).to(xy.dtype)  # (F,)
-    values = torch.stack([xy[:, 0], -xy[:, 0], xy[:, 1], -xy[:, 1], -bad, -xy.square().sum(1)], 1)  # (F, 6)
-    low = torch.full((b * v, 6), math.inf, dtype=xy.dtype, device=xy.device)
-    low.scatter_reduce_(0, key[:, None].expand(-1, 6), values, "amin")  # (B*V, 6): minima of these
-    margin = _pixel_margin(rig, (-low[:, 5]).clamp_min(0).sqrt().view(b, v)).view(-1, 1)  # (B*V, 1)
-    widen = margin * xy.new_tensor([-1.0, 1.0, -1.0, 1.0])  # (B*V, 4)
-    box = torch.stack([low[:, 0], -low[:, 1], low[:, 2], -low[:, 3]], 1) + widen  # (B*V, 4)
+    frame = torch.arange(b, device=fg.device).repeat_interleave(v)  # (B*V,)
+    cell = fg if b == 1 else fg - torch.repeat_interleave(frame * (v * h * w), counts, output_size=fg.numel())
+    flat = table.normalized.reshape(-1)  # (V*H*W*2,) x, y of each pixel's ray
+    x, y = flat.index_select(0, cell * 2), flat.index_select(0, cell * 2 + 1)  # (F,) each
+    bad = ~table.valid.reshape(-1).index_select(0, cell)
+    values = torch.stack([x, -x, y, -y]).masked_fill_(bad, math.nan)  # (4, F)
+    low = _segment_minima(values, counts)
+    # low: (B*V, 4) minima of x, -x, y, -y; NaN: a bad ray, inf: no foreground
+    box = low * values.new_tensor([1.0, -1.0, 1.0, -1.0])  # (B*V, 4) [x_lo, x_hi, y_lo, y_hi]
+    corner = torch.hypot(low[:, :2].abs().amax(1), low[:, 2:].abs().amax(1))  # (B*V,) >= every pixel's radius
+    margin = _pixel_margin(rig, corner.view(b, v)).view(-1, 1)  # (B*V, 1)
+    box += margin * values.new_tensor([-1.0, 1.0, -1.0, 1.0])
     corners = table.normalized[:, :: h - 1 or 1, :: w - 1 or 1].flatten(1, 2)  # (V, 4, 2) image corners
     image = (corners.amax(1) - corners.amin(1)).prod(-1).repeat(b)  # (B*V,) the images' normalised areas
     area = (box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2])
     if not bool((area < _CULL_AREA * image).any()):  # NaN or inf areas never qualify
         return None
-    unusable = (low[:, 4] < 0) | (low[:, 0] == math.inf) | ~margin[:, 0].isfinite()  # bad ray, none, no bound
+    unusable = low.isnan().any(1) | (low[:, 0] == math.inf) | ~margin[:, 0].isfinite()  # bad ray, none, no bound
     return box.masked_fill_(unusable[:, None], math.nan).reshape(b, v, 4)
+
+
+def _segment_minima(values: Tensor, counts: Tensor, *, scatter: bool | None = None) -> Tensor:
+    """Minima of consecutive segments of the columns of (C, N) ``values``, ``counts`` (S,) columns each (summing
+    to N): (S, C), inf for empty segments, NaN where a segment holds one. By B*V contiguous reductions on
+    the CPU (``scatter_reduce`` is ~10x slower there), by one ``scatter_reduce`` elsewhere (``scatter``
+    forces either)."""
+    if scatter is None:
+        scatter = values.device.type != "cpu"
+    if scatter:
+        key = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts,
+                                      output_size=values.shape[1])  # (N,) segment of each column
+        out = values.new_full((counts.numel(), values.shape[0]), math.inf)
+        return out.scatter_reduce_(0, key[:, None].expand(-1, values.shape[0]), values.t(), "amin")
+    none = values.new_full((values.shape[0],), math.inf)
+    return torch.stack([part.amin(1) if part.shape[1] else none for part in values.split(counts.tolist(), 1)])
 
 
 def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -> tuple[Tensor, Tensor]:
@@ -63,30 +80,28 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     out), widened by 0.1 mm + 1e-4 |t| against rounding; empty intervals have lo > hi. Returns (B, M) each.
 
     In a camera's frame the ray is a + t b; for z > 0 each box side is alpha + beta t >= 0 (e.g.
-    x - x_lo z >= 0), alpha from the centre a (per frame, source and view), beta from b (per ray). Points
-    with z <= 0 fail the exact test anyway, so the sides alone bound the interval. A side with beta > 0
-    bounds t below by -alpha / beta, one with beta < 0 above; sides left out get alpha = 1, beta = 0.
+    x - x_lo z >= 0; points meeting all four have z >= 0, and those with z <= 0 fail the exact test anyway),
+    alpha = n . a per frame, side, view and source camera, beta = (n R) . d per ray: one batched matmul. A side
+    with beta > 0 bounds t below by -alpha / beta, one with beta < 0 above; the sides of the own view and of
+    unusable boxes get -alpha = -inf, which bounds nothing. alpha = 0 counts as +1e-30 (a wider interval), so
+    that beta = +-0 never divides 0 by 0.
     """
     n_views, (b, m) = rig.num_views, own.shape
     usable = ~boxes_2d[..., 0].isnan()  # (B, V)
-    x_lo, x_hi, y_lo, y_hi = boxes_2d.nan_to_num(0.0).permute(2, 1, 0)[..., None]  # (V, B, 1) each
-
-    def sides(x: Tensor, y: Tensor, z: Tensor) -> Tensor:  # (4, V, B, *): x - x_lo z, x_hi z - x, y - ..
-        return torch.stack([x - x_lo * z, x_hi * z - x, y - y_lo * z, y_hi * z - y])
-
-    a = (torch.einsum("jab,sb->jas", rig.R, rig.centers) + rig.t[..., None])[:, :, None]  # (V, 3, 1, V_own)
-    alpha = sides(*a.unbind(1))  # (4, V, B, V_own)
-    other = (torch.arange(n_views, device=own.device)[:, None, None] != torch.arange(n_views, device=own.device))
-    alpha = alpha.masked_fill_(~(other & usable.t()[..., None]), 1.0)  # (4, V, B, V_own)
-    alpha = torch.gather(alpha, 3, own[None, None].expand(4, n_views, b, m))  # (4, V, B, M)
-    use = (torch.arange(n_views, device=own.device)[:, None, None] != own) & usable.t()[..., None]  # (V, B, M)
-    bb = (rig.R.reshape(-1, 3) @ dirs.reshape(-1, 3).t()).view(n_views, 3, b, m) * use[:, None]  # (V, 3, B, M)
-    beta = sides(*bb.unbind(1))  # (4, V, B, M)
-    beta += torch.copysign(beta.new_tensor(1e-30), beta)  # never zero: beta = +-0 gives +-huge cuts
-    cut = alpha.div_(beta).neg_()
+    x_lo, x_hi, y_lo, y_hi = boxes_2d.nan_to_num(0.0).unbind(-1)  # (B, V) each
+    one, zero = torch.ones_like(x_lo), torch.zeros_like(x_lo)
+    normals = torch.stack([torch.stack(n, -1) for n in ((one, zero, -x_lo), (-one, zero, x_hi), (zero, one, -y_lo),
+                                                         (zero, -one, y_hi))], 2)  # (B, V, 4, 3) side normals
+    centre = torch.einsum("jab,sb->jas", rig.R, rig.centers) + rig.t[..., None]  # (V, 3, V_own) in each view
+    neg_alpha = (normals @ centre).neg_().sub_(1e-30)  # (B, V, 4, V_own); alpha = 0 as +1e-30 (see below)
+    other = torch.arange(n_views, device=own.device)[:, None] != torch.arange(n_views, device=own.device)
+    neg_alpha.masked_fill_(~(other[None, :, None] & usable[..., None, None]), -math.inf)
+    cut = torch.gather(neg_alpha.view(b, 4 * n_views, n_views), 2, own[:, None].expand(b, 4 * n_views, m))
+    beta = torch.bmm((normals @ rig.R).view(b, 4 * n_views, 3), dirs.transpose(1, 2))  # (B, 4V, M)
+    cut.div_(beta)  # a side parallel to the ray (beta = +-0): a +-inf cut, empty or unbounded as alpha < 0 or > 0
     bound = torch.copysign(beta.new_tensor(math.inf), beta)  # +inf: a lower bound; -inf: an upper bound
-    lo = torch.minimum(cut, bound).amax((0, 1))  # (B, M)
-    hi = torch.maximum(cut, bound).amin((0, 1))
+    lo = torch.minimum(cut, bound).amax(1)  # (B, M)
+    hi = torch.maximum(cut, bound).amin(1)
     return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf
 
 

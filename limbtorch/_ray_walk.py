@@ -3,9 +3,11 @@ tests of their steps against the other views (``carving._ray_search`` drives it)
 
 A step passes a view when its point, a + t b in that camera's frame, is valid there (``CameraRig.project``'s
 validity) and rounds to a foreground pixel of the view's padded mask. Steps are tested in camera coordinates,
-a view at a time on dense (rays, steps) blocks for the first view and on the survivors for the rest; each
+a view at a time on dense (steps, rays) blocks for the first view and on the survivors for the rest; each
 view's constants are 0-dim or (n, 1) tensors of the rig's dtype (a Python float operand costs a conversion per
-operation).
+operation). Eager CPU costs shaped this code: per-ray operands broadcast along long rows (rays), not short
+ones (steps); invalid points are sent off the image by an offset instead of a bool mask (float comparisons
+cost ~3x an arithmetic pass); in-place operations where the operands allow.
 """
 
 from __future__ import annotations
@@ -21,8 +23,9 @@ from torch import Tensor
 from limbtorch._lens import _distort_terms
 from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
 
-_CHUNK_RAY_POINTS = 1 << 16  # ray steps per chunk of the ray sampler on the CPU (cache-sized)
+_CHUNK_RAY_POINTS = 1 << 18  # ray steps per chunk of the ray sampler on the CPU (bounds the memory)
 _ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
+_INVALID_PX = 1e38  # pixel offset per unit by which a depth or r2 is out of range (>= an ulp: >= 1e16 px)
 _R2_CAP = 1e8  # r2 fed to the distortion polynomial is capped (points ~90 degrees off axis) so it stays finite
 
 
@@ -48,8 +51,8 @@ def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Te
 
 def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
     """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
-    ``count`` (R,) and cut in chunks of about ``_CHUNK_RAY_POINTS`` steps (cache-sized; far more on
-    accelerators). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether
+    ``count`` (R,) and cut in chunks of about ``_CHUNK_RAY_POINTS`` steps (bounding the temporaries' memory;
+    more on accelerators). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether
     the counts differ)]; rays of no steps are left out."""
     longest = int(count.max()) if count.numel() else 0
     key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
@@ -124,19 +127,24 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
                 flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
     """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
     view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
-    Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,)."""
+    Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
+    ray by ray.
+
+    The steps are laid out (Sc, Rc): the per-ray operands broadcast along rows of Rc (Sc is short)."""
     chunk = per_ray.index_select(1, rays)  # (6, Rc)
-    mid, first, count = chunk[:3, :, None]  # (Rc, 1) each
-    k = first + torch.arange(width, device=chunk.device, dtype=chunk.dtype)  # (Rc, Sc)
+    mid, first, count = chunk[:3, None]  # (1, Rc) each
+    k = torch.arange(width, device=chunk.device, dtype=chunk.dtype)[:, None] + first  # (Sc, Rc)
     t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
     if first_view:
         view = _view_set(rig, own, first_view)
-        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, :, None], view, flat)
-        alive = keep.view(-1).nonzero()[:, 0]  # flat into (Rc * Sc)
+        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat)  # (Sc, Rc)
+        alive = keep.t().nonzero()  # (m, 2) ray in chunk, step column: ray by ray
+        row, col = alive[:, 0], alive[:, 1]
     else:
-        alive = torch.arange(t.numel(), device=t.device)
-    row = torch.div(alive, width, rounding_mode="floor")
-    return rays.index_select(0, row), (alive - row * width).to(t.dtype), t.view(-1).index_select(0, alive)
+        n = t.numel()
+        row, col = torch.arange(n, device=t.device).div(width, rounding_mode="floor"), None
+        col = torch.arange(n, device=t.device) - row * width
+    return rays.index_select(0, row), col.to(t.dtype), t.view(-1).index_select(0, col * len(rays) + row)
 
 
 def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tensor:
@@ -145,26 +153,31 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tens
     validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)). Returns bool of
     the broadcast shape."""
     a = views.centre
-    z = (t * b[2]).add_(a[2])
-    ok = z > views.min_depth
-    iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
-    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
+    z = torch.addcmul(a[2], t, b[2])
+    # Invalid points (z <= _MIN_DEPTH_M, r2 > radius2) get an offset >= 1e13 px (float compares are slow):
+    # depth_ok - z > 0 exactly when z < depth_ok, the smallest valid depth; r2 - radius2 > 0 when r2 > radius2.
+    off = torch.rsub(z, views.depth_ok).clamp_min_(0)
+    z.clamp_min_(_MIN_DEPTH_M)
+    x, y = torch.addcmul(a[0], t, b[0]).div_(z), torch.addcmul(a[1], t, b[1]).div_(z)
     r2 = (x * x).addcmul_(y, y)
-    ok &= r2 <= views.radius2
+    off.add_((r2 - views.radius2).clamp_min_(0))
     xd, yd = _distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
                             two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
-    col = xd.mul_(views.fx).add_(views.cx).clamp_(0, views.wp - 1).floor_()  # floor(u + 0.5) + 1: the ring is 0
-    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).floor_()
+    # floor(u + 0.5) + 1 indexes the padded masks (the ring is 0, where the offset sends invalid points);
+    # clamped to >= 0, truncation is the floor.
+    col = torch.addcmul(views.cx, xd, views.fx).add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1)
+    col = col.to(torch.int32)
+    row = torch.addcmul(views.cy, yd, views.fy).clamp_(0, views.hp - 1).to(torch.int32)
     if len(views.views) == 1:
         flat = masks[views.views[0]]  # ((H+2)*(W+2),)
     else:
         flat = masks.view(-1)  # (V*(H+2)*(W+2),) of the frame
         row.add_(views.row_offset)
-    if flat.numel() <= 2 / torch.finfo(t.dtype).eps:  # integers this large are exact in t's dtype
-        idx = row.mul_(views.wp).add_(col).to(torch.int32)
+    if flat.numel() < 2 ** 31:
+        idx = row.mul_(views.wp).add_(col)
     else:
-        idx = row.to(torch.int64).mul_(views.wp).add_(col.to(torch.int64))
-    return flat.index_select(0, idx.view(-1)).view_as(idx) & ok
+        idx = row.to(torch.int64).mul_(views.wp).add_(col)
+    return flat.index_select(0, idx.view(-1)).view_as(idx)
 
 
 @dataclass(frozen=True)
@@ -179,8 +192,8 @@ class _ViewSet:
         fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
             masks).
         radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
-        row_offset: the view's first row in the frame's stacked padded masks.
-        min_depth, one: 0-dim.
+        row_offset: (n, 1) int32, the view's first row in the frame's stacked padded masks.
+        depth_ok: 0-dim, the smallest valid depth (the next value above _MIN_DEPTH_M); one: 0-dim 1.
         dist: per coefficient, the largest magnitude over the views (0: the term is skipped); dist_t the
             coefficients, (n, 1) each.
         hp, wp: the padded mask size.
@@ -197,7 +210,7 @@ class _ViewSet:
     two_p1: Tensor
     two_p2: Tensor
     row_offset: Tensor
-    min_depth: Tensor
+    depth_ok: Tensor
     one: Tensor
     dist: tuple[float, ...]
     dist_t: tuple[Tensor, ...]
@@ -236,6 +249,6 @@ def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
         cache[(own, views)] = _ViewSet(
             views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
             k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
-            (sel[:, None] * (h + 2)).to(rig.dtype), one * _MIN_DEPTH_M, one,
+            (sel[:, None] * (h + 2)).to(torch.int32), torch.nextafter(one * _MIN_DEPTH_M, one), one,
             tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
     return cache[(own, views)]

@@ -280,8 +280,8 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). With
     a ray table each segment is first cut to the part that projects into every other view's silhouette box
     (``_silhouette_boxes``, ``_box_interval``: only steps that would fail are left out, see ``_pixel_margin``).
-    Only the steps left on each segment are made (``_step_range``), in cache-sized chunks of rays of one frame
-    and one source view (``_groups``), tested by ``_walk_group``.
+    Only the steps left on each segment are made (``_step_range``), in chunks of rays of one frame and one
+    source view (``_groups``), tested by ``_walk_group``.
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.

@@ -329,6 +329,37 @@ def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     assert (lo[0] > hi[0]).any() or (hi[0] - lo[0] < 8).any()  # it does clip
 
 
+def test_box_interval_side_through_the_source_centre_parallel_to_the_ray() -> None:
+    # Camera 1 at the origin, camera 0 at (0, 0, 1) in front of it; view 1's box has x_lo = 0, the line through
+    # camera 0's centre (alpha = 0). Rays with x = +-0 run along that side (beta = +-0): every point of them lies
+    # on the side, inside the box, so nothing may be cut.
+    import limbtorch._lens as lens
+
+    K = torch.tensor([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
+    R = torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    t = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]], dtype=torch.float64)  # camera 0's centre (0, 0, 1)
+    rig = CameraRig(K, torch.zeros(2, 5, dtype=torch.float64), R, t, torch.tensor([[60, 80]] * 2))
+    dirs = torch.tensor([[[0.0, 0.1, 1.0], [-0.0, 0.1, 1.0], [0.0, -0.0, 1.0], [-0.0, 0.0, 1.0]]],
+                        dtype=torch.float64)
+    boxes_2d = torch.tensor([[[math.nan] * 4, [0.0, 0.5, -0.5, 0.5]]], dtype=torch.float64)
+    lo, hi = lens._box_interval(rig, torch.zeros(1, 4, dtype=torch.long), dirs, boxes_2d)
+    assert (lo <= 0).all() and (hi == math.inf).all(), (lo, hi)
+
+
+def test_segment_minima_loop_and_scatter_agree() -> None:
+    import limbtorch._lens as lens
+
+    g = torch.Generator().manual_seed(3)
+    counts = torch.tensor([5, 0, 1, 12, 0, 7])
+    values = torch.randn(4, int(counts.sum()), generator=g, dtype=torch.float64)
+    values[2, 9] = math.nan  # in the fourth segment
+    want = torch.stack([part.amin(1) if part.shape[1] else torch.full((4,), math.inf, dtype=torch.float64)
+                        for part in values.split(counts.tolist(), 1)])
+    for scatter in (False, True):
+        torch.testing.assert_close(lens._segment_minima(values, counts, scatter=scatter), want, equal_nan=True,
+                                   atol=0, rtol=0)
+
+
 def test_ray_table_normalized_coordinates() -> None:
     rig = make_rig(2, (60, 80))
     table = ray_table(rig)
