@@ -57,15 +57,15 @@ def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, i
     longest = int(count.max()) if count.numel() else 0
     key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
     order = _argsort_small(key, int(group.max()) * (longest + 1) + longest + 1 if count.numel() else 1)
-    widths = count.index_select(0, order).tolist()
+    widths = count.index_select(0, order).cpu().numpy()  # read at the chunks' ends only (tolist: ~0.2 ms)
     sizes = torch.bincount(group).tolist()
     per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
     end = 0
     for g, size in enumerate(sizes):
         start, end, chunks = end, end + size, []
-        while start < end and widths[start] > 0:
-            n = min(max(1, per // widths[start]), end - start)
-            chunks.append((order[start:start + n], widths[start], widths[start + n - 1] != widths[start]))
+        while start < end and (width := int(widths[start])) > 0:
+            n = min(max(1, per // width), end - start)
+            chunks.append((order[start:start + n], width, bool(widths[start + n - 1] != width)))
             start += n
         if chunks:
             yield g // n_views, g % n_views, chunks
@@ -104,17 +104,13 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     others = _view_order(rig)[own]
     found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
              for rays, width, ragged in chunks]
-    ray, col, t = (torch.cat(x) for x in zip(*found, strict=True))  # (m,) each: ray, offset from its first k, t
+    # (m,) each: ray, offset from its first k, t
+    ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
     d = per_ray[3:].index_select(1, ray)  # (3, m)
-    # Not a stand-in for steps past the ray's end, and foreground in the other views (few fail there: no
-    # compaction in between).
-    keep = col < per_ray[2].index_select(0, ray) if any(ragged for _, _, ragged in chunks) else None
-    if len(others) > 1:  # the other views at once
+    if len(others) > 1:  # foreground in the other views at once (few fail there: no compaction in between)
         views = _view_set(rig, own, others[1:])
-        fg = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
-                                                               flat).unbind(0))  # (m,); .all(0) is slower
-        keep = fg if keep is None else keep.logical_and_(fg)
-    if keep is not None:
+        keep = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
+                                                                 flat).unbind(0))  # (m,); .all(0) is slower
         sel = keep.nonzero()[:, 0]
         ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
     k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
@@ -126,7 +122,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: tuple[int, ...],
                 flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
     """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
-    view, or none: all steps); a ray's last step stands in for its steps past its end when ``ragged``.
+    view, or none: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
     ray by ray.
 
@@ -134,29 +130,29 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
     chunk = per_ray.index_select(1, rays)  # (6, Rc)
     mid, first, count = chunk[:3, None]  # (1, Rc) each
     k = torch.arange(width, device=chunk.device, dtype=chunk.dtype)[:, None] + first  # (Sc, Rc)
-    t = (torch.minimum(k, first + count - 1) if ragged else k).mul_(step_m).add_(mid)  # as in _step_range
+    past = (k - (first + count - 1)).clamp_min_(0) if ragged else None  # > 0 for steps past the ray's end
+    t = k.mul_(step_m).add_(mid)  # as in _step_range
     if first_view:
         view = _view_set(rig, own, first_view)
-        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat)  # (Sc, Rc)
-        alive = keep.t().nonzero()  # (m, 2) ray in chunk, step column: ray by ray
-        row, col = alive[:, 0], alive[:, 1]
+        keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat, past)  # (Sc, Rc)
     else:
-        n = t.numel()
-        row, col = torch.arange(n, device=t.device).div(width, rounding_mode="floor"), None
-        col = torch.arange(n, device=t.device) - row * width
+        keep = past == 0 if past is not None else torch.ones_like(t, dtype=torch.bool)
+    row, col = keep.t().nonzero().unbind(1)  # (m,) each: ray in the chunk, step column; ray by ray
     return rays.index_select(0, row), col.to(t.dtype), t.view(-1).index_select(0, col * len(rays) + row)
 
 
-def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor) -> Tensor:
+def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: Tensor | None = None) -> Tensor:
     """Whether the points a + t b in the frames of n cameras (a = ``views.centre``, b (3, ...) directions
     there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
-    validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)). Returns bool of
-    the broadcast shape."""
+    validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)); ``fail`` (>= 0,
+    of the broadcast shape) fails the points where it is positive. Returns bool of the broadcast shape."""
     a = views.centre
     z = torch.addcmul(a[2], t, b[2])
-    # Invalid points (z <= _MIN_DEPTH_M, r2 > radius2) get an offset >= 1e13 px (float compares are slow):
+    # Invalid points (z <= _MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
     # depth_ok - z > 0 exactly when z < depth_ok, the smallest valid depth; r2 - radius2 > 0 when r2 > radius2.
     off = torch.rsub(z, views.depth_ok).clamp_min_(0)
+    if fail is not None:
+        off.add_(fail)
     z.clamp_min_(_MIN_DEPTH_M)
     x, y = torch.addcmul(a[0], t, b[0]).div_(z), torch.addcmul(a[1], t, b[1]).div_(z)
     r2 = (x * x).addcmul_(y, y)

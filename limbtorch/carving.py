@@ -161,18 +161,18 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
     for name, x in (("origins", origins), ("dirs", dirs), ("boxes", boxes)):
         if not x.is_floating_point():
             raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
-    lo, hi = boxes[..., 0, :], boxes[..., 1, :]
-    inv = 1.0 / dirs
-    zero = (dirs == 0) | torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
-    inv = torch.where(zero, torch.ones_like(inv), inv)
-    t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3)
-    inside = (origins >= lo) & (origins <= hi)  # a zero component: the slab is everything or nothing
-    inf = torch.full_like(t1, math.inf)
-    t_min = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
-    t_max = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
-    t_near = t_min.amax(-1).clamp_min(0.0)
-    t_far = t_max.amin(-1)
-    hit = (t_near <= t_far) & (lo <= hi).all(-1)
+    # Components first, (3, *): the elementwise passes then run along the long dimensions, not the 3.
+    rank = max(origins.dim(), dirs.dim(), boxes.dim() - 1)
+    o, d, lo, hi = (x[(None,) * (rank - x.dim())].movedim(-1, 0).contiguous()
+                    for x in (origins, dirs, *boxes.unbind(-2)))
+    inv = 1.0 / d
+    zero = torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
+    t1, t2 = (lo - o) * inv, (hi - o) * inv  # (3, *); NaN or inf where zero (replaced below)
+    inf = inv.new_tensor(math.inf)
+    edge = torch.where((o >= lo) & (o <= hi), -inf, inf)  # a zero component: the slab is everything or nothing
+    t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(0).clamp_min_(0.0)
+    t_far = torch.where(zero, -edge, torch.maximum(t1, t2)).amin(0)
+    hit = (t_near <= t_far) & (lo <= hi).all(0)
     t_far = torch.where(torch.isinf(t_far), t_near, t_far)  # a zero direction: the segment is its origin
     zeros = torch.zeros_like(t_near)
     return torch.where(hit, t_near, zeros), torch.where(hit, t_far, zeros), hit
@@ -332,7 +332,7 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     their count per frame and view (B*V,).
     """
     b, v, h, w = masks.shape
-    fg = masks.flatten().nonzero()[:, 0]  # (F,) the foreground pixels of every frame and view, in order
+    fg = _true_indices(masks.flatten())  # (F,) the foreground pixels of every frame and view, in order
     start = torch.searchsorted(fg, torch.arange(b * v + 1, device=masks.device) * (h * w))  # (B*V+1,)
     counts = start[1:] - start[:-1]  # (B*V,) foreground pixels per frame and view
     view = (u_view * v).long().clamp_max(v - 1)  # (B, L, R); u_* are float64 uniforms in [0, 1)
@@ -343,6 +343,22 @@ def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, 
     flat = fg.index_select(0, target.clamp_max(max(fg.numel() - 1, 0))) if fg.numel() else torch.zeros_like(target)
     pixel = (flat - key * (h * w)).clamp(0, h * w - 1)
     return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape), fg, counts
+
+
+def _true_indices(mask: Tensor) -> Tensor:
+    """``mask.nonzero()[:, 0]`` for a sparse 1-D bool tensor (silhouettes): (K,) int64, ascending. On the CPU by
+    way of 8-byte words: ``nonzero`` of the int64 words, mostly zero, then of the bytes of the nonzero ones
+    (2x faster than torch's bool ``nonzero`` at 2 % foreground; slower for dense masks)."""
+    head = mask.numel() // 8 * 8
+    if mask.device.type != "cpu" or not mask.is_contiguous() or mask.storage_offset() % 8 or head == 0:
+        return mask.nonzero()[:, 0]
+    words = mask[:head].view(torch.uint8).view(torch.int64)
+    hit = words.nonzero()[:, 0]
+    byte = words.index_select(0, hit).view(torch.uint8).nonzero()[:, 0]
+    found = hit.index_select(0, byte >> 3).mul_(8).add_(byte & 7)
+    if head == mask.numel():
+        return found
+    return torch.cat([found, mask[head:].nonzero()[:, 0].add_(head)])
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,

@@ -118,6 +118,15 @@ def test_ray_box_broadcasts_and_matches_face_reference(dtype: torch.dtype, devic
                 assert abs(float(t_near[i, n]) - rn) < tol and abs(float(t_far[i, n]) - rf) < tol
 
 
+def test_ray_box_shared_origin_broadcasts_like_expanded() -> None:
+    g = torch.Generator().manual_seed(4)
+    o = torch.tensor([-1.0, 0.5, 0.4], dtype=torch.float64)
+    d = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=torch.float64), dim=-1)
+    box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
+    for got, want in zip(ray_box_intersect(o, d, box), ray_box_intersect(o.expand(50, 3), d, box), strict=True):
+        assert torch.equal(got, want)
+
+
 coord = st.floats(-3, 3, allow_nan=False, width=64)
 
 
@@ -358,6 +367,16 @@ def test_segment_minima_loop_and_scatter_agree() -> None:
     for scatter in (False, True):
         torch.testing.assert_close(lens._segment_minima(values, counts, scatter=scatter), want, equal_nan=True,
                                    atol=0, rtol=0)
+
+
+def test_true_indices_equal_nonzero() -> None:
+    from limbtorch.carving import _true_indices
+
+    g = torch.Generator().manual_seed(5)
+    for n, p in ((0, 0.5), (5, 0.5), (64, 0.0), (1000, 0.02), (1003, 0.5), (4096, 1.0)):
+        mask = torch.rand(n + 3, generator=g) < p
+        for view in (mask[:n], mask[3:]):  # storage offsets 0 and 3
+            assert torch.equal(_true_indices(view), view.nonzero()[:, 0])
 
 
 def test_ray_table_normalized_coordinates() -> None:
