@@ -161,18 +161,15 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
     for name, x in (("origins", origins), ("dirs", dirs), ("boxes", boxes)):
         if not x.is_floating_point():
             raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
-    # Components first, (3, *): the elementwise passes then run along the long dimensions, not the 3.
-    rank = max(origins.dim(), dirs.dim(), boxes.dim() - 1)
-    o, d, lo, hi = (x[(None,) * (rank - x.dim())].movedim(-1, 0).contiguous()
-                    for x in (origins, dirs, *boxes.unbind(-2)))
-    inv = 1.0 / d
+    lo, hi = boxes[..., 0, :], boxes[..., 1, :]
+    inv = 1.0 / dirs
     zero = torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
-    t1, t2 = (lo - o) * inv, (hi - o) * inv  # (3, *); NaN or inf where zero (replaced below)
+    t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3); NaN or inf where zero (replaced below)
     inf = inv.new_tensor(math.inf)
-    edge = torch.where((o >= lo) & (o <= hi), -inf, inf)  # a zero component: the slab is everything or nothing
-    t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(0).clamp_min_(0.0)
-    t_far = torch.where(zero, -edge, torch.maximum(t1, t2)).amin(0)
-    hit = (t_near <= t_far) & (lo <= hi).all(0)
+    edge = torch.where((origins >= lo) & (origins <= hi), -inf, inf)  # a zero component: all or nothing
+    t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(-1).clamp_min_(0.0)
+    t_far = torch.where(zero, -edge, torch.maximum(t1, t2)).amin(-1)
+    hit = (t_near <= t_far) & (lo <= hi).all(-1)
     t_far = torch.where(torch.isinf(t_far), t_near, t_far)  # a zero direction: the segment is its origin
     zeros = torch.zeros_like(t_near)
     return torch.where(hit, t_near, zeros), torch.where(hit, t_far, zeros), hit
