@@ -84,7 +84,7 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     alpha = n . a per frame, side, view and source camera, beta = (n R) . d per ray: one batched matmul. A side
     with beta > 0 bounds t below by -alpha / beta, one with beta < 0 above; the sides of the own view and of
     unusable boxes get -alpha = -inf, which bounds nothing. alpha = 0 counts as +1e-30 (a wider interval), so
-    that beta = +-0 never divides 0 by 0.
+    that beta = +-0 never gives 0 x inf.
     """
     n_views, (b, m) = rig.num_views, own.shape
     usable = ~boxes_2d[..., 0].isnan()  # (B, V)
@@ -97,9 +97,9 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     other = torch.arange(n_views, device=own.device)[:, None] != torch.arange(n_views, device=own.device)
     neg_alpha.masked_fill_(~(other[None, :, None] & usable[..., None, None]), -math.inf)
     cut = torch.gather(neg_alpha.view(b, 4 * n_views, n_views), 2, own[:, None].expand(b, 4 * n_views, m))
-    beta = torch.bmm((normals @ rig.R).view(b, 4 * n_views, 3), dirs.transpose(1, 2))  # (B, 4V, M)
-    cut.div_(beta)  # a side parallel to the ray (beta = +-0): a +-inf cut, empty or unbounded as alpha < 0 or > 0
-    bound = torch.copysign(beta.new_tensor(math.inf), beta)  # +inf: a lower bound; -inf: an upper bound
+    inv = torch.bmm((normals @ rig.R).view(b, 4 * n_views, 3), dirs.transpose(1, 2)).reciprocal_()  # (B, 4V, M)
+    cut.mul_(inv)  # -alpha / beta; a side parallel to the ray (beta = +-0): +-inf, empty or unbounded
+    bound = inv.mul_(math.inf)  # sign(beta) inf (1 / beta keeps the sign of a zero): + for a lower bound
     lo = torch.minimum(cut, bound).amax(1)  # (B, M)
     hi = torch.maximum(cut, bound).amin(1)
     return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf

@@ -23,7 +23,7 @@ from torch import Tensor
 from limbtorch._lens import _distort_terms
 from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
 
-_CHUNK_RAY_POINTS = 1 << 18  # ray steps per chunk of the ray sampler on the CPU (bounds the memory)
+_CHUNK_RAY_POINTS = 1 << 17  # ray steps per chunk of the ray sampler on the CPU (bounds the memory)
 _ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
 _INVALID_PX = 1e38  # pixel offset per unit by which a depth or r2 is out of range (>= an ulp: >= 1e16 px)
 _R2_CAP = 1e8  # r2 fed to the distortion polynomial is capped (points ~90 degrees off axis) so it stays finite
