@@ -17,6 +17,7 @@ import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -51,22 +52,32 @@ def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Te
 
 def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
     """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
-    ``count`` (R,) and cut in chunks of about ``_CHUNK_RAY_POINTS`` steps (bounding the temporaries' memory;
-    more on accelerators). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether
-    the counts differ)]; rays of no steps are left out."""
+    ``count`` (R,), longest first, and cut in chunks: each of at most ``_CHUNK_RAY_POINTS`` steps (more on
+    accelerators), all its rays at least half as long as its first, which sets its width, unless that would
+    leave it (or the rest of the group) under an eighth of that size (every chunk costs some 40 tensor
+    operations). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether the
+    counts differ)]; rays of no steps are left out."""
     longest = int(count.max()) if count.numel() else 0
     key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
     order = _argsort_small(key, int(group.max()) * (longest + 1) + longest + 1 if count.numel() else 1)
-    widths = count.index_select(0, order).cpu().numpy()  # read at the chunks' ends only (tolist: ~0.2 ms)
+    neg = -count.index_select(0, order).cpu().numpy()  # ascending within each group (tolist costs ~0.2 ms)
     sizes = torch.bincount(group).tolist()
     per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
     end = 0
     for g, size in enumerate(sizes):
         start, end, chunks = end, end + size, []
-        while start < end and (width := int(widths[start])) > 0:
-            n = min(max(1, per // width), end - start)
-            chunks.append((order[start:start + n], width, bool(widths[start + n - 1] != width)))
-            start += n
+        stop = start + int(np.searchsorted(neg[start:end], 0))  # rays [start, stop) have steps
+        while start < stop:
+            width = int(-neg[start])
+            most = start + max(1, per // width)
+            cut = start + int(np.searchsorted(neg[start:stop], -0.5 * width, side="right"))  # count < width / 2
+            if (cut - start) * width < per // 8:
+                cut = start + max(1, per // 8 // width)
+            cut = min(cut, most, stop)
+            if cut < stop and (stop - cut) * width <= per // 8:  # a short tail costs less than another chunk
+                cut = min(stop, most)
+            chunks.append((order[start:cut], width, bool(neg[cut - 1] != -width)))
+            start = cut
         if chunks:
             yield g // n_views, g % n_views, chunks
 

@@ -379,6 +379,24 @@ def test_true_indices_equal_nonzero() -> None:
             assert torch.equal(_true_indices(view), view.nonzero()[:, 0])
 
 
+def test_groups_cover_every_ray_with_steps_once_longest_first() -> None:
+    import limbtorch._ray_walk as walk
+
+    g = torch.Generator().manual_seed(8)
+    count = torch.cat([torch.randint(0, 60, (3000,), generator=g), torch.zeros(500, dtype=torch.long)])
+    group = torch.randint(0, 6, (3500,), generator=g)  # 2 frames x 3 views
+    seen = []
+    for frame, view, chunks in walk._groups(count, group, 3):
+        for rays, width, ragged in chunks:
+            assert (group[rays] == frame * 3 + view).all() and int(count[rays].max()) == width
+            assert (count[rays] * 2 >= width).all() or rays.numel() * width <= walk._CHUNK_RAY_POINTS // 4 + width
+            assert ragged == bool((count[rays] != width).any())
+            assert (count[rays].diff() <= 0).all()
+            seen.append(rays)
+    seen = torch.cat(seen)
+    assert torch.equal(seen.sort().values, (count > 0).nonzero()[:, 0])
+
+
 def test_ray_table_normalized_coordinates() -> None:
     rig = make_rig(2, (60, 80))
     table = ray_table(rig)
