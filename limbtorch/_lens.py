@@ -39,8 +39,7 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
     b, v, h, w = masks.shape
     frame = torch.arange(b, device=fg.device).repeat_interleave(v)  # (B*V,)
     cell = fg if b == 1 else fg - torch.repeat_interleave(frame * (v * h * w), counts, output_size=fg.numel())
-    flat = table.normalized.reshape(-1)  # (V*H*W*2,) x, y of each pixel's ray
-    x, y = flat.index_select(0, cell * 2), flat.index_select(0, cell * 2 + 1)  # (F,) each
+    x, y = table.normalized.reshape(-1, 2).index_select(0, cell).unbind(1)  # (F,) each, cell into V*H*W
     bad = ~table.valid.reshape(-1).index_select(0, cell)
     values = torch.stack([x, -x, y, -y]).masked_fill_(bad, math.nan)  # (4, F)
     low = _segment_minima(values, counts)
