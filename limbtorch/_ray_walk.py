@@ -172,9 +172,8 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
                             two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
     # floor(u + 0.5) + 1 indexes the padded masks (the ring is 0, where the offset sends invalid points);
     # clamped to >= 0, truncation is the floor.
-    col = torch.addcmul(views.cx, xd, views.fx).add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1)
-    col = col.to(torch.int32)
-    row = torch.addcmul(views.cy, yd, views.fy).clamp_(0, views.hp - 1).to(torch.int32)
+    col = xd.mul_(views.fx).add_(views.cx).add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1).to(torch.int32)
+    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).to(torch.int32)
     if len(views.views) == 1:
         flat = masks[views.views[0]]  # ((H+2)*(W+2),)
     else:
