@@ -59,7 +59,7 @@ def _silhouette_boxes(masks: Tensor, rig: CameraRig, table: RayTable, fg: Tensor
 
 def _segment_minima(values: Tensor, counts: Tensor, *, scatter: bool | None = None) -> Tensor:
     """Minima of consecutive segments of the columns of (C, N) ``values``, ``counts`` (S,) columns each (summing
-    to N): (S, C), inf for empty segments, NaN where a segment holds one. By B*V contiguous reductions on
+    to N): (S, C), inf for empty segments, NaN where a segment holds one. By S contiguous reductions on
     the CPU (``scatter_reduce`` is ~10x slower there), by one ``scatter_reduce`` elsewhere (``scatter``
     forces either)."""
     if scatter is None:

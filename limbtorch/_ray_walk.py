@@ -132,7 +132,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
 
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: tuple[int, ...],
                 flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
-    """The (Rc, Sc) steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
+    """The Rc x Sc steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
     view, or none: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
     ray by ray.
