@@ -82,8 +82,8 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     x - x_lo z >= 0; points meeting all four have z >= 0, and those with z <= 0 fail the exact test anyway),
     alpha = n . a per frame, side, view and source camera, beta = (n R) . d per ray: one batched matmul. A side
     with beta > 0 bounds t below by -alpha / beta, one with beta < 0 above; the sides of the own view and of
-    unusable boxes get -alpha = -inf, which bounds nothing. alpha = 0 counts as +1e-30 (a wider interval), so
-    that beta = +-0 never gives 0 x inf.
+    unusable boxes get -alpha = -inf, which bounds nothing. |alpha| < 1e-30 counts as +1e-30 (a wider
+    interval), so that beta = +-0 never gives 0 x inf; NaN bounds (non-finite directions) bound nothing.
     """
     n_views, (b, m) = rig.num_views, own.shape
     usable = ~boxes_2d[..., 0].isnan()  # (B, V)
@@ -92,15 +92,16 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     normals = torch.stack([torch.stack(n, -1) for n in ((one, zero, -x_lo), (-one, zero, x_hi), (zero, one, -y_lo),
                                                          (zero, -one, y_hi))], 2)  # (B, V, 4, 3) side normals
     centre = torch.einsum("jab,sb->jas", rig.R, rig.centers) + rig.t[..., None]  # (V, 3, V_own) in each view
-    neg_alpha = (normals @ centre).neg_().sub_(1e-30)  # (B, V, 4, V_own); alpha = 0 as +1e-30 (see below)
+    neg_alpha = (normals @ centre).neg_()  # (B, V, 4, V_own)
+    neg_alpha = torch.where(neg_alpha.abs() < 1e-30, -1e-30, neg_alpha)  # |alpha| < 1e-30 as +1e-30 (see below)
     other = torch.arange(n_views, device=own.device)[:, None] != torch.arange(n_views, device=own.device)
     neg_alpha.masked_fill_(~(other[None, :, None] & usable[..., None, None]), -math.inf)
     cut = torch.gather(neg_alpha.view(b, 4 * n_views, n_views), 2, own[:, None].expand(b, 4 * n_views, m))
     inv = torch.bmm((normals @ rig.R).view(b, 4 * n_views, 3), dirs.transpose(1, 2)).reciprocal_()  # (B, 4V, M)
     cut.mul_(inv)  # -alpha / beta; a side parallel to the ray (beta = +-0): +-inf, empty or unbounded
     bound = inv.mul_(math.inf)  # sign(beta) inf (1 / beta keeps the sign of a zero): + for a lower bound
-    lo = torch.minimum(cut, bound).amax(1)  # (B, M)
-    hi = torch.maximum(cut, bound).amin(1)
+    lo = torch.minimum(cut, bound).amax(1).nan_to_num_(nan=-math.inf, posinf=math.inf, neginf=-math.inf)  # (B, M)
+    hi = torch.maximum(cut, bound).amin(1).nan_to_num_(nan=math.inf, posinf=math.inf, neginf=-math.inf)
     return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf
 
 

@@ -53,7 +53,7 @@ def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Te
 def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
     """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
     ``count`` (R,), longest first, and cut in chunks: each of at most ``_CHUNK_RAY_POINTS`` steps (more on
-    accelerators), all its rays at least half as long as its first, which sets its width, unless that would
+    accelerators) or one ray, all its rays at least half as long as its first, which sets its width, unless that would
     leave it (or the rest of the group) under an eighth of that size (every chunk costs some 40 tensor
     operations). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether the
     counts differ)]; rays of no steps are left out."""
@@ -158,14 +158,14 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)); ``fail`` (>= 0,
     of the broadcast shape) fails the points where it is positive. Returns bool of the broadcast shape."""
     a = views.centre
-    z = torch.addcmul(a[2], t, b[2])
+    z = (t * b[2]).add_(a[2])  # t b + a, rounded twice (not addcmul, which rounds once: other pixels at edges)
     # Invalid points (z <= _MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
     # depth_ok - z > 0 exactly when z < depth_ok, the smallest valid depth; r2 - radius2 > 0 when r2 > radius2.
     off = torch.rsub(z, views.depth_ok).clamp_min_(0)
     if fail is not None:
         off.add_(fail)
-    z.clamp_min_(_MIN_DEPTH_M)
-    x, y = torch.addcmul(a[0], t, b[0]).div_(z), torch.addcmul(a[1], t, b[1]).div_(z)
+    iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
+    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
     r2 = (x * x).addcmul_(y, y)
     off.add_((r2 - views.radius2).clamp_min_(0))
     xd, yd = _distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,

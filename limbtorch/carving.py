@@ -164,10 +164,11 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
     lo, hi = boxes[..., 0, :], boxes[..., 1, :]
     inv = 1.0 / dirs
     zero = torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
-    t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3); NaN or inf where zero (replaced below)
+    inv = inv.masked_fill(zero, 1.0)  # finite everywhere: no 0 * inf, no NaN gradients from the unused branch
+    t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3)
     inf = inv.new_tensor(math.inf)
     edge = torch.where((origins >= lo) & (origins <= hi), -inf, inf)  # a zero component: all or nothing
-    t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(-1).clamp_min_(0.0)
+    t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(-1).clamp_min(0.0)
     t_far = torch.where(zero, -edge, torch.maximum(t1, t2)).amin(-1)
     hit = (t_near <= t_far) & (lo <= hi).all(-1)
     t_far = torch.where(torch.isinf(t_far), t_near, t_far)  # a zero direction: the segment is its origin

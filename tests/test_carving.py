@@ -127,6 +127,15 @@ def test_ray_box_shared_origin_broadcasts_like_expanded() -> None:
         assert torch.equal(got, want)
 
 
+def test_ray_box_gradients_are_finite_with_zero_direction_components() -> None:
+    o = torch.tensor([[0.5, 0.5, -1.0]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor([[0.0, 0.0, 0.5]], dtype=torch.float64)
+    box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
+    t_near, t_far, hit = ray_box_intersect(o, d, box)
+    (t_near + t_far).sum().backward()
+    assert hit.all() and torch.equal(o.grad, torch.tensor([[0.0, 0.0, -4.0]], dtype=torch.float64))
+
+
 coord = st.floats(-3, 3, allow_nan=False, width=64)
 
 
@@ -353,6 +362,8 @@ def test_box_interval_side_through_the_source_centre_parallel_to_the_ray() -> No
     boxes_2d = torch.tensor([[[math.nan] * 4, [0.0, 0.5, -0.5, 0.5]]], dtype=torch.float64)
     lo, hi = lens._box_interval(rig, torch.zeros(1, 4, dtype=torch.long), dirs, boxes_2d)
     assert (lo <= 0).all() and (hi == math.inf).all(), (lo, hi)
+    lo, hi = lens._box_interval(rig, torch.zeros(1, 1, dtype=torch.long), dirs[:, :1] * math.nan, boxes_2d)
+    assert lo.item() == -math.inf and hi.item() == math.inf  # a NaN direction bounds nothing, no NaN out
 
 
 def test_segment_minima_loop_and_scatter_agree() -> None:
