@@ -68,8 +68,13 @@ class BackgroundModel:
                                  f"means), got {value.dtype} on {value.device}")
         if dims["C"] not in (1, 3):
             raise ValueError(f"means: expected C = 1 (grey) or 3 (colour) channels, got {dims['C']}")
-        if not self.var_floor > 0:
-            raise ValueError(f"var_floor: expected a positive variance, got {self.var_floor}")
+        _check_var_floor(self.var_floor)
+        if not bool(torch.isfinite(self.means).all()):
+            raise ValueError("means: expected finite values, got NaN or inf")
+        if not bool(((self.variances > 0) & (self.variances < math.inf)).all()):
+            raise ValueError("variances: expected positive finite values")
+        if not bool(((self.weights >= 0) & (self.weights < math.inf)).all()):
+            raise ValueError("weights: expected non-negative finite values")
         # Precomputed for foreground(): per-component log constants log w - 1/2 sum_c log(2 pi var), and the
         # dominant component of each pixel as (x - mu) s = x s - mu s with s = sqrt(1 / (2 var)).
         const = self.weights.clamp_min(1e-30).log() - 0.5 * (self.variances.log() + _LOG_2PI).sum(2)  # (V, G, H, W)
@@ -111,7 +116,7 @@ class BackgroundModel:
     @classmethod
     def fit(cls, frames: Tensor, components: int = 3, *, iters: int = 100, tol: float = 1e-3,
             var_floor: float = _DEFAULT_VAR_FLOOR, chunk_pixels: int = _DEFAULT_CHUNK_PIXELS,
-            init: str = "quantiles", generator: torch.Generator | None = None,
+            init: str = "quantiles", generator: torch.Generator | int | None = None,
             dtype: torch.dtype = torch.float64) -> BackgroundModel:
         """Fit a G-component mixture to every pixel of every view by EM, all pixels at once.
 
@@ -130,7 +135,8 @@ class BackgroundModel:
             chunk_pixels: pixels per EM chunk (memory only; the result does not depend on it).
             init: "quantiles" (deterministic: frames sorted by brightness, split into G equal groups) or
                 "random" (G distinct random frames per pixel as means, drawn with ``generator``).
-            generator: random source for ``init="random"``; a CPU generator seeded 0 when None.
+            generator: random source for ``init="random"``: a ``torch.Generator``, an int seed (for a CPU one),
+                or None (a CPU generator seeded 0).
             dtype: EM arithmetic (float64 by default; float32 is about twice as fast and adequate for
                 values in [0, 1] with the default variance floor).
 
@@ -142,13 +148,12 @@ class BackgroundModel:
         _check_fit_args(n_frames, components, iters, tol, var_floor, chunk_pixels, init)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
-        if x_all.is_floating_point() and x_all.numel() and (x_all.min() < 0 or x_all.max() > 1):
-            raise ValueError("frames: expected float values in [0, 1] (or uint8), got values outside")
+        _check_value_range(x_all, "frames")
         out_dtype = torch.float32 if x_all.dtype == torch.uint8 else x_all.dtype
         pixels = x_all.permute(1, 3, 4, 2, 0).reshape(-1, n_ch, n_frames)  # (P, C, T), P = V*H*W
         start_idx = None
         if init == "random":
-            gen = generator if generator is not None else torch.Generator().manual_seed(0)
+            gen = _as_generator(generator)
             keys = torch.rand(pixels.shape[0], n_frames, generator=gen, device=gen.device)  # (P, T)
             start_idx = keys.argsort(dim=1)[:, :components].to(x_all.device)  # (P, G) distinct frames
         means, variances, weights = _fit_pixels(pixels, components, iters, tol, var_floor, start_idx, dtype,
@@ -218,11 +223,12 @@ class BackgroundModel:
                              f"fitted, got {tuple(frames.shape)}")
         if x.device != self.means.device:
             raise ValueError(f"frames: expected device {self.means.device} (that of the model), got {x.device}")
+        _check_value_range(x, "frames")
         return x, single
 
     def _chunks(self, x: Tensor) -> list[Tensor]:
-        per = max(1, _FG_CHUNK_VALUES // max(1, x[0].numel()))
-        return list(x.split(per, 0))
+        per = max(1, _FG_CHUNK_VALUES // max(1, math.prod(x.shape[1:])))
+        return list(x.split(per, 0)) if x.shape[0] else [x]
 
     def _values(self, x: Tensor) -> Tensor:
         if x.dtype == torch.uint8:
@@ -305,20 +311,32 @@ class BackgroundModel:
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Tensor]) -> BackgroundModel:
-        """Inverse of ``state_dict``; ValueError on missing keys, a foreign format or an unknown version."""
+        """Inverse of ``state_dict``; ValueError on missing keys, a foreign format, an unknown version or
+        parameters no model could have (non-finite means, non-positive variances, negative or non-finite weights)."""
         missing = {"means", "variances", "weights", "meta_json"} - set(state)
         if missing:
             raise ValueError(f"state: missing background-model keys {sorted(missing)}")
+        raw = state["meta_json"]
+        if not isinstance(raw, Tensor) or raw.dtype != torch.uint8 or raw.dim() != 1:
+            raise ValueError("state: expected meta_json as a 1-D uint8 tensor (UTF-8 JSON)")
         try:
-            meta = json.loads(bytes(state["meta_json"].cpu().tolist()).decode())
+            meta = json.loads(bytes(raw.cpu().tolist()).decode())
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
             raise ValueError("state: meta_json is not valid JSON") from err
+        if not isinstance(meta, dict):
+            raise ValueError(f"state: expected meta_json to hold a JSON object, got {type(meta).__name__}")
         if meta.get("format") != _FORMAT:
             raise ValueError(f"state: expected format {_FORMAT!r}, got {meta.get('format')!r}")
         if meta.get("version") != _VERSION:
             raise ValueError(f"state: unsupported background-model version {meta.get('version')!r} "
                              f"(this limbtorch reads version {_VERSION})")
-        return cls(state["means"], state["variances"], state["weights"], float(meta["var_floor"]))
+        var_floor = meta.get("var_floor")
+        if isinstance(var_floor, bool) or not isinstance(var_floor, (int, float)):
+            raise ValueError(f"state: expected a number as meta_json's var_floor, got {var_floor!r}")
+        for key in ("means", "variances", "weights"):
+            if not isinstance(state[key], Tensor):
+                raise ValueError(f"state: expected {key} as a tensor, got {type(state[key]).__name__}")
+        return cls(state["means"], state["variances"], state["weights"], float(var_floor))
 
     def save(self, path: str | Path) -> None:
         """Write the model with safetensors (no pickle)."""
@@ -358,25 +376,54 @@ def _as_frames(frames: Tensor, name: str, channels: int | None) -> Tensor:
     if x.dim() == 4 and channels in (None, 1):
         x = x[:, :, None]
     check_shape(x, "T V C H W", name)
+    if 0 in x.shape[1:2] + x.shape[3:]:
+        raise ValueError(f"{name}: expected at least one view and non-empty images, got {tuple(frames.shape)}")
     if x.shape[2] not in (1, 3) or (channels is not None and x.shape[2] != channels):
         want = "1 or 3" if channels is None else str(channels)
         raise ValueError(f"{name}: expected C={want} channels in (T, V, C, H, W), got {tuple(frames.shape)}")
     return x
 
 
+def _check_value_range(x: Tensor, name: str) -> None:
+    """Float frames must hold values in [0, 1] (NaN is outside); uint8 frames are 0-255 by type."""
+    if x.is_floating_point() and x.numel():
+        low, high = torch.aminmax(x)
+        if not (bool(low >= 0) and bool(high <= 1)):
+            raise ValueError(f"{name}: expected float values in [0, 1] (or uint8 frames), got values from "
+                             f"{float(low)} to {float(high)} (scale 0-255 floats by 1/255)")
+
+
+def _check_var_floor(var_floor: float) -> None:
+    if isinstance(var_floor, bool) or not isinstance(var_floor, (int, float)) or not 0 < var_floor < math.inf:
+        raise ValueError(f"var_floor: expected a positive finite variance, got {var_floor!r}")
+
+
+def _as_generator(generator: torch.Generator | int | None) -> torch.Generator:
+    if generator is None:
+        return torch.Generator().manual_seed(0)
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        return torch.Generator().manual_seed(generator)
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
+    return generator
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _check_fit_args(n_frames: int, components: int, iters: int, tol: float, var_floor: float,
                     chunk_pixels: int, init: str) -> None:
-    if not isinstance(components, int) or components < 1:
+    if not _is_count(components) or components < 1:
         raise ValueError(f"components: expected a positive int, got {components!r}")
     if n_frames < components:
         raise ValueError(f"frames: expected at least components={components} background frames, got {n_frames}")
-    if not isinstance(iters, int) or iters < 0:
+    if not _is_count(iters) or iters < 0:
         raise ValueError(f"iters: expected a non-negative int, got {iters!r}")
     if not tol >= 0:
         raise ValueError(f"tol: expected a non-negative number, got {tol}")
-    if not var_floor > 0:
-        raise ValueError(f"var_floor: expected a positive variance, got {var_floor}")
-    if not isinstance(chunk_pixels, int) or chunk_pixels < 1:
+    _check_var_floor(var_floor)
+    if not _is_count(chunk_pixels) or chunk_pixels < 1:
         raise ValueError(f"chunk_pixels: expected a positive int, got {chunk_pixels!r}")
     if init not in ("quantiles", "random"):
         raise ValueError(f"init: expected 'quantiles' or 'random', got {init!r}")
@@ -518,10 +565,12 @@ def _open_close(masks: Tensor, open_px: int, close_px: int) -> Tensor:
 
     b, v, h, w = masks.shape
     x = masks.reshape(b * v, 1, h, w).to(torch.float32)  # (B*V, 1, H, W)
+    # Geodesic borders leave the pixels outside the image out of every window (OpenCV's default border for
+    # morphology): neither operation then moves the silhouette at the image edge.
     if open_px:
-        x = opening(x, x.new_ones(2 * open_px + 1, 2 * open_px + 1), border_type="constant", border_value=0.0)
+        x = opening(x, x.new_ones(2 * open_px + 1, 2 * open_px + 1), border_type="geodesic")
     if close_px:
-        x = closing(x, x.new_ones(2 * close_px + 1, 2 * close_px + 1), border_type="constant", border_value=0.0)
+        x = closing(x, x.new_ones(2 * close_px + 1, 2 * close_px + 1), border_type="geodesic")
     return x.reshape(b, v, h, w) > 0.5
 
 
@@ -561,6 +610,7 @@ def remove_small_blobs(masks: Tensor, min_px: int, *, max_iters: int = 10_000) -
         new = torch.where(fg, new, big).reshape(-1)  # (n,)
         for _ in range(2):  # pointer jumping: a label's label is as good and smaller
             new = torch.minimum(new, new[new.long().clamp_max(n - 1)])
+        new = torch.where(flat_fg, new, big)  # background read the last pixel's label above: not a run's
         least = torch.full_like(new, big).scatter_reduce_(0, run, new, "amin")  # smallest label of each run
         new = torch.where(flat_fg, least[run], big).reshape(labels.shape)
         if torch.equal(new, labels):

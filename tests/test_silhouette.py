@@ -137,6 +137,27 @@ def test_fit_errors() -> None:
         BackgroundModel.fit(bg, iters=-1)
     with pytest.raises(TypeError, match="dtype"):
         BackgroundModel.fit(bg, dtype=torch.int64)
+    nan = bg.float() / 255
+    nan[0, 0, 0, 0, 0] = math.nan
+    with pytest.raises(ValueError, match="frames"):  # found in review: NaN passed the range test
+        BackgroundModel.fit(nan)
+    with pytest.raises(ValueError, match="var_floor"):
+        BackgroundModel.fit(bg, var_floor=math.inf)
+    with pytest.raises(ValueError, match="components"):
+        BackgroundModel.fit(bg, components=True)
+    with pytest.raises(ValueError, match="frames"):
+        BackgroundModel.fit(bg[:, :0])  # no views
+    with pytest.raises(ValueError, match="frames"):
+        BackgroundModel.fit(bg[..., :0, :])  # empty images
+    with pytest.raises(TypeError, match="generator"):
+        BackgroundModel.fit(bg, init="random", generator="seed")
+
+
+def test_random_init_takes_an_int_seed() -> None:
+    bg = make_background(frames=6)
+    a = BackgroundModel.fit(bg, init="random", generator=3)
+    b = BackgroundModel.fit(bg, init="random", generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a.means, b.means)
 
 
 # ---------------------------------------------------------------------- foreground
@@ -211,6 +232,19 @@ def test_foreground_errors() -> None:
         model.foreground(bg, min_blob_px=1.5)
     with pytest.raises(TypeError, match="frames"):
         model.log_likelihood(bg.numpy())
+    with pytest.raises(ValueError, match="frames"):  # found in review: 0-255 floats were all foreground
+        model.foreground(bg.float())
+    nan = bg.float() / 255
+    nan[0, 0, 0, 0, 0] = math.nan
+    with pytest.raises(ValueError, match="frames"):
+        model.log_likelihood(nan)
+
+
+def test_empty_batches_give_empty_results() -> None:
+    bg = make_background()
+    model = BackgroundModel.fit(bg)
+    assert model.foreground(bg[:0]).shape == (0, 2, 6, 8)
+    assert model.log_likelihood(bg[:0]).shape == (0, 2, 6, 8)
 
 
 def test_shadows() -> None:
@@ -272,16 +306,44 @@ def test_clean_up_open_close_and_blobs() -> None:
     assert not blobs[1, 18] and blobs[6, 6]
 
 
-def test_remove_small_blobs_matches_opencv() -> None:
-    g = torch.Generator().manual_seed(8)
-    masks = torch.rand(3, 2, 40, 50, generator=g) < 0.45
-    kept = remove_small_blobs(masks, 6)
-    for b in range(3):
-        for v in range(2):
-            m = masks[b, v].numpy().astype(np.uint8)
-            n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-            big = np.isin(labels, [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= 6])
-            assert np.array_equal(kept[b, v].numpy(), big)
+@pytest.mark.parametrize("seed", [8, 9, 10])
+def test_remove_small_blobs_matches_opencv(seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    masks = torch.rand(3, 2, 37, 53, generator=g) < 0.45
+    masks[-1, -1, -1, -1] = True  # found in review: a foreground last pixel leaked labels into the background
+    for min_px in (2, 6):
+        kept = remove_small_blobs(masks, min_px)
+        for b in range(3):
+            for v in range(2):
+                m = masks[b, v].numpy().astype(np.uint8)
+                n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+                big = np.isin(labels, [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_px])
+                assert np.array_equal(kept[b, v].numpy(), big)
+
+
+def test_remove_small_blobs_review_example() -> None:
+    s = torch.tensor([[0, 0, 1], [1, 0, 1], [0, 0, 1]], dtype=torch.bool)
+    assert remove_small_blobs(s, 2).tolist() == [[False, False, True], [False, False, True], [False, False, True]]
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_open_close_match_opencv_at_the_image_border(radius: int) -> None:
+    # OpenCV's morphology ignores the pixels outside the image; found in review: closing with a zero border
+    # ate foreground that touches the edge (a person cut off by the frame).
+    from limbtorch.silhouette import clean_masks
+
+    g = torch.Generator().manual_seed(radius)
+    masks = torch.rand(2, 2, 23, 31, generator=g) < 0.6
+    masks[0, 0] = False
+    masks[0, 0, 12:, 5:14] = True  # a blob on the bottom edge
+    masks[0, 1] = True  # all foreground
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    for op, flag in (("open_px", cv2.MORPH_OPEN), ("close_px", cv2.MORPH_CLOSE)):
+        ours = clean_masks(masks, **{op: radius})
+        for b in range(2):
+            for v in range(2):
+                want = cv2.morphologyEx(masks[b, v].numpy().astype(np.uint8), flag, kernel)
+                assert np.array_equal(ours[b, v].numpy(), want.astype(bool)), (op, b, v)
 
 
 def test_remove_small_blobs_long_snake() -> None:
@@ -315,6 +377,21 @@ def test_state_dict_round_trip_and_files(tmp_path) -> None:
                                                     b'"var_floor": 1e-4}'), dtype=torch.uint8)
     with pytest.raises(ValueError, match="version 99"):
         BackgroundModel.from_state_dict(state)
+    for meta in (b'{"format": "limbtorch-background", "version": 1}', b'[1, 2]',
+                 b'{"format": "limbtorch-background", "version": 1, "var_floor": null}'):
+        state["meta_json"] = torch.frombuffer(bytearray(meta), dtype=torch.uint8)
+        with pytest.raises(ValueError, match="state"):  # found in review: KeyError, AttributeError, TypeError
+            BackgroundModel.from_state_dict(state)
+    state = model.state_dict()
+    state["meta_json"] = state["meta_json"].float()
+    with pytest.raises(ValueError, match="meta_json"):
+        BackgroundModel.from_state_dict(state)
+    for key, bad in (("means", math.nan), ("variances", 0.0), ("variances", -1.0), ("weights", math.inf)):
+        state = model.state_dict()
+        state[key] = state[key].clone()
+        state[key].view(-1)[0] = bad
+        with pytest.raises(ValueError, match=key):
+            BackgroundModel.from_state_dict(state)
 
 
 def test_to_device_and_dtype(device: torch.device) -> None:
