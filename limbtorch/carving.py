@@ -141,14 +141,14 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
     """Intersect half-lines ``origin + t * dir`` (t >= 0) with axis-aligned boxes (slab method).
 
     Zero direction components (and subnormal ones, whose reciprocal overflows) are handled explicitly (no
-    0 * inf), a ray starting inside its box has ``t_near = 0``, an all-zero direction hits (with
-    t_near = t_far = 0) when its origin is inside, and a
-    degenerate box (min > max on some axis) is never hit.
+    0 * inf, no NaN gradients), a ray starting inside its box has ``t_near = 0``, an all-zero direction hits
+    (with t_near = t_far = 0) when its origin is inside, a degenerate box (min > max on some axis) is never
+    hit, and infinite bounds make slabs and half-spaces (``t_far`` is inf where the ray never leaves).
 
     Args:
-        origins: (*, 3) ray origins, world frame, metres.
-        dirs: (*, 3) directions (need not be unit; t is in units of their length).
-        boxes: (*, 2, 3) boxes [min_xyz, max_xyz]; all three broadcast together.
+        origins: (*, 3) ray origins, world frame, metres; finite.
+        dirs: (*, 3) directions (need not be unit; t is in units of their length); finite.
+        boxes: (*, 2, 3) boxes [min_xyz, max_xyz], +-inf allowed, not NaN; all three broadcast together.
 
     Returns:
         t_near: (*) entry parameter, >= 0 (0 where not hit).
@@ -161,17 +161,26 @@ def ray_box_intersect(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Ten
     for name, x in (("origins", origins), ("dirs", dirs), ("boxes", boxes)):
         if not x.is_floating_point():
             raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    for name, x in (("origins", origins), ("dirs", dirs)):
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    if bool(boxes.isnan().any()):
+        raise ValueError("boxes: expected numbers (+-inf bounds make half-spaces), got NaN")
+    return _ray_box(origins, dirs, boxes)
+
+
+def _ray_box(origins: Tensor, dirs: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``ray_box_intersect`` without the checks (rays of NaN directions are not hit)."""
     lo, hi = boxes[..., 0, :], boxes[..., 1, :]
-    inv = 1.0 / dirs
-    zero = torch.isinf(inv)  # zero components, and subnormal ones whose reciprocal overflows
-    inv = inv.masked_fill(zero, 1.0)  # finite everywhere: no 0 * inf, no NaN gradients from the unused branch
+    zero = torch.isinf(1.0 / dirs.detach())  # zero components, and subnormal ones whose reciprocal overflows
+    inv = 1.0 / dirs.masked_fill(zero, 1.0)  # finite, and so is its gradient (no 0 * inf from the unused branch)
     t1, t2 = (lo - origins) * inv, (hi - origins) * inv  # (*, 3)
     inf = inv.new_tensor(math.inf)
     edge = torch.where((origins >= lo) & (origins <= hi), -inf, inf)  # a zero component: all or nothing
     t_near = torch.where(zero, edge, torch.minimum(t1, t2)).amax(-1).clamp_min(0.0)
     t_far = torch.where(zero, -edge, torch.maximum(t1, t2)).amin(-1)
     hit = (t_near <= t_far) & (lo <= hi).all(-1)
-    t_far = torch.where(torch.isinf(t_far), t_near, t_far)  # a zero direction: the segment is its origin
+    t_far = torch.where(zero.all(-1), t_near, t_far)  # an all-zero direction: the segment is its origin
     zeros = torch.zeros_like(t_near)
     return torch.where(hit, t_near, zeros), torch.where(hit, t_far, zeros), hit
 
@@ -217,11 +226,24 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
     if max_steps is None:
         max_steps = _steps_to_cover(boxes, step_m)
-    elif not isinstance(max_steps, int) or max_steps < 1:
+    elif not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive int, got {max_steps!r}")
-    gen = torch.Generator().manual_seed(generator) if isinstance(generator, int) else generator
-    if not isinstance(gen, torch.Generator):
+    n_padded = dims["B"] * boxes.shape[0] * n_rays * max_steps
+    if n_padded >= 2 ** 31:
+        raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray, B x L x n_rays x S = {n_padded} "
+                         "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        generator = torch.Generator().manual_seed(generator)
+    if not isinstance(generator, torch.Generator):
         raise TypeError(f"generator: expected a torch.Generator or an int seed, got {type(generator).__name__}")
+    if rays is not None and not isinstance(rays, RayTable):
+        raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
+    if n_padded == 0:  # no frames or no limbs
+        return Candidates(torch.zeros(dims["B"], boxes.shape[0], n_rays * max_steps, 3, dtype=rig.dtype,
+                                      device=rig.device),
+                          torch.zeros(dims["B"], boxes.shape[0], n_rays * max_steps, dtype=torch.bool,
+                                      device=rig.device))
+    gen = generator
     masks = _own_pixels(masks, rig)
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
@@ -238,7 +260,9 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
 
 def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
     """Steps from the midpoint outwards that cover every segment of (L, 2, 3) boxes: 1 + 2 floor(d / 2 step)
-    with d the longest box diagonal."""
+    with d the longest box diagonal (1 for no boxes)."""
+    if boxes.shape[0] == 0:
+        return 1
     diag = float((boxes[:, 1] - boxes[:, 0]).norm(dim=-1).max())
     return 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
 
@@ -298,7 +322,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
         dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
     own = view.flatten()
     origins = rig.centers.index_select(0, own).reshape(dirs.shape)  # (B, L, R, 3)
-    t_near, t_far, hit = ray_box_intersect(origins, dirs, boxes[:, None])  # (B, L, R)
+    t_near, t_far, hit = _ray_box(origins, dirs, boxes[:, None])  # (B, L, R); NaN directions (not ok) miss
     depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     lo, hi = t_near, t_far
@@ -406,6 +430,10 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
     if not isinstance(coarse, int) or coarse < 1 or coarse & (coarse - 1):
         raise ValueError(f"coarse: expected a power of two (1, 2, 4, ...), got {coarse!r}")
+    if math.prod(sizes) >= 2 ** 31:
+        raise ValueError(f"voxel_m: {voxel_m} m makes a grid of {sizes} voxels (at most 2^31); pass a larger voxel_m")
+    if masks.shape[0] == 0:
+        return Hull(torch.zeros(0, *sizes, dtype=torch.bool, device=rig.device), box[0].clone(), float(voxel_m))
     occupied = _hull_occupancy(masks, rig, box[0], sizes, float(voxel_m), coarse)  # (B, X, Y, Z)
     return Hull(occupied, box[0].clone(), float(voxel_m))
 

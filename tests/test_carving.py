@@ -134,6 +134,21 @@ def test_ray_box_gradients_are_finite_with_zero_direction_components() -> None:
     t_near, t_far, hit = ray_box_intersect(o, d, box)
     (t_near + t_far).sum().backward()
     assert hit.all() and torch.equal(o.grad, torch.tensor([[0.0, 0.0, -4.0]], dtype=torch.float64))
+    d = d.clone().requires_grad_(True)  # found in review: the zero components' gradients were NaN
+    t_near, t_far, _ = ray_box_intersect(o.detach(), d, box)
+    (t_near + t_far).sum().backward()
+    assert torch.equal(d.grad, torch.tensor([[0.0, 0.0, -12.0]], dtype=torch.float64))
+
+
+def test_ray_box_with_infinite_bounds_is_a_half_space() -> None:
+    # Found in review: the substitution meant for zero directions cut t_far of boxes that never end to t_near.
+    box = torch.tensor([[-math.inf, -math.inf, 0.0], [math.inf, math.inf, math.inf]], dtype=torch.float64)
+    t_near, t_far, hit = ray_box_intersect(torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64),
+                                           torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), box)
+    assert bool(hit) and float(t_near) == 1.0 and float(t_far) == math.inf
+    t_near, t_far, hit = ray_box_intersect(torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64),
+                                           torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), box)
+    assert not bool(hit)  # parallel to the half-space, outside it
 
 
 coord = st.floats(-3, 3, allow_nan=False, width=64)
@@ -167,11 +182,16 @@ def test_ray_box_fuzz(o, d, lo, ext, zero) -> None:
         assert bool(hit) and abs(float(t_near) - rn) < tol and abs(float(t_far) - rf) < tol
 
 
-def test_ray_box_nan_direction_never_hits() -> None:
+def test_ray_box_nan_direction_never_hits_inside_the_sampler() -> None:
+    # The sampler's rays of invalid table pixels may be NaN: not hit. Callers get a ValueError.
+    from limbtorch.carving import _ray_box
+
     box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
-    t_near, t_far, hit = ray_box_intersect(torch.full((3,), 0.5, dtype=torch.float64),
-                                           torch.tensor([math.nan, 1.0, 0.0], dtype=torch.float64), box)
+    origin, nan = torch.full((3,), 0.5, dtype=torch.float64), torch.tensor([math.nan, 1.0, 0.0], dtype=torch.float64)
+    t_near, t_far, hit = _ray_box(origin, nan, box)
     assert not bool(hit) and float(t_near) == 0 and float(t_far) == 0
+    with pytest.raises(ValueError, match="dirs"):
+        ray_box_intersect(origin, nan, box)
 
 
 def test_ray_box_errors() -> None:
@@ -181,6 +201,12 @@ def test_ray_box_errors() -> None:
         ray_box_intersect(torch.zeros(2), torch.ones(3), torch.zeros(2, 3))
     with pytest.raises(TypeError, match="dirs"):
         ray_box_intersect(torch.zeros(3), torch.ones(3, dtype=torch.int64), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="dirs"):  # found in review: an infinite direction hit at t = 0
+        ray_box_intersect(torch.full((3,), 2.0), torch.tensor([math.inf, 0.0, 0.0]), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="origins"):
+        ray_box_intersect(torch.tensor([math.inf, 0.0, 0.0]), torch.ones(3), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="boxes"):
+        ray_box_intersect(torch.zeros(3), torch.ones(3), torch.tensor([[0.0, 0.0, math.nan], [1.0, 1.0, 1.0]]))
 
 
 # ---------------------------------------------------------------------- ray sampler
@@ -641,3 +667,29 @@ def test_visual_hull_errors() -> None:
         visual_hull(masks, "rig", boxes[0], 0.1)
     with pytest.raises(TypeError, match="hull"):
         reproject_hull(masks, rig)
+
+
+def test_empty_batches_and_limb_lists_give_empty_results() -> None:
+    # Found in review: B = 0 and L = 0 failed inside the sampler and the hull.
+    masks, rig, boxes = make_scene(frames=1)
+    for sampler in ("rays", "hull"):
+        cand = sample_candidates(masks[:0], rig, boxes, 10, 0.05, 0, max_steps=7, sampler=sampler)
+        assert cand.points.shape == (0, 2, 70, 3) and cand.valid.shape == (0, 2, 70)
+        cand = sample_candidates(masks, rig, boxes[:0], 10, 0.05, 0, sampler=sampler)
+        assert cand.points.shape == (1, 0, 10, 3) and cand.valid.shape == (1, 0, 10)
+    hull = visual_hull(masks[:0], rig, boxes[0], 0.1)
+    assert hull.occupied.shape == (0, 10, 10, 10)
+
+
+def test_sampler_argument_errors_found_in_review() -> None:
+    masks, rig, boxes = make_scene(frames=1)
+    with pytest.raises(TypeError, match="generator"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, True)
+    with pytest.raises(TypeError, match="rays"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, 0, rays="table")
+    with pytest.raises(ValueError, match="max_steps"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, 0, max_steps=True)
+    with pytest.raises(ValueError, match="step_m"):  # S ~ 2e9 steps per ray: a clear error, not an OOM kill
+        sample_candidates(masks, rig, boxes, 10, 1e-9, 0)
+    with pytest.raises(ValueError, match="voxel_m"):
+        visual_hull(masks, rig, boxes[0], 1e-5)
