@@ -92,6 +92,9 @@ class CameraRig:
         names = tuple(self.names) if self.names else tuple(f"cam{i}" for i in range(n_views))
         if len(names) != n_views or len(set(names)) != n_views:
             raise ValueError(f"names: expected {n_views} distinct camera names, got {names}")
+        bad = [n for n in names if not isinstance(n, str) or n in ("", ".", "..") or any(c in n for c in "/\\\0")]
+        if bad:  # names become file and folder names of saved captures
+            raise ValueError(f"names: expected non-empty names without path separators, '.' or '..', got {bad}")
         object.__setattr__(self, "names", names)
         self._validate_values()
         object.__setattr__(self, "_sizes", tuple(tuple(int(v) for v in hw) for hw in size.cpu()))
@@ -327,6 +330,9 @@ class CameraRig:
                     dtype: torch.dtype = torch.float64) -> CameraRig:
         """Build a rig from array-likes (numpy, lists) of the field shapes; ``dist`` may be ragged per camera."""
         dist_rows = [list(map(float, torch.as_tensor(d, dtype=torch.float64).flatten())) for d in dist]
+        wrong = [len(d) for d in dist_rows if len(d) not in _DIST_SIZES]
+        if wrong:  # a short vector padded with zeros would shift coefficients (k3 read as p1)
+            raise ValueError(f"dist: expected {', '.join(map(str, _DIST_SIZES))} coefficients per camera, got {wrong}")
         width = max(max(len(d) for d in dist_rows), 5)
         width = next((n for n in _DIST_SIZES if n >= width), width)
         padded = [d + [0.0] * (width - len(d)) for d in dist_rows]

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import operator
 import os
 import shutil
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -91,7 +93,14 @@ class Capture:
     def from_tensors(cls, rig: CameraRig, frames: Tensor, *, background: Tensor | None = None,
                      joints: Tensor | None = None, joint_names: Sequence[str] | None = None,
                      fps: float | None = None) -> Capture:
-        """A capture held in memory: frames (T, V, 3, H, W) uint8, background (T', V, 3, H, W) uint8."""
+        """A capture held in memory: frames (T, V, 3, H, W) uint8, background (T', V, 3, H, W) uint8, with V and
+        (H, W) = ``rig.max_image_size`` those of the rig."""
+        if not isinstance(rig, CameraRig):
+            raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+        h, w = rig.max_image_size
+        check_shape(frames, f"T {rig.num_views} 3 {h} {w}", "frames")
+        if background is not None:
+            check_shape(background, f"T {rig.num_views} 3 {h} {w}", "background")
         bg = TensorFrames(background, "background") if background is not None else None
         return cls(rig, TensorFrames(frames, "frames"), background=bg, joints=joints, joint_names=joint_names,
                    fps=fps)
@@ -160,7 +169,7 @@ class Capture:
             videos = [_find_media(c, "video", required=True) for c in cams]
             bgs = [_find_media(c, "background", required=False) for c in cams]
             return cls.from_files(calibration=[c / "config.xml" for c in cams], videos=videos,
-                                  backgrounds=bgs if all(bgs) else None, joints=joints,
+                                  backgrounds=_all_or_none(bgs, [c.name for c in cams]), joints=joints,
                                   units="mm" if units is None else units)
         found: dict[str, object] = {}
 
@@ -171,7 +180,7 @@ class Capture:
 
         rig = read_calibration(calib, units=units, image_size=video_sizes)
         bgs = [_camera_media(root, ("background",), n, False) for n in rig.names]
-        return cls._assemble(rig, found["frames"], bgs if all(bgs) else None, joints, None)  # type: ignore[arg-type]
+        return cls._assemble(rig, found["frames"], _all_or_none(bgs, rig.names), joints, None)  # type: ignore[arg-type]
 
     @classmethod
     def _assemble(cls, rig: CameraRig, frames: FrameSource, backgrounds: Sequence[str | Path | None] | None,
@@ -210,6 +219,8 @@ class Capture:
         from limbtorch.io.calibration import write_calibration
         from limbtorch.io.joints import write_joints
 
+        if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+            raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
         target = Path(folder)
         if target.exists() and not overwrite:
             raise FileExistsError(f"{target}: already exists (pass overwrite=True to replace it)")
@@ -243,20 +254,26 @@ class Capture:
         return self._background is not None and len(self._background) > 0
 
     def _indices(self, index: FrameIndex, length: int, name: str) -> list[int]:
-        if isinstance(index, bool):
-            raise TypeError(f"{name}: expected an int, slice or sequence of ints, got bool")
-        if isinstance(index, int):
+        expected = f"{name}: expected an int, slice or sequence of ints"
+        if isinstance(index, (bool, str, bytes)) or (isinstance(index, Tensor) and (
+                index.dtype == torch.bool or index.is_floating_point() or index.is_complex())):
+            raise TypeError(f"{expected}, got {type(index).__name__} {index!r:.40}")
+        if isinstance(index, Tensor):
+            index = index.item() if index.dim() == 0 else index.flatten().tolist()
+        if not isinstance(index, (slice, Sequence)):
+            try:
+                index = operator.index(index)  # ints, numpy integers
+            except TypeError as err:
+                raise TypeError(f"{expected}, got {type(index).__name__}") from err
             if not -length <= index < length:
                 raise IndexError(f"{name}: frame {index} out of range for {length} frames")
             return [index % length]
         if isinstance(index, slice):
             return list(range(length))[index]
-        if isinstance(index, Tensor):
-            index = index.flatten().tolist()
         try:
-            out = [int(i) for i in index]
+            out = [_frame_number(i) for i in index]
         except TypeError as err:
-            raise TypeError(f"{name}: expected an int, slice or sequence of ints, got {type(index).__name__}") from err
+            raise TypeError(f"{expected}, got {type(index).__name__} holding {err}") from err
         bad = [i for i in out if not -length <= i < length]
         if bad:
             raise IndexError(f"{name}: frames {bad[:5]} out of range for {length} frames")
@@ -295,6 +312,26 @@ class Capture:
                 f"background={len(self._background) if self._background is not None else 0}, joints={joints})")
 
 
+def _frame_number(i: object) -> int:
+    if isinstance(i, bool):
+        raise TypeError("a bool")
+    try:
+        return operator.index(i)  # not int(): 1.7 is no frame number
+    except TypeError:
+        raise TypeError(type(i).__name__) from None
+
+
+def _all_or_none(media: list[Path | None], names: Sequence[str]) -> list[Path | None] | None:
+    """Background media of every camera, or None (with a warning naming the cameras without, if some have)."""
+    if all(media):
+        return media
+    if any(media):
+        lacking = [n for n, m in zip(names, media, strict=True) if m is None]
+        warnings.warn(f"background: cameras {lacking} have no background frames: the capture has none",
+                      stacklevel=3)
+    return None
+
+
 def _as_list(paths: object, name: str) -> list:
     if isinstance(paths, (str, Path)) or not isinstance(paths, Sequence):
         raise TypeError(f"{name}: expected a list of paths (one per camera), got {type(paths).__name__}")
@@ -318,7 +355,12 @@ def _find_calibration(root: Path) -> Path | None:
 def _per_camera_folders(root: Path) -> list[Path]:
     from limbtorch.io.frames import _natural_key
 
-    cams = sorted((d for d in root.iterdir() if d.is_dir() and (d / "config.xml").is_file()), key=_natural_key)
+    dirs = sorted((d for d in root.iterdir() if d.is_dir()), key=_natural_key)
+    cams = [d for d in dirs if (d / "config.xml").is_file()]
+    orphans = [d for d in dirs if d not in cams and _find_media(d, "video", required=False)]
+    if cams and orphans:  # a camera folder that lost its calibration must not drop out silently
+        raise FileNotFoundError(f"{orphans[0] / 'config.xml'}: not found (the folder holds a video, as the camera "
+                                f"folders {[c.name for c in cams]} do)")
     if not cams:
         raise FileNotFoundError(f"{root}: no calibration.json (or calibration.yml/.xml, intri.yml + extri.yml) and "
                                 "no per-camera folders with config.xml")

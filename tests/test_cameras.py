@@ -708,3 +708,12 @@ def test_property_rays_round_trip_random_cameras(seed: int, fx: float, u: float,
     origins, directions = rig.rays(view, pixel)
     point = origins[:1] + 2.0 * directions[:1]
     assert (rig.project(point)[0] - cv2_project(rig, point)).abs().max() < 1e-8
+
+
+def test_from_arrays_rejects_distortion_vectors_it_would_misread() -> None:
+    # Found in review: [k1, k2, k3] was padded to [k1, k2, k3, 0, 0], reading k3 as p1.
+    K = [[[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]]
+    with pytest.raises(ValueError, match="dist"):
+        CameraRig.from_arrays(K, [[0.1, 0.2, 0.3]], [torch.eye(3).tolist()], [[0.0, 0, 2]], [[480, 640]])
+    rig = CameraRig.from_arrays(K, [[0.1, 0.2, 0.0, 0.0]], [torch.eye(3).tolist()], [[0.0, 0, 2]], [[480, 640]])
+    assert rig.dist.shape == (1, 5)

@@ -209,9 +209,18 @@ def test_image_folders_natural_order_and_unequal_length(tmp_path: Path) -> None:
         (tmp_path / cam).mkdir()
         for k in range(count):
             cv2.imwrite(str(tmp_path / cam / f"frame_{k}.png"), np.full((8, 10, 3), 20 * k, np.uint8))
-    with pytest.warns(UserWarning, match=r"longer: .*b \(\+9\)"):
+    with pytest.warns(UserWarning, match=r"using the 3 that every folder has.*a lacks frame_3, frame_4, frame_5 "):
         src = ImageFolderFrames([tmp_path / "a", tmp_path / "b"])
     assert len(src) == 3
+    # Found in review: one image missing in the middle shifted that camera by a frame from there on.
+    (tmp_path / "b" / "frame_1.png").unlink()
+    with pytest.warns(UserWarning, match="b lacks frame_1"):
+        src = ImageFolderFrames([tmp_path / "a", tmp_path / "b"])
+    assert len(src) == 2 and grey_levels(src.read([0, 1])).tolist() == [[0.0, 0.0], [40.0, 40.0]]
+    (tmp_path / "d").mkdir()
+    cv2.imwrite(str(tmp_path / "d" / "other.png"), np.zeros((8, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="no image file name is in every folder"):
+        ImageFolderFrames([tmp_path / "a", tmp_path / "d"])
     (tmp_path / "c").mkdir()
     for k in (2, 10, 1):
         cv2.imwrite(str(tmp_path / "c" / f"frame_{k}.png"), np.full((8, 10, 3), k, np.uint8))
@@ -324,3 +333,60 @@ def test_utrecht_open_folder() -> None:
         cap = Capture.open(root)  # camN/{config.xml, video.avi, background.avi}, units mm
     assert cap.rig.names == UTRECHT_CAMS and len(cap) == 426 and cap.has_background
     assert_rig_equal(cap.rig, _utrecht().rig)
+
+
+# ------------------------------------------------------------------------------------------- found in review
+def test_frame_indices_are_ints_only() -> None:
+    cap = synthetic_capture(frames=5, background=0, joints=False)
+    assert torch.equal(cap.frames(np.int64(3)), cap.frames(3))
+    assert torch.equal(cap.frames(torch.tensor(2)), cap.frames(2))
+    for bad in ("12", [1.7], torch.tensor([False, True, True]), [True], 2.0):
+        with pytest.raises(TypeError, match="index"):  # '12' had read frames 1 and 2; 1.7 had read frame 1
+            cap.frames(bad)
+
+
+def test_save_chunk_and_from_tensors_shapes(tmp_path: Path) -> None:
+    cap = synthetic_capture(frames=2, background=0, joints=False)
+    for chunk in (0, -1, True):
+        with pytest.raises(ValueError, match="chunk"):  # -1 had written empty frame folders
+            cap.save(tmp_path / "out", chunk=chunk)
+    assert not (tmp_path / "out").exists()
+    rig = make_rig()
+    h, w = rig.max_image_size
+    with pytest.raises(ValueError, match="frames"):  # 2 views for a 3-camera rig
+        Capture.from_tensors(rig, torch.zeros(1, 2, 3, h, w, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="background"):
+        Capture.from_tensors(rig, torch.zeros(1, 3, 3, h, w, dtype=torch.uint8),
+                             background=torch.zeros(1, 3, 3, h, w - 1, dtype=torch.uint8))
+
+
+def test_camera_names_cannot_escape_a_saved_capture() -> None:
+    rig = make_rig()
+    for bad in ("../../escape", "a/b", "..", ""):
+        with pytest.raises(ValueError, match="names"):
+            type(rig)(rig.K, rig.dist, rig.R, rig.t, rig.image_size, ("cam0", "cam1", bad))
+
+
+def test_per_camera_folder_without_config_and_partial_backgrounds(tmp_path: Path) -> None:
+    import shutil
+
+    xml = data_path("utrecht") / "cam1" / "config.xml"  # 486 x 644
+    for name in ("c0", "c1"):
+        (tmp_path / name).mkdir()
+        write_video(tmp_path / name / "video.avi", [10, 20, 30], size=(486, 644))
+        shutil.copy(xml, tmp_path / name / "config.xml")
+    write_video(tmp_path / "c0" / "background.avi", [5, 5, 5], size=(486, 644))
+    with pytest.warns(UserWarning, match=r"cameras \['c1'\] have no background"):
+        assert not Capture.open(tmp_path).has_background
+    (tmp_path / "c1" / "config.xml").unlink()
+    with pytest.raises(FileNotFoundError, match="c1/config.xml"):  # had opened a 1-camera capture silently
+        Capture.open(tmp_path)
+
+
+def test_corrupt_opencv_xml_is_a_value_error(tmp_path: Path) -> None:
+    from limbtorch.io.calibration import read_filestorage
+
+    for text in ("", "<?xml version=\"1.0\"?>\n<opencv_storage>\n<Camera", "garbage"):
+        (tmp_path / "config.xml").write_text(text)
+        with pytest.raises(ValueError, match="config.xml"):  # cv2 5 raised SystemError, not cv2.error
+            read_filestorage(tmp_path / "config.xml")

@@ -81,8 +81,9 @@ def _check_camera(path: PathLike, name: str, K: np.ndarray, dist: np.ndarray, R:
     if orth > _ROT_TOL or abs(det - 1) > _ROT_TOL:
         raise ValueError(f"{where}: R: expected a rotation (R^T R = I, det = +1), got ||R^T R - I|| = {orth:.3g}, "
                          f"det = {det:.6g}")
-    if dist.ndim != 1 or dist.size not in (4, 5, 8, 12, 14):
-        raise ValueError(f"{where}: dist: expected 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+    if dist.ndim != 1 or dist.size not in (4, 5, 8, 12):
+        raise ValueError(f"{where}: dist: expected 4, 5, 8 or 12 coefficients (the tilted model's 14 are not "
+                         f"supported), got {dist.size}")
 
 
 def _image_sizes(image_size: ImageSize, names: tuple[str, ...], path: PathLike) -> list[tuple[int, int] | None]:
@@ -246,7 +247,7 @@ def read_filestorage(path: PathLike) -> dict[str, Any]:
         finally:
             fs.release()
         return out
-    except cv2.error as err:
+    except (cv2.error, SystemError) as err:  # OpenCV 5 raises SystemError for empty or truncated files
         if path.suffix.lower() != ".xml":
             raise ValueError(f"{path}: not a readable OpenCV FileStorage file ({str(err).strip()})") from err
     try:

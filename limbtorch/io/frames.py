@@ -1,8 +1,9 @@
 """Frame sources on disk: one video per camera (OpenCV) or one image folder per camera.
 
 Both implement :class:`~limbtorch.capture.FrameSource`: ``len`` and ``read(indices) -> (B, V, 3, H, W)`` uint8
-RGB, each view padded at the bottom/right to the largest camera size. Cameras whose sources differ in length are
-cut to the shortest, with a warning naming the longer ones. A missing or unreadable file raises at open time.
+RGB, each view padded at the bottom/right to the largest camera size. Videos that differ in length are cut to
+their common time span, image folders to the file names every folder holds (matched by name, so one missing
+image does not shift a camera), each with a warning. A missing or unreadable file raises at open time.
 """
 
 from __future__ import annotations
@@ -26,16 +27,6 @@ _SEEK_AHEAD = 8  # a forward jump up to this many frames is read through (grab) 
 
 def _natural_key(path: Path) -> list[int | str]:
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", path.name)]
-
-
-def _common_length(lengths: Sequence[int], paths: Sequence[Path], what: str) -> int:
-    """The shortest length; warn naming the sources that are longer, and by how much."""
-    n = min(lengths)
-    longer = [f"{p} (+{m - n})" for p, m in zip(paths, lengths, strict=True) if m > n]
-    if longer:
-        warnings.warn(f"{what} differ in length: using the common {n} frames; longer: {', '.join(longer)}",
-                      stacklevel=3)
-    return n
 
 
 def _pts_key(ms: float) -> int:
@@ -300,7 +291,8 @@ class ImageFolderFrames(_PaddedSource):
             self.files.append(files)
             own.append((int(first.shape[0]), int(first.shape[1])))
         self.sizes = _check_sizes(own, sizes, self.paths)
-        self.length = _common_length([len(f) for f in self.files], self.paths, "image folders")
+        self.files = _match_by_name(self.files, self.paths)
+        self.length = len(self.files[0])
         self.fps: float | None = None
 
     def read(self, indices: Sequence[int]) -> Tensor:
@@ -317,6 +309,26 @@ class ImageFolderFrames(_PaddedSource):
 
     def __repr__(self) -> str:
         return f"ImageFolderFrames(views={len(self.paths)}, frames={self.length}, sizes={self.sizes})"
+
+
+def _match_by_name(files: list[list[Path]], folders: list[Path]) -> list[list[Path]]:
+    """The images every folder holds, matched by file stem (``000005.png`` is frame 5 in every camera), in the
+    first folder's order; warns naming what some folders lack, raises when no frame is in all of them."""
+    stems = [[p.stem for p in f] for f in files]
+    if all(s == stems[0] for s in stems):
+        return files
+    common = set(stems[0]).intersection(*stems[1:])
+    if not common:
+        raise ValueError(f"image folders: no image file name is in every folder ({', '.join(map(str, folders))})")
+    lacking = []
+    union = set().union(*stems)
+    for folder, s in zip(folders, stems, strict=True):
+        missing = sorted(union - set(s), key=lambda n: _natural_key(Path(n)))
+        if missing:
+            lacking.append(f"{folder.name} lacks {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+    warnings.warn(f"image folders hold different frames: using the {len(common)} that every folder has, matched by "
+                  f"file name; {'; '.join(lacking)}", stacklevel=3)
+    return [[p for p in f if p.stem in common] for f in files]
 
 
 def open_frames(paths: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None
