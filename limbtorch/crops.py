@@ -48,6 +48,7 @@ def to_float_images(frames: Tensor, *, grey: bool = True) -> Tensor:
             return torch.addcmul(torch.addcmul(r * w[0], g, w[1]), b, w[2])[..., None, :, :]
         return frames.float() / 255.0
     check_floating(frames, "frames")
+    frames = frames.to(torch.float32)
     if grey and frames.shape[-3] == 3:
         w = frames.new_tensor(_GREY_WEIGHTS)
         return torch.einsum("...chw,c->...hw", frames, w)[..., None, :, :]

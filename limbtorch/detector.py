@@ -82,8 +82,28 @@ class DetectorConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.limbs, str):
+            raise TypeError(f"limbs: expected a sequence of limb names, got the string {self.limbs!r}")
         object.__setattr__(self, "limbs", tuple(self.limbs))
-        object.__setattr__(self, "crop_size_px", tuple(int(s) for s in self.crop_size_px))
+        counts = ("n_rays", "max_candidates", "top_k", "refine_top", "background_per_frame", "background_components",
+                  "background_fit_frames", "frames_per_batch", "chunk_points", "seed")
+        for name in counts:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
+        for name in ("crop_scale", "explained_variance", "box_margin_m", "step_m", "background_clearance_m",
+                     "fg_prior"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if not isinstance(self.grey, bool):
+            raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
+        if isinstance(self.crop_size_px, str) or not all(
+                isinstance(v, int) and not isinstance(v, bool) for v in self.crop_size_px):
+            raise TypeError(f"crop_size_px: expected (h, w) ints, got {self.crop_size_px!r}")
+        object.__setattr__(self, "crop_size_px", tuple(self.crop_size_px))
+        if not 0 < self.fg_prior < 1:
+            raise ValueError(f"fg_prior: expected a probability in (0, 1), got {self.fg_prior}")
         for name in self.limbs:
             limb(name)  # ValueError for an unknown limb name
         if not self.limbs or len(set(self.limbs)) != len(self.limbs):
@@ -94,7 +114,7 @@ class DetectorConfig:
                     "top_k": self.top_k, "max_candidates": self.max_candidates,
                     "background_per_frame": self.background_per_frame,
                     "background_fit_frames": self.background_fit_frames, "frames_per_batch": self.frames_per_batch,
-                    "chunk_points": self.chunk_points}
+                    "chunk_points": self.chunk_points, "background_components": self.background_components}
         for name, value in positive.items():
             if not value > 0:
                 raise ValueError(f"{name}: expected a positive value, got {value}")
@@ -172,7 +192,14 @@ class Detector:
 
         See ``limbtorch.training`` (``fit_detector``) for the steps.
         """
+        from limbtorch.capture import Capture
         from limbtorch.training import fit_detector
+
+        if not isinstance(capture, Capture):
+            raise TypeError(f"capture: expected a Capture (Capture.open(folder)), got {type(capture).__name__}")
+        if config is not None and not isinstance(config, DetectorConfig):
+            raise TypeError(f"config: expected a DetectorConfig (DetectorConfig(**values)), got "
+                            f"{type(config).__name__}")
 
         return fit_detector(capture, frames, config or DetectorConfig(), progress=progress)
 
@@ -211,12 +238,29 @@ class Detector:
             ``Proposals`` (B, L, K) sorted by log ratio; a frame without foreground gives valid all False.
         """
         frames, masks = self._check_inputs(frames, masks)
-        gen = generator if generator is not None else _generator(self.config.seed, frames.device)
+        if generator is None or (isinstance(generator, int) and not isinstance(generator, bool)):
+            gen = _generator(self.config.seed if generator is None else generator, frames.device)
+        elif isinstance(generator, torch.Generator):
+            gen = generator
+        else:
+            raise TypeError(f"generator: expected a torch.Generator, an int seed or None, got "
+                            f"{type(generator).__name__}")
+        if frames.shape[0] == 0:
+            return self._no_proposals()
         step = self.config.frames_per_batch
         parts = [self._propose_batch(frames[i : i + step], None if masks is None else masks[i : i + step], gen)
                  for i in range(0, frames.shape[0], step)]
         return Proposals(self.limbs, *(torch.cat([getattr(p, f) for p in parts]) for f in
                                        ("position", "axis", "rotation", "log_ratio", "train_index", "valid")))
+
+    def _no_proposals(self) -> Proposals:
+        """Proposals of an empty batch (B = 0)."""
+        n_limbs, k = len(self.limbs), min(self.config.top_k, self.config.max_candidates)
+        col = dict(dtype=self.rig.dtype, device=self.rig.device)
+        return Proposals(self.limbs, torch.zeros(0, n_limbs, k, 3, **col), torch.zeros(0, n_limbs, k, 3, **col),
+                         torch.zeros(0, n_limbs, k, 3, 3, **col), torch.zeros(0, n_limbs, k, **col),
+                         torch.zeros(0, n_limbs, k, dtype=torch.int64, device=self.rig.device),
+                         torch.zeros(0, n_limbs, k, dtype=torch.bool, device=self.rig.device))
 
     def _propose_batch(self, frames: Tensor, masks: Tensor | None, gen: torch.Generator) -> Proposals:
         images = to_float_images(frames, grey=self.config.grey)  # (B, V, C, H, W)
@@ -305,6 +349,8 @@ class Detector:
         if limb_name not in self.limbs:
             raise ValueError(f"limb_name: unknown limb {limb_name!r}; expected one of {self.limbs}")
         check_shape(positions, f"{frames.shape[0]} N 3", "positions")
+        if positions.shape[0] == 0 or positions.shape[1] == 0:
+            return positions.new_zeros(positions.shape[:2], dtype=torch.float32)
         i = self.limbs.index(limb_name)
         images = to_float_images(frames, grey=self.config.grey)
         pts = positions.to(self.rig.dtype)
@@ -347,13 +393,23 @@ class Detector:
         return load_detector(path, device=device)
 
     def with_config(self, **changes: Any) -> Detector:
-        """The same fitted detector with run-time settings changed (n_rays, step_m, top_k, refine, ...)."""
+        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: n_rays, step_m,
+        max_candidates, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are
+        fixed by fitting (ValueError)."""
+        fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "
+                             f"with_config changes {', '.join(RUN_TIME_FIELDS)}")
         return Detector(replace(self.config, **changes), self.rig, self.background, self.models)
 
     def __repr__(self) -> str:
         m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
              zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
         return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
+
+
+RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "top_k", "refine_top", "fg_prior", "frames_per_batch",
+                   "chunk_points", "seed")  # DetectorConfig fields that with_config may change
 
 
 def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:

@@ -52,7 +52,7 @@ def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *,
 
     if capture.joints is None:
         raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
-    frames = list(range(len(capture))) if frames is None else [int(f) for f in frames]
+    frames = list(range(len(capture))) if frames is None else capture._indices(frames, len(capture), "frames")
     if len(frames) < 2:
         raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
     rig = capture.rig

@@ -205,3 +205,40 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
     assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
     ok = torch.isfinite(looped)
     torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
+
+
+def test_review_findings_config_and_run_time_changes(capture, detector):
+    frames = capture.frames([_TRAIN])
+    for field in ({"limbs": tuple(reversed(detector.limbs))}, {"crop_size_px": (6, 6)}, {"grey": False},
+                  {"crop_scale": 2.0}):
+        with pytest.raises(ValueError, match=next(iter(field))):  # had relabelled limbs or failed deep inside
+            detector.with_config(**field)
+    assert detector.with_config(top_k=3).propose(frames).top_k == 3
+    for bad in ({"top_k": 2.5}, {"n_rays": 100.5}, {"seed": "x"}, {"frames_per_batch": True}):
+        with pytest.raises(TypeError, match=next(iter(bad))):
+            lt.DetectorConfig(**bad)
+    for bad in ({"fg_prior": 1.5}, {"fg_prior": math.nan}, {"background_components": 0}, {"box_margin_m": math.nan},
+                {"step_m": math.inf}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            lt.DetectorConfig(**bad)
+    with pytest.raises(TypeError, match="config"):
+        lt.Detector.fit(capture, range(4), {"n_rays": 10}, progress=False)
+    with pytest.raises(TypeError, match="capture"):
+        lt.Detector.fit("a/folder", range(4), progress=False)
+    with pytest.raises(IndexError, match="frames"):
+        lt.Detector.fit(capture, range(_FRAMES, _FRAMES + 3), progress=False)
+    with pytest.raises(TypeError, match="frames"):
+        lt.Detector.fit(capture, [0.5, 1.5], progress=False)
+
+
+def test_review_findings_empty_batches_float_frames_and_seeds(capture, detector):
+    frames = capture.frames([_TRAIN])
+    empty = detector.propose(frames[:0])
+    assert empty.num_frames == 0 and empty.position.shape == (0, len(detector.limbs), 8, 3)
+    assert detector.score(frames, "head", torch.zeros(1, 0, 3)).shape == (1, 0)
+    floats = detector.propose(frames.double() / 255)  # had failed with "Bad in-place call"
+    assert floats.valid.any()
+    a, b = detector.propose(frames, generator=7), detector.propose(frames, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a.position, b.position)
+    with pytest.raises(TypeError, match="generator"):
+        detector.propose(frames, generator="7")
