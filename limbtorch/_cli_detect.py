@@ -28,14 +28,42 @@ def parse_frames(text: str | None, length: int) -> list[int]:
     try:
         if ":" in text:
             parts = [int(p) if p else None for p in text.split(":")]
-            return list(range(length))[slice(*parts)]
-        frames = [int(p) for p in text.split(",")]
+            bounds = [b for b in parts[:2] if b is not None]
+            if len(parts) > 3 or any(not 0 <= b <= length for b in bounds) or (len(parts) == 3 and parts[2] == 0):
+                raise ValueError
+            frames = list(range(length))[slice(*parts)]
+        else:
+            frames = [int(p) for p in text.split(",")]
     except ValueError as err:
-        raise ValueError(f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k', got {text!r}") from err
+        raise ValueError(f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' within the capture's {length} frames, "
+                         f"got {text!r}") from err
     bad = [f for f in frames if not 0 <= f < length]
     if bad:
         raise ValueError(f"--frames: {bad} out of range for {length} frames")
+    if not frames:
+        raise ValueError(f"--frames: {text!r} selects none of the capture's {length} frames")
     return frames
+
+
+def _check_output_file(path: str) -> Path:
+    """An output file path, checked before any work: not a folder, and its folder creatable."""
+    out = Path(path)
+    if out.is_dir():
+        raise ValueError(f"--output: {out} is a folder; expected a file name")
+    parent = next((p for p in out.absolute().parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ValueError(f"--output: {parent} is a file, so {out} cannot be created")
+    return out
+
+
+def _check_same_cameras(detector: Any, capture: Any) -> None:
+    """The capture's cameras must be the model's: its boxes and appearance are tied to that calibration."""
+    a, b = detector.rig.to("cpu", torch.float64), capture.rig.to("cpu", torch.float64)
+    same = a.names == b.names and a.sizes == b.sizes and a.dist.shape == b.dist.shape and all(
+        torch.allclose(getattr(a, f), getattr(b, f), rtol=1e-6, atol=1e-9) for f in ("K", "dist", "R", "t"))
+    if not same:
+        raise ValueError(f"capture: its cameras differ from the model's (names {b.names} vs {a.names}, or their "
+                         "calibration); propose and evaluate on captures of the cameras the model was fitted on")
 
 
 def _open_capture(path: str) -> Any:
@@ -109,6 +137,7 @@ def propose_to_file(detector: Any, capture: Any, frames: list[int], out: Path, *
 def _cmd_fit(args: argparse.Namespace) -> int:
     from limbtorch.detector import Detector, DetectorConfig
 
+    _check_output_file(args.output)
     cap = _open_capture(args.capture)
     frames = parse_frames(args.frames, len(cap))
     det = Detector.fit(cap, frames, DetectorConfig(seed=args.seed))
@@ -120,8 +149,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 def _cmd_propose(args: argparse.Namespace) -> int:
     from limbtorch.detector import Detector
 
+    _check_output_file(args.output)
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
+    _check_same_cameras(det, cap)
     frames = parse_frames(args.frames, len(cap))
     stat = Path(args.model).stat()
     model_id = f"{Path(args.model).resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{Path(args.capture).resolve()}"
@@ -136,6 +167,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
+    _check_same_cameras(det, cap)
     _, scores = evaluate_capture(det, cap, parse_frames(args.frames, len(cap)))
     print(format_table(scores))
     return 0
@@ -148,6 +180,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
 
     out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--output: {out} is a file; expected a folder for the pictures")
+    if (out / "model.safetensors").is_dir() or (out / "scores.json").is_dir():
+        raise ValueError(f"--output: {out} holds a folder named model.safetensors or scores.json")
     t0 = time.perf_counter()
     cap = synthetic.make_capture(frames=args.frames, views=4, seed=args.seed)
     n_train = int(round(args.frames * 5 / 6))

@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError) as err:
+    except (ValueError, TypeError, IndexError, OSError) as err:  # bad input, files and folders
         print(f"limbtorch {args.command}: error: {err}", file=sys.stderr)
         return 1
 

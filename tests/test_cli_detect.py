@@ -81,3 +81,26 @@ def test_parse_frames_and_errors():
         _cli_detect.parse_frames("3,12", 10)
     assert main(["evaluate", "/nonexistent/model.safetensors", "/nonexistent"]) == 1
     assert torch.__version__
+
+
+def test_review_findings_clear_errors_before_any_work(folder, model, tmp_path, capsys):
+    # Found in review: tracebacks for folders given as output files, empty frame ranges, other cameras.
+    (tmp_path / "dir.npz").mkdir()
+    assert main(["propose", str(model), str(folder), "-o", str(tmp_path / "dir.npz")]) == 1
+    assert "is a folder" in capsys.readouterr().err
+    assert main(["fit", str(folder), "-o", str(tmp_path), "--frames", "0:6"]) == 1
+    for frames in ("5:2", "100:200", "0:6:0"):
+        assert main(["propose", str(model), str(folder), "-o", str(tmp_path / "p.npz"), "--frames", frames]) == 1
+        assert "--frames" in capsys.readouterr().err
+    assert not any(p.name.endswith(".parts") for p in tmp_path.iterdir())  # nothing left behind
+    cap = lt.Capture.open(folder)
+    order = [3, 2, 1, 0]
+    other = lt.Capture.from_tensors(cap.rig.select(order), cap.frames(range(len(cap)))[:, order],
+                                    background=cap.background()[:, order], joints=cap.joints,
+                                    joint_names=cap.joint_names)
+    other.save(tmp_path / "permuted")
+    assert main(["evaluate", str(model), str(tmp_path / "permuted"), "--frames", "20:24"]) == 1
+    assert "cameras differ" in capsys.readouterr().err
+    (tmp_path / "exists").mkdir()
+    assert main(["synth", str(tmp_path / "exists")]) == 1
+    assert "error" in capsys.readouterr().err
