@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -86,7 +87,13 @@ class Proposals:
 
     def __getitem__(self, frames: int | slice | Tensor) -> Proposals:
         """The proposals of some frames (an int keeps the frame axis, B = 1)."""
-        index = slice(frames, (frames + 1) or None) if isinstance(frames, int) else frames
+        if isinstance(frames, int) and not isinstance(frames, bool):
+            if not -self.num_frames <= frames < self.num_frames:
+                raise IndexError(f"frames: frame {frames} out of range for {self.num_frames} frames")
+            frames %= self.num_frames
+            index: int | slice | Tensor = slice(frames, frames + 1)
+        else:
+            index = frames
         return self._map(lambda t: t[index])
 
     def select(self, limbs: list[str] | tuple[str, ...]) -> Proposals:
@@ -130,7 +137,7 @@ class Proposals:
         """
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ValueError(f"n: expected a positive int, got {n!r}")
-        if position_sigma_m < 0 or axis_kappa <= 0:
+        if not (0 <= position_sigma_m < math.inf and 0 < axis_kappa < math.inf):  # NaN fails too
             raise ValueError(f"position_sigma_m >= 0 and axis_kappa > 0 expected, got {position_sigma_m}, "
                              f"{axis_kappa}")
         w = self.weights(temperature)  # (B, L, K)

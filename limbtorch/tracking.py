@@ -120,6 +120,13 @@ def fit_body_model(joints: Tensor, parts: Sequence[str] = LIMB_NAMES, *, root: s
     check_tensor(joints, "joints")
     check_shape(joints, f"T {len(tuple(joint_names))} 3", "joints")
     check_floating(joints, "joints")
+    if joints.shape[0] == 0:
+        raise ValueError("joints: expected at least one training frame, got T = 0")
+    for name, value in (("joint_sigma_m", joint_sigma_m), ("box_margin_m", box_margin_m)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+            raise ValueError(f"{name}: expected a non-negative finite distance, got {value!r}")
+    if not isinstance(max_relative, int) or isinstance(max_relative, bool) or max_relative < 1:
+        raise ValueError(f"max_relative: expected a positive int, got {max_relative!r}")
     parts = tuple(parts)
     if root not in parts:
         raise ValueError(f"root: expected one of parts {parts}, got {root!r}")
@@ -203,7 +210,8 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
         (B, N) in [0, 1]; a point outside a view's image counts as background in that view.
     """
     dims: dict[str, int] = {"V": rig.num_views}
-    check_shape(masks, "B V H W", "masks", dims)
+    h, w = rig.max_image_size
+    check_shape(masks, f"B V {h} {w}", "masks", dims)  # another size would look pixels up in the wrong places
     check_shape(segments, "B N 2 3", "segments", dims)
     if masks.dtype != torch.bool:
         raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
@@ -215,7 +223,7 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
     u = pix[..., 0].round().long().clamp(0, w - 1)
     v = pix[..., 1].round().long().clamp(0, h - 1)
     fg = torch.gather(masks.flatten(-2), 2, v * w + u) & valid  # (B, V, N*samples)
-    return fg.to(segments.dtype).reshape(b, -1, n, samples).mean((1, 3))  # (B, N)
+    return fg.to(segments.dtype).reshape(b, rig.num_views, n, samples).mean((1, 3))  # (B, N)
 
 
 def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
@@ -234,6 +242,8 @@ def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
     dims = {"L": len(cfg.limbs), "V": rig.num_views}
     check_shape(frames, f"B V 3 {rig.max_image_size[0]} {rig.max_image_size[1]}", "frames", dims)
     check_shape(positions, "B L N 3", "positions", dims)
+    if positions.numel() == 0:
+        return positions.new_zeros(positions.shape[:-1])
     images = to_float_images(frames.to(rig.device), grey=cfg.grey)  # (B, V, C, H, W)
     everywhere = torch.ones(positions.shape[:-1], dtype=torch.bool, device=rig.device)
     ratio, _ = detector._score_points(images, positions.to(rig.dtype), everywhere)  # type: ignore[attr-defined]
@@ -256,6 +266,8 @@ def kernel_log_density(model: BodyModel, particles: Particles, bandwidth_m: Tens
     flat = (kp * share[:, None, :, None].sqrt()).flatten(-2)  # (*, P, S, 3K)
     d2 = torch.cdist(flat, flat).square()  # (*, P, S, S) mean squared keypoint distance
     h = torch.as_tensor(bandwidth_m, device=flat.device, dtype=flat.dtype).reshape(-1, 1, 1)  # (P or 1, 1, 1)
+    if not bool(((h > 0) & (h < math.inf)).all()):
+        raise ValueError(f"bandwidth_m: expected positive finite widths, got {bandwidth_m!r}")
     return torch.logsumexp(-d2 / (2 * h.square()), -1) - math.log(d2.shape[-1])
 
 
@@ -267,6 +279,9 @@ def _joint_positions(model: BodyModel, particles: Particles) -> tuple[Tensor, Te
                                                       model.anchor_parent)
     from_child = c + torch.einsum("...psij,pj->...psi", r, model.anchor_child)
     return from_parent, from_child
+
+
+_LOG_FLOOR = -1e30  # log evidence below this counts as this (finite in float32)
 
 
 def belief_propagation(model: BodyModel, particles: Particles, log_evidence: Tensor, log_proposal: Tensor
@@ -294,7 +309,9 @@ def belief_propagation(model: BodyModel, particles: Particles, log_evidence: Ten
     joint_p, joint_c = _joint_positions(model, particles)  # (*, P, S, 3)
     var = model.joint_sigma_m.to(joint_p.dtype).square()[:, None, None]  # (P, 1, 1)
     psi = -torch.cdist(joint_p, joint_c).square() / (2 * var)  # (*, P, S_parent, S_child)
-    base = log_evidence - log_proposal  # (*, P, S)
+    # A part whose every particle has -inf evidence (outside some view) would turn every message NaN: floored, its
+    # particles weigh the same.
+    base = log_evidence.clamp_min(_LOG_FLOOR) - log_proposal  # (*, P, S)
     up = torch.zeros_like(base)  # up[..., c, :]: message c -> parent(c), at the parent's particles
     down = torch.zeros_like(base)  # down[..., c, :]: message parent(c) -> c, at c's particles
     kids = parent.clamp_min(0)
@@ -438,6 +455,10 @@ def run_particle_bp(model: BodyModel, particles: Particles, evidence: Callable[[
         The last particles (*, P, S), their log weights (*, P, S), and the belief-mean endpoints of every
         iteration (I, *, P, 2, 3) (``model.endpoints`` of the particles, weighted).
     """
+    if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations < 1:
+        raise ValueError(f"iterations: expected a positive int, got {iterations!r}")
+    if particles.centre.shape[-2] == 0:
+        raise ValueError("particles: expected at least one particle per part, got S = 0")
     history = []
     log_w = particles.centre.new_zeros(particles.centre.shape[:-1])
     bandwidth: Tensor | float = init_bandwidth_m

@@ -68,3 +68,15 @@ def test_bad_arguments():
         p.limb_index("tail")
     with pytest.raises(ValueError, match="axis"):
         Proposals(p.limbs, p.position, p.axis[..., :2], p.rotation, p.log_ratio, p.train_index, p.valid)
+
+
+def test_review_findings_out_of_range_frames_and_nan_jitter():
+    p = _proposals(b=2)
+    assert p[-1].num_frames == 1 and torch.equal(p[-1].position, p[1].position)
+    for bad in (5, -3, 2):
+        with pytest.raises(IndexError, match="frames"):  # had returned B = 0
+            p[bad]
+    with pytest.raises(ValueError, match="position_sigma_m"):
+        p.sample(3, position_sigma_m=float("nan"))
+    with pytest.raises(ValueError, match="axis_kappa"):
+        p.sample(3, axis_kappa=float("nan"))

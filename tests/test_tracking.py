@@ -307,3 +307,28 @@ def test_run_particle_bp_converges_with_exact_evidence(model, joints, device):
 
 def test_default_parts_are_the_ten_limbs(model):
     assert model.parts == LIMB_NAMES and model.num_parts == 10
+
+
+def test_review_findings_sizes_empty_sets_and_dead_parts(joints, small_detector):
+    rig = make_rig(3, (24, 32))
+    seg = torch.zeros(2, 5, 2, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="masks"):  # half-size masks had given coverage 0
+        tracking.silhouette_coverage(torch.ones(2, 3, 12, 16, dtype=torch.bool), rig, seg)
+    assert tracking.silhouette_coverage(torch.ones(2, 3, 24, 32, dtype=torch.bool), rig, seg[:, :0]).shape == (2, 0)
+    cap, det = small_detector
+    assert tracking.score_limbs(det, cap.frames([21]), torch.zeros(1, len(det.limbs), 0, 3)).shape == (1, 7, 0)
+    m = _chain_model(joints)
+    particles, phi, q = _random_problem(m, joints, 6, 0)
+    with pytest.raises(ValueError, match="bandwidth_m"):
+        tracking.kernel_log_density(m, particles, 0.0)
+    phi[:, 1] = -math.inf  # one part outside a view for every particle: had made every message NaN
+    log_w, cavity = tracking.belief_propagation(m, particles, phi, q)
+    assert torch.isfinite(log_w).all() and torch.isfinite(cavity).all()
+    with pytest.raises(ValueError, match="iterations"):
+        tracking.run_particle_bp(m, particles, lambda p: phi, iterations=0, generator=None)
+    with pytest.raises(ValueError, match="joint_sigma_m"):
+        tracking.fit_body_model(joints[:50].double(), joint_sigma_m=math.nan)
+    with pytest.raises(ValueError, match="max_relative"):
+        tracking.fit_body_model(joints[:50].double(), max_relative=0)
+    with pytest.raises(ValueError, match="joints"):
+        tracking.fit_body_model(joints[:0].double())
