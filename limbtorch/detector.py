@@ -24,7 +24,7 @@ from limbtorch.crops import crop_vectors, crop_views, to_float_images
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.pose import PoseTable, nearest_pose
 from limbtorch.proposals import Proposals
-from limbtorch.silhouette import BackgroundModel
+from limbtorch.silhouette import BackgroundModel, _check_value_range
 
 __all__ = ["Detector", "DetectorConfig"]
 
@@ -159,6 +159,16 @@ class LimbModels:
     ratio: RatioBank = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        n_limbs = len(self.appearance)
+        if not (len(self.background) == len(self.poses) == n_limbs):
+            raise ValueError(f"models: expected as many background models and pose tables as appearance models "
+                             f"({n_limbs}), got {len(self.background)} and {len(self.poses)}")
+        check_shape(self.boxes, f"{n_limbs} 2 3", "boxes")
+        check_shape(self.extents, f"{n_limbs} 2", "extents")
+        if not bool(torch.isfinite(self.boxes).all()) or bool((self.boxes[:, 0] > self.boxes[:, 1]).any()):
+            raise ValueError("boxes: expected finite [min_xyz, max_xyz] with min <= max")
+        if not bool(((self.extents > 0) & (self.extents < math.inf)).all()):
+            raise ValueError("extents: expected positive finite crop sizes")
         ratio = RatioBank.pair(EigenBank.stack(self.appearance), EigenBank.stack(self.background))
         object.__setattr__(self, "ratio", ratio)
 
@@ -178,6 +188,13 @@ class Detector:
 
     def __init__(self, config: DetectorConfig, rig: CameraRig, background: BackgroundModel | None,
                  models: LimbModels) -> None:
+        if len(models.appearance) != len(config.limbs):
+            raise ValueError(f"models: expected one per limb of the config ({len(config.limbs)}), got "
+                             f"{len(models.appearance)}")
+        if background is not None and (background.num_views != rig.num_views
+                                       or background.image_size != rig.max_image_size):
+            raise ValueError(f"background: expected {rig.num_views} views of {rig.max_image_size}, got "
+                             f"{background.num_views} of {background.image_size}")
         self.config = config
         self.rig = rig
         self.background = background
@@ -369,6 +386,7 @@ class Detector:
         check_shape(frames, f"B {self.rig.num_views} 3 {h} {w}", "frames")
         if frames.dtype != torch.uint8 and not frames.is_floating_point():
             raise TypeError(f"frames: expected uint8 (or float in [0, 1]), got {frames.dtype}")
+        _check_value_range(frames, "frames")  # NaN or 0-255 floats would give silent nonsense
         if masks is not None:
             check_shape(masks, f"{frames.shape[0]} {self.rig.num_views} {h} {w}", "masks")
             if masks.dtype != torch.bool:

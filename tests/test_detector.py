@@ -242,3 +242,23 @@ def test_review_findings_empty_batches_float_frames_and_seeds(capture, detector)
     assert torch.equal(a.position, b.position)
     with pytest.raises(TypeError, match="generator"):
         detector.propose(frames, generator="7")
+
+
+def test_review_findings_inconsistent_model_files_and_nan_frames(capture, detector, tmp_path):
+    path = tmp_path / "nested" / "m.safetensors"
+    detector.save(path)  # the folder is made, as Capture.save and propose do
+    tensors, meta = load_file(path), None
+    from safetensors import safe_open
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    for change in ({"limbs.boxes": tensors["limbs.boxes"][:3]},
+                   {"limbs.boxes": tensors["limbs.boxes"].clone().fill_(math.nan)}):
+        save_file({**tensors, **change}, str(tmp_path / "bad.safetensors"), metadata=meta)
+        with pytest.raises(ValueError, match="bad.safetensors"):  # had loaded, then proposed for 4 of 7 limbs
+            lt.Detector.load(tmp_path / "bad.safetensors")
+    frames = capture.frames([_TRAIN]).float() / 255
+    frames[0, 0, 0, 0, 0] = math.nan
+    with pytest.raises(ValueError, match="frames"):
+        detector.propose(frames, masks=torch.ones(1, 4, 96, 128, dtype=torch.bool))
+    with pytest.raises(ValueError, match="frames"):
+        detector.propose(capture.frames([_TRAIN]).float())  # 0-255 floats

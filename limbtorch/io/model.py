@@ -49,6 +49,9 @@ def save_detector(detector: Any, path: str | Path) -> None:
                 "config": detector.config.to_json(), "limbs": json.dumps(list(detector.limbs)),
                 "has_background": json.dumps(detector.background is not None)}
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder; expected a model file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
     os.close(fd)
     try:
