@@ -66,6 +66,9 @@ class CameraRig:
         check_shape(self.R, "V 3 3", "R", dims)
         check_shape(self.t, "V 3", "t", dims)
         check_floating(self.K, "K")  # first, so that a non-floating K is not reported as the others' dtype
+        if self.K.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"K: expected float32 or float64 cameras (the lens model needs the range), got "
+                            f"{self.K.dtype}")
         for name in ("dist", "R", "t"):
             value = getattr(self, name)
             check_floating(value, name)
@@ -79,6 +82,8 @@ class CameraRig:
             raise ValueError(f"dist: expected {_DIST_SIZES} coefficients per camera, got {self.dist.shape[1]}")
         if self.dist.shape[1] == 4:
             object.__setattr__(self, "dist", torch.nn.functional.pad(self.dist, (0, 1)))
+        if isinstance(self.image_size, (str, bytes)) or self.image_size is None:
+            raise TypeError(f"image_size: expected (H, W) or V of them, got {self.image_size!r}")
         size = torch.as_tensor(self.image_size)  # keeps floats as floats, so fractions are caught below
         if size.is_floating_point() and not (torch.isfinite(size) & (size == size.round())).all():
             raise ValueError(f"image_size: expected integer (H, W) pixels, got {size.tolist()}")
@@ -355,7 +360,12 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
     Returns:
         R: (V, 3, 3), t: (V, 3) with ``x_cam = R @ x_world + t``.
     """
-    z = torch.nn.functional.normalize(target - eye, dim=-1)  # (V, 3) forward
+    forward = target - eye
+    side = torch.linalg.cross(forward, up.expand_as(forward))
+    if bool((forward.norm(dim=-1) == 0).any()) or bool((side.norm(dim=-1) <= 1e-9 * forward.norm(dim=-1)
+                                                         * up.norm()).any()):
+        raise ValueError("eye, target, up: expected each eye apart from its target and up not along the view")
+    z = torch.nn.functional.normalize(forward, dim=-1)  # (V, 3) forward
     x = torch.nn.functional.normalize(torch.linalg.cross(z, up.expand_as(z)), dim=-1)  # right = forward x up
     y = torch.linalg.cross(z, x)  # down
     R = torch.stack([x, y, z], dim=1)  # (V, 3, 3)

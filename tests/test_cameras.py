@@ -717,3 +717,20 @@ def test_from_arrays_rejects_distortion_vectors_it_would_misread() -> None:
         CameraRig.from_arrays(K, [[0.1, 0.2, 0.3]], [torch.eye(3).tolist()], [[0.0, 0, 2]], [[480, 640]])
     rig = CameraRig.from_arrays(K, [[0.1, 0.2, 0.0, 0.0]], [torch.eye(3).tolist()], [[0.0, 0, 2]], [[480, 640]])
     assert rig.dist.shape == (1, 5)
+
+
+def test_review_findings_rig_types_and_degenerate_look_at() -> None:
+    K = torch.tensor([[[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]], dtype=torch.float64)
+    args = (K, torch.zeros(1, 5, dtype=torch.float64), torch.eye(3, dtype=torch.float64)[None],
+            torch.tensor([[0.0, 0, 2]], dtype=torch.float64))
+    rig = CameraRig(*args, torch.tensor([[480, 640]]))
+    with pytest.raises(TypeError, match="float32 or float64"):  # had raised NotImplementedError lu_cpu
+        rig.to(dtype=torch.float16)
+    for size in (None, "480"):
+        with pytest.raises(TypeError, match="image_size"):
+            CameraRig(*args, size)
+    eye = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="eye"):  # had returned an all-zero R
+        look_at(eye, eye, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match="up"):
+        look_at(eye, torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
