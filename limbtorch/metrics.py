@@ -101,9 +101,12 @@ def _limb_figures(p: Proposals, centre: Tensor, axis: Tensor, radius_mm: float) 
 
 
 def _masked_median(x: Tensor, mask: Tensor) -> Tensor:
-    """(L,) median over frames of (B, L) values where mask, NaN where none."""
-    filled = torch.where(mask, x, x.new_tensor(math.nan))
-    return torch.nanquantile(filled.double(), 0.5, dim=0, interpolation="midpoint").to(x.dtype)
+    """(L,) median over frames of (B, L) values where mask, NaN where none; inf values (no valid proposal) count
+    as the largest (a median between two of them is inf, not the NaN of inf - inf)."""
+    big = torch.finfo(torch.float64).max / 4
+    filled = torch.where(mask, x.double().clamp_max(big), x.new_tensor(math.nan, dtype=torch.float64))
+    median = torch.nanquantile(filled, 0.5, dim=0, interpolation="midpoint")
+    return torch.where(median >= big, math.inf, median).to(x.dtype)
 
 
 def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:

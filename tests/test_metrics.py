@@ -54,3 +54,14 @@ def test_mirror_names_and_bad_shapes():
     p = _one_frame([[0.0, 0, 0], [0.0, 0, 0]], [[0.0, 0, 1], [0.0, 0, 1]])
     with pytest.raises(ValueError, match="centre"):
         score_proposals(p, torch.zeros(1, 3, 3), torch.zeros(1, 2, 3))
+
+
+def test_median_error_is_inf_not_nan_when_most_frames_have_no_proposal():
+    # Found in review: `limbtorch evaluate` printed nan (the no-truth marker) when the median fell between two
+    # frames without a valid proposal (inf - inf).
+    from limbtorch.metrics import _masked_median
+
+    x = torch.tensor([[math.inf], [math.inf], [0.01], [math.inf]])
+    assert _masked_median(x, torch.ones_like(x, dtype=torch.bool)).tolist() == [math.inf]
+    assert _masked_median(x, torch.zeros_like(x, dtype=torch.bool)).isnan().all()
+    assert _masked_median(torch.tensor([[1.0], [3.0]]), torch.ones(2, 1, dtype=torch.bool)).tolist() == [2.0]
