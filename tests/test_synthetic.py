@@ -377,3 +377,13 @@ def test_cli_synth_writes_a_capture_folder(tmp_path):
     image = cv2.imread(str(preview))
     assert image.shape == (60, 160, 3)  # two views side by side
     assert main(["synth", str(out), "--frames", "0", "--quiet", "--overwrite"]) == 1  # ValueError -> exit 1
+
+
+def test_synth_command_refuses_bad_arguments_before_rendering(tmp_path, capsys):
+    # Found in review: --drift nan wrote black frames, a .txt preview ended in a cv2 traceback.
+    from limbtorch.cli import main
+
+    for argv in (["--drift", "nan"], ["--preview", str(tmp_path / "p.txt")]):
+        assert main(["synth", str(tmp_path / "cap"), "--frames", "2", "--size", "24", "32", *argv]) == 1
+        assert "error" in capsys.readouterr().err
+    assert not (tmp_path / "cap").exists()

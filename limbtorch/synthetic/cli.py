@@ -82,6 +82,13 @@ def _run(args: argparse.Namespace) -> int:
 
     from limbtorch.synthetic.capture import make_capture
 
+    for name in ("noise", "drift", "fps"):
+        if not math.isfinite(getattr(args, name)):
+            raise ValueError(f"--{name}: expected a finite number, got {getattr(args, name)}")
+    if args.preview is not None and args.preview.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"--preview: expected a .png (or .jpg) file, got {args.preview}")
+    if args.out.exists() and not args.overwrite:
+        raise ValueError(f"{args.out}: already exists (pass --overwrite to replace it)")
     motion = "circle" if args.bvh is None else args.bvh
     cap = make_capture(frames=args.frames, views=args.views, size=(args.size[0], args.size[1]), seed=args.seed,
                        motion=motion, fps=args.fps, background_frames=args.background_frames,
