@@ -171,14 +171,14 @@ class CameraRig:
         Returns:
             pixels: (*, V, N, 2) distorted pixel coordinates (u = column, v = row).
             depth: (*, V, N) z in each camera frame, metres.
-            valid: (*, V, N) bool: in front of the camera, inside the distortion's monotonic radius, and
-                inside that camera's own image.
+            valid: (*, V, N) bool: finite, in front of the camera, inside the distortion's monotonic radius,
+                and inside that camera's own image (invalid points get finite pixels).
         """
         check_shape(points, "* N 3", "points")
         self._check_operand(points, "points")
         x_cam = torch.einsum("vij,...nj->...vni", self.R, points) + self.t[:, None, :]  # (*, V, N, 3)
         depth = x_cam[..., 2]  # (*, V, N)
-        in_front = depth > _MIN_DEPTH_M
+        in_front = (depth > _MIN_DEPTH_M) & torch.isfinite(x_cam).all(-1)  # non-finite points: invalid, no NaN pixels
         safe = torch.where(in_front[..., None], x_cam, x_cam.new_tensor([0.0, 0.0, 1.0]))
         eye = torch.eye(3, dtype=points.dtype, device=points.device)
         xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -734,3 +735,11 @@ def test_review_findings_rig_types_and_degenerate_look_at() -> None:
         look_at(eye, eye, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
     with pytest.raises(ValueError, match="up"):
         look_at(eye, torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+
+
+def test_project_non_finite_points_are_invalid_with_finite_pixels() -> None:
+    # Found in review: a point at infinite depth gave NaN pixels.
+    rig = make_rig(2)
+    pts = torch.tensor([[0.0, 0.0, math.inf], [math.nan, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=F64)
+    pixels, _, valid = rig.project(pts)
+    assert torch.isfinite(pixels).all() and not valid[:, :2].any()
