@@ -260,20 +260,20 @@ class Capture:
             raise TypeError(f"{expected}, got {type(index).__name__} {index!r:.40}")
         if isinstance(index, Tensor):
             index = index.item() if index.dim() == 0 else index.flatten().tolist()
-        if not isinstance(index, (slice, Sequence)):
-            try:
-                index = operator.index(index)  # ints, numpy integers
-            except TypeError as err:
-                raise TypeError(f"{expected}, got {type(index).__name__}") from err
-            if not -length <= index < length:
-                raise IndexError(f"{name}: frame {index} out of range for {length} frames")
-            return [index % length]
         if isinstance(index, slice):
             return list(range(length))[index]
         try:
-            out = [_frame_number(i) for i in index]
+            single = operator.index(index)  # ints, numpy integers (not floats: 1.7 is no frame number)
+        except TypeError:
+            single = None
+        if single is not None:
+            if not -length <= single < length:
+                raise IndexError(f"{name}: frame {single} out of range for {length} frames")
+            return [single % length]
+        try:
+            out = [_frame_number(i) for i in index]  # sequences, numpy arrays
         except TypeError as err:
-            raise TypeError(f"{expected}, got {type(index).__name__} holding {err}") from err
+            raise TypeError(f"{expected}, got {type(index).__name__} ({err})") from err
         bad = [i for i in out if not -length <= i < length]
         if bad:
             raise IndexError(f"{name}: frames {bad[:5]} out of range for {length} frames")
@@ -314,11 +314,11 @@ class Capture:
 
 def _frame_number(i: object) -> int:
     if isinstance(i, bool):
-        raise TypeError("a bool")
+        raise TypeError("holding a bool")
     try:
-        return operator.index(i)  # not int(): 1.7 is no frame number
+        return operator.index(i)
     except TypeError:
-        raise TypeError(type(i).__name__) from None
+        raise TypeError(f"holding a {type(i).__name__}") from None
 
 
 def _all_or_none(media: list[Path | None], names: Sequence[str]) -> list[Path | None] | None:

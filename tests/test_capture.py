@@ -340,7 +340,8 @@ def test_frame_indices_are_ints_only() -> None:
     cap = synthetic_capture(frames=5, background=0, joints=False)
     assert torch.equal(cap.frames(np.int64(3)), cap.frames(3))
     assert torch.equal(cap.frames(torch.tensor(2)), cap.frames(2))
-    for bad in ("12", [1.7], torch.tensor([False, True, True]), [True], 2.0):
+    assert torch.equal(cap.frames(np.arange(1, 3)), cap.frames([1, 2])) and cap.frames(range(4)).shape[0] == 4
+    for bad in ("12", [1.7], torch.tensor([False, True, True]), [True], 2.0, np.array([0.5]), None):
         with pytest.raises(TypeError, match="index"):  # '12' had read frames 1 and 2; 1.7 had read frame 1
             cap.frames(bad)
 
