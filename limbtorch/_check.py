@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["as_index", "check_floating", "check_same_device", "check_shape", "check_tensor"]
+__all__ = ["as_index", "check_floating", "check_same_device", "check_shape", "check_tensor", "check_unit_range"]
 
 
 def check_tensor(x: object, name: str) -> Tensor:
@@ -71,3 +71,12 @@ def as_index(x: Tensor, name: str) -> Tensor:
     if x.dtype.is_floating_point or x.dtype == torch.bool or x.is_complex():
         raise TypeError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
     return x.long()
+
+
+def check_unit_range(x: Tensor, name: str) -> None:
+    """Raise ValueError unless float frames hold values in [0, 1] (NaN is outside); uint8 frames pass."""
+    if x.is_floating_point() and x.numel():
+        low, high = torch.aminmax(x)
+        if not (bool(low >= 0) and bool(high <= 1)):
+            raise ValueError(f"{name}: expected float values in [0, 1] (or uint8 frames), got values from "
+                             f"{float(low)} to {float(high)} (scale 0-255 floats by 1/255)")

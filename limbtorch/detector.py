@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor
+from limbtorch._check import check_shape, check_tensor, check_unit_range
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import RayTable, _search_compact, ray_table
@@ -24,7 +25,7 @@ from limbtorch.crops import crop_vectors, crop_views, to_float_images
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.pose import PoseTable, nearest_pose
 from limbtorch.proposals import Proposals
-from limbtorch.silhouette import BackgroundModel, _check_value_range
+from limbtorch.silhouette import BackgroundModel
 
 __all__ = ["Detector", "DetectorConfig"]
 
@@ -88,9 +89,7 @@ class DetectorConfig:
         counts = ("n_rays", "max_candidates", "top_k", "refine_top", "background_per_frame", "background_components",
                   "background_fit_frames", "frames_per_batch", "chunk_points", "seed")
         for name in counts:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
+            object.__setattr__(self, name, _as_int(getattr(self, name), name))
         for name in ("crop_scale", "explained_variance", "box_margin_m", "step_m", "background_clearance_m",
                      "fg_prior"):
             value = getattr(self, name)
@@ -98,10 +97,9 @@ class DetectorConfig:
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
         if not isinstance(self.grey, bool):
             raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
-        if isinstance(self.crop_size_px, str) or not all(
-                isinstance(v, int) and not isinstance(v, bool) for v in self.crop_size_px):
+        if isinstance(self.crop_size_px, str):
             raise TypeError(f"crop_size_px: expected (h, w) ints, got {self.crop_size_px!r}")
-        object.__setattr__(self, "crop_size_px", tuple(self.crop_size_px))
+        object.__setattr__(self, "crop_size_px", tuple(_as_int(v, "crop_size_px") for v in self.crop_size_px))
         if not 0 < self.fg_prior < 1:
             raise ValueError(f"fg_prior: expected a probability in (0, 1), got {self.fg_prior}")
         for name in self.limbs:
@@ -274,8 +272,9 @@ class Detector:
         """Proposals of an empty batch (B = 0)."""
         n_limbs, k = len(self.limbs), min(self.config.top_k, self.config.max_candidates)
         col = dict(dtype=self.rig.dtype, device=self.rig.device)
+        scores = dict(dtype=self.models.appearance[0].mean.dtype, device=self.rig.device)
         return Proposals(self.limbs, torch.zeros(0, n_limbs, k, 3, **col), torch.zeros(0, n_limbs, k, 3, **col),
-                         torch.zeros(0, n_limbs, k, 3, 3, **col), torch.zeros(0, n_limbs, k, **col),
+                         torch.zeros(0, n_limbs, k, 3, 3, **col), torch.zeros(0, n_limbs, k, **scores),
                          torch.zeros(0, n_limbs, k, dtype=torch.int64, device=self.rig.device),
                          torch.zeros(0, n_limbs, k, dtype=torch.bool, device=self.rig.device))
 
@@ -386,7 +385,7 @@ class Detector:
         check_shape(frames, f"B {self.rig.num_views} 3 {h} {w}", "frames")
         if frames.dtype != torch.uint8 and not frames.is_floating_point():
             raise TypeError(f"frames: expected uint8 (or float in [0, 1]), got {frames.dtype}")
-        _check_value_range(frames, "frames")  # NaN or 0-255 floats would give silent nonsense
+        check_unit_range(frames, "frames")  # NaN or 0-255 floats would give silent nonsense
         if masks is not None:
             check_shape(masks, f"{frames.shape[0]} {self.rig.num_views} {h} {w}", "masks")
             if masks.dtype != torch.bool:
@@ -424,6 +423,16 @@ class Detector:
         m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
              zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
         return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
+
+
+def _as_int(value: Any, name: str) -> int:
+    """An integer argument as int (numpy integers too); TypeError for bools, floats and the rest."""
+    if not isinstance(value, bool):
+        try:
+            return operator.index(value)
+        except TypeError:
+            pass
+    raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
 
 
 RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "top_k", "refine_top", "fg_prior", "frames_per_batch",

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor
+from limbtorch._check import check_shape, check_tensor, check_unit_range
 
 __all__ = ["BackgroundModel", "clean_masks", "remove_small_blobs"]
 
@@ -148,7 +148,7 @@ class BackgroundModel:
         _check_fit_args(n_frames, components, iters, tol, var_floor, chunk_pixels, init)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
-        _check_value_range(x_all, "frames")
+        check_unit_range(x_all, "frames")
         out_dtype = torch.float32 if x_all.dtype == torch.uint8 else x_all.dtype
         pixels = x_all.permute(1, 3, 4, 2, 0).reshape(-1, n_ch, n_frames)  # (P, C, T), P = V*H*W
         start_idx = None
@@ -223,7 +223,7 @@ class BackgroundModel:
                              f"fitted, got {tuple(frames.shape)}")
         if x.device != self.means.device:
             raise ValueError(f"frames: expected device {self.means.device} (that of the model), got {x.device}")
-        _check_value_range(x, "frames")
+        check_unit_range(x, "frames")
         return x, single
 
     def _chunks(self, x: Tensor) -> list[Tensor]:
@@ -382,15 +382,6 @@ def _as_frames(frames: Tensor, name: str, channels: int | None) -> Tensor:
         want = "1 or 3" if channels is None else str(channels)
         raise ValueError(f"{name}: expected C={want} channels in (T, V, C, H, W), got {tuple(frames.shape)}")
     return x
-
-
-def _check_value_range(x: Tensor, name: str) -> None:
-    """Float frames must hold values in [0, 1] (NaN is outside); uint8 frames are 0-255 by type."""
-    if x.is_floating_point() and x.numel():
-        low, high = torch.aminmax(x)
-        if not (bool(low >= 0) and bool(high <= 1)):
-            raise ValueError(f"{name}: expected float values in [0, 1] (or uint8 frames), got values from "
-                             f"{float(low)} to {float(high)} (scale 0-255 floats by 1/255)")
 
 
 def _check_var_floor(var_floor: float) -> None:

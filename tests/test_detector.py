@@ -233,8 +233,10 @@ def test_review_findings_config_and_run_time_changes(capture, detector):
 
 def test_review_findings_empty_batches_float_frames_and_seeds(capture, detector):
     frames = capture.frames([_TRAIN])
-    empty = detector.propose(frames[:0])
+    empty, real = detector.propose(frames[:0]), detector.propose(frames)
     assert empty.num_frames == 0 and empty.position.shape == (0, len(detector.limbs), 8, 3)
+    assert all(getattr(empty, f).dtype == getattr(real, f).dtype
+               for f in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"))
     assert detector.score(frames, "head", torch.zeros(1, 0, 3)).shape == (1, 0)
     floats = detector.propose(frames.double() / 255)  # had failed with "Bad in-place call"
     assert floats.valid.any()
