@@ -287,9 +287,14 @@ class CameraRig:
         # Beyond the fold there is no solution and Newton can settle anywhere on the fold circle (even opposite
         # the pixel); the nearest reachable point is, up to the small tangential terms, the fold radius in the
         # pixel's own direction. Keep whichever of the two reprojects closer.
-        fold = t * (r_max / t.norm(dim=-1).clamp_min(1e-30))[:, None]  # (N, 2)
+        # (No fold: r_max is inf, and the fold branch is computed at radius 0 and never used, so that autograd
+        # sees no 0 * inf; at the principal point the norm is taken of (1, 0), with the same purpose.)
+        folds = torch.isfinite(r_max)
+        centre = (t * t).sum(-1) == 0
+        norm = torch.where(centre, 1e-30, torch.where(centre[:, None], 1.0, t).norm(dim=-1))
+        fold = t * (torch.where(folds, r_max, 0.0) / norm)[:, None]  # (N, 2)
         fold_residual = _residual_px(fold[:, 0], fold[:, 1], t, coeffs, f)
-        use = fold_residual < residual  # False where either is NaN: the Newton result stays
+        use = folds & (fold_residual < residual)  # False where either is NaN: the Newton result stays
         xy = torch.where(use[:, None], fold, torch.stack([x, y], -1))
         return xy, torch.where(use, fold_residual, residual)
 
@@ -382,7 +387,11 @@ def _newton(x: Tensor, y: Tensor, tx: Tensor, ty: Tensor, coeffs: tuple[Tensor, 
         dx = torch.nan_to_num((j11 * ex - j01 * ey) / det, nan=0.0, posinf=0.0, neginf=0.0)
         dy = torch.nan_to_num((j00 * ey - j10 * ex) / det, nan=0.0, posinf=0.0, neginf=0.0)
         x, y = x - dx, y - dy
-        shrink = torch.clamp(r_max / torch.hypot(x, y).clamp_min(1e-30), max=1.0)
+        # Pulled back onto the fold circle where past it. Both branches stay finite for autograd (an infinite
+        # r_max, or hypot at the origin, would give 0 * inf in the unused one).
+        over = torch.hypot(x.detach(), y.detach()) > r_max
+        length = torch.hypot(torch.where(over, x, 1.0), torch.where(over, y, 0.0))
+        shrink = torch.where(over, (torch.where(over, r_max, 1.0) / length).clamp(max=1.0), 1.0)
         x, y = x * shrink, y * shrink
     return x, y
 

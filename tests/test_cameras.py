@@ -743,3 +743,15 @@ def test_project_non_finite_points_are_invalid_with_finite_pixels() -> None:
     pts = torch.tensor([[0.0, 0.0, math.inf], [math.nan, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=F64)
     pixels, _, valid = rig.project(pts)
     assert torch.isfinite(pixels).all() and not valid[:, :2].any()
+
+
+@pytest.mark.parametrize("k1", [0.0, -0.3, -0.45])  # no fold (valid radius inf), mild barrel, a fold at r 0.86
+def test_rays_gradients_are_finite_and_match_finite_differences(k1: float) -> None:
+    # Found in review: NaN everywhere for a lens that never folds (0 * inf in the unused fold branch), and at
+    # the principal point (hypot at the origin).
+    K = torch.tensor([[[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]], dtype=F64)
+    rig = CameraRig(K, torch.tensor([[k1, 0.1 if k1 == -0.3 else 0.0, 0, 0, 0]], dtype=F64),
+                    torch.eye(3, dtype=F64)[None], torch.zeros(1, 3, dtype=F64), (480, 640))
+    px = torch.tensor([[100.0, 50.0], [320.0, 240.0], [0.0, 0.0]], dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: rig.rays(torch.zeros(3, dtype=torch.int64), p)[1], (px,),
+                                    eps=1e-6, atol=1e-5)
