@@ -237,20 +237,27 @@ def limb_poses(joints: Tensor, limbs: Sequence[str] | str = LIMB_NAMES, *,
         joint_names: J names of the joints' columns (default ``JOINT_NAMES``).
 
     Returns:
-        ``LimbPoses`` with (*, L, ...) tensors of ``joints``' dtype and device; see the module docstring for the
-        rotation convention. Where the roll reference is parallel to the axis (an arm raised sideways), ``e2``
+        ``LimbPoses`` with (*, L, ...) tensors of ``joints``' dtype and device (NaN for a limb with a missing
+        joint or of zero length; its gradients are zero); see the module docstring for the rotation convention.
+        Where the roll reference is parallel to the axis (an arm raised sideways), ``e2``
         falls back to the world up (or x) direction made orthogonal to the axis.
     """
     _check_joints(joints, joint_names)
     defs = _limbs(limbs)
     ends = limb_endpoints(joints, [lb.name for lb in defs], joint_names=joint_names)  # (*, L, 2, 3)
     prox, dist = ends.unbind(-2)  # (*, L, 3) each
+    forward = torch.tensor([_ROLL_REF[lb.name][0] == "forward" for lb in defs], device=joints.device)  # (L,)
+    ref = torch.stack([_roll_reference(joints, lb.name, joint_names) for lb in defs], dim=-2)  # (*, L, 3)
+    # Missing joints and zero-length limbs give NaN poses. Their inputs are swapped for a harmless pose first, so
+    # that autograd never meets their NaNs (a NaN in an unused branch still reaches the shared girdle joints).
+    bad = ends.isnan().flatten(-2).any(-1) | ref.isnan().any(-1) | (prox == dist).all(-1)  # (*, L)
+    unit = torch.eye(3, dtype=joints.dtype, device=joints.device)
+    prox = torch.where(bad[..., None], 0.0, prox)
+    dist = torch.where(bad[..., None], unit[2], dist)
+    ref = torch.where(bad[..., None], unit[1], ref)
     seg = dist - prox  # (*, L, 3)
     length = seg.norm(dim=-1)  # (*, L)
     axis = seg / length.clamp_min(torch.finfo(seg.dtype).tiny)[..., None]  # (*, L, 3)
-
-    forward = torch.tensor([_ROLL_REF[lb.name][0] == "forward" for lb in defs], device=joints.device)  # (L,)
-    ref = torch.stack([_roll_reference(joints, lb.name, joint_names) for lb in defs], dim=-2)  # (*, L, 3)
     ref = torch.where(forward[:, None], ref - prox, ref)  # forward refs are points; lateral refs are vectors
     first = _orthogonal_unit(ref, axis)  # (*, L, 3): e1 for the head, e2 for the others
     other = torch.linalg.cross(axis, first)  # head: e2 = e3 x e1; others: e3 x e2 = -e1
@@ -258,7 +265,6 @@ def limb_poses(joints: Tensor, limbs: Sequence[str] | str = LIMB_NAMES, *,
     e2 = torch.where(forward[:, None], other, first)
     rotation = torch.stack([e1, e2, axis], dim=-1)  # (*, L, 3, 3)
 
-    bad = ends.isnan().flatten(-2).any(-1) | ref.isnan().any(-1)  # (*, L)
     nan = torch.full_like(length, float("nan"))
     centre = torch.where(bad[..., None], nan[..., None], 0.5 * (prox + dist))
     return LimbPoses(

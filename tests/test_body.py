@@ -200,3 +200,19 @@ def test_bad_inputs():
         body.limb_poses(joints[:5])
     with pytest.raises(ValueError, match="joint_names"):
         body.limb_poses(joints, joint_names=["a"] * len(body.JOINT_NAMES))
+
+
+def test_review_findings_nan_gradients_stay_on_missing_limbs_and_zero_length_limbs_are_nan():
+    import limbtorch.body as body
+
+    j = body.standing_joints()
+    j[body.JOINT_NAMES.index("left_wrist")] = float("nan")
+    j.requires_grad_()
+    poses = body.limb_poses(j)
+    ok = ~poses.length.isnan()
+    (poses.axis[ok].sum() + poses.rotation[ok].sum() + poses.centre[ok].sum()).backward()
+    assert torch.isfinite(j.grad).all()  # the shoulders and the elbow had NaN gradients
+    j = body.standing_joints()
+    j[body.JOINT_NAMES.index("left_elbow")] = j[body.JOINT_NAMES.index("left_shoulder")]
+    poses = body.limb_poses(j, ["left_upper_arm", "head"])
+    assert poses.rotation[0].isnan().all() and torch.isfinite(poses.rotation[1]).all()
