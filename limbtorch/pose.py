@@ -38,6 +38,11 @@ class PoseTable:
         check_shape(self.frame, "M", "frame", dims)
         if dims["M"] < 1:
             raise ValueError("coefficients: expected at least one training example, got M=0")
+        for name in ("coefficients", "axis", "rotation", "offset"):
+            if not bool(torch.isfinite(getattr(self, name)).all()):  # a NaN row would be everyone's nearest
+                raise ValueError(f"{name}: expected finite values in every training example")
+        if self.frame.dtype != torch.int64:
+            raise TypeError(f"frame: expected int64 training frame indices, got {self.frame.dtype}")
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PoseTable:
         """A copy on ``device``, floating tensors in ``dtype``."""
@@ -69,10 +74,12 @@ def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
         table: the limb's training examples, (M, J) coefficients.
 
     Returns:
-        (*,) int64; out[...] = m means the query's nearest training example is m.
+        (*,) int64; out[...] = m means the query's nearest training example is m; -1 for a query that is not
+        finite.
     """
     check_shape(coefficients, f"* {table.coefficients.shape[1]}", "coefficients")
     lead = coefficients.shape[:-1]
     query = coefficients.reshape(1, -1, coefficients.shape[-1]).to(table.coefficients.dtype)  # (1, Q, J)
     dist = torch.cdist(query, table.coefficients[None], compute_mode="donot_use_mm_for_euclid_dist")  # (1, Q, M)
-    return dist[0].argmin(-1).reshape(lead)
+    nearest = dist[0].argmin(-1)  # (Q,)
+    return torch.where(torch.isfinite(query[0]).all(-1), nearest, -1).reshape(lead)

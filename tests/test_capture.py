@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
@@ -391,3 +392,21 @@ def test_corrupt_opencv_xml_is_a_value_error(tmp_path: Path) -> None:
         (tmp_path / "config.xml").write_text(text)
         with pytest.raises(ValueError, match="config.xml"):  # cv2 5 raised SystemError, not cv2.error
             read_filestorage(tmp_path / "config.xml")
+
+
+def test_write_joints_is_atomic_and_checked(tmp_path: Path) -> None:
+    # Found in review: a failed write left a truncated file over a good one; read rejected what write accepted.
+    path = tmp_path / "j.npz"
+    write_joints(path, ["neck", "pelvis"], torch.zeros(2, 2, 3), fps=25.0)
+    good = path.read_bytes()
+    for kwargs, error in (({"names": "ab"}, TypeError), ({"names": ["a", "a"]}, ValueError),
+                          ({"fps": -5.0}, ValueError), ({"fps": math.nan}, ValueError),
+                          ({"positions": torch.full((2, 2, 3), math.inf)}, ValueError),
+                          ({"positions": np.array([[[1, 2, None]] * 2], dtype=object)}, TypeError)):
+        args = {"names": ["neck", "pelvis"], "positions": torch.zeros(2, 2, 3), "fps": 25.0, **kwargs}
+        with pytest.raises(error):
+            write_joints(path, args["names"], args["positions"], args["fps"])
+        assert path.read_bytes() == good
+    assert [p.name for p in tmp_path.iterdir()] == ["j.npz"]  # no temporary left
+    np.savez(tmp_path / "b.npz", names=np.array([b"neck", b"nose"]), positions=np.zeros((1, 2, 3)))
+    assert read_joints(tmp_path / "b.npz")[0] == ("neck", "nose")  # had read "b'neck'"

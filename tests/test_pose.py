@@ -50,3 +50,21 @@ def test_state_roundtrip():
     table = _table()
     again = PoseTable.from_state_dict(table.state_dict())
     assert torch.equal(again.coefficients, table.coefficients) and torch.equal(again.frame, table.frame)
+
+
+def test_review_findings_nan_rows_and_queries():
+    import math
+
+    from limbtorch.pose import PoseTable, nearest_pose
+
+    c = torch.arange(15.0).reshape(5, 3)
+    args = (torch.zeros(5, 3), torch.eye(3).repeat(5, 1, 1), torch.zeros(5, 3), torch.arange(5))
+    bad = c.clone()
+    bad[4] = math.nan
+    with pytest.raises(ValueError, match="coefficients"):  # the NaN row had been every query's nearest
+        PoseTable(bad, *args)
+    with pytest.raises(TypeError, match="frame"):
+        PoseTable(c, *args[:3], torch.arange(5.0))
+    table = PoseTable(c, *args)
+    query = torch.tensor([[0.0, 1.0, 2.1], [math.nan, 0.0, 0.0]])
+    assert nearest_pose(query, table).tolist() == [0, -1]  # a NaN query had matched example 0

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import os
+import tempfile
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,7 +50,7 @@ def read_joints(path: str | Path) -> tuple[tuple[str, ...], Tensor, float | None
         if data["fps"].size != 1 or not np.isfinite(data["fps"]).all() or float(data["fps"]) <= 0:
             raise ValueError(f"{path}: fps: expected one positive number, got {data['fps']!r}")
         fps = float(data["fps"])
-    names_t = tuple(str(n) for n in names)
+    names_t = tuple(n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist())  # b"neck" -> neck
     if len(set(names_t)) != len(names_t):
         raise ValueError(f"{path}: names: expected distinct joint names, got {names_t}")
     return names_t, torch.from_numpy(pos.astype(np.float64)), fps
@@ -55,13 +58,31 @@ def read_joints(path: str | Path) -> tuple[tuple[str, ...], Tensor, float | None
 
 def write_joints(path: str | Path, names: Sequence[str], positions: Tensor, fps: float | None = None) -> Path:
     """Write ``names`` (J,), ``positions`` (T, J, 3) metres and ``fps`` (if given) to a ``.npz`` (no pickle)."""
+    if isinstance(names, str) or not all(isinstance(n, str) and n for n in names):
+        raise TypeError(f"names: expected a sequence of non-empty joint-name strings, got {names!r:.60}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"names: expected distinct joint names, got {tuple(names)}")
     pos = positions.detach().cpu().double().numpy() if isinstance(positions, Tensor) else np.asarray(positions)
+    if pos.dtype.kind not in "fiu":
+        raise TypeError(f"positions: expected numbers, got dtype {pos.dtype}")
     if pos.ndim != 3 or pos.shape[1:] != (len(names), 3):
         raise ValueError(f"positions: expected shape (T, J={len(names)}, 3), got {pos.shape}")
-    arrays = {"names": np.asarray([str(n) for n in names], dtype=str), "positions": pos}
+    if np.isinf(pos).any():
+        raise ValueError("positions: expected finite values or NaN (missing), got inf")
+    arrays = {"names": np.asarray(list(names), dtype=str), "positions": pos.astype(np.float64)}
     if fps is not None:
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < math.inf:
+            raise ValueError(f"fps: expected a positive frame rate, got {fps!r}")
         arrays["fps"] = np.asarray(float(fps))
     path = Path(path)
-    with path.open("wb") as fh:
-        np.savez(fh, **arrays)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder; expected a joints file name")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:  # written beside the target and renamed: never a half-written or half-replaced file
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return path
