@@ -27,7 +27,7 @@ def check_shape(x: object, spec: str, name: str, dims: dict[str, int] | None = N
     x = check_tensor(x, name)
     dims = {} if dims is None else dims
     tokens = spec.split()
-    lead = tokens[0] == "*"
+    lead = bool(tokens) and tokens[0] == "*"  # "" is a 0-d tensor
     fixed = tokens[1:] if lead else tokens
     shape = tuple(x.shape)
     ok = len(shape) >= len(fixed) if lead else len(shape) == len(fixed)

@@ -37,6 +37,21 @@ class EigenModel:
     eigenvalues: Tensor
     rho: Tensor
 
+    def __post_init__(self) -> None:
+        dims: dict[str, int] = {}
+        for name, spec in (("mean", "D"), ("basis", "D M"), ("eigenvalues", "M"), ("rho", "")):
+            value = check_tensor(getattr(self, name), name)
+            check_shape(value, spec, name, dims)
+            check_floating(value, name)
+            if value.dtype != self.mean.dtype or value.device != self.mean.device:
+                raise ValueError(f"{name}: expected dtype {self.mean.dtype} on {self.mean.device} (that of mean), "
+                                 f"got {value.dtype} on {value.device}")
+        if not (bool(torch.isfinite(self.mean).all()) and bool(torch.isfinite(self.basis).all())):
+            raise ValueError("mean, basis: expected finite values")
+        positive = torch.cat([self.eigenvalues, self.rho[None]])
+        if not bool(((positive > 0) & (positive < math.inf)).all()):  # a log of each enters the density
+            raise ValueError("eigenvalues, rho: expected positive finite variances")
+
     @classmethod
     def fit(cls, data: Tensor, *, explained_variance: float = 0.8, max_components: int | None = None) -> EigenModel:
         """Fit by SVD of the centred data, in float64; keep the first M components explaining the variance.
@@ -57,8 +72,12 @@ class EigenModel:
         n, d = data.shape
         if n < 2:
             raise ValueError(f"data: expected at least 2 samples, got N={n}")
-        if not 0 < explained_variance <= 1:
-            raise ValueError(f"explained_variance: expected a share in (0, 1], got {explained_variance}")
+        if isinstance(explained_variance, bool) or not isinstance(explained_variance, (int, float)) or not (
+                0 < explained_variance <= 1):
+            raise ValueError(f"explained_variance: expected a share in (0, 1], got {explained_variance!r}")
+        if max_components is not None and (not isinstance(max_components, int) or isinstance(max_components, bool)
+                                           or max_components < 1):
+            raise ValueError(f"max_components: expected a positive int or None, got {max_components!r}")
         if not torch.isfinite(data).all():
             raise ValueError("data: expected finite values, got NaN or inf")
         x = data.double()

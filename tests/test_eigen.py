@@ -155,3 +155,24 @@ def test_ratio_bank_views_blocks_and_gradients():
         bank.log_ratio_views(x[None, ..., :-1])
     xg = x.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda v: bank.log_ratio(v), (xg,))
+
+
+def test_review_findings_model_values_and_fit_arguments():
+    import math
+
+    from limbtorch.eigen import EigenModel
+
+    g = torch.Generator().manual_seed(0)
+    model = EigenModel.fit(torch.randn(40, 6, generator=g, dtype=torch.float64), max_components=3)
+    state = model.state_dict()
+    for key, value in (("basis", state["basis"][:5]), ("eigenvalues", -state["eigenvalues"]),
+                       ("rho", state["rho"].repeat(2)), ("mean", state["mean"].tolist()),
+                       ("mean", torch.full_like(state["mean"], math.nan))):
+        with pytest.raises((ValueError, TypeError), match=key):  # had loaded, then given NaN or broadcast
+            EigenModel.from_state_dict({**state, key: value})
+    data = torch.randn(40, 6, generator=g, dtype=torch.float64)
+    for bad in (0, -3, 2.7, True):
+        with pytest.raises(ValueError, match="max_components"):  # had become 1, 1, 2, 1
+            EigenModel.fit(data, max_components=bad)
+    with pytest.raises(ValueError, match="explained_variance"):
+        EigenModel.fit(data, explained_variance="0.5")
