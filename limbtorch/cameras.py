@@ -184,7 +184,10 @@ class CameraRig:
         xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates
         radius2 = xy_norm.square().sum(-1)  # (*, V, N)
         pixels = distort_points(xy_norm, self.K, self.dist, eye)  # (*, V, N, 2)
-        return pixels, depth, in_front & (radius2 <= self.valid_radius[:, None].square()) & self._inside(pixels)
+        valid = in_front & (radius2 <= self.valid_radius[:, None].square()) & self._inside(pixels)
+        # Points so far off axis that the polynomial overflows (1e30 m sideways in float32) are invalid; their
+        # pixels become (-1, -1), outside every image, rather than NaN.
+        return torch.where(torch.isfinite(pixels), pixels, -1.0), depth, valid
 
     def inside(self, pixels: Tensor) -> Tensor:
         """Whether pixels lie inside each camera's own image.

@@ -7,13 +7,14 @@ crop is min-max normalised to [0, 1] on its own and the V crops are concatenated
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from limbtorch._check import check_floating, check_same_device, check_shape
+from limbtorch._check import check_floating, check_same_device, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 
 __all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images"]
@@ -40,7 +41,11 @@ class Crops:
 
 
 def to_float_images(frames: Tensor, *, grey: bool = True) -> Tensor:
-    """uint8 or float frames (*, 3, H, W) -> float32 images in [0, 1], (*, 1, H, W) grey or (*, 3, H, W)."""
+    """uint8 or float frames (*, C, H, W), C in {1, 3} -> float32 images in [0, 1], (*, 1, H, W) grey (from RGB)
+    or (*, C, H, W)."""
+    check_tensor(frames, "frames")
+    if frames.dim() < 3 or frames.shape[-3] not in (1, 3):
+        raise ValueError(f"frames: expected (*, C, H, W) with C = 1 or 3 channels, got {tuple(frames.shape)}")
     if frames.dtype == torch.uint8:
         if grey and frames.shape[-3] == 3:  # luma straight from the bytes: one pass, no float RGB copy
             r, g, b = frames.unbind(-3)
@@ -77,7 +82,7 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
     extent, (h, w) = _check(images, rig, points, extent_m, size_px)
     b, v, c = images.shape[:3]
     values, valid = _sample(images, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]))
-    return Crops(values.permute(1, 2, 0, 3).reshape(b, -1, v, c, h, w), valid.permute(0, 2, 1))
+    return Crops(values.permute(1, 2, 0, 3).reshape(b, points.shape[1], v, c, h, w), valid.permute(0, 2, 1))
 
 
 def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
@@ -129,10 +134,15 @@ def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float
         check_shape(extent_m, "N 2", "extent_m", dims)
         extent = extent_m.to(device=points.device, dtype=rig.dtype)
     else:
+        if isinstance(extent_m, (str, bytes)) or len(extent_m) != 2:
+            raise ValueError(f"extent_m: expected (height_m, width_m), got {extent_m!r}")
         extent = points.new_tensor([float(e) for e in extent_m], dtype=rig.dtype)
-    h, w = (int(s) for s in size_px)
-    if not (extent > 0).all():
-        raise ValueError(f"extent_m: expected positive (height_m, width_m), got {extent_m}")
+    if isinstance(size_px, (str, bytes)) or len(size_px) != 2 or not all(
+            isinstance(s, int) and not isinstance(s, bool) for s in size_px):
+        raise ValueError(f"size_px: expected (h, w) ints, got {size_px!r}")
+    h, w = size_px
+    if not bool(((extent > 0) & (extent < math.inf)).all()):
+        raise ValueError(f"extent_m: expected positive finite (height_m, width_m), got {extent_m}")
     if h < 2 or w < 2:
         raise ValueError(f"size_px: expected (h, w) of at least 2 samples each, got {size_px}")
     return extent, (h, w)
@@ -144,6 +154,8 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
+    if b == 0:
+        return (images.new_zeros(v, 0, n, c * h * w), torch.zeros(0, v, n, dtype=torch.bool, device=images.device))
     pixels, depth, valid = rig.project(points)  # (B, V, N, 2), (B, V, N), (B, V, N) in the rig's dtype
     focal = torch.stack([rig.K[:, 0, 0], rig.K[:, 1, 1]], -1)  # (V, 2) fx, fy
     half = extent_m.flip(-1) / 2  # (2,) or (N, 2) half width, half height, metres

@@ -740,9 +740,11 @@ def test_review_findings_rig_types_and_degenerate_look_at() -> None:
 def test_project_non_finite_points_are_invalid_with_finite_pixels() -> None:
     # Found in review: a point at infinite depth gave NaN pixels.
     rig = make_rig(2)
-    pts = torch.tensor([[0.0, 0.0, math.inf], [math.nan, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=F64)
+    pts = torch.tensor([[0.0, 0.0, math.inf], [math.nan, 0.0, 1.0], [1e300, 0.0, 2.0], [0.0, 0.0, 1.0]], dtype=F64)
     pixels, _, valid = rig.project(pts)
-    assert torch.isfinite(pixels).all() and not valid[:, :2].any()
+    assert torch.isfinite(pixels).all() and not valid[:, :3].any()
+    pixels, _, valid = rig.to(dtype=torch.float32).project(torch.tensor([[1e30, 0.0, 2.0], [1e20, 0.0, 1e-3]]))
+    assert torch.isfinite(pixels).all() and not valid.any()
 
 
 @pytest.mark.parametrize("k1", [0.0, -0.3, -0.45])  # no fold (valid radius inf), mild barrel, a fold at r 0.86

@@ -161,3 +161,26 @@ def test_no_points_give_empty_crops():
     assert crops.values.shape == (1, 0, 3, 1, 3, 3) and crops.valid.shape == (1, 0, 3)
     vectors, valid = crop_vectors(images, rig, torch.zeros(1, 0, 3, dtype=torch.float64), (0.2, 0.2), (3, 3))
     assert vectors.shape == (1, 0, 27) and valid.shape == (1, 0)
+
+
+def test_review_findings_empty_batches_and_argument_checks():
+    rig = _rig()
+    images = torch.rand(0, 3, 1, 60, 80)
+    points = torch.zeros(0, 4, 3)
+    crops = extract_crops(images, rig, points.double(), (0.2, 0.1), (6, 4))
+    assert crops.values.shape == (0, 4, 3, 1, 6, 4) and crops.valid.shape == (0, 4, 3)
+    vectors, valid = crop_vectors(images, rig, points.double(), (0.2, 0.1), (6, 4))
+    assert vectors.shape == (0, 4, 3 * 6 * 4) and valid.shape == (0, 4)
+    images, points = torch.rand(1, 3, 1, 60, 80), torch.zeros(1, 2, 3, dtype=torch.float64)
+    for extent in ((0.1,), (0.1, 0.1, 0.1), (float("inf"), 0.1)):
+        with pytest.raises(ValueError, match="extent_m"):  # had broadcast, failed, or given all-zero crops
+            extract_crops(images, rig, points, extent, (6, 4))
+    for size in ((5.9, 4.2), "54"):
+        with pytest.raises(ValueError, match="size_px"):  # had been truncated to (5, 4)
+            extract_crops(images, rig, points, (0.2, 0.1), size)
+    with pytest.raises(ValueError, match="frames"):  # RGBA had come back with 4 channels, not grey
+        to_float_images(torch.zeros(2, 4, 5, 5, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="frames"):
+        to_float_images(torch.zeros(5, 5))
+    with pytest.raises(TypeError, match="frames"):
+        to_float_images(np.zeros((1, 3, 5, 5), np.uint8))
