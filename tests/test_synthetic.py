@@ -387,3 +387,14 @@ def test_synth_command_refuses_bad_arguments_before_rendering(tmp_path, capsys):
         assert main(["synth", str(tmp_path / "cap"), "--frames", "2", "--size", "24", "32", *argv]) == 1
         assert "error" in capsys.readouterr().err
     assert not (tmp_path / "cap").exists()
+
+
+def test_make_capture_refuses_non_finite_settings():
+    # Found in review: drift NaN gave black frames, fps inf one pose, seed 1.5 the capture of seed 1.
+    from limbtorch.synthetic import make_capture
+
+    for kwargs, error in (({"illumination_drift": float("nan")}, ValueError), ({"fps": float("inf")}, ValueError),
+                          ({"fps": True}, ValueError), ({"noise_sigma": float("inf")}, ValueError),
+                          ({"seed": 1.5}, TypeError)):
+        with pytest.raises(error, match=next(iter(kwargs))):
+            make_capture(frames=2, views=2, size=(24, 32), background_frames=0, **kwargs)

@@ -244,10 +244,15 @@ def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480
     frames = _positive_int(frames, "frames")
     if not isinstance(background_frames, int) or isinstance(background_frames, bool) or background_frames < 0:
         raise ValueError(f"background_frames: expected a non-negative int, got {background_frames}")
-    if not (isinstance(fps, (int, float)) and fps > 0):
-        raise ValueError(f"fps: expected a positive frame rate, got {fps}")
-    if not noise_sigma >= 0:
-        raise ValueError(f"noise_sigma: expected a non-negative value, got {noise_sigma}")
+    if isinstance(fps, bool) or not (isinstance(fps, (int, float)) and 0 < fps < math.inf):
+        raise ValueError(f"fps: expected a positive finite frame rate, got {fps!r}")
+    if isinstance(noise_sigma, bool) or not isinstance(noise_sigma, (int, float)) or not 0 <= noise_sigma < math.inf:
+        raise ValueError(f"noise_sigma: expected a non-negative finite value, got {noise_sigma!r}")
+    if isinstance(illumination_drift, bool) or not isinstance(illumination_drift, (int, float)) or not (
+            math.isfinite(illumination_drift)):
+        raise ValueError(f"illumination_drift: expected a finite fraction, got {illumination_drift!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise TypeError(f"seed: expected an int, got {type(seed).__name__} {seed!r}")
     if rig is not None and not isinstance(rig, CameraRig):
         raise TypeError(f"rig: expected a CameraRig or None, got {type(rig).__name__}")
     if rig is None:
