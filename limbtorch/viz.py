@@ -123,6 +123,13 @@ def _rgb(x: Tensor) -> np.ndarray:
 
 def mosaic(images: list[np.ndarray], columns: int = 2) -> np.ndarray:
     """Tile RGB images of possibly different sizes into one (rows x columns) image, padded with black."""
+    if not images:
+        raise ValueError("images: expected at least one image, got none")
+    if not isinstance(columns, int) or isinstance(columns, bool) or columns < 1:
+        raise ValueError(f"columns: expected a positive int, got {columns!r}")
+    bad = [np.shape(i) for i in images if not isinstance(i, np.ndarray) or i.ndim != 3 or i.shape[2] != 3]
+    if bad:
+        raise ValueError(f"images: expected (H, W, 3) RGB arrays, got shapes {bad[:3]}")
     h = max(i.shape[0] for i in images)
     w = max(i.shape[1] for i in images)
     tiles = [np.pad(i, ((0, h - i.shape[0]), (0, w - i.shape[1]), (0, 0))) for i in images]
@@ -133,6 +140,15 @@ def mosaic(images: list[np.ndarray], columns: int = 2) -> np.ndarray:
 def write_png(path: str | Path, image: np.ndarray) -> Path:
     """Write an RGB uint8 image as PNG (creating the folder); returns the path."""
     path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"path: expected a .png file name, got {path}")
+    if path.is_dir():
+        raise ValueError(f"path: {path} is a folder; expected a .png file name")
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3 \
+            or 0 in image.shape:
+        shape = getattr(image, "shape", None)
+        raise ValueError(f"image: expected a non-empty (H, W, 3) uint8 RGB array, got {type(image).__name__} "
+                         f"{getattr(image, 'dtype', '')} {tuple(shape) if shape is not None else ''}")
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
         raise ValueError(f"{path}: could not write the image")
