@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from limbtorch._check import check_shape
 from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
 from limbtorch.carving import RayTable, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
@@ -31,8 +32,15 @@ __all__ = ["fit_detector", "fit_limb_boxes", "segment_distance"]
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
 
 def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
-    """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``."""
+    """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``; ValueError for a limb
+    seen in no frame."""
+    check_shape(centres, "T L 3", "centres")
+    if isinstance(margin_m, bool) or not isinstance(margin_m, (int, float)) or not 0 <= margin_m < math.inf:
+        raise ValueError(f"margin_m: expected a non-negative finite distance, got {margin_m!r}")
     finite = torch.isfinite(centres).all(-1, keepdim=True)  # (T, L, 1)
+    unseen = (~finite[..., 0]).all(0).nonzero()[:, 0].tolist()  # every limb also when T = 0
+    if unseen:
+        raise ValueError(f"centres: limbs {unseen} have no finite centre in any frame (their joints are missing)")
     lo = torch.where(finite, centres, centres.new_tensor(math.inf)).amin(0)
     hi = torch.where(finite, centres, centres.new_tensor(-math.inf)).amax(0)
     return torch.stack([lo - margin_m, hi + margin_m], 1)

@@ -264,3 +264,16 @@ def test_review_findings_inconsistent_model_files_and_nan_frames(capture, detect
         detector.propose(frames, masks=torch.ones(1, 4, 96, 128, dtype=torch.bool))
     with pytest.raises(ValueError, match="frames"):
         detector.propose(capture.frames([_TRAIN]).float())  # 0-255 floats
+
+
+def test_fit_limb_boxes_refuses_unseen_limbs_and_bad_margins():
+    from limbtorch.training import fit_limb_boxes
+
+    centres = torch.zeros(4, 2, 3)
+    centres[:, 1] = math.nan
+    with pytest.raises(ValueError, match=r"limbs \[1\]"):  # had given an inf box
+        fit_limb_boxes(centres, 0.1)
+    with pytest.raises(ValueError, match="margin_m"):
+        fit_limb_boxes(torch.zeros(2, 2, 3), math.nan)
+    with pytest.raises(ValueError, match="centres"):
+        fit_limb_boxes(torch.zeros(3, 2), 0.1)
