@@ -216,3 +216,13 @@ def test_review_findings_nan_gradients_stay_on_missing_limbs_and_zero_length_lim
     j[body.JOINT_NAMES.index("left_elbow")] = j[body.JOINT_NAMES.index("left_shoulder")]
     poses = body.limb_poses(j, ["left_upper_arm", "head"])
     assert poses.rotation[0].isnan().all() and torch.isfinite(poses.rotation[1]).all()
+
+
+def test_standing_joints_arguments():
+    import limbtorch.body as body
+
+    for height in (float("inf"), 0.0, True):
+        with pytest.raises(ValueError, match="height_m"):
+            body.standing_joints(height)
+    with pytest.raises(TypeError, match="dtype"):
+        body.standing_joints(dtype=torch.long)

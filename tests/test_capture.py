@@ -410,3 +410,13 @@ def test_write_joints_is_atomic_and_checked(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["j.npz"]  # no temporary left
     np.savez(tmp_path / "b.npz", names=np.array([b"neck", b"nose"]), positions=np.zeros((1, 2, 3)))
     assert read_joints(tmp_path / "b.npz")[0] == ("neck", "nose")  # had read "b'neck'"
+
+
+def test_read_joints_refuses_non_numeric_fps_and_npy_files(tmp_path: Path) -> None:
+    for fps in (np.array("25"), np.array(25 + 1j), np.array(True)):
+        np.savez(tmp_path / "j.npz", names=np.array(["neck"]), positions=np.zeros((1, 1, 3)), fps=fps)
+        with pytest.raises(ValueError, match="fps"):  # raw ufunc TypeErrors, and True read as 1 Hz
+            read_joints(tmp_path / "j.npz")
+    np.save(tmp_path / "j.npy", np.zeros((1, 1, 3)))
+    with pytest.raises(ValueError, match="j.npy"):
+        read_joints(tmp_path / "j.npy")

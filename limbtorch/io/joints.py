@@ -30,7 +30,10 @@ def read_joints(path: str | Path) -> tuple[tuple[str, ...], Tensor, float | None
     if not path.is_file():
         raise FileNotFoundError(f"{path}: joints file not found")
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        npz = np.load(path, allow_pickle=False)
+        if not isinstance(npz, np.lib.npyio.NpzFile):  # a .npy array
+            raise ValueError("a single array, not an archive of names and positions")
+        with npz:
             data = {k: npz[k] for k in npz.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise ValueError(f"{path}: not a readable .npz joints file ({err})") from err
@@ -47,7 +50,8 @@ def read_joints(path: str | Path) -> tuple[tuple[str, ...], Tensor, float | None
         raise ValueError(f"{path}: positions: expected finite values or NaN (missing), got inf")
     fps = None
     if "fps" in data:
-        if data["fps"].size != 1 or not np.isfinite(data["fps"]).all() or float(data["fps"]) <= 0:
+        if data["fps"].size != 1 or data["fps"].dtype.kind not in "fiu" or not np.isfinite(data["fps"]).all() \
+                or float(data["fps"]) <= 0:  # a string, complex or bool fps is no frame rate
             raise ValueError(f"{path}: fps: expected one positive number, got {data['fps']!r}")
         fps = float(data["fps"])
     names_t = tuple(n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist())  # b"neck" -> neck
