@@ -155,6 +155,13 @@ def test_bad_files(tmp_path):
         "braces": (good.replace("MOTION", "}\nMOTION"), "unbalanced"),
         "no_motion": (good.split("MOTION")[0], "no MOTION"),
         "row": (good.replace("\n0 92 0 ", "\n0 92 ", 1), r":\d+: expected 51 numbers"),
+        # found in review: NaN and inf values, an infinite frame time, a fractional channel count and rows past
+        # the declared frames had been read
+        "nan": (good.replace("OFFSET 0 20 0", "OFFSET 0 nan 0"), r":\d+: OFFSET is not finite"),
+        "inf_row": (good.replace("\n0 92 0 ", "\n0 92 inf ", 1), "not finite"),
+        "frame_time": (good.replace("Frame Time: 0.1", "Frame Time: inf"), "finite Frame Time"),
+        "channels": (good.replace("CHANNELS 3 ", "CHANNELS 3.7 ", 1), "CHANNELS declares"),
+        "extra_rows": (good + good.rsplit("\n", 2)[-2] + "\n", "3 frames declared, 4 rows"),
     }
     for name, (text, match) in cases.items():
         with pytest.raises(ValueError, match=match):
@@ -164,6 +171,14 @@ def test_bad_files(tmp_path):
         bvh_motion(_write(tmp_path, missing, "missing.bvh"), 3, 10.0, sample_subject(0))
     with pytest.raises(FileNotFoundError):
         read_bvh(tmp_path / "absent.bvh")
+    (tmp_path / "bom.bvh").write_text("\ufeff" + good, encoding="utf-8")
+    assert read_bvh(tmp_path / "bom.bvh").motion.shape[0] == 3  # had been refused at "HIERARCHY"
+    (tmp_path / "latin1.bvh").write_bytes(good.replace("LeftLeg", "Ünterarm").encode("latin-1"))
+    with pytest.raises(ValueError, match="UTF-8"):  # had been read as '\ufffdnterarm'
+        read_bvh(tmp_path / "latin1.bvh")
+    for frames, fps in ((0, 10.0), (3, 0.0), (3, math.nan), (3, -50.0)):
+        with pytest.raises(ValueError, match="frames" if frames < 1 else "fps"):
+            bvh_motion(_write(tmp_path, good, "ok.bvh"), frames, fps, sample_subject(0))
 
 
 @pytest.fixture(scope="module")

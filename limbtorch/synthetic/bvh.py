@@ -72,9 +72,12 @@ def _floats(parts: list[str], n: int, what: str, where: str) -> list[float]:
     if len(parts) != n:
         raise ValueError(f"{where}: expected {n} numbers for {what}, got {len(parts)}")
     try:
-        return [float(x) for x in parts]
+        values = [float(x) for x in parts]
     except ValueError as err:
         raise ValueError(f"{where}: {what} is not numeric: {' '.join(parts)}") from err
+    if not all(math.isfinite(x) for x in values):  # float() reads "nan" and "inf"
+        raise ValueError(f"{where}: {what} is not finite: {' '.join(parts)}")
+    return values
 
 
 def read_bvh(path: str | Path) -> Bvh:
@@ -82,7 +85,10 @@ def read_bvh(path: str | Path) -> Bvh:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"motion: BVH file not found: {path}")
-    lines = path.read_text(errors="replace").splitlines()
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()  # a byte-order mark is not part of HIERARCHY
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text ({err})") from err
     names: list[str] = []
     parents: list[int] = []
     offsets: list[list[float]] = []
@@ -136,7 +142,7 @@ def read_bvh(path: str | Path) -> Bvh:
                 raise ValueError(f"{where}: CHANNELS outside of a joint (or inside an End Site)")
             n = _floats(tok[1:2], 1, "the channel count", where)[0]
             chans = tuple(tok[2:])
-            if len(chans) != int(n):
+            if n != int(n) or len(chans) != int(n):
                 raise ValueError(f"{where}: CHANNELS declares {int(n)} channels but lists {len(chans)}")
             unknown = [c for c in chans if c not in _CHANNELS]
             if unknown:
@@ -172,11 +178,14 @@ def _read_motion(lines: list[str], k: int, path: Path, width: int) -> tuple[Tens
         if "expected" in str(err):
             raise
         raise ValueError(f"{path}:{k + 1}: malformed Frames / Frame Time line") from err
-    if frames < 1 or not frame_time > 0:
-        raise ValueError(f"{path}:{k + 1}: expected Frames >= 1 and Frame Time > 0, got {frames}, {frame_time}")
+    if frames < 1 or not 0 < frame_time < math.inf:
+        raise ValueError(f"{path}:{k + 1}: expected Frames >= 1 and a finite Frame Time > 0, got {frames}, "
+                         f"{frame_time}")
     rows = [(i, ln) for i, ln in enumerate(lines[k + 2:], start=k + 3) if ln.strip()]
-    if len(rows) < frames:
-        raise ValueError(f"{path}:{len(lines)}: truncated: {frames} frames declared, {len(rows)} present")
+    if len(rows) != frames:
+        if len(rows) < frames:
+            raise ValueError(f"{path}:{len(lines)}: truncated: {frames} frames declared, {len(rows)} present")
+        raise ValueError(f"{path}:{rows[frames][0]}: {frames} frames declared, {len(rows)} rows present")
     data = []
     for i, ln in rows[:frames]:
         data.append(_floats(ln.split(), width, f"a motion row of {width} channels", f"{path}:{i}"))
@@ -296,6 +305,10 @@ def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, u
     Returns:
         ``Motion`` with joints (T, J, 3) and toe tips (T, 2, 3), float64 metres.
     """
+    if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
+        raise ValueError(f"frames: expected a positive int, got {frames!r}")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < math.inf:
+        raise ValueError(f"fps: expected a positive finite frame rate, got {fps!r}")
     bvh = read_bvh(path)
     idx = _map_joints(bvh)
     toes = (_deepest_end(bvh, idx["left_ankle"]), _deepest_end(bvh, idx["right_ankle"]))
