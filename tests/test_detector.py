@@ -277,3 +277,22 @@ def test_fit_limb_boxes_refuses_unseen_limbs_and_bad_margins():
         fit_limb_boxes(torch.zeros(2, 2, 3), math.nan)
     with pytest.raises(ValueError, match="centres"):
         fit_limb_boxes(torch.zeros(3, 2), 0.1)
+
+
+def test_load_checks_device_and_version(detector, tmp_path):
+    from safetensors import safe_open
+
+    path = tmp_path / "m.safetensors"
+    detector.save(path)
+    for device in ("banana", 3.5):
+        with pytest.raises(ValueError, match="device"):
+            lt.Detector.load(path, device=device)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device"):  # had been a bare AssertionError from torch
+            lt.Detector.load(path, device="cuda")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    for version in ("0", "-5"):
+        save_file(load_file(path), str(tmp_path / "v.safetensors"), metadata={**meta, "format_version": version})
+        with pytest.raises(ValueError, match="format_version"):  # had loaded
+            lt.Detector.load(tmp_path / "v.safetensors")

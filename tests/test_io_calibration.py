@@ -345,3 +345,13 @@ def test_utrecht_both_calibrations_load() -> None:
     rel = main.R.transpose(1, 2) @ alt.R
     angle = torch.rad2deg(torch.arccos(((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
     assert (angle < 5).all()
+
+
+def test_write_calibration_refuses_names_it_could_not_read_back(tmp_path) -> None:
+    # Found in review: JSON written under a .yml or .xml name, which read_calibration then refused.
+    rig = make_rig()
+    for name in ("c.yml", "c.xml", "c.yaml", "c"):
+        with pytest.raises(ValueError, match="json"):
+            write_calibration(tmp_path / name, rig)
+    assert list(tmp_path.iterdir()) == []
+    assert_rig_equal(read_calibration(write_calibration(tmp_path / "c.json", rig)), rig)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import tempfile
 import warnings
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
@@ -150,7 +152,18 @@ def write_calibration(path: PathLike, rig: CameraRig) -> Path:
         })
     doc = {"format": _FORMAT, "version": _VERSION, "units": "m", "cameras": cameras}
     path = Path(path)
-    path.write_text(json.dumps(doc, indent=1) + "\n")
+    if path.suffix.lower() != ".json":  # JSON under a .yml or .xml name could not be read back
+        raise ValueError(f"path: expected a .json file name (limbtorch writes JSON calibrations), got {path}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder; expected a .json file name")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:  # written beside the target and renamed: never a half-written file
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps(doc, indent=1) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return path
 
 

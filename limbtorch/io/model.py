@@ -85,6 +85,13 @@ def load_detector(path: str | Path, device: torch.device | str | None = None) ->
     from limbtorch.silhouette import BackgroundModel
 
     path = Path(path)
+    if device is not None:
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(f"device: expected a torch device such as 'cpu' or 'cuda:0', got {device!r}") from err
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device: {device} asked for, but this torch has no CUDA device available")
     tensors, meta = _read(path)
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path}: not a limbtorch detector file (format {meta.get('format')!r})")
@@ -92,6 +99,8 @@ def load_detector(path: str | Path, device: torch.device | str | None = None) ->
         version = int(meta.get("format_version", ""))
     except ValueError as err:
         raise ValueError(f"{path}: unreadable format_version {meta.get('format_version')!r}") from err
+    if version < 1:
+        raise ValueError(f"{path}: unreadable format_version {version} (versions start at 1)")
     if version > FORMAT_VERSION:
         raise ValueError(f"{path}: format version {version} is newer than this limbtorch reads ({FORMAT_VERSION}); "
                          f"upgrade limbtorch (file written by limbtorch {meta.get('limbtorch_version')})")
