@@ -288,8 +288,7 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
-    flat3 = (index[:, None] * 3 + torch.arange(3, device=index.device)).view(-1)  # (3M,) into points.view(-1)
-    points.view(-1).index_copy_(0, flat3, found.reshape(-1))  # faster than a row scatter or index_copy_
+    points.index_copy_(0, index, found)
     valid.index_fill_(0, index, True)
     return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
 
