@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-__all__ = ["as_index", "check_floating", "check_same_device", "check_shape", "check_tensor", "check_unit_range"]
+__all__ = ["as_generator", "as_index", "check_count", "check_floating", "check_non_negative", "check_positive",
+           "check_same_device", "check_shape", "check_tensor", "check_unit_range"]
 
 
 def check_tensor(x: object, name: str) -> Tensor:
@@ -80,3 +83,36 @@ def check_unit_range(x: Tensor, name: str) -> None:
         if not (bool(low >= 0) and bool(high <= 1)):
             raise ValueError(f"{name}: expected float values in [0, 1] (or uint8 frames), got values from "
                              f"{float(low)} to {float(high)} (scale 0-255 floats by 1/255)")
+
+
+def check_count(value: object, name: str, minimum: int = 1) -> None:
+    """Raise ValueError unless ``value`` is a Python int (not a bool) of at least ``minimum``."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        want = "a positive int" if minimum == 1 else f"an int >= {minimum}"
+        raise ValueError(f"{name}: expected {want}, got {value!r}")
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_positive(value: object, name: str, expected: str = "a positive finite number") -> None:
+    """Raise ValueError unless ``value`` is a finite int or float above 0 (bools and NaN are not)."""
+    if not _is_real(value) or value <= 0:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def check_non_negative(value: object, name: str, expected: str = "a non-negative finite number") -> None:
+    """Raise ValueError unless ``value`` is a finite int or float of at least 0 (bools and NaN are not)."""
+    if not _is_real(value) or value < 0:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def as_generator(generator: object, device: torch.device | str | None = None) -> torch.Generator:
+    """A ``torch.Generator`` as given, or one on ``device`` seeded with an int; TypeError naming ``generator``
+    for anything else (a bool included)."""
+    if isinstance(generator, torch.Generator):
+        return generator
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        return torch.Generator(device=device if device is not None else "cpu").manual_seed(generator)
+    raise TypeError(f"generator: expected a torch.Generator or an int seed, got {type(generator).__name__}")

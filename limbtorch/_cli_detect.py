@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -15,6 +13,8 @@ from typing import Any
 import numpy as np
 import torch
 from tqdm.auto import tqdm
+
+from limbtorch.io._atomic import atomic_file
 
 __all__ = ["register", "parse_frames", "propose_to_file", "evaluate_capture"]
 
@@ -98,14 +98,8 @@ def evaluate_capture(detector: Any, capture: Any, frames: list[int], *, progress
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_file(path, suffix=".npz") as tmp:  # np.savez would append .npz to any other name
         np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def propose_to_file(detector: Any, capture: Any, frames: list[int], out: Path, *, model_id: str,

@@ -17,14 +17,13 @@ So a limb-local point ``(x, y, z)`` sits at ``centre + rotation @ (x, y, z)`` in
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_floating, check_shape, check_tensor
+from limbtorch._check import check_floating, check_positive, check_shape, check_tensor
 
 __all__ = [
     "BONES",
@@ -137,8 +136,7 @@ def standing_joints(height_m: float = 1.75, *, dtype: torch.dtype = torch.float3
         dtype: floating dtype of the result.
         device: device of the result (None: the default device).
     """
-    if isinstance(height_m, bool) or not isinstance(height_m, (int, float)) or not 0 < height_m < math.inf:
-        raise ValueError(f"height_m: expected a positive finite height, got {height_m!r}")
+    check_positive(height_m, "height_m", "a positive finite height")
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
     pts = torch.tensor([_STANDING[n] for n in JOINT_NAMES], dtype=torch.float64) * (height_m / 1.75)

@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor
+from limbtorch._check import check_count, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 
 __all__ = ["Capture", "FrameSource", "TensorFrames", "FrameIndex"]
@@ -219,8 +219,7 @@ class Capture:
         from limbtorch.io.calibration import write_calibration
         from limbtorch.io.joints import write_joints
 
-        if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
-            raise ValueError(f"chunk: expected a positive int, got {chunk!r}")
+        check_count(chunk, "chunk")
         target = Path(folder)
         if target.exists() and not overwrite:
             raise FileExistsError(f"{target}: already exists (pass overwrite=True to replace it)")
@@ -253,35 +252,9 @@ class Capture:
         """Whether background-only frames are available."""
         return self._background is not None and len(self._background) > 0
 
-    def _indices(self, index: FrameIndex, length: int, name: str) -> list[int]:
-        expected = f"{name}: expected an int, slice or sequence of ints"
-        if isinstance(index, (bool, str, bytes)) or (isinstance(index, Tensor) and (
-                index.dtype == torch.bool or index.is_floating_point() or index.is_complex())):
-            raise TypeError(f"{expected}, got {type(index).__name__} {index!r:.40}")
-        if isinstance(index, Tensor):
-            index = index.item() if index.dim() == 0 else index.flatten().tolist()
-        if isinstance(index, slice):
-            return list(range(length))[index]
-        try:
-            single = operator.index(index)  # ints, numpy integers (not floats: 1.7 is no frame number)
-        except TypeError:
-            single = None
-        if single is not None:
-            if not -length <= single < length:
-                raise IndexError(f"{name}: frame {single} out of range for {length} frames")
-            return [single % length]
-        try:
-            out = [_frame_number(i) for i in index]  # sequences, numpy arrays
-        except TypeError as err:
-            raise TypeError(f"{expected}, got {type(index).__name__} ({err})") from err
-        bad = [i for i in out if not -length <= i < length]
-        if bad:
-            raise IndexError(f"{name}: frames {bad[:5]} out of range for {length} frames")
-        return [i % length for i in out]
-
     def frames(self, index: FrameIndex) -> Tensor:
         """(B, V, 3, H, W) uint8 RGB frames, read lazily; an int index gives B = 1."""
-        return self._frames.read(self._indices(index, len(self), "index"))
+        return self._frames.read(frame_indices(index, len(self), "index"))
 
     @property
     def num_background_frames(self) -> int:
@@ -310,6 +283,36 @@ class Capture:
         joints = "none" if self.joints is None else f"{tuple(self.joints.shape)}"
         return (f"Capture(frames={len(self)}, views={self.rig.num_views}, sizes={self.rig.sizes}, "
                 f"background={len(self._background) if self._background is not None else 0}, joints={joints})")
+
+
+def frame_indices(index: FrameIndex, length: int, name: str) -> list[int]:
+    """Frame numbers in [0, length) from an int, slice, or sequence (or integer tensor/array) of ints;
+    negative ones count from the end. TypeError for anything else (floats, bools, strings), IndexError naming
+    ``name`` for numbers out of range."""
+    expected = f"{name}: expected an int, slice or sequence of ints"
+    if isinstance(index, (bool, str, bytes)) or (isinstance(index, Tensor) and (
+            index.dtype == torch.bool or index.is_floating_point() or index.is_complex())):
+        raise TypeError(f"{expected}, got {type(index).__name__} {index!r:.40}")
+    if isinstance(index, Tensor):
+        index = index.item() if index.dim() == 0 else index.flatten().tolist()
+    if isinstance(index, slice):
+        return list(range(length))[index]
+    try:
+        single = operator.index(index)  # ints, numpy integers (not floats: 1.7 is no frame number)
+    except TypeError:
+        single = None
+    if single is not None:
+        if not -length <= single < length:
+            raise IndexError(f"{name}: frame {single} out of range for {length} frames")
+        return [single % length]
+    try:
+        out = [_frame_number(i) for i in index]  # sequences, numpy arrays
+    except TypeError as err:
+        raise TypeError(f"{expected}, got {type(index).__name__} ({err})") from err
+    bad = [i for i in out if not -length <= i < length]
+    if bad:
+        raise IndexError(f"{name}: frames {bad[:5]} out of range for {length} frames")
+    return [i % length for i in out]
 
 
 def _frame_number(i: object) -> int:

@@ -19,13 +19,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_same_device, check_shape, check_tensor
+from limbtorch._check import as_generator, check_count, check_positive, check_same_device, check_shape, check_tensor
 from limbtorch._lens import _box_interval, _distort, _distortion_bounds, _silhouette_boxes
 from limbtorch._ray_walk import _R2_CAP, _groups, _step_range, _walk_group
 from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
 
 __all__ = ["Candidates", "Hull", "RayTable", "ray_box_intersect", "ray_table", "reproject_hull", "sample_candidates",
            "visual_hull"]
+
+_LENGTH = "a positive length in metres"  # what step_m and voxel_m must be
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
 _RAY_TABLE_CHUNK = 1 << 16  # pixels back-projected at a time by ray_table
@@ -218,24 +220,20 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     dims = _check_masks(masks, rig)
     check_shape(boxes, "L 2 3", "boxes", dims)
     _check_boxes(boxes)
-    if not isinstance(n_rays, int) or isinstance(n_rays, bool) or n_rays < 1:
-        raise ValueError(f"n_rays: expected a positive int, got {n_rays!r}")
-    _check_positive(step_m, "step_m")
+    check_count(n_rays, "n_rays")
+    check_positive(step_m, "step_m", _LENGTH)
     if sampler not in ("rays", "hull"):
         raise ValueError(f"sampler: expected 'rays' or 'hull', got {sampler!r}")
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
     if max_steps is None:
         max_steps = _steps_to_cover(boxes, step_m)
-    elif not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
-        raise ValueError(f"max_steps: expected a positive int, got {max_steps!r}")
+    else:
+        check_count(max_steps, "max_steps")
     n_padded = dims["B"] * boxes.shape[0] * n_rays * max_steps
     if n_padded >= 2 ** 31:
         raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray, B x L x n_rays x S = {n_padded} "
                          "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
-    if isinstance(generator, int) and not isinstance(generator, bool):
-        generator = torch.Generator().manual_seed(generator)
-    if not isinstance(generator, torch.Generator):
-        raise TypeError(f"generator: expected a torch.Generator or an int seed, got {type(generator).__name__}")
+    gen = as_generator(generator)
     if rays is not None and not isinstance(rays, RayTable):
         raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
     if n_padded == 0:  # no frames or no limbs
@@ -243,11 +241,10 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
                                       device=rig.device),
                           torch.zeros(dims["B"], boxes.shape[0], n_rays * max_steps, dtype=torch.bool,
                                       device=rig.device))
-    gen = generator
     masks = _own_pixels(masks, rig)
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
-        _check_positive(vox, "voxel_m")
+        check_positive(vox, "voxel_m", _LENGTH)
         return _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen)
     if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device
                              or rays.directions.dtype != rig.dtype or rays.normalized.shape[:3] != masks.shape[1:]
@@ -423,7 +420,7 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
     _check_masks(masks, rig)
     check_shape(box, "2 3", "box")
     _check_boxes(box[None], "box")
-    _check_positive(voxel_m, "voxel_m")
+    check_positive(voxel_m, "voxel_m", _LENGTH)
     masks = _own_pixels(masks, rig)
     box = box.to(device=rig.device, dtype=rig.dtype)
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
@@ -722,8 +719,3 @@ def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     if (boxes[:, 0] > boxes[:, 1]).any():
         raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {boxes.tolist()}")
-
-
-def _check_positive(value: float, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}: expected a positive length in metres, got {value!r}")

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor, check_unit_range
+from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import RayTable, _search_compact, ray_table
@@ -253,13 +253,7 @@ class Detector:
             ``Proposals`` (B, L, K) sorted by log ratio; a frame without foreground gives valid all False.
         """
         frames, masks = self._check_inputs(frames, masks)
-        if generator is None or (isinstance(generator, int) and not isinstance(generator, bool)):
-            gen = _generator(self.config.seed if generator is None else generator, frames.device)
-        elif isinstance(generator, torch.Generator):
-            gen = generator
-        else:
-            raise TypeError(f"generator: expected a torch.Generator, an int seed or None, got "
-                            f"{type(generator).__name__}")
+        gen = as_generator(self.config.seed if generator is None else generator, frames.device)
         if frames.shape[0] == 0:
             return self._no_proposals()
         step = self.config.frames_per_batch
@@ -491,6 +485,3 @@ def _take_views(views: Tensor, idx: Tensor) -> Tensor:
     """Crop vectors (V, B, L, N, D / V) at idx (B, L, K) -> (V, B, L, K, D / V)."""
     return torch.gather(views, 3, idx[None, ..., None].expand(views.shape[0], -1, -1, -1, views.shape[-1]))
 
-
-def _generator(seed: int, device: torch.device) -> torch.Generator:
-    return torch.Generator(device=device).manual_seed(seed)

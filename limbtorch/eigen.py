@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_floating, check_shape, check_tensor
+from limbtorch._check import check_count, check_floating, check_shape, check_tensor
 
 __all__ = ["EigenBank", "EigenModel", "RatioBank", "log_likelihood_ratio"]
 
@@ -75,9 +75,8 @@ class EigenModel:
         if isinstance(explained_variance, bool) or not isinstance(explained_variance, (int, float)) or not (
                 0 < explained_variance <= 1):
             raise ValueError(f"explained_variance: expected a share in (0, 1], got {explained_variance!r}")
-        if max_components is not None and (not isinstance(max_components, int) or isinstance(max_components, bool)
-                                           or max_components < 1):
-            raise ValueError(f"max_components: expected a positive int or None, got {max_components!r}")
+        if max_components is not None:
+            check_count(max_components, "max_components")
         if not torch.isfinite(data).all():
             raise ValueError("data: expected finite values, got NaN or inf")
         x = data.double()

@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape
+from limbtorch._check import check_count, check_shape
 
 __all__ = ["Proposals", "LimbSamples"]
 
@@ -135,8 +135,7 @@ class Proposals:
         Returns:
             ``LimbSamples`` (B, L, n, ...).
         """
-        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"n: expected a positive int, got {n!r}")
+        check_count(n, "n")
         if not (0 <= position_sigma_m < math.inf and 0 < axis_kappa < math.inf):  # NaN fails too
             raise ValueError(f"position_sigma_m >= 0 and axis_kappa > 0 expected, got {position_sigma_m}, "
                              f"{axis_kappa}")

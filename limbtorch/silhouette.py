@@ -24,12 +24,13 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor, check_unit_range
+from limbtorch._check import as_generator, check_count, check_positive, check_shape, check_tensor, check_unit_range
 
 __all__ = ["BackgroundModel", "clean_masks", "remove_small_blobs"]
 
 _FORMAT = "limbtorch-background"
 _VERSION = 1
+_VAR_FLOOR = "a positive finite variance"  # what var_floor must be
 _DEFAULT_VAR_FLOOR = (2.0 / 255.0) ** 2  # std of 2 grey levels: noise-free pixels must not collapse to zero
 _DEFAULT_CHUNK_PIXELS = 1 << 14  # pixels per EM step: big enough that per-operation overhead is small
 _FG_CHUNK_VALUES = 1 << 22  # foreground: frames per chunk so that (b, V, C, H, W) holds about this many values
@@ -68,7 +69,7 @@ class BackgroundModel:
                                  f"means), got {value.dtype} on {value.device}")
         if dims["C"] not in (1, 3):
             raise ValueError(f"means: expected C = 1 (grey) or 3 (colour) channels, got {dims['C']}")
-        _check_var_floor(self.var_floor)
+        check_positive(self.var_floor, "var_floor", _VAR_FLOOR)
         if not bool(torch.isfinite(self.means).all()):
             raise ValueError("means: expected finite values, got NaN or inf")
         if not bool(((self.variances > 0) & (self.variances < math.inf)).all()):
@@ -153,7 +154,7 @@ class BackgroundModel:
         pixels = x_all.permute(1, 3, 4, 2, 0).reshape(-1, n_ch, n_frames)  # (P, C, T), P = V*H*W
         start_idx = None
         if init == "random":
-            gen = _as_generator(generator)
+            gen = as_generator(0 if generator is None else generator)
             keys = torch.rand(pixels.shape[0], n_frames, generator=gen, device=gen.device)  # (P, T)
             start_idx = keys.argsort(dim=1)[:, :components].to(x_all.device)  # (P, G) distinct frames
         means, variances, weights = _fit_pixels(pixels, components, iters, tol, var_floor, start_idx, dtype,
@@ -384,38 +385,16 @@ def _as_frames(frames: Tensor, name: str, channels: int | None) -> Tensor:
     return x
 
 
-def _check_var_floor(var_floor: float) -> None:
-    if isinstance(var_floor, bool) or not isinstance(var_floor, (int, float)) or not 0 < var_floor < math.inf:
-        raise ValueError(f"var_floor: expected a positive finite variance, got {var_floor!r}")
-
-
-def _as_generator(generator: torch.Generator | int | None) -> torch.Generator:
-    if generator is None:
-        return torch.Generator().manual_seed(0)
-    if isinstance(generator, int) and not isinstance(generator, bool):
-        return torch.Generator().manual_seed(generator)
-    if not isinstance(generator, torch.Generator):
-        raise TypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
-    return generator
-
-
-def _is_count(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
 def _check_fit_args(n_frames: int, components: int, iters: int, tol: float, var_floor: float,
                     chunk_pixels: int, init: str) -> None:
-    if not _is_count(components) or components < 1:
-        raise ValueError(f"components: expected a positive int, got {components!r}")
+    check_count(components, "components")
     if n_frames < components:
         raise ValueError(f"frames: expected at least components={components} background frames, got {n_frames}")
-    if not _is_count(iters) or iters < 0:
-        raise ValueError(f"iters: expected a non-negative int, got {iters!r}")
+    check_count(iters, "iters", 0)
     if not tol >= 0:
         raise ValueError(f"tol: expected a non-negative number, got {tol}")
-    _check_var_floor(var_floor)
-    if not _is_count(chunk_pixels) or chunk_pixels < 1:
-        raise ValueError(f"chunk_pixels: expected a positive int, got {chunk_pixels!r}")
+    check_positive(var_floor, "var_floor", _VAR_FLOOR)
+    check_count(chunk_pixels, "chunk_pixels")
     if init not in ("quantiles", "random"):
         raise ValueError(f"init: expected 'quantiles' or 'random', got {init!r}")
 
@@ -546,8 +525,7 @@ def clean_masks(masks: Tensor, *, open_px: int = 0, close_px: int = 0, min_blob_
 
 def _check_cleanup(open_px: int, close_px: int, min_blob_px: int) -> None:
     for name, value in (("open_px", open_px), ("close_px", close_px), ("min_blob_px", min_blob_px)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
+        check_count(value, name, 0)
 
 
 def _open_close(masks: Tensor, open_px: int, close_px: int) -> Tensor:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_floating, check_shape, check_tensor
+from limbtorch._check import check_count, check_floating, check_non_negative, check_shape, check_tensor
 from limbtorch.body import JOINT_NAMES, LIMB_NAMES, joint_index, limb, limb_poses
 from limbtorch.cameras import CameraRig
 from limbtorch.crops import to_float_images
@@ -122,11 +122,9 @@ def fit_body_model(joints: Tensor, parts: Sequence[str] = LIMB_NAMES, *, root: s
     check_floating(joints, "joints")
     if joints.shape[0] == 0:
         raise ValueError("joints: expected at least one training frame, got T = 0")
-    for name, value in (("joint_sigma_m", joint_sigma_m), ("box_margin_m", box_margin_m)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-            raise ValueError(f"{name}: expected a non-negative finite distance, got {value!r}")
-    if not isinstance(max_relative, int) or isinstance(max_relative, bool) or max_relative < 1:
-        raise ValueError(f"max_relative: expected a positive int, got {max_relative!r}")
+    check_non_negative(joint_sigma_m, "joint_sigma_m", "a non-negative finite distance")
+    check_non_negative(box_margin_m, "box_margin_m", "a non-negative finite distance")
+    check_count(max_relative, "max_relative")
     parts = tuple(parts)
     if root not in parts:
         raise ValueError(f"root: expected one of parts {parts}, got {root!r}")
@@ -455,8 +453,7 @@ def run_particle_bp(model: BodyModel, particles: Particles, evidence: Callable[[
         The last particles (*, P, S), their log weights (*, P, S), and the belief-mean endpoints of every
         iteration (I, *, P, 2, 3) (``model.endpoints`` of the particles, weighted).
     """
-    if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations < 1:
-        raise ValueError(f"iterations: expected a positive int, got {iterations!r}")
+    check_count(iterations, "iterations")
     if particles.centre.shape[-2] == 0:
         raise ValueError("particles: expected at least one particle per part, got S = 0")
     history = []

@@ -18,8 +18,9 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from limbtorch._check import check_shape
+from limbtorch._check import check_non_negative, check_shape
 from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
+from limbtorch.capture import frame_indices
 from limbtorch.carving import RayTable, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.detector import pick_valid
@@ -35,8 +36,7 @@ def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
     """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``; ValueError for a limb
     seen in no frame."""
     check_shape(centres, "T L 3", "centres")
-    if isinstance(margin_m, bool) or not isinstance(margin_m, (int, float)) or not 0 <= margin_m < math.inf:
-        raise ValueError(f"margin_m: expected a non-negative finite distance, got {margin_m!r}")
+    check_non_negative(margin_m, "margin_m", "a non-negative finite distance")
     finite = torch.isfinite(centres).all(-1, keepdim=True)  # (T, L, 1)
     unseen = (~finite[..., 0]).all(0).nonzero()[:, 0].tolist()  # every limb also when T = 0
     if unseen:
@@ -60,7 +60,7 @@ def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *,
 
     if capture.joints is None:
         raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
-    frames = list(range(len(capture))) if frames is None else capture._indices(frames, len(capture), "frames")
+    frames = list(range(len(capture))) if frames is None else frame_indices(frames, len(capture), "frames")
     if len(frames) < 2:
         raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
     rig = capture.rig

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from limbtorch._check import check_count
 from limbtorch.body import limb
 from limbtorch.cameras import CameraRig
 from limbtorch.eigen import EigenModel
@@ -125,8 +126,7 @@ def mosaic(images: list[np.ndarray], columns: int = 2) -> np.ndarray:
     """Tile RGB images of possibly different sizes into one (rows x columns) image, padded with black."""
     if not images:
         raise ValueError("images: expected at least one image, got none")
-    if not isinstance(columns, int) or isinstance(columns, bool) or columns < 1:
-        raise ValueError(f"columns: expected a positive int, got {columns!r}")
+    check_count(columns, "columns")
     bad = [np.shape(i) for i in images if not isinstance(i, np.ndarray) or i.ndim != 3 or i.shape[2] != 3]
     if bad:
         raise ValueError(f"images: expected (H, W, 3) RGB arrays, got shapes {bad[:3]}")

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import warnings
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
@@ -21,6 +19,7 @@ import cv2
 import numpy as np
 
 from limbtorch.cameras import CameraRig
+from limbtorch.io._atomic import atomic_file
 
 __all__ = [
     "UNITS",
@@ -154,16 +153,8 @@ def write_calibration(path: PathLike, rig: CameraRig) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".json":  # JSON under a .yml or .xml name could not be read back
         raise ValueError(f"path: expected a .json file name (limbtorch writes JSON calibrations), got {path}")
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a folder; expected a .json file name")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:  # written beside the target and renamed: never a half-written file
-        with os.fdopen(fd, "w") as fh:
-            fh.write(json.dumps(doc, indent=1) + "\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_file(path) as tmp:
+        Path(tmp).write_text(json.dumps(doc, indent=1) + "\n")
     return path
 
 

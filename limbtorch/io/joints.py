@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import math
-import os
-import tempfile
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,6 +9,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor
+
+from limbtorch._check import check_positive
+from limbtorch.io._atomic import atomic_file
 
 __all__ = ["read_joints", "write_joints"]
 
@@ -75,18 +75,9 @@ def write_joints(path: str | Path, names: Sequence[str], positions: Tensor, fps:
         raise ValueError("positions: expected finite values or NaN (missing), got inf")
     arrays = {"names": np.asarray(list(names), dtype=str), "positions": pos.astype(np.float64)}
     if fps is not None:
-        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < math.inf:
-            raise ValueError(f"fps: expected a positive frame rate, got {fps!r}")
+        check_positive(fps, "fps", "a positive frame rate")
         arrays["fps"] = np.asarray(float(fps))
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a folder; expected a joints file name")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:  # written beside the target and renamed: never a half-written or half-replaced file
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_file(path, suffix=".npz") as tmp:  # np.savez would append .npz to any other name
+        np.savez(tmp, **arrays)
     return path

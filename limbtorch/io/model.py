@@ -7,8 +7,6 @@ No pickle: a model file from a stranger cannot run code. Foreign, truncated and 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +14,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor
+
+from limbtorch.io._atomic import atomic_file
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_detector", "save_detector"]
 
@@ -49,17 +49,9 @@ def save_detector(detector: Any, path: str | Path) -> None:
                 "config": detector.config.to_json(), "limbs": json.dumps(list(detector.limbs)),
                 "has_background": json.dumps(detector.background is not None)}
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a folder; expected a model file name")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
-    try:
+    with atomic_file(path) as tmp:
         save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _read(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:

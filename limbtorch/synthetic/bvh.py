@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from limbtorch import body
+from limbtorch._check import check_count, check_positive
 from limbtorch.synthetic.motion import Motion
 from limbtorch.synthetic.subject import Subject, foot_spheres, place_head
 
@@ -305,10 +306,8 @@ def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, u
     Returns:
         ``Motion`` with joints (T, J, 3) and toe tips (T, 2, 3), float64 metres.
     """
-    if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
-        raise ValueError(f"frames: expected a positive int, got {frames!r}")
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < math.inf:
-        raise ValueError(f"fps: expected a positive finite frame rate, got {fps!r}")
+    check_count(frames, "frames")
+    check_positive(fps, "fps", "a positive finite frame rate")
     bvh = read_bvh(path)
     idx = _map_joints(bvh)
     toes = (_deepest_end(bvh, idx["left_ankle"]), _deepest_end(bvh, idx["right_ankle"]))

@@ -15,8 +15,9 @@ import torch
 from torch import Tensor
 
 from limbtorch import body
+from limbtorch._check import check_count, check_non_negative, check_positive
 from limbtorch.cameras import CameraRig
-from limbtorch.capture import Capture
+from limbtorch.capture import Capture, frame_indices
 from limbtorch.synthetic.motion import Motion, walk_circle
 from limbtorch.synthetic.render import pixel_rays, trace
 from limbtorch.synthetic.scene import lighting, make_rig, render_scene
@@ -174,7 +175,7 @@ class SyntheticCapture(Capture):
 
     def true_parts(self, index: int | slice | Sequence[int]) -> Tensor:
         """(B, V, H, W) int8: index into ``part_names`` of the body part seen at each pixel, -1 where none."""
-        return self._source.labels(self._indices(index, len(self), "index"))
+        return self._source.labels(frame_indices(index, len(self), "index"))
 
     def true_limbs(self, index: int | slice | Sequence[int]) -> Tensor:
         """(B, V, H, W) int8: index into ``limbtorch.body.LIMB_NAMES`` of the limb seen at each pixel, -1 where
@@ -242,12 +243,9 @@ def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480
         ``SyntheticCapture`` with joints (T, J, 3) float64 metres in ``limbtorch.body.JOINT_NAMES`` order.
     """
     frames = _positive_int(frames, "frames")
-    if not isinstance(background_frames, int) or isinstance(background_frames, bool) or background_frames < 0:
-        raise ValueError(f"background_frames: expected a non-negative int, got {background_frames}")
-    if isinstance(fps, bool) or not (isinstance(fps, (int, float)) and 0 < fps < math.inf):
-        raise ValueError(f"fps: expected a positive finite frame rate, got {fps!r}")
-    if isinstance(noise_sigma, bool) or not isinstance(noise_sigma, (int, float)) or not 0 <= noise_sigma < math.inf:
-        raise ValueError(f"noise_sigma: expected a non-negative finite value, got {noise_sigma!r}")
+    check_count(background_frames, "background_frames", 0)
+    check_positive(fps, "fps", "a positive finite frame rate")
+    check_non_negative(noise_sigma, "noise_sigma")
     if isinstance(illumination_drift, bool) or not isinstance(illumination_drift, (int, float)) or not (
             math.isfinite(illumination_drift)):
         raise ValueError(f"illumination_drift: expected a finite fraction, got {illumination_drift!r}")
