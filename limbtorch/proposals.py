@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_count, check_shape
+from limbtorch._check import check_count, check_non_negative, check_positive, check_shape
 
 __all__ = ["Proposals", "LimbSamples"]
 
@@ -136,9 +135,8 @@ class Proposals:
             ``LimbSamples`` (B, L, n, ...).
         """
         check_count(n, "n")
-        if not (0 <= position_sigma_m < math.inf and 0 < axis_kappa < math.inf):  # NaN fails too
-            raise ValueError(f"position_sigma_m >= 0 and axis_kappa > 0 expected, got {position_sigma_m}, "
-                             f"{axis_kappa}")
+        check_non_negative(position_sigma_m, "position_sigma_m")
+        check_positive(axis_kappa, "axis_kappa")
         w = self.weights(temperature)  # (B, L, K)
         b, l_, k = w.shape
         valid = w.sum(-1) > 0  # (B, L)
