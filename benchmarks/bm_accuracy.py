@@ -11,7 +11,7 @@ from __future__ import annotations
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Metric
-from limbtorch._cli_detect import evaluate_capture
+from limbtorch.metrics import evaluate_capture
 
 __all__ = ["cases"]
 

@@ -11,7 +11,8 @@ import torch
 
 from benchmarks.harness import Case, Metric
 from limbtorch import body
-from limbtorch.carving import ray_box_intersect, ray_table, reproject_hull, sample_candidates, visual_hull
+from limbtorch.carving import ray_box_intersect, ray_table, sample_candidates, visual_hull
+from limbtorch.viz import reproject_hull
 
 __all__ = ["cases"]
 

@@ -14,8 +14,10 @@ import torch.nn.functional as F
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Case, Metric
+from limbtorch.carving import sample_candidates
 from limbtorch.crops import crop_views, to_float_images
-from tests.reference_detector import score_candidates_loop
+from limbtorch.scoring import score_points
+from tests.reference import score_candidates_loop
 
 __all__ = ["cases"]
 
@@ -24,10 +26,12 @@ _GROUP = "detector"
 
 def _stage_inputs(det, frames):
     """Silhouettes, the carving search and the candidate subset of one frame, as ``propose`` makes them."""
-    gen = torch.Generator().manual_seed(det.config.seed)
-    masks = det.background.foreground(frames)
-    points, valid = det._candidates(masks, gen)
-    return to_float_images(frames, grey=det.config.grey), points, valid
+    cfg = det.config
+    masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
+    cand = sample_candidates(masks, det.rig, det.models.boxes, cfg.n_rays, cfg.step_m,
+                             torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
+                             max_candidates=cfg.max_candidates)
+    return to_float_images(frames, grey=cfg.grey), cand.points, cand.valid
 
 
 def _naive_propose(det, frames, limit: int | None):
@@ -42,7 +46,8 @@ def _naive_propose(det, frames, limit: int | None):
 def _counts(det, frames) -> dict[str, float | str]:
     images, points, valid = _stage_inputs(det, frames)
     per_limb = valid.sum(-1)[0]
-    batched, _ = det._score_points(images, points, valid)
+    batched = score_points(images, det.rig, det.models, points, valid, crop_size_px=det.config.crop_size_px,
+                           chunk_points=det.config.chunk_points)
     subset = slice(0, 64)
     looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset])
     ok = torch.isfinite(looped)

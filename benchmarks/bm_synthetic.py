@@ -38,14 +38,13 @@ def cases(quick: bool) -> list[Case | Metric]:
     """Whole-capture rendering metric and per-chunk timings."""
     frames = 48 if quick else 600
     cap = make_capture(frames=64, views=_VIEWS, size=_SIZE, seed=0, background_frames=0)
-    renderer = cap._source._r  # the renderer behind the frame source (bypasses the read cache)
     index = torch.arange(16, 24)
     params = {"views": _VIEWS, "size": list(_SIZE), "frames_per_call": 8}
     return [
         Metric(_GROUP, "render_capture", lambda: _whole_capture(frames),
                {"views": _VIEWS, "size": list(_SIZE), "frames": frames}),
-        Case(_GROUP, "render_8_frames", lambda: renderer.render(index), params, items=8, repeats=5),
-        Case(_GROUP, "geometry_8_frames", lambda: renderer.render(index, shade=False), params,
+        Case(_GROUP, "render_8_frames", lambda: cap.render(index), params, items=8, repeats=5),
+        Case(_GROUP, "geometry_8_frames", lambda: cap.render(index, shade=False), params,
              reference="render_8_frames", items=8, repeats=5),
         Case(_GROUP, "make_capture", lambda: make_capture(frames=600, views=_VIEWS, size=_SIZE, seed=1),
              {"views": _VIEWS, "size": list(_SIZE), "frames": 600}, repeats=3),

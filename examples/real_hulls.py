@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from limbtorch.capture import Capture
-from limbtorch.carving import reproject_hull, visual_hull
+from limbtorch.carving import visual_hull
 from limbtorch.io import read_calibration
 from limbtorch.io.calibration import read_middlebury_par
 from limbtorch.silhouette import BackgroundModel, clean_masks
+from limbtorch.viz import reproject_hull
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 UTRECHT_BOX = ((-1.5, -2.0, -2.2), (2.0, 1.5, 0.0))  # metres: the studio floor (z = 0, up is -z) around the chair

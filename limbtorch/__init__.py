@@ -7,15 +7,16 @@ limb and frame.
 """
 
 from limbtorch import body, io, synthetic, tracking
+from limbtorch._version import __version__
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
-from limbtorch.detector import Detector, DetectorConfig
+from limbtorch.detector import Detector
 from limbtorch.eigen import EigenModel
 from limbtorch.io import read_calibration, write_calibration
+from limbtorch.models import DetectorConfig
 from limbtorch.proposals import Proposals
 from limbtorch.silhouette import BackgroundModel
 
-__version__ = "0.1.0"
 __all__ = [
     "BackgroundModel",
     "CameraRig",

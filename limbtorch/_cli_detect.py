@@ -14,9 +14,15 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from limbtorch import synthetic
+from limbtorch.capture import Capture
+from limbtorch.detector import Detector
 from limbtorch.io._atomic import atomic_file
+from limbtorch.metrics import evaluate_capture, format_table
+from limbtorch.models import DetectorConfig
+from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
 
-__all__ = ["register", "parse_frames", "propose_to_file", "evaluate_capture"]
+__all__ = ["parse_frames", "propose_to_file", "register"]
 
 _CHUNK_FRAMES = 10  # frames per resumable chunk of `limbtorch propose`
 
@@ -67,34 +73,8 @@ def _check_same_cameras(detector: Any, capture: Any) -> None:
 
 
 def _open_capture(path: str) -> Any:
-    from limbtorch.capture import Capture
 
     return Capture.open(path)
-
-
-def _limb_truth(capture: Any, frames: list[int], limbs: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-    from limbtorch.body import JOINT_NAMES, limb_poses
-
-    order = [capture.joint_names.index(n) for n in JOINT_NAMES]
-    poses = limb_poses(capture.joints[frames][:, order].double(), limbs)
-    return poses.centre, poses.axis
-
-
-def evaluate_capture(detector: Any, capture: Any, frames: list[int], *, progress: bool = True,
-                     batch: int = 10) -> tuple[Any, Any]:
-    """Propose on ``frames`` and score against the capture's joints: (Proposals, LimbScores)."""
-    from limbtorch.metrics import score_proposals
-    from limbtorch.proposals import Proposals
-
-    if capture.joints is None:
-        raise ValueError("capture: evaluation needs 3D joints (capture.joints is None)")
-    parts = []
-    for start in tqdm(range(0, len(frames), batch), desc="propose", disable=not progress, unit="batch"):
-        parts.append(detector.propose(capture.frames(frames[start : start + batch])))
-    props = Proposals(parts[0].limbs, *(torch.cat([getattr(p, f) for p in parts]) for f in
-                                       ("position", "axis", "rotation", "log_ratio", "train_index", "valid")))
-    centre, axis = _limb_truth(capture, frames, props.limbs)
-    return props, score_proposals(props, centre, axis)
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -129,7 +109,6 @@ def propose_to_file(detector: Any, capture: Any, frames: list[int], out: Path, *
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from limbtorch.detector import Detector, DetectorConfig
 
     _check_output_file(args.output)
     cap = _open_capture(args.capture)
@@ -141,7 +120,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_propose(args: argparse.Namespace) -> int:
-    from limbtorch.detector import Detector
 
     _check_output_file(args.output)
     det = Detector.load(args.model)
@@ -156,8 +134,6 @@ def _cmd_propose(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from limbtorch.detector import Detector
-    from limbtorch.metrics import format_table
 
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
@@ -168,10 +144,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from limbtorch import synthetic
-    from limbtorch.detector import Detector, DetectorConfig
-    from limbtorch.metrics import format_table
-    from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
 
     out = Path(args.output)
     if out.exists() and not out.is_dir():

@@ -5,8 +5,8 @@ integer (u, v), so a view of size (H, W) spans u in [-0.5, W - 0.5] and v in [-0
 OpenCV's Brown-Conrady vector ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4]]])``; the skew entry
 ``K[0, 1]`` is ignored, as in ``cv2.projectPoints``.
 
-This is the one module that talks to kornia's camera models (``kornia.geometry.camera``,
-``kornia.geometry.calibration``).
+The lens model itself lives in ``limbtorch.lens``; this is the one module that talks to kornia's camera models
+(``kornia.geometry.camera``) and the one place that builds per-pixel rays (``pixel_rays``).
 """
 
 from __future__ import annotations
@@ -16,22 +16,27 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from kornia.geometry.calibration import distort_points
 from kornia.geometry.camera import project_points
 from torch import Tensor
 
 from limbtorch._check import as_index, check_floating, check_same_device, check_shape, check_tensor
+from limbtorch.lens import (
+    distort_with_jacobian,
+    distortion_bounds,
+    fold_radius,
+    newton_undistort,
+    reprojection_error_px,
+)
 
-__all__ = ["CameraRig", "look_at"]
+__all__ = ["MIN_DEPTH_M", "CameraRig", "look_at", "pixel_rays"]
 
 _DIST_SIZES = (4, 5, 8, 12)
-_MIN_DEPTH_M = 1e-6  # points closer than this to the camera plane are treated as behind it
-_RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
-_RADIUS_GRID_STEPS = 40_000
+MIN_DEPTH_M = 1e-6  # points closer than this to the camera plane are treated as behind it
 _UNDISTORT_CHUNK = 1 << 16  # pixels undistorted at a time (cache-sized temporaries, ~3x faster on CPU)
 _NEWTON_ITERS = 12  # undistortion: Newton steps from the distorted point; quadratic convergence inside the fold
 _NEWTON_ITERS_FIRST = 5  # steps for every pixel; the rest only for pixels not yet converged
 _RAY_TOLERANCE_PX = 0.01  # a ray is valid when it reprojects onto its pixel this closely
+_RAY_CHUNK = 1 << 16  # pixels back-projected at a time by pixel_rays
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,7 +108,7 @@ class CameraRig:
         object.__setattr__(self, "names", names)
         self._validate_values()
         object.__setattr__(self, "_sizes", tuple(tuple(int(v) for v in hw) for hw in size.cpu()))
-        object.__setattr__(self, "_valid_radius", _fold_radius(self.dist))
+        object.__setattr__(self, "_valid_radius", fold_radius(self.dist))
 
     def _validate_values(self) -> None:
         for name in ("K", "dist", "R", "t"):
@@ -162,29 +167,53 @@ class CameraRig:
         return -(self.R.transpose(1, 2) @ self.t[..., None])[..., 0]
 
     # ------------------------------------------------------------------ geometry
-    def project(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def own_pixels(self) -> Tensor:
+        """(V, H, W) bool: the pixels of the padded frame ((H, W) = ``max_image_size``) inside each camera's image."""
+        h, w = self.max_image_size
+        rows = torch.arange(h, device=self.device)[None, :, None] < self.image_size[:, 0, None, None]
+        cols = torch.arange(w, device=self.device)[None, None, :] < self.image_size[:, 1, None, None]
+        return rows & cols
+
+    def corner_radius(self) -> Tensor:
+        """(V,) the largest undistorted normalised radius of the padded frame's four corners in each view."""
+        h, w = self.max_image_size
+        corners = torch.tensor([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]], dtype=self.dtype,
+                               device=self.device)
+        view = torch.arange(self.num_views, device=self.device).repeat_interleave(4)
+        return self.undistort(view, corners.repeat(self.num_views, 1)).norm(dim=-1).reshape(-1, 4).amax(1)
+
+    def distortion_bounds(self) -> tuple[Tensor, Tensor]:
+        """Per view, the distortion's largest slope within r_lim and r_lim (``limbtorch.lens.distortion_bounds``)."""
+        return distortion_bounds(self.dist, self.valid_radius, self.corner_radius())
+
+    def project(self, points: Tensor, *, within_image: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         """Project world points into every view.
 
         Args:
             points: (*, N, 3) world frame, metres; dtype and device of the rig.
+            within_image: whether ``valid`` also requires the pixel to lie inside the camera's own image.
 
         Returns:
             pixels: (*, V, N, 2) distorted pixel coordinates (u = column, v = row).
             depth: (*, V, N) z in each camera frame, metres.
             valid: (*, V, N) bool: finite, in front of the camera, inside the distortion's monotonic radius,
-                and inside that camera's own image (invalid points get finite pixels).
+                and (``within_image``) inside that camera's own image; invalid points get finite pixels.
         """
         check_shape(points, "* N 3", "points")
         self._check_operand(points, "points")
         x_cam = torch.einsum("vij,...nj->...vni", self.R, points) + self.t[:, None, :]  # (*, V, N, 3)
         depth = x_cam[..., 2]  # (*, V, N)
-        in_front = (depth > _MIN_DEPTH_M) & torch.isfinite(x_cam).all(-1)  # non-finite points: invalid, no NaN pixels
+        in_front = (depth > MIN_DEPTH_M) & torch.isfinite(x_cam).all(-1)  # non-finite points: invalid, no NaN pixels
         safe = torch.where(in_front[..., None], x_cam, x_cam.new_tensor([0.0, 0.0, 1.0]))
         eye = torch.eye(3, dtype=points.dtype, device=points.device)
         xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates
         radius2 = xy_norm.square().sum(-1)  # (*, V, N)
-        pixels = distort_points(xy_norm, self.K, self.dist, eye)  # (*, V, N, 2)
-        valid = in_front & (radius2 <= self.valid_radius[:, None].square()) & self._inside(pixels)
+        xd, yd = distort_with_jacobian(xy_norm[..., 0], xy_norm[..., 1], tuple(self.dist[:, None].unbind(-1)))[:2]
+        f, c = self.K[:, None, [0, 1], [0, 1]], self.K[:, None, :2, 2]  # (V, 1, 2) each
+        pixels = torch.stack([xd, yd], -1) * f + c  # (*, V, N, 2)
+        valid = in_front & (radius2 <= self.valid_radius[:, None].square())
+        if within_image:
+            valid = valid & self._inside(pixels)
         # Points so far off axis that the polynomial overflows (1e30 m sideways in float32) are invalid; their
         # pixels become (-1, -1), outside every image, rather than NaN.
         return torch.where(torch.isfinite(pixels), pixels, -1.0), depth, valid
@@ -276,17 +305,17 @@ class CameraRig:
         t = (pixels - c) / f  # (N, 2) distorted normalised coordinates
         coeffs = dist.unbind(-1)
         r_max = self.valid_radius[view] * (1 - 1e-6)  # (N,)
-        x, y = _newton(t[:, 0], t[:, 1], t[:, 0], t[:, 1], coeffs, r_max, _NEWTON_ITERS_FIRST)
-        residual = _residual_px(x, y, t, coeffs, f)
+        x, y = newton_undistort(t[:, 0], t[:, 1], t[:, 0], t[:, 1], coeffs, r_max, _NEWTON_ITERS_FIRST)
+        residual = reprojection_error_px(x, y, t, coeffs, f)
         # Most pixels have converged; iterate on the others only (one host sync, outside the detection path).
         done_px = 1e-9 if t.dtype == torch.float64 else 1e-4  # what the dtype's rounding allows
         slow = (residual > done_px).nonzero()[:, 0]
         if slow.numel():
             sub = tuple(k[slow] for k in coeffs)
-            xs, ys = _newton(x[slow], y[slow], t[slow, 0], t[slow, 1], sub, r_max[slow],
+            xs, ys = newton_undistort(x[slow], y[slow], t[slow, 0], t[slow, 1], sub, r_max[slow],
                              _NEWTON_ITERS - _NEWTON_ITERS_FIRST)
             x, y = x.index_put((slow,), xs), y.index_put((slow,), ys)
-            residual = residual.index_put((slow,), _residual_px(xs, ys, t[slow], sub, f[slow]))
+            residual = residual.index_put((slow,), reprojection_error_px(xs, ys, t[slow], sub, f[slow]))
         # Beyond the fold there is no solution and Newton can settle anywhere on the fold circle (even opposite
         # the pixel); the nearest reachable point is, up to the small tangential terms, the fold radius in the
         # pixel's own direction. Keep whichever of the two reprojects closer.
@@ -296,7 +325,7 @@ class CameraRig:
         centre = (t * t).sum(-1) == 0
         norm = torch.where(centre, 1e-30, torch.where(centre[:, None], 1.0, t).norm(dim=-1))
         fold = t * (torch.where(folds, r_max, 0.0) / norm)[:, None]  # (N, 2)
-        fold_residual = _residual_px(fold[:, 0], fold[:, 1], t, coeffs, f)
+        fold_residual = reprojection_error_px(fold[:, 0], fold[:, 1], t, coeffs, f)
         use = folds & (fold_residual < residual)  # False where either is NaN: the Newton result stays
         xy = torch.where(use[:, None], fold, torch.stack([x, y], -1))
         return xy, torch.where(use, fold_residual, residual)
@@ -357,6 +386,47 @@ class CameraRig:
         return f"CameraRig(V={self.num_views}, names={self.names}, sizes={self.sizes}, dtype={self.dtype})"
 
 
+def pixel_rays(rig: CameraRig, *, step_px: int = 1) -> tuple[Tensor, Tensor]:
+    """Unit world directions through every pixel centre of the padded frame, and whether each is a valid ray.
+
+    ``step_px=1``: ``rig.rays`` of every pixel (in memory chunks), exact. ``step_px > 1``: ``rig.rays`` on a grid
+    every ``step_px`` pixels, interpolated bilinearly in between: the undistortion map is smooth, so at 4 px the
+    interpolated rays reproject within ~1e-3 px of their pixel centres (the renderer's rays).
+
+    Returns:
+        directions (V, H, W, 3), (H, W) = ``rig.max_image_size``, and valid (V, H, W) bool: inside the camera's own
+        image and (``step_px=1``) the ray reprojects onto its pixel within 0.01 px, (``step_px > 1``) inside only.
+    """
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    if isinstance(step_px, bool) or not isinstance(step_px, int) or step_px < 1:
+        raise ValueError(f"step_px: expected a positive int, got {step_px!r}")
+    h, w = rig.max_image_size
+    v = rig.num_views
+    if step_px == 1:
+        view = torch.arange(v, device=rig.device).repeat_interleave(h * w)  # (V*H*W,)
+        pix = torch.arange(h * w, device=rig.device).repeat(v)
+        pixels = torch.stack([pix % w, pix // w], -1).to(rig.dtype)  # (V*H*W, 2) (u, v)
+        dirs, ok = [], []
+        for s in range(0, view.numel(), _RAY_CHUNK):  # memory chunks
+            _, d, good = rig.rays(view[s:s + _RAY_CHUNK], pixels[s:s + _RAY_CHUNK], return_valid=True)
+            dirs.append(d)
+            ok.append(good)
+        return torch.cat(dirs).reshape(v, h, w, 3), torch.cat(ok).reshape(v, h, w) & rig.own_pixels()
+    nh, nw = max(2, -(-(h - 1) // step_px) + 1), max(2, -(-(w - 1) // step_px) + 1)
+    rows = torch.linspace(0, h - 1, nh, device=rig.device, dtype=rig.dtype)
+    cols = torch.linspace(0, w - 1, nw, device=rig.device, dtype=rig.dtype)
+    grid_r, grid_c = torch.meshgrid(rows, cols, indexing="ij")
+    pix = torch.stack([grid_c, grid_r], -1).reshape(-1, 2)  # (nh*nw, 2) as (u, v)
+    view = torch.arange(v, device=rig.device).repeat_interleave(pix.shape[0])
+    _, dirs = rig.rays(view, pix.repeat(v, 1))  # (V*nh*nw, 3)
+    grid = dirs.reshape(v, nh, nw, 3).permute(0, 3, 1, 2)  # (V, 3, nh, nw)
+    if (nh, nw) != (h, w):
+        grid = torch.nn.functional.interpolate(grid, size=(h, w), mode="bilinear", align_corners=True)
+    dirs = torch.nn.functional.normalize(grid, dim=1)  # (V, 3, H, W)
+    return dirs.permute(0, 2, 3, 1).contiguous(), rig.own_pixels()
+
+
 def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
     """OpenCV extrinsics of cameras at ``eye`` looking at ``target``.
 
@@ -378,85 +448,3 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> tuple[Tensor, Tensor]:
     y = torch.linalg.cross(z, x)  # down
     R = torch.stack([x, y, z], dim=1)  # (V, 3, 3)
     return R, -(R @ eye[..., None])[..., 0]
-
-
-def _newton(x: Tensor, y: Tensor, tx: Tensor, ty: Tensor, coeffs: tuple[Tensor, ...], r_max: Tensor,
-            iters: int) -> tuple[Tensor, Tensor]:
-    """``iters`` Newton steps towards distort(x, y) = (tx, ty), kept inside the fold radius ``r_max``; all (N,)."""
-    for _ in range(iters):
-        xd, yd, j00, j01, j10, j11 = _distort_with_jacobian(x, y, coeffs)
-        ex, ey = xd - tx, yd - ty
-        det = j00 * j11 - j01 * j10  # a singular or non-finite Jacobian gives a zero step
-        dx = torch.nan_to_num((j11 * ex - j01 * ey) / det, nan=0.0, posinf=0.0, neginf=0.0)
-        dy = torch.nan_to_num((j00 * ey - j10 * ex) / det, nan=0.0, posinf=0.0, neginf=0.0)
-        x, y = x - dx, y - dy
-        # Pulled back onto the fold circle where past it. Both branches stay finite for autograd (an infinite
-        # r_max, or hypot at the origin, would give 0 * inf in the unused one).
-        over = torch.hypot(x.detach(), y.detach()) > r_max
-        length = torch.hypot(torch.where(over, x, 1.0), torch.where(over, y, 0.0))
-        shrink = torch.where(over, (torch.where(over, r_max, 1.0) / length).clamp(max=1.0), 1.0)
-        x, y = x * shrink, y * shrink
-    return x, y
-
-
-def _residual_px(x: Tensor, y: Tensor, target: Tensor, coeffs: tuple[Tensor, ...], f: Tensor) -> Tensor:
-    """(N,) pixel distance between distort(x, y) and the (N, 2) normalised target, focal lengths f (N, 2)."""
-    xd, yd = _distort_with_jacobian(x, y, coeffs)[:2]
-    return torch.hypot((xd - target[:, 0]) * f[:, 0], (yd - target[:, 1]) * f[:, 1])
-
-
-def _distort_with_jacobian(x: Tensor, y: Tensor, coeffs: tuple[Tensor, ...]
-                           ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Brown-Conrady distortion of normalised points and its 2x2 Jacobian, componentwise.
-
-    The same model as ``kornia.geometry.calibration.distort_points`` (without sensor tilt); the rational
-    (k4-k6) and thin-prism (s1-s4) terms are computed only when the coefficient vector has them.
-
-    Args:
-        x, y: (N,) undistorted normalised coordinates.
-        coeffs: P (N,) coefficient tensors, P in {5, 8, 12}: k1, k2, p1, p2, k3[, k4, k5, k6[, s1, s2, s3, s4]].
-
-    Returns:
-        xd, yd (N,) distorted normalised coordinates and j00, j01, j10, j11 (N,), d(xd, yd)/d(x, y).
-    """
-    k1, k2, p1, p2, k3 = coeffs[:5]
-    r2 = x * x + y * y
-    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    if len(coeffs) >= 8:
-        k4, k5, k6 = coeffs[5:8]
-        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
-        g = num / den
-        dg = (dnum * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
-    else:
-        g, dg = num, dnum
-    xy2 = 2 * x * y
-    xd = x * g + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yd = y * g + p1 * (r2 + 2 * y * y) + p2 * xy2
-    cross = xy2 * dg + 2 * p1 * x + 2 * p2 * y
-    j00 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
-    j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
-    j01, j10 = cross, cross
-    if len(coeffs) >= 12:
-        s1, s2, s3, s4 = coeffs[8:12]
-        xd = xd + r2 * (s1 + s2 * r2)
-        yd = yd + r2 * (s3 + s4 * r2)
-        sx, sy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)
-        j00, j01 = j00 + x * sx, j01 + y * sx
-        j10, j11 = j10 + x * sy, j11 + y * sy
-    return xd, yd, j00, j01, j10, j11
-
-
-def _fold_radius(dist: Tensor) -> Tensor:
-    """(V,) first normalised radius r where d/dr [r g(r^2)] <= 0 (the radial model folds), inf if none."""
-    d = dist.detach().to(torch.float64)
-    r = torch.linspace(0.0, _RADIUS_GRID_MAX, _RADIUS_GRID_STEPS + 1, dtype=torch.float64, device=d.device)[1:]
-    radial = d.clone()
-    radial[:, 2:4] = 0  # tangential and thin prism do not decide the fold
-    radial[:, 8:] = 0
-    coeffs = tuple(c[:, None] for c in radial.unbind(-1))  # P (V, 1), broadcast against the (S,) radii
-    slope = _distort_with_jacobian(r.expand(d.shape[0], -1), torch.zeros_like(r), coeffs)[2]  # (V, S) dr_d/dr
-    folds = slope <= 0
-    first = torch.where(folds.any(1), folds.float().argmax(1), torch.full_like(folds[:, 0], -1, dtype=torch.long))
-    prev = r[(first - 1).clamp_min(0)]
-    return torch.where(first > 0, prev, torch.where(first == 0, r.new_zeros(()), r.new_tensor(float("inf"))))

@@ -16,6 +16,9 @@ from torch import Tensor
 
 from limbtorch._check import check_count, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
+from limbtorch.io.calibration import read_calibration, write_calibration
+from limbtorch.io.frames import natural_key, open_frames
+from limbtorch.io.joints import read_joints, write_joints
 
 __all__ = ["Capture", "FrameSource", "TensorFrames", "FrameIndex"]
 
@@ -124,8 +127,6 @@ class Capture:
         Returns:
             A lazy capture: frames are decoded on ``cap.frames(...)``.
         """
-        from limbtorch.io.calibration import read_calibration
-        from limbtorch.io.frames import open_frames
 
         videos = [Path(v) for v in _as_list(videos, "videos")]
         if not isinstance(calibration, (str, Path)):
@@ -156,8 +157,6 @@ class Capture:
             folder: the capture folder.
             units: translation units of an OpenCV calibration (default "m"; "mm" for the per-camera layout).
         """
-        from limbtorch.io.calibration import read_calibration
-        from limbtorch.io.frames import open_frames
 
         root = Path(folder)
         if not root.is_dir():
@@ -185,8 +184,6 @@ class Capture:
     @classmethod
     def _assemble(cls, rig: CameraRig, frames: FrameSource, backgrounds: Sequence[str | Path | None] | None,
                   joints: str | Path | None, fps: float | None) -> Capture:
-        from limbtorch.io.frames import open_frames
-        from limbtorch.io.joints import read_joints
 
         bg = None
         if backgrounds is not None:
@@ -216,8 +213,6 @@ class Capture:
             overwrite: replace an existing folder (only after the new one is complete).
             chunk: frames decoded per read (memory bound: chunk * V * 3 * H * W bytes).
         """
-        from limbtorch.io.calibration import write_calibration
-        from limbtorch.io.joints import write_joints
 
         check_count(chunk, "chunk")
         target = Path(folder)
@@ -356,9 +351,7 @@ def _find_calibration(root: Path) -> Path | None:
 
 
 def _per_camera_folders(root: Path) -> list[Path]:
-    from limbtorch.io.frames import _natural_key
-
-    dirs = sorted((d for d in root.iterdir() if d.is_dir()), key=_natural_key)
+    dirs = sorted((d for d in root.iterdir() if d.is_dir()), key=natural_key)
     cams = [d for d in dirs if (d / "config.xml").is_file()]
     orphans = [d for d in dirs if d not in cams and _find_media(d, "video", required=False)]
     if cams and orphans:  # a camera folder that lost its calibration must not drop out silently

@@ -1,4 +1,5 @@
-"""Accuracy of proposals against ground truth: position and axis errors, recall@K, per-limb tables.
+"""Accuracy of proposals against ground truth: position and axis errors, recall@K, per-limb tables, and the
+evaluation of a detector on a capture with 3D joints (``evaluate_capture``).
 
 Every figure comes strict and left/right-tolerant: the tolerant one also accepts the mirror limb's truth
 (left_calf for right_calf), since the paper reports left and right confused.
@@ -11,11 +12,15 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from limbtorch._check import check_shape
+from limbtorch.body import JOINT_NAMES, limb_poses
+from limbtorch.capture import Capture
+from limbtorch.detector import Detector
 from limbtorch.proposals import Proposals
 
-__all__ = ["LimbScores", "axis_error_deg", "mirror_limb", "score_proposals", "format_table"]
+__all__ = ["LimbScores", "axis_error_deg", "evaluate_capture", "format_table", "mirror_limb", "score_proposals"]
 
 
 def mirror_limb(name: str) -> str:
@@ -126,3 +131,19 @@ def format_table(scores: LimbScores) -> str:
                      f"| {100 * f['recall']:.0f} % / {100 * f['recall_tolerant']:.0f} % "
                      f"| {f['axis_error_deg']:.1f} / {f['axis_error_deg_tolerant']:.1f} |")
     return "\n".join(lines)
+
+
+def evaluate_capture(detector: Detector, capture: Capture, frames: list[int], *, progress: bool = True,
+                     batch: int = 10) -> tuple[Proposals, LimbScores]:
+    """Propose on ``frames`` (``batch`` at a time) and score against the capture's joints."""
+    if capture.joints is None or capture.joint_names is None:
+        raise ValueError("capture: evaluation needs 3D joints (capture.joints is None)")
+    missing = [n for n in JOINT_NAMES if n not in capture.joint_names]
+    if missing:
+        raise ValueError(f"capture: joints lack {missing}")
+    parts = [detector.propose(capture.frames(frames[start : start + batch]))
+             for start in tqdm(range(0, len(frames), batch), desc="propose", disable=not progress, unit="batch")]
+    props = Proposals.cat(parts)
+    order = [capture.joint_names.index(n) for n in JOINT_NAMES]
+    truth = limb_poses(capture.joints[frames][:, order].double(), props.limbs)
+    return props, score_proposals(props, truth.centre, truth.axis)

@@ -1,4 +1,8 @@
-"""Nearest-neighbour pose lookup: the training example whose eigen coefficients are closest gives the pose."""
+"""Nearest-neighbour pose lookup: the training example whose eigen coefficients are closest gives the pose.
+
+``PoseTable`` holds one limb's examples; ``PoseBank`` stacks the tables of L limbs (padded) so that
+``lookup_poses`` answers every limb's queries in one batched distance computation.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 
-__all__ = ["PoseTable", "nearest_pose"]
+__all__ = ["PoseBank", "PoseTable", "lookup_poses", "nearest_pose"]
 
 
 @dataclass(frozen=True)
@@ -83,3 +87,63 @@ def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
     dist = torch.cdist(query, table.coefficients[None], compute_mode="donot_use_mm_for_euclid_dist")  # (1, Q, M)
     nearest = dist[0].argmin(-1)  # (Q,)
     return torch.where(torch.isfinite(query[0]).all(-1), nearest, -1).reshape(lead)
+
+
+@dataclass(frozen=True)
+class PoseBank:
+    """The pose tables of L limbs stacked, padded to the largest M and J (``PoseBank.stack``).
+
+    coefficients: (L, M, J) zero columns past each limb's own J (its model's components), zero rows past its M.
+    axis: (L, M, 3); rotation: (L, M, 3, 3); offset: (L, M, 3): as in ``PoseTable``, zero in the padding.
+    frame: (L, M) int64 training frame of each example, -1 in the padding.
+    count: (L,) int64 examples per limb; rows m >= count[l] are padding.
+    """
+
+    coefficients: Tensor
+    axis: Tensor
+    rotation: Tensor
+    offset: Tensor
+    frame: Tensor
+    count: Tensor
+
+    @classmethod
+    def stack(cls, tables: list[PoseTable] | tuple[PoseTable, ...]) -> PoseBank:
+        """Stack L pose tables (at least one)."""
+        if not tables:
+            raise ValueError("tables: expected at least one PoseTable, got none")
+        m = max(t.coefficients.shape[0] for t in tables)
+        j = max(t.coefficients.shape[1] for t in tables)
+
+        def pad(x: Tensor, cols: int = 0, value: float = 0.0) -> Tensor:  # rows to M (and columns to J)
+            widths = [0, 0] * (x.dim() - 1) + [0, m - x.shape[0]]
+            if cols:
+                widths[1] = cols - x.shape[-1]
+            return torch.nn.functional.pad(x, widths, value=value)
+
+        return cls(torch.stack([pad(t.coefficients, j) for t in tables]), torch.stack([pad(t.axis) for t in tables]),
+                   torch.stack([pad(t.rotation) for t in tables]), torch.stack([pad(t.offset) for t in tables]),
+                   torch.stack([pad(t.frame, value=-1) for t in tables]),
+                   torch.tensor([t.coefficients.shape[0] for t in tables], device=tables[0].frame.device))
+
+
+def lookup_poses(coefficients: Tensor, bank: PoseBank) -> Tensor:
+    """Index of each query's nearest training example of its own limb (``nearest_pose`` for all limbs at once).
+
+    Args:
+        coefficients: (*, L, K, J) queries, limb l's under its own model (columns past its J zero, as
+            ``EigenBank.coefficients`` gives them).
+        bank: the L limbs' training examples.
+
+    Returns:
+        (*, L, K) int64; out[..., l, k] = m means query k of limb l is nearest to bank example (l, m); -1 for a
+        query that is not finite.
+    """
+    n_limbs, _, j = bank.coefficients.shape
+    check_shape(coefficients, f"* {n_limbs} K {j}", "coefficients")
+    lead, k = coefficients.shape[:-3], coefficients.shape[-2]
+    query = coefficients.to(bank.coefficients.dtype).movedim(-3, 0).reshape(n_limbs, -1, j)  # (L, Q, J)
+    dist = torch.cdist(query, bank.coefficients, compute_mode="donot_use_mm_for_euclid_dist")  # (L, Q, M)
+    padding = torch.arange(dist.shape[-1], device=dist.device) >= bank.count[:, None]  # (L, M)
+    nearest = dist.masked_fill_(padding[:, None], torch.inf).argmin(-1)  # (L, Q)
+    nearest = torch.where(torch.isfinite(query).all(-1), nearest, -1)
+    return nearest.reshape(n_limbs, *lead, k).movedim(0, -2)

@@ -60,6 +60,14 @@ class Proposals:
         check_shape(self.train_index, "B L K", "train_index", dims)
         check_shape(self.valid, "B L K", "valid", dims)
 
+    @classmethod
+    def cat(cls, parts: list[Proposals] | tuple[Proposals, ...]) -> Proposals:
+        """Proposals of consecutive frame batches joined along B (the same limbs and K)."""
+        if not parts:
+            raise ValueError("parts: expected at least one Proposals, got none")
+        return cls(parts[0].limbs, *(torch.cat([getattr(p, f) for p in parts]) for f in
+                                     ("position", "axis", "rotation", "log_ratio", "train_index", "valid")))
+
     @property
     def num_frames(self) -> int:
         """B."""

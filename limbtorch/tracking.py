@@ -33,7 +33,7 @@ from torch import Tensor
 from limbtorch._check import check_count, check_floating, check_non_negative, check_shape, check_tensor
 from limbtorch.body import JOINT_NAMES, LIMB_NAMES, joint_index, limb, limb_poses
 from limbtorch.cameras import CameraRig
-from limbtorch.crops import to_float_images
+from limbtorch.detector import Detector
 from limbtorch.training import fit_limb_boxes
 
 __all__ = [
@@ -224,9 +224,9 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
     return fg.to(segments.dtype).reshape(b, rig.num_views, n, samples).mean((1, 3))  # (B, N)
 
 
-def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
-    """Every limb's log likelihood ratio at its own 3D positions, in one batched call (``Detector.score`` for all
-    of ``detector.limbs`` at once).
+def score_limbs(detector: Detector, frames: Tensor, positions: Tensor) -> Tensor:
+    """Every limb's log likelihood ratio at its own 3D positions (``Detector.score_limbs``), with a large negative
+    finite value (-1e6) instead of -inf where a position falls outside some view, so that messages stay finite.
 
     Args:
         detector: a fitted ``limbtorch.Detector``.
@@ -234,17 +234,9 @@ def score_limbs(detector: object, frames: Tensor, positions: Tensor) -> Tensor:
         positions: (B, L, N, 3) limb centres, world frame, metres, L = len(detector.limbs).
 
     Returns:
-        (B, L, N) log ratio; a large negative finite value (-1e6) where a position falls outside some view.
+        (B, L, N) log ratio, in the dtype of ``positions``.
     """
-    rig, cfg = detector.rig, detector.config  # type: ignore[attr-defined]
-    dims = {"L": len(cfg.limbs), "V": rig.num_views}
-    check_shape(frames, f"B V 3 {rig.max_image_size[0]} {rig.max_image_size[1]}", "frames", dims)
-    check_shape(positions, "B L N 3", "positions", dims)
-    if positions.numel() == 0:
-        return positions.new_zeros(positions.shape[:-1])
-    images = to_float_images(frames.to(rig.device), grey=cfg.grey)  # (B, V, C, H, W)
-    everywhere = torch.ones(positions.shape[:-1], dtype=torch.bool, device=rig.device)
-    ratio, _ = detector._score_points(images, positions.to(rig.dtype), everywhere)  # type: ignore[attr-defined]
+    ratio = detector.score_limbs(frames, positions)
     return torch.where(torch.isfinite(ratio), ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
 
 

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -20,15 +19,16 @@ from tqdm.auto import tqdm
 
 from limbtorch._check import check_non_negative, check_shape
 from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
-from limbtorch.capture import frame_indices
-from limbtorch.carving import RayTable, ray_table, sample_candidates
+from limbtorch.cameras import CameraRig
+from limbtorch.capture import Capture, frame_indices
+from limbtorch.carving import RayTable, pick_valid, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
-from limbtorch.detector import pick_valid
 from limbtorch.eigen import EigenModel
+from limbtorch.models import DetectorConfig, LimbModels
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["fit_detector", "fit_limb_boxes", "segment_distance"]
+__all__ = ["fit_limb_boxes", "fit_limb_models", "segment_distance"]
 
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
 
@@ -54,10 +54,14 @@ def segment_distance(points: Tensor, ends: Tensor) -> Tensor:
     return (points - (a + s.clamp(0, 1)[..., None] * ab)).norm(dim=-1)
 
 
-def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *, progress: bool = True) -> Any:
-    """Fit a ``Detector`` on ``frames`` of ``capture`` (all frames when None)."""
-    from limbtorch.detector import Detector, LimbModels
+def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: DetectorConfig, *,
+                    progress: bool = True) -> tuple[BackgroundModel | None, LimbModels]:
+    """Fit the silhouette model and every limb's models on ``frames`` of ``capture`` (all frames when None).
 
+    Returns:
+        the background model (None when the capture has no background frames) and the ``LimbModels`` of
+        ``config.limbs`` (what ``Detector(config, capture.rig, background, models)`` runs).
+    """
     if capture.joints is None:
         raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
     frames = list(range(len(capture))) if frames is None else frame_indices(frames, len(capture), "frames")
@@ -96,11 +100,10 @@ def fit_detector(capture: Any, frames: range | list[int] | None, config: Any, *,
         tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
-    models = LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables))
-    return Detector(config, rig, background, models)
+    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables))
 
 
-def _crop_extents(length: Tensor, config: Any) -> Tensor:
+def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
     """(L, 2) square crop extents: crop_scale x the median training length (at least twice the radius)."""
     median = torch.nanmedian(length, dim=0).values  # (L,)
     sides = [config.crop_scale * max(float(m), 2 * max(limb(n).radius_proximal_m, limb(n).radius_distal_m))
@@ -108,8 +111,9 @@ def _crop_extents(length: Tensor, config: Any) -> Tensor:
     return length.new_tensor(sides)[:, None].expand(-1, 2).float().contiguous()
 
 
-def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
-                      extents: Tensor, background: BackgroundModel | None, config: Any, gen: torch.Generator,
+def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
+                      extents: Tensor, background: BackgroundModel | None, config: DetectorConfig,
+                      gen: torch.Generator,
                       progress: bool) -> tuple[Tensor, Tensor]:
     """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none)."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
@@ -134,8 +138,9 @@ def _training_vectors(capture: Any, frames: list[int], centres: Tensor, ends: Te
     return torch.cat(limb_out), torch.cat(bg_out)
 
 
-def _background_points(raw: Tensor, rig: Any, boxes: Tensor, ends: Tensor, background: BackgroundModel | None,
-                       config: Any, gen: torch.Generator, rays: RayTable | None) -> tuple[Tensor, Tensor]:
+def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor, background: BackgroundModel | None,
+                       config: DetectorConfig, gen: torch.Generator, rays: RayTable | None
+                       ) -> tuple[Tensor, Tensor]:
     """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S)."""
     b, n_limbs = raw.shape[0], boxes.shape[0]
     if background is not None:

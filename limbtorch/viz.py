@@ -5,6 +5,7 @@ over proposals are fine here (the edge of the library, not the detection path).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -15,12 +16,14 @@ from torch import Tensor
 from limbtorch._check import check_count
 from limbtorch.body import limb
 from limbtorch.cameras import CameraRig
+from limbtorch.carving import Hull
 from limbtorch.eigen import EigenModel
 from limbtorch.proposals import Proposals
 
-__all__ = ["cylinder_outline", "draw_proposals", "draw_masks", "eigen_figure", "mosaic", "write_png"]
+__all__ = ["cylinder_outline", "draw_masks", "draw_proposals", "eigen_figure", "mosaic", "reproject_hull", "write_png"]
 
 _RING = 16  # points per end circle of a drawn cylinder
+_HULL_CHUNK_POINTS = 1 << 16  # voxel corners projected at a time by reproject_hull (bounds the memory)
 
 
 def cylinder_outline(centre: Tensor, axis: Tensor, length_m: float, radii_m: tuple[float, float]) -> Tensor:
@@ -153,3 +156,67 @@ def write_png(path: str | Path, image: np.ndarray) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
         raise ValueError(f"{path}: could not write the image")
     return path
+
+
+def reproject_hull(hull: Hull, rig: CameraRig) -> Tensor:
+    """Silhouettes of the hull in every view: each voxel drawn as the bounding rectangle of its projected cube.
+
+    Only surface voxels are drawn (occupied with an empty 26-neighbour, or at the grid border): from a camera
+    outside the grid they hide the interior. A voxel covers the pixels whose centres lie inside the bounding
+    rectangle of its 8 projected corners, and always the pixel of its centre; a corner that is not validly
+    projected (behind the camera, beyond the distortion's fold) leaves only the centre pixel.
+
+    Args:
+        hull: a ``Hull`` (B, X, Y, Z).
+        rig: the V cameras.
+
+    Returns:
+        (B, V, H, W) bool, (H, W) = ``rig.max_image_size``.
+    """
+    if not isinstance(hull, Hull):
+        raise TypeError(f"hull: expected a Hull, got {type(hull).__name__}")
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    occ = hull.occupied.to(rig.device)
+    n_views, (h, w) = rig.num_views, rig.max_image_size
+    x = torch.nn.functional.pad(occ.to(torch.float32)[:, None], (1, 1, 1, 1, 1, 1))  # (B, 1, X+2, Y+2, Z+2)
+    interior = -torch.nn.functional.max_pool3d(-x, 3, stride=1)[:, 0] > 0.5  # (B, X, Y, Z) all 27 occupied
+    surface = (occ & ~interior).nonzero()  # (M, 4) frame, i, j, k (ragged: a picture helper)
+    out = torch.zeros(occ.shape[0], n_views, h, w, dtype=torch.bool, device=rig.device)
+    if surface.shape[0] == 0:
+        return out
+    origin = hull.origin.to(device=rig.device, dtype=rig.dtype)
+    corner = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=rig.device,
+                          dtype=rig.dtype)  # (8, 3)
+    grid = torch.cat([corner, corner.new_full((1, 3), 0.5)])  # (9, 3): corners, then the centre
+    per = max(1, _HULL_CHUNK_POINTS // 9)
+    for s in range(0, surface.shape[0], per):  # memory chunks
+        vox = surface[s:s + per]
+        pts = origin + (vox[:, None, 1:].to(rig.dtype) + grid) * hull.voxel_m  # (m, 9, 3)
+        pixels, _, ok = rig.project(pts.reshape(-1, 3), within_image=False)  # (V, m*9, 2), (V, m*9)
+        u, v = (p.t().reshape(-1, 9, n_views) for p in pixels.unbind(-1))  # (m, 9, V) each
+        ok = ok.t().reshape(-1, 9, n_views)
+        good = ok[:, :8].all(1)  # (m, V) every corner projected
+        inf = torch.full_like(u[:, :8], math.inf)
+        lo_u = torch.where(good, torch.where(ok[:, :8], u[:, :8], inf).amin(1).ceil(), 1.0)  # (m, V) pixel cols
+        hi_u = torch.where(good, torch.where(ok[:, :8], u[:, :8], -inf).amax(1).floor(), 0.0)
+        lo_v = torch.where(good, torch.where(ok[:, :8], v[:, :8], inf).amin(1).ceil(), 1.0)
+        hi_v = torch.where(good, torch.where(ok[:, :8], v[:, :8], -inf).amax(1).floor(), 0.0)
+        size = rig.image_size.to(u.dtype)
+        lo_u, lo_v = lo_u.clamp(0, None), lo_v.clamp(0, None)
+        hi_u, hi_v = torch.minimum(hi_u, size[:, 1] - 1), torch.minimum(hi_v, size[:, 0] - 1)
+        base = (vox[:, 0, None] * n_views + torch.arange(n_views, device=rig.device)) * (h * w)  # (m, V)
+        span = int(max(float((hi_u - lo_u).amax()), float((hi_v - lo_v).amax()), 0.0)) + 1
+        steps = torch.arange(span, device=rig.device, dtype=u.dtype)
+        sub = max(1, _HULL_CHUNK_POINTS * 16 // (n_views * span * span))
+        for t in range(0, vox.shape[0], sub):  # memory chunks (voxels near a camera cover many pixels)
+            cols = lo_u[t:t + sub, :, None, None] + steps[None, :]  # (m', V, 1, k)
+            rows = lo_v[t:t + sub, :, None, None] + steps[:, None]  # (m', V, k, 1)
+            inside = (cols <= hi_u[t:t + sub, :, None, None]) & (rows <= hi_v[t:t + sub, :, None, None])
+            flat = base[t:t + sub, :, None, None] + rows.long() * w + cols.long()  # (m', V, k, k)
+            out.view(-1)[flat[inside]] = True
+        centre = torch.where(ok[:, 8], (v[:, 8] + 0.5).floor() * w + (u[:, 8] + 0.5).floor(), 0.0).long()
+        col, row = (u[:, 8] + 0.5).floor(), (v[:, 8] + 0.5).floor()  # (m, V) the centre's nearest pixel
+        inside_c = ok[:, 8] & (col >= 0) & (row >= 0) & (col < size[:, 1]) & (row < size[:, 0])
+        out.view(-1)[(base + centre)[inside_c]] = True
+    return out

@@ -1,4 +1,5 @@
-"""Shared fixtures: devices (cpu, plus cuda when available), dtypes, data paths, tolerance-aware assert_close."""
+"""Shared fixtures: devices (cpu, plus cuda when available), dtypes, data paths, tolerance-aware assert_close, and a
+small fitted detector (fitted once per session: the detector, scoring and model-file tests share it)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ from pathlib import Path
 
 import pytest
 import torch
+
+import limbtorch as lt
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -44,3 +47,20 @@ def assert_close(actual: torch.Tensor, expected: torch.Tensor, *, rtol: float | 
     elif rtol is None and atol is None:
         rtol, atol = 1e-4, 1e-4
     torch.testing.assert_close(actual, expected.to(actual), rtol=rtol, atol=atol)
+
+
+SMALL_FRAMES, SMALL_TRAIN = 36, 30  # the small capture's frames; the detector is fitted on the first SMALL_TRAIN
+
+
+@pytest.fixture(scope="session")
+def capture() -> lt.synthetic.SyntheticCapture:
+    """The built-in capture, small: 36 frames, 4 views of 96x128, 12 background frames."""
+    return lt.synthetic.make_capture(frames=SMALL_FRAMES, views=4, size=(96, 128), seed=0, background_frames=12)
+
+
+@pytest.fixture(scope="session")
+def detector(capture: lt.synthetic.SyntheticCapture) -> lt.Detector:
+    """A detector fitted on frames 0-29 of ``capture`` (small search and crops)."""
+    config = lt.DetectorConfig(n_rays=600, max_candidates=256, top_k=8, crop_size_px=(8, 8), background_per_frame=6)
+    return lt.Detector.fit(capture, range(SMALL_TRAIN), config, progress=False)
+

@@ -8,11 +8,13 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from limbtorch.cameras import CameraRig
 
-__all__ = ["carve_rays_loop", "em_pixel", "foreground_pixel", "pixel_lookup", "ray_box_faces", "visual_hull_loop"]
+__all__ = ["carve_rays_loop", "crop_one", "em_pixel", "foreground_pixel", "nearest_pose_loop", "pixel_lookup",
+           "ray_box_faces", "refine_loop", "score_candidates_loop", "segment_distance_one", "visual_hull_loop"]
 
 
 # ---------------------------------------------------------------------- silhouettes
@@ -192,3 +194,104 @@ def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float)
                     centre = box[0] + (torch.tensor([i, j, k], dtype=box.dtype) + 0.5) * voxel_m
                     out[f, i, j, k] = all(pixel_lookup(rig, masks[f, v], v, centre) for v in range(n_views))
     return out
+
+
+# ---------------------------------------------------------------------- scoring, refinement, pose, training
+def crop_one(image: Tensor, rig, view: int, point: Tensor, extent_m: tuple[float, float],
+             size_px: tuple[int, int]) -> tuple[Tensor, bool]:
+    """One view's crop (C, h, w) of one point, min-max normalised, and whether the point is inside that view."""
+    pixels, depth, valid = rig.project(point[None].to(rig.dtype))  # (V, 1, 2), (V, 1), (V, 1)
+    u, v = (float(c) for c in pixels[view, 0])
+    z = float(depth[view, 0])
+    h, w = size_px
+    height, width = image.shape[-2:]
+    fx, fy = float(rig.K[view, 0, 0]), float(rig.K[view, 1, 1])
+    grid = torch.empty(1, h, w, 2, dtype=image.dtype)
+    for i in range(h):
+        for j in range(w):
+            du = ((j + 0.5) / w - 0.5) * extent_m[1] * fx / max(z, 1e-6)
+            dv = ((i + 0.5) / h - 0.5) * extent_m[0] * fy / max(z, 1e-6)
+            grid[0, i, j, 0] = (u + du + 0.5) / width * 2 - 1
+            grid[0, i, j, 1] = (v + dv + 0.5) / height * 2 - 1
+    crop = F.grid_sample(image[None], grid, mode="bilinear", padding_mode="border", align_corners=False)[0]
+    lo, hi = float(crop.min()), float(crop.max())
+    crop = (crop - lo) / (hi - lo) if hi - lo > 1e-6 else torch.zeros_like(crop)
+    return crop, bool(valid[view, 0])
+
+
+def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor) -> Tensor:
+    """(B, L, N) log ratios of candidates, each cropped and scored alone (-inf where not valid).
+
+    Args:
+        det: a fitted ``Detector``.
+        images: (B, V, C, H, W) float images.
+        points: (B, L, N, 3) candidates; valid: (B, L, N).
+    """
+    b, n_limbs, n, _ = points.shape
+    out = torch.full((b, n_limbs, n), -math.inf, dtype=torch.float32)
+    for bi in range(b):
+        for li in range(n_limbs):
+            extent = tuple(float(e) for e in det.models.extents[li])
+            limb_model, bg_model = det.models.appearance[li], det.models.background[li]
+            for ni in range(n):
+                if not bool(valid[bi, li, ni]):
+                    continue
+                crops, inside = [], True
+                for vi in range(det.rig.num_views):
+                    crop, ok = crop_one(images[bi, vi], det.rig, vi, points[bi, li, ni], extent,
+                                        det.config.crop_size_px)
+                    crops.append(crop.flatten())
+                    inside = inside and ok
+                if inside:
+                    x = torch.cat(crops)
+                    out[bi, li, ni] = float(limb_model.log_likelihood(x) - bg_model.log_likelihood(x))
+    return out
+
+
+def refine_loop(score, points: Tensor, scores: Tensor, step_m: float, count: int) -> tuple[Tensor, Tensor]:
+    """The refinement with loops: the 27 offsets of a 3x3x3 grid step_m / 3 apart around each of the first
+    ``count`` finite-scored points of every frame and limb, laid out point by point (offsets in x, y, z order),
+    scored in one call, the best of each kept (the first on ties); then all sorted by score.
+
+    Args:
+        score: points (B, L, N, 3) -> (B, L, N) scores (``score_points`` with its settings).
+        points: (B, L, K, 3); scores: (B, L, K).
+    """
+    b, n_limbs, k, _ = points.shape
+    r = min(count, k)
+    offsets = [(x, y, z) for x in (-1.0, 0.0, 1.0) for y in (-1.0, 0.0, 1.0) for z in (-1.0, 0.0, 1.0)]
+    grid = points.new_zeros(b, n_limbs, r * 27, 3)
+    for bi in range(b):
+        for li in range(n_limbs):
+            for ri in range(r):
+                for oi, off in enumerate(offsets):
+                    grid[bi, li, ri * 27 + oi] = points[bi, li, ri] + torch.tensor(off, dtype=points.dtype) * step_m / 3
+    grid_scores = score(grid)  # (B, L, R*27)
+    points, scores = points.clone(), scores.clone()
+    for bi in range(b):
+        for li in range(n_limbs):
+            for ri in range(r):
+                if not math.isfinite(float(scores[bi, li, ri])):
+                    continue
+                trial = [float(s) for s in grid_scores[bi, li, ri * 27:(ri + 1) * 27]]
+                best = max(range(27), key=lambda o: (trial[o], -o))  # the first of the largest
+                points[bi, li, ri], scores[bi, li, ri] = grid[bi, li, ri * 27 + best], trial[best]
+    order = scores.argsort(dim=-1, descending=True, stable=True)
+    return torch.gather(points, 2, order[..., None].expand(-1, -1, -1, 3)), torch.gather(scores, 2, order)
+
+
+def nearest_pose_loop(query: list[float], examples: Tensor) -> int:
+    """Index of the example row nearest to ``query`` (Euclidean), the first on ties, by a loop over rows."""
+    best, index = math.inf, -1
+    for m, row in enumerate(examples.tolist()):
+        d = math.sqrt(sum((a - b) ** 2 for a, b in zip(query, row, strict=True)))
+        if d < best:
+            best, index = d, m
+    return index
+
+
+def segment_distance_one(point: Tensor, ends: Tensor) -> float:
+    """Distance of one point (3,) to the segment ``ends`` (2, 3): the nearest of 20,001 points evenly along it
+    (within |segment| / 40,000 of the true distance)."""
+    t = torch.linspace(0, 1, 20001, dtype=point.dtype)[:, None]
+    return float((point - (ends[0] + t * (ends[1] - ends[0]))).norm(dim=-1).min())

@@ -518,7 +518,8 @@ def test_select() -> None:
     assert sub.names == ("c2", "c0") and sub.num_views == 2 and len(sub) == 2
     points = ball_points(30)
     full, sub_px = rig.project(points)[0], sub.project(points)[0]
-    assert torch.equal(sub_px, full[[2, 0]])
+    # Equal up to rounding: the (V, 3, 3) x points einsum blocks differently for 2 and 4 views (1e-16 m apart).
+    assert_close(sub_px, full[[2, 0]], atol=1e-9, rtol=0)
     assert torch.equal(rig.select(torch.tensor([3])).K, rig.K[3:])
 
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+import limbtorch.capture as capture_module
 from limbtorch.capture import Capture
-from limbtorch.io import joints as joints_io
 from limbtorch.io import write_calibration
 from limbtorch.io.frames import ImageFolderFrames, VideoFrames, open_frames
 from limbtorch.io.joints import read_joints, write_joints
@@ -91,7 +91,7 @@ def test_save_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None
     def fail(*args: object, **kwargs: object) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr(joints_io, "write_joints", fail)  # fails after frames and background are written
+    monkeypatch.setattr(capture_module, "write_joints", fail)  # fails after frames and background are written
     with pytest.raises(OSError, match="disk full"):
         cap.save(tmp_path / "c")
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary folder is left

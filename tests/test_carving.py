@@ -14,12 +14,14 @@ from limbtorch.cameras import CameraRig, look_at
 from limbtorch.carving import (
     Candidates,
     Hull,
+    pick_compact,
+    pick_valid,
     ray_box_intersect,
     ray_table,
-    reproject_hull,
     sample_candidates,
     visual_hull,
 )
+from limbtorch.viz import reproject_hull
 from tests import reference
 from tests.conftest import assert_close
 
@@ -184,7 +186,7 @@ def test_ray_box_fuzz(o, d, lo, ext, zero) -> None:
 
 def test_ray_box_nan_direction_never_hits_inside_the_sampler() -> None:
     # The sampler's rays of invalid table pixels may be NaN: not hit. Callers get a ValueError.
-    from limbtorch.carving import _ray_box
+    from limbtorch.carving.box import _ray_box
 
     box = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
     origin, nan = torch.full((3,), 0.5, dtype=torch.float64), torch.tensor([math.nan, 1.0, 0.0], dtype=torch.float64)
@@ -229,20 +231,21 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
 def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
     # Rays are walked in chunks sorted by segment length; neither the chunk size nor the order changes the
     # candidates, and the detector's compact search holds exactly the padded layout's valid points.
-    import limbtorch._ray_walk as ray_walk
-    import limbtorch.carving as carving
+    import limbtorch.carving._walk as ray_walk
 
     masks, rig, boxes = make_scene(frames=2)
     a = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
     monkeypatch.setattr(ray_walk, "_CHUNK_RAY_POINTS", 37)
     b = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
     assert torch.equal(a.valid, b.valid) and torch.equal(a.points, b.points) and a.valid.any()
-    group, points = carving._search_compact(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1))
-    counts = torch.bincount(group, minlength=a.valid.shape[0] * a.valid.shape[1])
-    assert torch.equal(counts, a.valid.flatten(0, 1).sum(-1))  # per frame and limb
-    for g in range(counts.numel()):  # the same points (unique rows come sorted)
+    everything = a.valid.shape[-1]  # a subset as large as the padded layout keeps every valid point
+    c = sample_candidates(masks, rig, boxes, 60, 0.05, torch.Generator().manual_seed(1), max_candidates=everything)
+    assert torch.equal(c.valid.sum(-1), a.valid.sum(-1))  # per frame and limb
+    assert torch.equal(c.valid, torch.arange(everything) < c.valid.sum(-1, keepdim=True))  # valid ones first
+    for g in range(c.valid[..., 0].numel()):  # the same points (unique rows come sorted)
+        got = c.points.flatten(0, 1)[g][c.valid.flatten(0, 1)[g]]
         want = a.points.flatten(0, 1)[g][a.valid.flatten(0, 1)[g]]
-        assert torch.equal(torch.unique(points[group == g], dim=0), torch.unique(want, dim=0))
+        assert torch.equal(torch.unique(got, dim=0), torch.unique(want, dim=0))
 
 
 def test_sample_candidates_table_equals_direct_rays() -> None:
@@ -259,8 +262,8 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     # other view's silhouette box (in undistorted coordinates, widened by a pixel margin); the exact tests then
     # give the same candidates as without the clipping, for mild and strong barrel distortion (both fold), an
     # empty view and several frames.
-    import limbtorch._lens as lens
-    import limbtorch.carving as carving
+    import limbtorch.carving._cull as cull
+    import limbtorch.carving.rays as rays
 
     rig = make_rig(4, (60, 80), k1=k1)
     assert rig.valid_radius.isfinite().all()
@@ -271,12 +274,12 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     boxes = torch.tensor([[[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]], [[-0.3, -0.3, 0.6], [0.3, 0.3, 1.4]]],
                          dtype=torch.float64)
     table = ray_table(rig)
-    _, _, _, fg, counts = carving._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
+    _, _, _, fg, counts = rays._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
                                                torch.zeros(3, 1, 1, dtype=torch.float64))
-    assert lens._silhouette_boxes(masks, rig, table, fg, counts) is not None  # the clipping is on here
+    assert cull._silhouette_boxes(masks, rig, table, fg, counts) is not None  # the clipping is on here
     clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
-    monkeypatch.setattr(lens, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
-    assert lens._silhouette_boxes(masks, rig, table, fg, counts) is None
+    monkeypatch.setattr(cull, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
+    assert cull._silhouette_boxes(masks, rig, table, fg, counts) is None
     plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
     assert torch.equal(clipped.valid, plain.valid) and torch.equal(clipped.points, plain.points)
     assert clipped.valid[:2].any() and not clipped.valid[2].any()
@@ -284,11 +287,11 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
 
 def _clipped_and_plain(monkeypatch: pytest.MonkeyPatch, masks: torch.Tensor, rig: CameraRig, box: torch.Tensor,
                        n_rays: int, step: float) -> tuple[Candidates, Candidates]:
-    import limbtorch._lens as lens
+    import limbtorch.carving._cull as cull
 
     table = ray_table(rig)
     clipped = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
-    monkeypatch.setattr(lens, "_CULL_AREA", 0.0)
+    monkeypatch.setattr(cull, "_CULL_AREA", 0.0)
     plain = sample_candidates(masks, rig, box, n_rays, step, torch.Generator().manual_seed(0), rays=table)
     return clipped, plain
 
@@ -334,20 +337,21 @@ def test_clipping_with_a_lens_that_is_not_one_to_one_keeps_every_candidate(monke
 def test_no_clipping_by_a_lens_valid_at_every_radius() -> None:
     # Found in review: a lens that does not fold by r = 20 (valid radius inf) can still bring points from farther
     # out back into the image (here k3 = -1e-9 folds at r ~ 23), so such views get no silhouette box.
-    import limbtorch._lens as lens
+    from limbtorch.lens import pixel_margin, ring_bounds
 
     rig = make_rig(2, (60, 80), k1=0.0)
     odd = CameraRig(rig.K, torch.tensor([[0.0, 0.0, 0.0, 0.0, -1e-9], [-0.2, 0.0, 0.0, 0.0, 0.0]],
                                         dtype=torch.float64), rig.R, rig.t, rig.image_size)
     assert not odd.valid_radius[0].isfinite() and odd.valid_radius[1].isfinite()
-    margin = lens._pixel_margin(odd, torch.full((1, 2), 0.2, dtype=torch.float64))
+    rings = ring_bounds(odd.dist, odd.valid_radius, odd.distortion_bounds()[1])
+    margin = pixel_margin(odd.K, rings, torch.full((1, 2), 0.2, dtype=torch.float64))
     assert margin[0, 0] == math.inf and margin[0, 1] < 0.1
 
 
 def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     # Brute force: points on a fine grid of t that lie in front of and inside every other view's box lie in
     # [lo, hi].
-    import limbtorch._lens as lens
+    import limbtorch.carving._cull as cull
 
     rig = make_rig(3, (60, 80))
     g = torch.Generator().manual_seed(7)
@@ -357,7 +361,7 @@ def test_box_interval_holds_every_point_inside_the_boxes() -> None:
     lo_xy = -0.3 + 0.3 * torch.rand(1, 3, 2, generator=g, dtype=torch.float64)
     boxes_2d = torch.stack([lo_xy[..., 0], lo_xy[..., 0] + 0.2, lo_xy[..., 1], lo_xy[..., 1] + 0.2], -1)
     boxes_2d[0, 2] = math.nan  # left out
-    lo, hi = lens._box_interval(rig, own, dirs, boxes_2d)
+    lo, hi = cull._box_interval(rig, own, dirs, boxes_2d)
     t = torch.linspace(0, 8, 4001, dtype=torch.float64)
     pts = rig.centers[own[0]][:, None] + t[:, None] * dirs[0][:, None]  # (R, T, 3)
     cam = torch.einsum("vab,rtb->vrta", rig.R, pts) + rig.t[:, None, None]  # (V, R, T, 3)
@@ -377,7 +381,7 @@ def test_box_interval_side_through_the_source_centre_parallel_to_the_ray() -> No
     # Camera 1 at the origin, camera 0 at (0, 0, 1) in front of it; view 1's box has x_lo = 0, the line through
     # camera 0's centre (alpha = 0). Rays with x = +-0 run along that side (beta = +-0): every point of them lies
     # on the side, inside the box, so nothing may be cut.
-    import limbtorch._lens as lens
+    import limbtorch.carving._cull as cull
 
     K = torch.tensor([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
     R = torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
@@ -386,14 +390,14 @@ def test_box_interval_side_through_the_source_centre_parallel_to_the_ray() -> No
     dirs = torch.tensor([[[0.0, 0.1, 1.0], [-0.0, 0.1, 1.0], [0.0, -0.0, 1.0], [-0.0, 0.0, 1.0]]],
                         dtype=torch.float64)
     boxes_2d = torch.tensor([[[math.nan] * 4, [0.0, 0.5, -0.5, 0.5]]], dtype=torch.float64)
-    lo, hi = lens._box_interval(rig, torch.zeros(1, 4, dtype=torch.long), dirs, boxes_2d)
+    lo, hi = cull._box_interval(rig, torch.zeros(1, 4, dtype=torch.long), dirs, boxes_2d)
     assert (lo <= 0).all() and (hi == math.inf).all(), (lo, hi)
-    lo, hi = lens._box_interval(rig, torch.zeros(1, 1, dtype=torch.long), dirs[:, :1] * math.nan, boxes_2d)
+    lo, hi = cull._box_interval(rig, torch.zeros(1, 1, dtype=torch.long), dirs[:, :1] * math.nan, boxes_2d)
     assert lo.item() == -math.inf and hi.item() == math.inf  # a NaN direction bounds nothing, no NaN out
 
 
 def test_segment_minima_loop_and_scatter_agree() -> None:
-    import limbtorch._lens as lens
+    import limbtorch.carving._cull as cull
 
     g = torch.Generator().manual_seed(3)
     counts = torch.tensor([5, 0, 1, 12, 0, 7])
@@ -402,12 +406,12 @@ def test_segment_minima_loop_and_scatter_agree() -> None:
     want = torch.stack([part.amin(1) if part.shape[1] else torch.full((4,), math.inf, dtype=torch.float64)
                         for part in values.split(counts.tolist(), 1)])
     for scatter in (False, True):
-        torch.testing.assert_close(lens._segment_minima(values, counts, scatter=scatter), want, equal_nan=True,
+        torch.testing.assert_close(cull._segment_minima(values, counts, scatter=scatter), want, equal_nan=True,
                                    atol=0, rtol=0)
 
 
 def test_true_indices_equal_nonzero() -> None:
-    from limbtorch.carving import _true_indices
+    from limbtorch.carving.rays import _true_indices
 
     g = torch.Generator().manual_seed(5)
     for n, p in ((0, 0.5), (5, 0.5), (64, 0.0), (1000, 0.02), (1003, 0.5), (4096, 1.0)):
@@ -417,7 +421,7 @@ def test_true_indices_equal_nonzero() -> None:
 
 
 def test_groups_cover_every_ray_with_steps_once_longest_first() -> None:
-    import limbtorch._ray_walk as walk
+    import limbtorch.carving._walk as walk
 
     g = torch.Generator().manual_seed(8)
     count = torch.cat([torch.randint(0, 60, (3000,), generator=g), torch.zeros(500, dtype=torch.long)])
@@ -693,3 +697,28 @@ def test_sampler_argument_errors_found_in_review() -> None:
         sample_candidates(masks, rig, boxes, 10, 1e-9, 0)
     with pytest.raises(ValueError, match="voxel_m"):
         visual_hull(masks, rig, boxes[0], 1e-5)
+
+
+def test_pick_valid_keeps_valid_first():
+    g = torch.Generator().manual_seed(0)
+    points = torch.arange(30, dtype=torch.float64).reshape(1, 1, 10, 3)
+    valid = torch.tensor([[[False, True, False, True, True, False, False, False, False, True]]])
+    p, v = pick_valid(points, valid, 6, g)
+    assert v.tolist() == [[[True] * 4 + [False] * 2]]
+    assert sorted(p[0, 0, :4, 0].tolist()) == [3.0, 9.0, 12.0, 27.0]
+
+
+def test_pick_compact_takes_a_uniform_subset_per_group():
+    g = torch.Generator().manual_seed(0)
+    group = torch.tensor([2, 0, 2, 2, 0, 2, 2])  # group 1 has none, group 2 more than k
+    points = torch.arange(21, dtype=torch.float64).reshape(7, 3)
+    p, v = pick_compact(group, points, 3, 4, g, shape=(1, 3))
+    assert p.shape == (1, 3, 4, 3) and v.tolist() == [[[True, True, False, False], [False] * 4, [True] * 4]]
+    assert sorted(p[0, 0, :2, 0].tolist()) == [3.0, 12.0] and (p[0, 1] == 0).all()
+    assert set(p[0, 2, :, 0].tolist()) <= {0.0, 6.0, 9.0, 15.0, 18.0}
+    # Uniform: over many draws each of the five points of group 2 is kept 4/5 of the time.
+    kept = torch.zeros(7)
+    for _ in range(2000):
+        p, _ = pick_compact(group, points, 3, 4, g)
+        kept += torch.isin(points[:, 0], p[2, :, 0]).double()
+    assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()

@@ -2,30 +2,20 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import pytest
 import torch
-from safetensors.torch import load_file, save_file
 
 import limbtorch as lt
 import limbtorch.carving
 import limbtorch.crops
-from limbtorch.detector import pick_compact, pick_valid
-
-_FRAMES, _TRAIN = 36, 30
-
-
-@pytest.fixture(scope="module")
-def capture():
-    return lt.synthetic.make_capture(frames=_FRAMES, views=4, size=(96, 128), seed=0, background_frames=12)
-
-
-@pytest.fixture(scope="module")
-def detector(capture):
-    config = lt.DetectorConfig(n_rays=600, max_candidates=256, top_k=8, crop_size_px=(8, 8), background_per_frame=6)
-    return lt.Detector.fit(capture, range(_TRAIN), config, progress=False)
+import limbtorch.pose
+from limbtorch.carving import ray_table, sample_candidates
+from limbtorch.pose import lookup_poses
+from limbtorch.scoring import refine_points, score_points, select_top
+from tests.conftest import SMALL_FRAMES as _FRAMES
+from tests.conftest import SMALL_TRAIN as _TRAIN
 
 
 def test_propose_shapes_order_and_determinism(capture, detector):
@@ -79,42 +69,6 @@ def test_score_matches_proposals(capture, detector):
         detector.score(frames, "tail", props.position[:, 0])
 
 
-def test_save_load_identical_and_refusals(capture, detector, tmp_path):
-    path = tmp_path / "model.safetensors"
-    detector.save(path)
-    loaded = lt.Detector.load(path)
-    frames = capture.frames([_TRAIN + 1])
-    a, b = detector.propose(frames), loaded.propose(frames)
-    for field in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"):
-        assert torch.equal(getattr(a, field), getattr(b, field)), field
-    # Newer format version
-    tensors = load_file(str(path))
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata())
-    newer = tmp_path / "newer.safetensors"
-    save_file(tensors, str(newer), metadata={**meta, "format_version": "99"})
-    with pytest.raises(ValueError, match="newer.safetensors.*newer"):
-        lt.Detector.load(newer)
-    # Truncated
-    cut = tmp_path / "cut.safetensors"
-    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(ValueError, match="cut.safetensors"):
-        lt.Detector.load(cut)
-    # Foreign safetensors file
-    foreign = tmp_path / "foreign.safetensors"
-    save_file({"w": torch.zeros(3)}, str(foreign), metadata={"format": "pt"})
-    with pytest.raises(ValueError, match="foreign.safetensors.*not a limbtorch"):
-        lt.Detector.load(foreign)
-    # Missing tensor
-    partial = tmp_path / "partial.safetensors"
-    save_file({k: v for k, v in tensors.items() if not k.startswith("pose.head")}, str(partial), metadata=meta)
-    with pytest.raises(ValueError, match="partial.safetensors"):
-        lt.Detector.load(partial)
-    assert json.loads(meta["limbs"]) == list(detector.limbs)
-
-
 def test_without_background_needs_masks(capture, detector):
     bare = lt.Capture.from_tensors(capture.rig, capture.frames(list(range(12))),
                                    joints=capture.joints[:12], joint_names=capture.joint_names)
@@ -150,61 +104,29 @@ def test_bad_inputs(capture, detector):
         detector.with_background("not a model")
 
 
-def test_pick_valid_keeps_valid_first():
-    g = torch.Generator().manual_seed(0)
-    points = torch.arange(30, dtype=torch.float64).reshape(1, 1, 10, 3)
-    valid = torch.tensor([[[False, True, False, True, True, False, False, False, False, True]]])
-    p, v = pick_valid(points, valid, 6, g)
-    assert v.tolist() == [[[True] * 4 + [False] * 2]]
-    assert sorted(p[0, 0, :4, 0].tolist()) == [3.0, 9.0, 12.0, 27.0]
-
-
-def test_pick_compact_takes_a_uniform_subset_per_group():
-    g = torch.Generator().manual_seed(0)
-    group = torch.tensor([2, 0, 2, 2, 0, 2, 2])  # group 1 has none, group 2 more than k
-    points = torch.arange(21, dtype=torch.float64).reshape(7, 3)
-    p, v = pick_compact(group, points, 3, 4, g, shape=(1, 3))
-    assert p.shape == (1, 3, 4, 3) and v.tolist() == [[[True, True, False, False], [False] * 4, [True] * 4]]
-    assert sorted(p[0, 0, :2, 0].tolist()) == [3.0, 12.0] and (p[0, 1] == 0).all()
-    assert set(p[0, 2, :, 0].tolist()) <= {0.0, 6.0, 9.0, 15.0, 18.0}
-    # Uniform: over many draws each of the five points of group 2 is kept 4/5 of the time.
-    kept = torch.zeros(7)
-    for _ in range(2000):
-        p, _ = pick_compact(group, points, 3, 4, g)
-        kept += torch.isin(points[:, 0], p[2, :, 0]).double()
-    assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()
-
-
-def test_candidates_are_the_searchs_valid_points(capture, detector):
-    # With room for all of them, the detector's candidates per frame and limb are exactly the valid points of
-    # sample_candidates with the same draws (two frames: groups must not mix frames or limbs).
-    det = detector.with_config(n_rays=40, max_candidates=40 * 200)
+def test_propose_is_the_public_stages_composed(capture, detector):
+    # Detector.propose is the pipeline of public stage functions: composed by hand they give the same proposals.
+    frames = capture.frames([_TRAIN, _TRAIN + 3])
     masks = capture.true_masks([_TRAIN, _TRAIN + 3])
-    points, valid = det._candidates(masks, torch.Generator().manual_seed(4))
-    cand = lt.carving.sample_candidates(masks, det.rig, det.models.boxes, 40, det.config.step_m,
-                                        torch.Generator().manual_seed(4), rays=det._ray_table())
-    assert cand.valid.sum(-1).max() <= points.shape[2] and valid.sum() == cand.valid.sum() > 0
-    for b in range(2):
-        for limb in range(len(det.limbs)):
-            got = torch.unique(points[b, limb][valid[b, limb]], dim=0)
-            torch.testing.assert_close(got, torch.unique(cand.points[b, limb][cand.valid[b, limb]], dim=0),
-                                       rtol=0, atol=0)
-
-
-def test_batched_scores_equal_candidate_loop(capture, detector):
-    from tests.reference_detector import score_candidates_loop
-
-    frames = capture.frames([_TRAIN])
-    images = lt.crops.to_float_images(frames)
-    g = torch.Generator().manual_seed(0)
-    masks = capture.true_masks([_TRAIN])
-    cand = lt.carving.sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
-    points, valid = pick_valid(cand.points, cand.valid, 5, g)
-    batched, _ = detector._score_points(images, points, valid)
-    looped = score_candidates_loop(detector, images, points, valid)
-    assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
-    ok = torch.isfinite(looped)
-    torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
+    cfg, models = detector.config, detector.models
+    gen = torch.Generator().manual_seed(cfg.seed)
+    images = lt.crops.to_float_images(frames, grey=cfg.grey)
+    cand = sample_candidates(masks, detector.rig, models.boxes, cfg.n_rays, cfg.step_m, gen,
+                             rays=ray_table(detector.rig), max_candidates=cfg.max_candidates)
+    crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points)
+    scores, views = score_points(images, detector.rig, models, cand.points, cand.valid, return_views=True, **crops)
+    points, scores, views = select_top(cand.points, scores, views, cfg.top_k)
+    points, scores, views = refine_points(images, detector.rig, models, points, scores, views, step_m=cfg.step_m,
+                                          count=cfg.refine_top, **crops)
+    vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
+    m = lookup_poses(models.bank.coefficients(vectors), models.pose_bank)  # (B, L, K)
+    for limb in range(len(detector.limbs)):  # each limb's own table, one limb at a time
+        want = lt.pose.nearest_pose(models.appearance[limb].coefficients(vectors[:, limb]), models.poses[limb])
+        assert torch.equal(m[:, limb], want)
+    props = detector.propose(frames, masks=masks)
+    assert torch.equal(props.position, points) and torch.equal(props.log_ratio, scores) and props.valid.any()
+    table = models.poses[0]
+    assert torch.equal(props.axis[:, 0], table.axis[m[:, 0]].to(points))
 
 
 def test_review_findings_config_and_run_time_changes(capture, detector):
@@ -246,18 +168,7 @@ def test_review_findings_empty_batches_float_frames_and_seeds(capture, detector)
         detector.propose(frames, generator="7")
 
 
-def test_review_findings_inconsistent_model_files_and_nan_frames(capture, detector, tmp_path):
-    path = tmp_path / "nested" / "m.safetensors"
-    detector.save(path)  # the folder is made, as Capture.save and propose do
-    tensors, meta = load_file(path), None
-    from safetensors import safe_open
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata()
-    for change in ({"limbs.boxes": tensors["limbs.boxes"][:3]},
-                   {"limbs.boxes": tensors["limbs.boxes"].clone().fill_(math.nan)}):
-        save_file({**tensors, **change}, str(tmp_path / "bad.safetensors"), metadata=meta)
-        with pytest.raises(ValueError, match="bad.safetensors"):  # had loaded, then proposed for 4 of 7 limbs
-            lt.Detector.load(tmp_path / "bad.safetensors")
+def test_nan_and_0_255_float_frames_are_refused(capture, detector):
     frames = capture.frames([_TRAIN]).float() / 255
     frames[0, 0, 0, 0, 0] = math.nan
     with pytest.raises(ValueError, match="frames"):
@@ -266,33 +177,19 @@ def test_review_findings_inconsistent_model_files_and_nan_frames(capture, detect
         detector.propose(capture.frames([_TRAIN]).float())  # 0-255 floats
 
 
-def test_fit_limb_boxes_refuses_unseen_limbs_and_bad_margins():
-    from limbtorch.training import fit_limb_boxes
+def test_score_limbs_scores_every_limb_at_once(capture, detector):
+    frames = capture.frames([_TRAIN, _TRAIN + 1])
+    centre = lt.body.limb_poses(capture.joints[[_TRAIN, _TRAIN + 1]].double(), detector.limbs).centre  # (B, L, 3)
+    pos = centre[:, :, None] + torch.linspace(-0.05, 0.05, 5, dtype=torch.float64)[:, None]  # (B, L, 5, 3)
+    pos[1, 2, 4] = torch.tensor([40.0, 0.0, 1.0], dtype=torch.float64)  # outside every view
+    got = detector.score_limbs(frames, pos)  # (B, L, 5)
+    assert got.shape == (2, len(detector.limbs), 5) and got.dtype == torch.float32
+    assert got[1, 2, 4] == -math.inf and torch.isfinite(got).sum() == got.numel() - 1
+    for i, name in enumerate(detector.limbs):  # the one-limb form (per-model log likelihoods) agrees
+        torch.testing.assert_close(got[:, i], detector.score(frames, name, pos[:, i]), rtol=1e-4, atol=1e-2)
+    assert detector.score_limbs(frames, pos[:, :, :0]).shape == (2, len(detector.limbs), 0)
+    with pytest.raises(ValueError, match="positions"):
+        detector.score_limbs(frames, pos[:, :3])
+    with pytest.raises(TypeError, match="positions"):
+        detector.score_limbs(frames, pos.numpy())
 
-    centres = torch.zeros(4, 2, 3)
-    centres[:, 1] = math.nan
-    with pytest.raises(ValueError, match=r"limbs \[1\]"):  # had given an inf box
-        fit_limb_boxes(centres, 0.1)
-    with pytest.raises(ValueError, match="margin_m"):
-        fit_limb_boxes(torch.zeros(2, 2, 3), math.nan)
-    with pytest.raises(ValueError, match="centres"):
-        fit_limb_boxes(torch.zeros(3, 2), 0.1)
-
-
-def test_load_checks_device_and_version(detector, tmp_path):
-    from safetensors import safe_open
-
-    path = tmp_path / "m.safetensors"
-    detector.save(path)
-    for device in ("banana", 3.5):
-        with pytest.raises(ValueError, match="device"):
-            lt.Detector.load(path, device=device)
-    if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="device"):  # had been a bare AssertionError from torch
-            lt.Detector.load(path, device="cuda")
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata()
-    for version in ("0", "-5"):
-        save_file(load_file(path), str(tmp_path / "v.safetensors"), metadata={**meta, "format_version": version})
-        with pytest.raises(ValueError, match="format_version"):  # had loaded
-            lt.Detector.load(tmp_path / "v.safetensors")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
-from limbtorch.pose import PoseTable, nearest_pose
+from limbtorch.pose import PoseBank, PoseTable, lookup_poses, nearest_pose
+from tests import reference
 
 
 def _table(m: int = 50, j: int = 6, seed: int = 0) -> PoseTable:
@@ -68,3 +71,37 @@ def test_review_findings_nan_rows_and_queries():
     table = PoseTable(c, *args)
     query = torch.tensor([[0.0, 1.0, 2.1], [math.nan, 0.0, 0.0]])
     assert nearest_pose(query, table).tolist() == [0, -1]  # a NaN query had matched example 0
+
+
+def _limb_table(m: int, j: int, g: torch.Generator) -> PoseTable:
+    axis = torch.nn.functional.normalize(torch.randn(m, 3, generator=g), dim=-1)
+    return PoseTable(torch.randn(m, j, generator=g), axis, torch.eye(3).expand(m, 3, 3).clone(), torch.zeros(m, 3),
+                     torch.arange(m) * 10)
+
+
+def test_lookup_poses_matches_a_loop_per_limb():
+    # Tables of different sizes (M) and widths (J): the bank pads both; each limb's queries find the nearest of
+    # its own examples, as a loop over rows does.
+    g = torch.Generator().manual_seed(4)
+    tables = [_limb_table(5, 3, g), _limb_table(9, 2, g), _limb_table(1, 4, g)]
+    bank = PoseBank.stack(tables)
+    assert bank.coefficients.shape == (3, 9, 4) and bank.count.tolist() == [5, 9, 1]
+    query = torch.randn(2, 3, 6, 4, generator=g)  # (B, L, K, J)
+    for limb, table in enumerate(tables):
+        query[:, limb, :, table.coefficients.shape[1]:] = 0  # columns past the limb's own J are zero
+    query[1, 0, 2, 0] = math.nan
+    got = lookup_poses(query, bank)  # (B, L, K)
+    for b in range(2):
+        for limb, table in enumerate(tables):
+            j = table.coefficients.shape[1]
+            for k in range(6):
+                q = query[b, limb, k, :j]
+                want = reference.nearest_pose_loop(q.tolist(), table.coefficients) if q.isfinite().all() else -1
+                assert int(got[b, limb, k]) == want
+                if want >= 0:
+                    assert int(bank.frame[limb, want]) == int(table.frame[want])
+    with pytest.raises(ValueError, match="coefficients"):
+        lookup_poses(query[..., :3], bank)
+    with pytest.raises(ValueError, match="tables"):
+        PoseBank.stack([])
+

@@ -18,10 +18,11 @@ import pytest
 import torch
 
 from limbtorch.capture import Capture
-from limbtorch.carving import reproject_hull, visual_hull
+from limbtorch.carving import visual_hull
 from limbtorch.io import read_calibration
 from limbtorch.io.calibration import read_middlebury_par
 from limbtorch.silhouette import BackgroundModel, clean_masks
+from limbtorch.viz import reproject_hull
 from tests.conftest import data_path
 
 # Silhouettes: shadows off the floor (MOG2's test), a low foreground prior against compression noise, opening

@@ -175,8 +175,10 @@ def test_score_limbs_matches_detector_score(small_detector):
     torch.testing.assert_close(got[finite].double(), want[finite].double(), rtol=1e-4, atol=1e-2)
     with pytest.raises(ValueError, match="positions"):
         tracking.score_limbs(det, frames, pos[:, :3])
-    with pytest.raises(ValueError, match="frames"):
+    with pytest.raises(ValueError, match="positions"):  # one (V, 3, H, W) frame is B = 1, the positions B = 2
         tracking.score_limbs(det, frames[0], pos)
+    with pytest.raises(ValueError, match="frames"):
+        tracking.score_limbs(det, frames[:, :2], pos)
     with pytest.raises(TypeError, match="positions"):
         tracking.score_limbs(det, frames, pos.numpy())
 

@@ -18,14 +18,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["VideoFrames", "ImageFolderFrames", "open_frames", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES"]
+__all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "ImageFolderFrames", "VideoFrames", "natural_key", "open_frames"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 _SEEK_AHEAD = 8  # a forward jump up to this many frames is read through (grab) instead of seeking
 
 
-def _natural_key(path: Path) -> list[int | str]:
+def natural_key(path: Path) -> list[int | str]:
+    """Sort key of a file name with its digit runs as numbers (frame_2 before frame_10)."""
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", path.name)]
 
 
@@ -282,7 +283,7 @@ class ImageFolderFrames(_PaddedSource):
         for folder in self.paths:
             if not folder.is_dir():
                 raise FileNotFoundError(f"{folder}: image folder not found")
-            files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+            files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
             if not files:
                 raise ValueError(f"{folder}: no {'/'.join(IMAGE_SUFFIXES)} images in the folder")
             first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
@@ -323,7 +324,7 @@ def _match_by_name(files: list[list[Path]], folders: list[Path]) -> list[list[Pa
     lacking = []
     union = set().union(*stems)
     for folder, s in zip(folders, stems, strict=True):
-        missing = sorted(union - set(s), key=lambda n: _natural_key(Path(n)))
+        missing = sorted(union - set(s), key=lambda n: natural_key(Path(n)))
         if missing:
             lacking.append(f"{folder.name} lacks {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
     warnings.warn(f"image folders hold different frames: using the {len(common)} that every folder has, matched by "

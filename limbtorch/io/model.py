@@ -8,16 +8,21 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
+from limbtorch._version import __version__
+from limbtorch.cameras import CameraRig
+from limbtorch.eigen import EigenModel
 from limbtorch.io._atomic import atomic_file
+from limbtorch.models import DetectorConfig, LimbModels
+from limbtorch.pose import PoseTable
+from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "load_detector", "save_detector"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
 FORMAT_VERSION = 1
@@ -32,22 +37,20 @@ def _section(tensors: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
     return {k[len(head):]: v for k, v in tensors.items() if k.startswith(head)}
 
 
-def save_detector(detector: Any, path: str | Path) -> None:
-    """Write ``detector`` to ``path`` atomically (a temporary file renamed into place)."""
-    from limbtorch import __version__
-
-    models = detector.models
-    tensors = {**_flatten("rig", detector.rig.state_dict()),
+def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, background: BackgroundModel | None,
+               models: LimbModels) -> None:
+    """Write a fitted detector's parts to ``path`` atomically (a temporary file renamed into place)."""
+    tensors = {**_flatten("rig", rig.state_dict()),
                "limbs.boxes": models.boxes.contiguous().cpu(), "limbs.extents": models.extents.contiguous().cpu()}
-    if detector.background is not None:
-        tensors.update(_flatten("background", detector.background.state_dict()))
-    for i, name in enumerate(detector.limbs):
+    if background is not None:
+        tensors.update(_flatten("background", background.state_dict()))
+    for i, name in enumerate(config.limbs):
         tensors.update(_flatten(f"appearance.{name}", models.appearance[i].state_dict()))
         tensors.update(_flatten(f"background_model.{name}", models.background[i].state_dict()))
         tensors.update(_flatten(f"pose.{name}", models.poses[i].state_dict()))
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "limbtorch_version": __version__,
-                "config": detector.config.to_json(), "limbs": json.dumps(list(detector.limbs)),
-                "has_background": json.dumps(detector.background is not None)}
+                "config": config.to_json(), "limbs": json.dumps(list(config.limbs)),
+                "has_background": json.dumps(background is not None)}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path) as tmp:
@@ -55,8 +58,6 @@ def save_detector(detector: Any, path: str | Path) -> None:
 
 
 def _read(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:
-    from safetensors import safe_open
-
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such model file")
     try:
@@ -68,14 +69,10 @@ def _read(path: Path) -> tuple[dict[str, Tensor], dict[str, str]]:
     return tensors, metadata
 
 
-def load_detector(path: str | Path, device: torch.device | str | None = None) -> Any:
-    """Read a detector written by ``save_detector``, onto ``device`` (default CPU)."""
-    from limbtorch.cameras import CameraRig
-    from limbtorch.detector import Detector, DetectorConfig, LimbModels
-    from limbtorch.eigen import EigenModel
-    from limbtorch.pose import PoseTable
-    from limbtorch.silhouette import BackgroundModel
-
+def load_model(path: str | Path, device: torch.device | str | None = None
+               ) -> tuple[DetectorConfig, CameraRig, BackgroundModel | None, LimbModels]:
+    """Read the parts written by ``save_model``: config, rig, background model (or None) and limb models, on
+    ``device`` (default: as stored, the CPU)."""
     path = Path(path)
     if device is not None:
         try:
@@ -108,5 +105,7 @@ def load_detector(path: str | Path, device: torch.device | str | None = None) ->
         models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses)
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
-    detector = Detector(config, rig, background, models)
-    return detector.to(device) if device is not None else detector
+    if device is not None:
+        rig, models = rig.to(device), models.to(device)
+        background = background.to(device) if background is not None else None
+    return config, rig, background, models

@@ -169,6 +169,18 @@ class SyntheticCapture(Capture):
         self.toes: Tensor = motion.toes.to(rig.device)
         self.part_names: tuple[str, ...] = PART_NAMES
 
+    def render(self, index: Tensor, *, shade: bool = True) -> tuple[Tensor | None, Tensor]:
+        """Render frames afresh, past the read cache (the synthetic benchmark times this).
+
+        Args:
+            index: (B,) int64 frame indices.
+            shade: False gives the geometry alone (frames None).
+
+        Returns:
+            frames (B, V, 3, H, W) uint8 (None when ``shade`` is False) and part labels (B, V, H, W) int8 (-1: none).
+        """
+        return self._renderer.render(index, shade=shade)
+
     def clean_background(self) -> Tensor:
         """(V, 3, H, W) uint8: the empty room as each camera sees it without sensor noise or drift."""
         return self._renderer.background.clamp(0, 255).to(torch.uint8)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from limbtorch import cameras
 from limbtorch._check import check_shape
 from limbtorch.cameras import CameraRig
 from limbtorch.synthetic.subject import Parts
@@ -49,25 +50,11 @@ class Hits:
 
 
 def pixel_rays(rig: CameraRig, step_px: int = _RAY_GRID_PX) -> Tensor:
-    """(V, H*W, 3) unit world directions through every pixel centre of the padded frame.
-
-    ``rig.rays`` (which undoes the lens distortion) is evaluated on a grid every ``step_px`` pixels and
-    interpolated bilinearly in between: the undistortion map is smooth, so at 4 px spacing the interpolated rays
-    reproject within ~1e-3 px of their pixel centres (``step_px=1`` traces every pixel exactly).
-    """
-    h, w = rig.max_image_size
-    nh, nw = max(2, -(-(h - 1) // step_px) + 1), max(2, -(-(w - 1) // step_px) + 1)
-    rows = torch.linspace(0, h - 1, nh, device=rig.device, dtype=rig.dtype)
-    cols = torch.linspace(0, w - 1, nw, device=rig.device, dtype=rig.dtype)
-    grid_r, grid_c = torch.meshgrid(rows, cols, indexing="ij")
-    pix = torch.stack([grid_c, grid_r], -1).reshape(-1, 2)  # (nh*nw, 2) as (u, v)
-    view = torch.arange(rig.num_views, device=rig.device).repeat_interleave(pix.shape[0])
-    _, dirs = rig.rays(view, pix.repeat(rig.num_views, 1))  # (V*nh*nw, 3)
-    grid = dirs.reshape(rig.num_views, nh, nw, 3).permute(0, 3, 1, 2)  # (V, 3, nh, nw)
-    if (nh, nw) != (h, w):
-        grid = torch.nn.functional.interpolate(grid, size=(h, w), mode="bilinear", align_corners=True)
-    dirs = torch.nn.functional.normalize(grid, dim=1)  # (V, 3, H, W)
-    return dirs.permute(0, 2, 3, 1).reshape(rig.num_views, h * w, 3).contiguous()
+    """(V, H*W, 3) unit world directions through every pixel centre of the padded frame: ``cameras.pixel_rays``
+    every ``step_px`` pixels, interpolated in between (at 4 px within ~1e-3 px of the pixel centres;
+    ``step_px=1`` traces every pixel exactly)."""
+    directions, _ = cameras.pixel_rays(rig, step_px=step_px)  # (V, H, W, 3)
+    return directions.reshape(rig.num_views, -1, 3)
 
 
 def _unit(v: Tensor) -> Tensor:

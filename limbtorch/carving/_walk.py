@@ -1,5 +1,5 @@
 """The ray sampler's inner loop: per-ray step ranges, chunks of rays of one frame and source camera, and the
-tests of their steps against the other views (``carving._ray_search`` drives it).
+tests of their steps against the other views (``carving.rays._ray_search`` drives it).
 
 A step passes a view when its point, a + t b in that camera's frame, is valid there (``CameraRig.project``'s
 validity) and rounds to a foreground pixel of the view's padded mask. Steps are tested in camera coordinates,
@@ -13,7 +13,6 @@ cost ~3x an arithmetic pass); in-place operations where the operands allow.
 from __future__ import annotations
 
 import functools
-import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -21,8 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from limbtorch._lens import _distort_terms
-from limbtorch.cameras import _MIN_DEPTH_M, CameraRig
+from limbtorch.cameras import MIN_DEPTH_M, CameraRig
+from limbtorch.lens import distort_terms
 
 _CHUNK_RAY_POINTS = 1 << 17  # ray steps per chunk of the ray sampler on the CPU (bounds the memory)
 _ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
@@ -40,11 +39,11 @@ def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Te
     Returns mid, first and count (float, integer-valued; count may be negative), each shaped like t_near.
     """
     mid = 0.5 * (t_near + t_far)
-    first = ((torch.maximum(lo, _MIN_DEPTH_M / depth) - mid) / step_m).ceil() - 1  # at most a step off
+    first = ((torch.maximum(lo, MIN_DEPTH_M / depth) - mid) / step_m).ceil() - 1  # at most a step off
     last = ((hi - mid) / step_m).floor() + 1
     for _ in range(2):
         t = first * step_m + mid
-        first = first + ((t < lo) | (t * depth <= _MIN_DEPTH_M)).to(mid.dtype)
+        first = first + ((t < lo) | (t * depth <= MIN_DEPTH_M)).to(mid.dtype)
         last = last - (last * step_m + mid > hi).to(mid.dtype)
     first = first.clamp_min(-((n_steps - 1) // 2))
     return mid, first, last.clamp_max(n_steps // 2) - first + 1
@@ -94,10 +93,10 @@ def _argsort_small(key: Tensor, bound: int) -> Tensor:
 
 
 def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
-                step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+                step_m: float, walk: _Walk) -> tuple[Tensor, Tensor, Tensor]:
     """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
 
-    The first other view (``_view_order``) tests each chunk's steps at once (``_first_view``); the remaining
+    The first other view (``_Walk.first``) tests each chunk's steps at once (``_first_view``); the remaining
     views test its survivors, all chunks and views in one pass. The own view is not tested: a point on the ray of a
     foreground pixel, in front of that camera, projects back onto that pixel (the ray table's rays reproject
     within 0.01 px). Points are tested in each camera's frame as a + t b, a the own camera's centre there and
@@ -112,15 +111,14 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     Returns:
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
-    others = _view_order(rig)[own]
-    found = [_first_view(per_ray, rays, width, ragged, own, others[:1], flat, rig, step_m)
+    first_view, rest = walk.first[own], walk.rest[own]
+    found = [_first_view(per_ray, rays, width, ragged, first_view, flat, step_m)
              for rays, width, ragged in chunks]
     # (m,) each: ray, offset from its first k, t
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
     d = per_ray[3:].index_select(1, ray)  # (3, m)
-    if len(others) > 1:  # foreground in the other views at once (few fail there: no compaction in between)
-        views = _view_set(rig, own, others[1:])
-        keep = functools.reduce(torch.logical_and, _on_foreground(t, (views.rotation @ d).transpose(0, 1), views,
+    if rest is not None:  # foreground in the other views at once (few fail there: no compaction in between)
+        keep = functools.reduce(torch.logical_and, _on_foreground(t, (rest.rotation @ d).transpose(0, 1), rest,
                                                                  flat).unbind(0))  # (m,); .all(0) is slower
         sel = keep.nonzero()[:, 0]
         ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
@@ -130,10 +128,10 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     return ray, step, pts.t()
 
 
-def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: int, first_view: tuple[int, ...],
-                flat: Tensor, rig: CameraRig, step_m: float) -> tuple[Tensor, Tensor, Tensor]:
-    """The Rc x Sc steps of a chunk of ``rays`` (Rc,) from camera ``own`` foreground in ``first_view`` (one
-    view, or none: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
+def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _ViewSet | None, flat: Tensor,
+                step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The Rc x Sc steps of a chunk of ``rays`` (Rc,) foreground in ``view`` (the first other view of their
+    camera, or None: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
     ray by ray.
 
@@ -143,8 +141,7 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, own: in
     k = torch.arange(width, device=chunk.device, dtype=chunk.dtype)[:, None] + first  # (Sc, Rc)
     past = (k - (first + count - 1)).clamp_min_(0) if ragged else None  # > 0 for steps past the ray's end
     t = k.mul_(step_m).add_(mid)  # as in _step_range
-    if first_view:
-        view = _view_set(rig, own, first_view)
+    if view is not None:
         keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat, past)  # (Sc, Rc)
     else:
         keep = past == 0 if past is not None else torch.ones_like(t, dtype=torch.bool)
@@ -159,16 +156,16 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     of the broadcast shape) fails the points where it is positive. Returns bool of the broadcast shape."""
     a = views.centre
     z = (t * b[2]).add_(a[2])  # t b + a, rounded twice (not addcmul, which rounds once: other pixels at edges)
-    # Invalid points (z <= _MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
+    # Invalid points (z <= MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
     # depth_ok - z > 0 exactly when z < depth_ok, the smallest valid depth; r2 - radius2 > 0 when r2 > radius2.
     off = torch.rsub(z, views.depth_ok).clamp_min_(0)
     if fail is not None:
         off.add_(fail)
-    iz = z.clamp_min_(_MIN_DEPTH_M).reciprocal_()
+    iz = z.clamp_min_(MIN_DEPTH_M).reciprocal_()
     x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
     r2 = (x * x).addcmul_(y, y)
     off.add_((r2 - views.radius2).clamp_min_(0))
-    xd, yd = _distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
+    xd, yd = distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
                             two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
     # floor(u + 0.5) + 1 indexes the padded masks (the ring is 0, where the offset sends invalid points);
     # clamped to >= 0, truncation is the floor.
@@ -199,7 +196,7 @@ class _ViewSet:
             masks).
         radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
         row_offset: (n, 1) int32, the view's first row in the frame's stacked padded masks.
-        depth_ok: 0-dim, the smallest valid depth (the next value above _MIN_DEPTH_M); one: 0-dim 1.
+        depth_ok: 0-dim, the smallest valid depth (the next value above MIN_DEPTH_M); one: 0-dim 1.
         dist: per coefficient, the largest magnitude over the views (0: the term is skipped); dist_t the
             coefficients, (n, 1) each.
         hp, wp: the padded mask size.
@@ -224,37 +221,39 @@ class _ViewSet:
     wp: int
 
 
-_ORDERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> _view_order
+@dataclass(frozen=True)
+class _Walk:
+    """The walk's per-source constants of a rig: for rays from camera s, ``first[s]`` the other view tested on
+    every step and ``rest[s]`` the remaining views (None for one or two cameras: nothing left). The other
+    views come most nearly perpendicular first (the smallest |cos| between optical axes): a view facing the
+    source (or facing away) rejects the fewest (the carving benchmark's rays from camera 2: 30 k survivors of
+    camera 1's test, 53 k of camera 0's, which faces it)."""
+
+    first: tuple[_ViewSet | None, ...]
+    rest: tuple[_ViewSet | None, ...]
 
 
-def _view_order(rig: CameraRig) -> list[tuple[int, ...]]:
-    """Per source camera, the other cameras, the most nearly perpendicular first (the smallest |cos| between
-    optical axes): the first is tested on every step, and a view facing the source (or facing away) rejects
-    the fewest (the carving benchmark's rays from camera 2: 30 k survivors of camera 1's test, 53 k of camera
-    0's, which faces it)."""
-    if rig not in _ORDERS:
-        cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
-        _ORDERS[rig] = [tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
-                        for s in range(rig.num_views)]
-    return _ORDERS[rig]
-
-
-_VIEW_SETS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # rig -> {(own, views): _ViewSet}
+def _walk_constants(rig: CameraRig) -> _Walk:
+    """The ``_Walk`` of ``rig`` (read from the device once: a ray table holds it, see ``carving.ray_table``)."""
+    cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
+    first, rest = [], []
+    for s in range(rig.num_views):
+        others = tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
+        first.append(_view_set(rig, s, others[:1]) if others else None)
+        rest.append(_view_set(rig, s, others[1:]) if len(others) > 1 else None)
+    return _Walk(tuple(first), tuple(rest))
 
 
 def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
-    """The constants of ``views`` for rays from camera ``own`` (read from the device once per rig)."""
-    cache = _VIEW_SETS.setdefault(rig, {})
-    if (own, views) not in cache:
-        h, w = rig.max_image_size
-        sel = torch.tensor(views, device=rig.device)
-        k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
-        col = dict(device=rig.device, dtype=rig.dtype)
-        centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
-        one = torch.ones((), **col)
-        cache[(own, views)] = _ViewSet(
-            views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
-            k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
-            (sel[:, None] * (h + 2)).to(torch.int32), torch.nextafter(one * _MIN_DEPTH_M, one), one,
-            tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
-    return cache[(own, views)]
+    """The constants of ``views`` for rays from camera ``own``."""
+    h, w = rig.max_image_size
+    sel = torch.tensor(views, device=rig.device)
+    k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
+    col = dict(device=rig.device, dtype=rig.dtype)
+    centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
+    one = torch.ones((), **col)
+    return _ViewSet(
+        views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
+        k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
+        (sel[:, None] * (h + 2)).to(torch.int32), torch.nextafter(one * MIN_DEPTH_M, one), one,
+        tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)

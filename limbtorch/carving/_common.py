@@ -1,0 +1,56 @@
+"""What the carving modules share: argument checks, the masks' own pixels, padding, step counts."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_same_device, check_shape, check_tensor
+from limbtorch.cameras import CameraRig
+
+_LENGTH = "a positive length in metres"  # what step_m and voxel_m must be
+
+
+# ---------------------------------------------------------------------- validation
+def _own_pixels(masks: Tensor, rig: CameraRig) -> Tensor:
+    """Masks with the padding of smaller cameras cleared (unchanged when every camera has the largest size)."""
+    if all(size == rig.max_image_size for size in rig.sizes):
+        return masks
+    return masks & rig.own_pixels()
+
+
+def _padded(masks: Tensor) -> Tensor:
+    """(B, V, H+2, W+2) masks with a ring of background, so clamped pixel indices need no bounds test."""
+    return torch.nn.functional.pad(masks, (1, 1, 1, 1))
+
+
+def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
+    """Steps from the midpoint outwards that cover every segment of (L, 2, 3) boxes: 1 + 2 floor(d / 2 step)
+    with d the longest box diagonal (1 for no boxes)."""
+    if boxes.shape[0] == 0:
+        return 1
+    diag = float((boxes[:, 1] - boxes[:, 0]).norm(dim=-1).max())
+    return 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
+
+
+def _check_masks(masks: Tensor, rig: CameraRig) -> dict[str, int]:
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    check_tensor(masks, "masks")
+    h, w = rig.max_image_size
+    dims = check_shape(masks, f"B {rig.num_views} {h} {w}", "masks")
+    if masks.dtype != torch.bool:
+        raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
+    check_same_device(masks, rig.K, "masks", "the rig")
+    return dims
+
+
+def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
+    if not boxes.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {boxes.dtype}")
+    if not torch.isfinite(boxes).all():
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    if (boxes[:, 0] > boxes[:, 1]).any():
+        raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {boxes.tolist()}")

@@ -1,0 +1,110 @@
+"""The paper's ray-search sampler: random foreground pixels, their rays clipped to each limb's box, fixed steps
+from the segment midpoint outwards, kept where foreground in every view.
+
+References:
+    Bhatia, Sigal, Isard, Black. 3D Human Limb Detection using Space Carving and Multi-view Eigen Models, 2004
+    (section 5: random foreground pixel -> ray -> box segment -> fixed steps from the midpoint outwards).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from limbtorch.cameras import CameraRig
+from limbtorch.carving._common import _padded
+from limbtorch.carving._cull import _box_interval, _silhouette_boxes
+from limbtorch.carving._walk import _groups, _step_range, _walk_constants, _walk_group
+from limbtorch.carving.box import _ray_box
+from limbtorch.carving.table import RayTable
+
+
+def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
+                gen: torch.Generator, table: RayTable | None) -> tuple[Tensor, Tensor]:
+    """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
+
+    Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
+    segment's midpoint (step s is offset k = 0, +1, -1, +2, ... times ``step_m``, s < S = ``n_steps``). With
+    a ray table each segment is first cut to the part that projects into every other view's silhouette box
+    (``_silhouette_boxes``, ``_box_interval``: only steps that would fail are left out, see
+    ``lens.pixel_margin``).
+    Only the steps left on each segment are made (``_step_range``), in chunks of rays of one frame and one
+    source view (``_groups``), tested by ``_walk_group``.
+
+    Returns:
+        index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
+    """
+    b, v, h, w = masks.shape
+    n_limbs = boxes.shape[0]
+    u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
+    view, pixel, ok, fg, counts = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,), (B*V,)
+    if table is not None:
+        flat_pixel = (view * (h * w) + pixel).flatten()  # (B*L*R,) into the table's (V*H*W) pixels
+        dirs = table.directions.reshape(-1, 3).index_select(0, flat_pixel).reshape(b, n_limbs, n_rays, 3)
+        ok = ok & table.valid.reshape(-1).index_select(0, flat_pixel).reshape(ok.shape)
+    else:
+        pix = torch.stack([pixel % w, pixel // w], -1).to(rig.dtype).reshape(-1, 2)  # (B*L*R, 2) (u, v)
+        _, dirs, good = rig.rays(view.reshape(-1), pix, return_valid=True)
+        dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
+    own = view.flatten()
+    origins = rig.centers.index_select(0, own).reshape(dirs.shape)  # (B, L, R, 3)
+    t_near, t_far, hit = _ray_box(origins, dirs, boxes[:, None])  # (B, L, R); NaN directions (not ok) miss
+    depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
+    frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
+    lo, hi = t_near, t_far
+    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None else None
+    if boxes_2d is not None:  # only the part of each segment that projects into every view's silhouette box
+        cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d)
+        lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
+    mid, first, count = _step_range(t_near, t_far, lo, hi, depth, step_m, n_steps)
+    count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long().flatten()  # (B*L*R,) steps per ray
+    # Per ray, as rows (one gather per chunk): mid, first k, step count, direction.
+    per_ray = torch.cat([torch.stack([mid, first, count.view_as(mid).to(mid.dtype)]),
+                         dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
+    padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
+    walk = table.walk if table is not None else _walk_constants(rig)
+    index, points = [], []
+    for f, cam, chunks in _groups(count, frame * v + own, v):
+        ray, step, pts = _walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk)
+        index.append(ray * n_steps + step)
+        points.append(pts)
+    if not index:
+        return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
+    return torch.cat(index), torch.cat(points)
+
+
+def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Uniform view, then uniform foreground pixel of it, by inverse CDF over all masks at once.
+
+    Returns view (B, L, R) int64, flat pixel index (B, L, R) int64 in [0, H*W), ok (B, L, R) bool (False when
+    the drawn view has no foreground), the foreground pixels (F,) int64, flat into (B, V, H, W), in order, and
+    their count per frame and view (B*V,).
+    """
+    b, v, h, w = masks.shape
+    fg = _true_indices(masks.flatten())  # (F,) the foreground pixels of every frame and view, in order
+    start = torch.searchsorted(fg, torch.arange(b * v + 1, device=masks.device) * (h * w))  # (B*V+1,)
+    counts = start[1:] - start[:-1]  # (B*V,) foreground pixels per frame and view
+    view = (u_view * v).long().clamp_max(v - 1)  # (B, L, R); u_* are float64 uniforms in [0, 1)
+    key = (torch.arange(b, device=masks.device)[:, None, None] * v + view).flatten()  # (B*L*R,) frame * V + view
+    cnt = counts.index_select(0, key)
+    rank = torch.minimum((u_pix.flatten() * cnt).long(), cnt - 1).clamp_min(0)  # rank of the pixel in its view
+    target = start.index_select(0, key) + rank  # (B*L*R,) global rank among all foreground pixels
+    flat = fg.index_select(0, target.clamp_max(max(fg.numel() - 1, 0))) if fg.numel() else torch.zeros_like(target)
+    pixel = (flat - key * (h * w)).clamp(0, h * w - 1)
+    return view, pixel.reshape(view.shape), (cnt > 0).reshape(view.shape), fg, counts
+
+
+def _true_indices(mask: Tensor) -> Tensor:
+    """``mask.nonzero()[:, 0]`` for a sparse 1-D bool tensor (silhouettes): (K,) int64, ascending. On the CPU by
+    way of 8-byte words: ``nonzero`` of the int64 words, mostly zero, then of the bytes of the nonzero ones
+    (2x faster than torch's bool ``nonzero`` at 2 % foreground; slower for dense masks)."""
+    head = mask.numel() // 8 * 8
+    if mask.device.type != "cpu" or not mask.is_contiguous() or mask.storage_offset() % 8 or head == 0:
+        return mask.nonzero()[:, 0]
+    words = mask[:head].view(torch.uint8).view(torch.int64)
+    hit = words.nonzero()[:, 0]
+    byte = words.index_select(0, hit).view(torch.uint8).nonzero()[:, 0]
+    found = hit.index_select(0, byte >> 3).mul_(8).add_(byte & 7)
+    if head == mask.numel():
+        return found
+    return torch.cat([found, mask[head:].nonzero()[:, 0].add_(head)])

@@ -1,0 +1,173 @@
+"""Silhouette-consistent candidates for every frame and limb at once: the ray sampler (the paper's search) or
+the hull sampler, and fixed-size random subsets of them (what scoring consumes)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import as_generator, check_count, check_positive, check_shape
+from limbtorch.cameras import CameraRig
+from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _own_pixels, _steps_to_cover
+from limbtorch.carving.hull import _hull_candidates
+from limbtorch.carving.rays import _ray_search
+from limbtorch.carving.table import RayTable
+
+__all__ = ["Candidates", "pick_compact", "pick_valid", "sample_candidates"]
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Silhouette-consistent candidate points per frame and limb (padded; ``valid`` marks the real ones).
+
+    Attributes:
+        points: (B, L, N, 3) world frame, metres; zeros where not valid. For the ray sampler N = R * S (R rays,
+            S steps per ray from the segment midpoint outwards: offsets 0, +1, -1, +2, ... steps) and
+            ``points[b, l, r * S + s]`` is step s of ray r.
+        valid: (B, L, N) bool: on the ray's segment inside the limb box and foreground in every view.
+    """
+
+    points: Tensor
+    valid: Tensor
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Candidates:
+        """A copy on ``device`` with points cast to ``dtype``."""
+        return Candidates(self.points.to(device=device, dtype=dtype), self.valid.to(device=device))
+
+
+def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
+                      generator: torch.Generator | int, *, max_steps: int | None = None, sampler: str = "rays",
+                      rays: RayTable | None = None, voxel_m: float | None = None,
+                      max_candidates: int | None = None) -> Candidates:
+    """Silhouette-consistent candidates for every frame and limb at once (the paper's carving search).
+
+    ``sampler="rays"``: for every frame and limb draw ``n_rays`` (view uniform, then a foreground pixel of it
+    uniform), back-project the pixel centres, clip each ray to that limb's box, step along the segment from
+    its midpoint outwards (offsets 0, +1, -1, +2, ... times ``step_m``) and keep the points that are
+    foreground in every view. ``sampler="hull"``: draw N of the voxel centres of the dense hull
+    (``visual_hull`` at ``voxel_m``, default ``step_m``) that lie in the limb's box, uniformly without
+    replacement (all of them, padded, when fewer). Both give N = n_rays * S, or with ``max_candidates`` a
+    uniform random subset of at most that many valid candidates per frame and limb, N = ``max_candidates``
+    (the detector's fixed scoring cost; the ray sampler then never forms the padded layout).
+
+    Args:
+        masks: (B, V, H, W) bool silhouettes, (H, W) = ``rig.max_image_size``; pixels outside a camera's own
+            image are ignored.
+        rig: the V cameras (points are computed in its dtype).
+        boxes: (L, 2, 3) limb boxes [min_xyz, max_xyz], metres.
+        n_rays: R, rays per frame and limb.
+        step_m: step along the rays, metres.
+        generator: a ``torch.Generator`` (or an int seed for a CPU one); draws are made on its device.
+        max_steps: S, steps per ray; default ``1 + 2 * floor(d / (2 step_m))`` with d the longest box diagonal
+            (every segment fits).
+        sampler: "rays" or "hull".
+        rays: a ``ray_table(rig)`` to look rays up instead of back-projecting (faster when reused).
+        voxel_m: voxel side of the hull sampler (default ``step_m``).
+        max_candidates: keep a random subset of at most this many valid candidates per frame and limb.
+
+    Returns:
+        ``Candidates`` with points (B, L, N, 3) and valid (B, L, N) (with ``max_candidates`` the valid ones
+        first); an empty silhouette, a box no ray crosses or a box behind the cameras gives no valid candidates.
+    """
+    dims = _check_masks(masks, rig)
+    check_shape(boxes, "L 2 3", "boxes", dims)
+    _check_boxes(boxes)
+    check_count(n_rays, "n_rays")
+    check_positive(step_m, "step_m", _LENGTH)
+    if sampler not in ("rays", "hull"):
+        raise ValueError(f"sampler: expected 'rays' or 'hull', got {sampler!r}")
+    boxes = boxes.to(device=rig.device, dtype=rig.dtype)
+    if max_steps is None:
+        max_steps = _steps_to_cover(boxes, step_m)
+    else:
+        check_count(max_steps, "max_steps")
+    n_padded = dims["B"] * boxes.shape[0] * n_rays * max_steps
+    if n_padded >= 2 ** 31:
+        raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray, B x L x n_rays x S = {n_padded} "
+                         "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
+    if max_candidates is not None:
+        check_count(max_candidates, "max_candidates")
+    gen = as_generator(generator)
+    if rays is not None and not isinstance(rays, RayTable):
+        raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
+    if n_padded == 0:  # no frames or no limbs
+        n = n_rays * max_steps if max_candidates is None else max_candidates
+        return Candidates(torch.zeros(dims["B"], boxes.shape[0], n, 3, dtype=rig.dtype, device=rig.device),
+                          torch.zeros(dims["B"], boxes.shape[0], n, dtype=torch.bool, device=rig.device))
+    masks = _own_pixels(masks, rig)
+    if sampler == "hull":
+        vox = step_m if voxel_m is None else voxel_m
+        check_positive(vox, "voxel_m", _LENGTH)
+        points, valid = _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen)
+        if max_candidates is None:
+            return Candidates(points, valid)
+        return Candidates(*pick_valid(points, valid, max_candidates, gen))
+    if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device
+                             or rays.directions.dtype != rig.dtype or rays.normalized.shape[:3] != masks.shape[1:]
+                             or rays.normalized.dtype != rig.dtype or rays.normalized.device != rig.device):
+        raise ValueError(f"rays: expected a ray table of this rig, (V, H, W) = {tuple(masks.shape[1:])}, "
+                         f"{rig.dtype} on {rig.device}; got {tuple(rays.directions.shape[:3])}, "
+                         f"{rays.directions.dtype} on {rays.directions.device}")
+    if max_candidates is None:
+        return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
+    b, n_limbs = dims["B"], boxes.shape[0]
+    group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
+    return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, gen, shape=(b, n_limbs)))
+
+
+def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
+                    gen: torch.Generator, table: RayTable | None) -> Candidates:
+    """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
+    b, n_limbs = masks.shape[0], boxes.shape[0]
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
+    points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
+    valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
+    points.index_copy_(0, index, found)
+    valid.index_fill_(0, index, True)
+    return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
+
+
+def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """A uniform random subset of at most ``k`` valid candidates per frame and limb, as fixed-size tensors.
+
+    Args:
+        points: (B, L, N, 3) candidates; valid: (B, L, N) bool.
+        k: subset size (min(k, N) kept).
+        generator: source of the random keys (on the points' device).
+
+    Returns:
+        points (B, L, k', 3) and valid (B, L, k'): the valid ones first, k' = min(k, N).
+    """
+    keys = torch.rand(valid.shape, generator=generator, device=valid.device).masked_fill(~valid, -1.0)
+    top, idx = keys.topk(min(k, keys.shape[-1]), dim=-1)  # (B, L, k')
+    return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
+
+
+def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator: torch.Generator, *,
+                 shape: tuple[int, ...] | None = None) -> tuple[Tensor, Tensor]:
+    """``pick_valid`` for candidates given as a list: a uniform random subset of at most ``k`` points per group.
+
+    Args:
+        group: (M,) int64 group of each point, in [0, n_groups); points: (M, 3).
+        n_groups: G; k: subset size per group.
+        generator: source of the random keys (on the points' device).
+        shape: optional shape to give the G groups (e.g. (B, L)).
+
+    Returns:
+        points (*shape, k, 3) and valid (*shape, k), the valid ones first.
+    """
+    key = torch.randint(0, 1 << 40, group.shape, generator=generator, device=group.device)
+    order = (group * (1 << 40) + key).argsort(stable=True)  # by group, at random within each
+    group = group[order]
+    counts = torch.bincount(group, minlength=n_groups)  # (G,)
+    rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]
+    keep = rank < k
+    out = points.new_zeros(n_groups, k, 3)
+    valid = torch.zeros(n_groups, k, dtype=torch.bool, device=points.device)
+    out[group[keep], rank[keep]] = points[order[keep]]
+    valid[group[keep], rank[keep]] = True
+    shape = (n_groups,) if shape is None else shape
+    return out.reshape(*shape, k, 3), valid.reshape(*shape, k)

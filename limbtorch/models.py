@@ -1,0 +1,188 @@
+"""The fitted-model types: ``DetectorConfig`` (every setting of fitting and detection) and ``LimbModels`` (the
+fitted per-limb state). ``training`` makes them, ``io.model`` stores them, ``Detector`` runs them."""
+
+from __future__ import annotations
+
+import json
+import math
+import operator
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_shape
+from limbtorch.body import PAPER_LIMB_NAMES, limb
+from limbtorch.eigen import EigenBank, EigenModel, RatioBank
+from limbtorch.pose import PoseBank, PoseTable
+
+__all__ = ["RUN_TIME_FIELDS", "DetectorConfig", "LimbModels"]
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything that sets how a detector is fitted and run. Units are in the names.
+
+    Attributes:
+        limbs: limb names to detect (``limbtorch.body.LIMB_NAMES``), the paper's seven by default.
+        crop_size_px: (h, w) samples of each view's crop (all limbs share it, so they score in one batch). Crop
+            and scoring cost grow with h * w; on the built-in capture (12, 12) scored 2.25x the samples for
+            median errors 0.5-4 mm smaller (subject 0: 6-13 mm instead of 7-16 mm).
+        crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
+        grey: crops from luma (True) or RGB (False).
+        explained_variance: share of variance the eigen models keep (the paper's 80 %).
+        box_margin_m: growth of each limb's box (the span of its training centres) on every side.
+        n_rays: rays per limb and frame for the carving search.
+        step_m: step along each ray (the paper's 5 cm).
+        max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
+            search finds more; fixed so that scoring has a fixed cost).
+        top_k: proposals kept per limb and frame (the paper's 25).
+        refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
+            keep the best of each (the paper's suggested refinement below the step size; 0 = off).
+        background_per_frame: non-limb crops per training frame and limb for the background eigen model.
+        background_clearance_m: a background point lies this far outside the limb's surface, at least.
+        background_components: Gaussians per pixel of the silhouette model.
+        background_fit_frames: background frames (evenly spread) the silhouette model is fitted on by EM.
+        fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
+        frames_per_batch: frames processed together (memory: their images, and frames x limbs x
+            max_candidates crops).
+        chunk_points: points per crop-sampling call on the CPU (its sample grid should stay in cache; results
+            do not depend on it up to rounding).
+        seed: seed of the generator used by ``fit`` and, by default, by ``propose``.
+    """
+
+    limbs: tuple[str, ...] = PAPER_LIMB_NAMES
+    crop_size_px: tuple[int, int] = (8, 8)
+    crop_scale: float = 1.2
+    grey: bool = True
+    explained_variance: float = 0.8
+    box_margin_m: float = 0.15
+    n_rays: int = 5000
+    step_m: float = 0.05
+    max_candidates: int = 2048
+    top_k: int = 25
+    refine_top: int = 5
+    background_per_frame: int = 12
+    background_clearance_m: float = 0.05
+    background_components: int = 3
+    background_fit_frames: int = 30
+    fg_prior: float = 0.5
+    frames_per_batch: int = 4
+    chunk_points: int = 256
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.limbs, str):
+            raise TypeError(f"limbs: expected a sequence of limb names, got the string {self.limbs!r}")
+        object.__setattr__(self, "limbs", tuple(self.limbs))
+        counts = ("n_rays", "max_candidates", "top_k", "refine_top", "background_per_frame", "background_components",
+                  "background_fit_frames", "frames_per_batch", "chunk_points", "seed")
+        for name in counts:
+            object.__setattr__(self, name, _as_int(getattr(self, name), name))
+        for name in ("crop_scale", "explained_variance", "box_margin_m", "step_m", "background_clearance_m",
+                     "fg_prior"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if not isinstance(self.grey, bool):
+            raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
+        if isinstance(self.crop_size_px, str):
+            raise TypeError(f"crop_size_px: expected (h, w) ints, got {self.crop_size_px!r}")
+        object.__setattr__(self, "crop_size_px", tuple(_as_int(v, "crop_size_px") for v in self.crop_size_px))
+        if not 0 < self.fg_prior < 1:
+            raise ValueError(f"fg_prior: expected a probability in (0, 1), got {self.fg_prior}")
+        for name in self.limbs:
+            limb(name)  # ValueError for an unknown limb name
+        if not self.limbs or len(set(self.limbs)) != len(self.limbs):
+            raise ValueError(f"limbs: expected distinct limb names, got {self.limbs}")
+        if self.refine_top < 0:
+            raise ValueError(f"refine_top: expected a non-negative count, got {self.refine_top}")
+        positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "n_rays": self.n_rays,
+                    "top_k": self.top_k, "max_candidates": self.max_candidates,
+                    "background_per_frame": self.background_per_frame,
+                    "background_fit_frames": self.background_fit_frames, "frames_per_batch": self.frames_per_batch,
+                    "chunk_points": self.chunk_points, "background_components": self.background_components}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ValueError(f"{name}: expected a positive value, got {value}")
+        if len(self.crop_size_px) != 2 or min(self.crop_size_px) < 2:
+            raise ValueError(f"crop_size_px: expected (h, w) of at least 2 each, got {self.crop_size_px}")
+        if not 0 < self.explained_variance <= 1:
+            raise ValueError(f"explained_variance: expected a share in (0, 1], got {self.explained_variance}")
+        if self.box_margin_m < 0 or self.background_clearance_m < 0:
+            raise ValueError("box_margin_m, background_clearance_m: expected non-negative distances")
+
+    def to_json(self) -> str:
+        """The config as JSON (for model files)."""
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> DetectorConfig:
+        """Inverse of ``to_json``; unknown keys raise ValueError."""
+        values = json.loads(text)
+        known = set(cls.__dataclass_fields__)
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"config: unknown keys {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+@dataclass(frozen=True)
+class LimbModels:
+    """Fitted per-limb state, L limbs in ``config.limbs`` order.
+
+    boxes: (L, 2, 3) where each limb's centre can be, metres.
+    extents: (L, 2) crop (height_m, width_m).
+    appearance: L eigen models of limb crops; background: L eigen models of non-limb crops.
+    poses: L pose tables.
+    ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
+    bank: (derived) the appearance models stacked (the pose lookup's coefficients of all limbs at once).
+    pose_bank: (derived) the pose tables stacked.
+    """
+
+    boxes: Tensor
+    extents: Tensor
+    appearance: tuple[EigenModel, ...]
+    background: tuple[EigenModel, ...]
+    poses: tuple[PoseTable, ...]
+    ratio: RatioBank = field(init=False, repr=False)
+    bank: EigenBank = field(init=False, repr=False)
+    pose_bank: PoseBank = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        n_limbs = len(self.appearance)
+        if not (len(self.background) == len(self.poses) == n_limbs):
+            raise ValueError(f"models: expected as many background models and pose tables as appearance models "
+                             f"({n_limbs}), got {len(self.background)} and {len(self.poses)}")
+        check_shape(self.boxes, f"{n_limbs} 2 3", "boxes")
+        check_shape(self.extents, f"{n_limbs} 2", "extents")
+        if not bool(torch.isfinite(self.boxes).all()) or bool((self.boxes[:, 0] > self.boxes[:, 1]).any()):
+            raise ValueError("boxes: expected finite [min_xyz, max_xyz] with min <= max")
+        if not bool(((self.extents > 0) & (self.extents < math.inf)).all()):
+            raise ValueError("extents: expected positive finite crop sizes")
+        bank = EigenBank.stack(self.appearance)
+        object.__setattr__(self, "ratio", RatioBank.pair(bank, EigenBank.stack(self.background)))
+        object.__setattr__(self, "bank", bank)
+        object.__setattr__(self, "pose_bank", PoseBank.stack(self.poses))
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
+        """A copy on ``device`` / in ``dtype``."""
+        return LimbModels(self.boxes.to(device=device, dtype=dtype), self.extents.to(device=device, dtype=dtype),
+                          tuple(m.to(device, dtype) for m in self.appearance),
+                          tuple(m.to(device, dtype) for m in self.background),
+                          tuple(p.to(device, dtype) for p in self.poses))
+
+
+def _as_int(value: Any, name: str) -> int:
+    """An integer argument as int (numpy integers too); TypeError for bools, floats and the rest."""
+    if not isinstance(value, bool):
+        try:
+            return operator.index(value)
+        except TypeError:
+            pass
+    raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
+
+
+RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "top_k", "refine_top", "fg_prior", "frames_per_batch",
+                   "chunk_points", "seed")  # DetectorConfig fields that with_config may change

@@ -1,0 +1,95 @@
+"""Tests for limbtorch.io.model: detector files (safetensors) written and read, and the files refused."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+import limbtorch as lt
+from limbtorch.io.model import load_model, save_model
+from limbtorch.models import LimbModels
+from tests.conftest import SMALL_TRAIN as _TRAIN
+
+
+def test_save_model_load_model_round_trip_the_parts(detector, tmp_path):
+    path = tmp_path / "parts.safetensors"
+    save_model(path, detector.config, detector.rig, detector.background, detector.models)
+    config, rig, background, models = load_model(path)
+    assert config == detector.config and rig.names == detector.rig.names and isinstance(models, LimbModels)
+    assert torch.equal(rig.K, detector.rig.K) and torch.equal(background.means, detector.background.means)
+    for a, b in zip(models.appearance, detector.models.appearance, strict=True):
+        assert torch.equal(a.basis, b.basis) and torch.equal(a.rho, b.rho)
+    for a, b in zip(models.poses, detector.models.poses, strict=True):
+        assert torch.equal(a.coefficients, b.coefficients) and torch.equal(a.frame, b.frame)
+    assert torch.equal(models.boxes, detector.models.boxes) and torch.equal(models.extents, detector.models.extents)
+    save_model(path, detector.config, detector.rig, None, detector.models)  # no background model
+    assert load_model(path)[2] is None
+
+
+def test_save_load_identical_and_refusals(capture, detector, tmp_path):
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    loaded = lt.Detector.load(path)
+    frames = capture.frames([_TRAIN + 1])
+    a, b = detector.propose(frames), loaded.propose(frames)
+    for field in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+    # Newer format version
+    tensors = load_file(str(path))
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata())
+    newer = tmp_path / "newer.safetensors"
+    save_file(tensors, str(newer), metadata={**meta, "format_version": "99"})
+    with pytest.raises(ValueError, match="newer.safetensors.*newer"):
+        lt.Detector.load(newer)
+    # Truncated
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="cut.safetensors"):
+        lt.Detector.load(cut)
+    # Foreign safetensors file
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"w": torch.zeros(3)}, str(foreign), metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="foreign.safetensors.*not a limbtorch"):
+        lt.Detector.load(foreign)
+    # Missing tensor
+    partial = tmp_path / "partial.safetensors"
+    save_file({k: v for k, v in tensors.items() if not k.startswith("pose.head")}, str(partial), metadata=meta)
+    with pytest.raises(ValueError, match="partial.safetensors"):
+        lt.Detector.load(partial)
+    assert json.loads(meta["limbs"]) == list(detector.limbs)
+
+
+def test_load_checks_device_and_version(detector, tmp_path):
+    path = tmp_path / "m.safetensors"
+    detector.save(path)
+    for device in ("banana", 3.5):
+        with pytest.raises(ValueError, match="device"):
+            lt.Detector.load(path, device=device)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device"):  # had been a bare AssertionError from torch
+            lt.Detector.load(path, device="cuda")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    for version in ("0", "-5"):
+        save_file(load_file(path), str(tmp_path / "v.safetensors"), metadata={**meta, "format_version": version})
+        with pytest.raises(ValueError, match="format_version"):  # had loaded
+            lt.Detector.load(tmp_path / "v.safetensors")
+
+
+def test_inconsistent_model_files_are_refused(detector, tmp_path):
+    path = tmp_path / "nested" / "m.safetensors"
+    detector.save(path)  # the folder is made, as Capture.save and propose do
+    tensors, meta = load_file(path), None
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    for change in ({"limbs.boxes": tensors["limbs.boxes"][:3]},
+                   {"limbs.boxes": tensors["limbs.boxes"].clone().fill_(math.nan)}):
+        save_file({**tensors, **change}, str(tmp_path / "bad.safetensors"), metadata=meta)
+        with pytest.raises(ValueError, match="bad.safetensors"):  # had loaded, then proposed for 4 of 7 limbs
+            lt.Detector.load(tmp_path / "bad.safetensors")

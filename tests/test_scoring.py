@@ -1,0 +1,87 @@
+"""Tests for limbtorch.scoring: batched scores against a per-candidate loop, the top-K selection and the
+refinement against a brute-force search."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import limbtorch as lt
+from limbtorch.carving import pick_valid, sample_candidates
+from limbtorch.scoring import refine_points, score_points, select_top
+from tests import reference
+from tests.conftest import SMALL_TRAIN as _TRAIN
+
+
+def _candidates(capture, detector, n: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    masks = capture.true_masks([_TRAIN])
+    cand = sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
+    return pick_valid(cand.points, cand.valid, n, g)  # (1, L, n, 3), (1, L, n)
+
+
+def test_batched_scores_equal_candidate_loop(capture, detector):
+    frames = capture.frames([_TRAIN])
+    images = lt.crops.to_float_images(frames)
+    g = torch.Generator().manual_seed(0)
+    masks = capture.true_masks([_TRAIN])
+    cand = lt.carving.sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
+    points, valid = pick_valid(cand.points, cand.valid, 5, g)
+    batched = score_points(images, detector.rig, detector.models, points, valid,
+                           crop_size_px=detector.config.crop_size_px)
+    looped = reference.score_candidates_loop(detector, images, points, valid)
+    assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
+    ok = torch.isfinite(looped)
+    torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
+
+
+def test_score_points_views_and_validity(capture, detector):
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 6)
+    size = detector.config.crop_size_px
+    scores, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+                                 return_views=True)
+    assert scores.shape == valid.shape and views.shape == (4, *valid.shape, size[0] * size[1])
+    assert (scores[~valid] == -math.inf).all() and torch.isfinite(scores[valid]).all()
+    everywhere = score_points(images, detector.rig, detector.models, points, crop_size_px=size)
+    assert torch.equal(everywhere[valid], scores[valid])  # valid only masks
+    with pytest.raises(ValueError, match="points"):
+        score_points(images, detector.rig, detector.models, points[:, :3], crop_size_px=size)
+    with pytest.raises(ValueError, match="valid"):
+        score_points(images, detector.rig, detector.models, points, valid[..., :2], crop_size_px=size)
+    with pytest.raises(TypeError, match="points"):
+        score_points(images, detector.rig, detector.models, points.numpy(), crop_size_px=size)
+
+
+def test_select_top_sorts_and_keeps_the_views():
+    g = torch.Generator().manual_seed(1)
+    scores = torch.randn(2, 3, 9, generator=g)
+    scores[0, 1, 4] = -math.inf
+    points = torch.randn(2, 3, 9, 3, generator=g)
+    views = torch.randn(4, 2, 3, 9, 5, generator=g)
+    p, s, v = select_top(points, scores, views, 4)
+    order = scores.argsort(-1, descending=True)[..., :4]  # (B, L, 4)
+    for b in range(2):
+        for limb in range(3):
+            idx = order[b, limb]
+            assert torch.equal(s[b, limb], scores[b, limb, idx]) and torch.equal(p[b, limb], points[b, limb, idx])
+            assert torch.equal(v[:, b, limb], views[:, b, limb, idx])
+    assert select_top(points, scores, views, 20)[1].shape == (2, 3, 9)  # K = min(k, N)
+
+
+def test_refine_points_matches_a_brute_force_search(capture, detector):
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 6, seed=3)
+    size, step = detector.config.crop_size_px, 0.06
+    scores, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+                                 return_views=True)
+    points, scores, views = select_top(points, scores, views, 6)
+    got_p, got_s, _ = refine_points(images, detector.rig, detector.models, points, scores, views, step_m=step,
+                                    count=2, crop_size_px=size)
+    want_p, want_s = reference.refine_loop(lambda p: score_points(images, detector.rig, detector.models, p,
+                                                                  crop_size_px=size),
+                                           points, scores, step, 2)
+    assert torch.equal(got_s, want_s) and torch.equal(got_p[torch.isfinite(got_s)], want_p[torch.isfinite(want_s)])
+    assert (got_s[..., :-1] >= got_s[..., 1:]).all()

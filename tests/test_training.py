@@ -1,0 +1,71 @@
+"""Tests for limbtorch.training: limb boxes, segment distances and fitting the limb models from a capture."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import limbtorch as lt
+from limbtorch.body import JOINT_NAMES, limb_poses
+from limbtorch.models import LimbModels
+from limbtorch.silhouette import BackgroundModel
+from limbtorch.training import fit_limb_boxes, fit_limb_models, segment_distance
+from tests import reference
+from tests.conftest import SMALL_TRAIN
+
+
+def test_fit_limb_models_returns_the_parts_a_detector_runs(capture, detector):
+    config = detector.config.__class__(**{**detector.config.__dict__, "limbs": ("head", "left_calf")})
+    background, models = fit_limb_models(capture, range(12), config, progress=False)
+    assert isinstance(background, BackgroundModel) and isinstance(models, LimbModels)
+    assert len(models.appearance) == len(models.background) == len(models.poses) == 2
+    order = [capture.joint_names.index(n) for n in JOINT_NAMES]
+    centre = limb_poses(capture.joints[:12][:, order].double(), config.limbs).centre  # (T, L, 3)
+    boxes = models.boxes.double()
+    inside = (centre >= boxes[:, 0] + config.box_margin_m - 1e-6) & (centre <= boxes[:, 1] - config.box_margin_m + 1e-6)
+    assert inside.all()  # the box spans the training centres, grown by the margin
+    for table in models.poses:  # one pose per training frame with the limb in view, from those frames
+        assert ((table.frame >= 0) & (table.frame < 12)).all() and table.frame.unique().numel() == table.frame.numel()
+    # The same fit twice (same seed) gives the same models.
+    again = fit_limb_models(capture, range(12), config, progress=False)[1]
+    assert all(torch.equal(a.basis, b.basis) for a, b in zip(models.appearance, again.appearance, strict=True))
+
+
+def test_fit_limb_models_refuses_what_it_cannot_fit(capture, detector):
+    no_joints = lt.Capture.from_tensors(capture.rig, capture.frames([0, 1]))
+    with pytest.raises(ValueError, match="joints"):
+        fit_limb_models(no_joints, None, detector.config, progress=False)
+    with pytest.raises(ValueError, match="at least 2 training frames"):
+        fit_limb_models(capture, [3], detector.config, progress=False)
+    with pytest.raises(IndexError, match="frames"):  # as the capture's own indexing
+        fit_limb_models(capture, [0, SMALL_TRAIN + 100], detector.config, progress=False)
+
+
+def test_segment_distance_matches_a_loop():
+    g = torch.Generator().manual_seed(2)
+    points = torch.randn(3, 7, 3, generator=g, dtype=torch.float64)
+    ends = torch.randn(3, 2, 3, generator=g, dtype=torch.float64)
+    ends[1, 1] = ends[1, 0]  # a zero-length segment: the distance to its point
+    got = segment_distance(points, ends)  # (3, 7)
+    want = torch.tensor([[reference.segment_distance_one(points[i, n], ends[i]) for n in range(7)] for i in range(3)],
+                        dtype=torch.float64)
+    torch.testing.assert_close(got, want, rtol=0, atol=2e-4)  # the loop's spacing: |segment| / 40,000 < 2e-4
+
+
+def test_fit_limb_boxes_refuses_unseen_limbs_and_bad_margins():
+    centres = torch.zeros(4, 2, 3)
+    centres[:, 1] = math.nan
+    with pytest.raises(ValueError, match=r"limbs \[1\]"):  # had given an inf box
+        fit_limb_boxes(centres, 0.1)
+    with pytest.raises(ValueError, match="margin_m"):
+        fit_limb_boxes(torch.zeros(2, 2, 3), math.nan)
+    with pytest.raises(ValueError, match="centres"):
+        fit_limb_boxes(torch.zeros(3, 2), 0.1)
+
+
+def test_fit_limb_boxes_spans_the_finite_centres():
+    centres = torch.tensor([[[0.0, 1.0, 2.0]], [[1.0, -1.0, math.nan]], [[0.5, 0.0, 3.0]]])
+    boxes = fit_limb_boxes(centres, 0.1)  # (1, 2, 3); a row with a NaN is skipped
+    torch.testing.assert_close(boxes, torch.tensor([[[-0.1, -0.1, 1.9], [0.6, 1.1, 3.1]]]))
