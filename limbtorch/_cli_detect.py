@@ -62,7 +62,7 @@ def _check_output_file(path: str) -> Path:
     return out
 
 
-def _check_same_cameras(detector: Any, capture: Any) -> None:
+def _check_same_cameras(detector: Detector, capture: Capture) -> None:
     """The capture's cameras must be the model's: its boxes and appearance are tied to that calibration."""
     a, b = detector.rig.to("cpu", torch.float64), capture.rig.to("cpu", torch.float64)
     same = a.names == b.names and a.sizes == b.sizes and a.dist.shape == b.dist.shape and all(
@@ -72,7 +72,7 @@ def _check_same_cameras(detector: Any, capture: Any) -> None:
                          "calibration); propose and evaluate on captures of the cameras the model was fitted on")
 
 
-def _open_capture(path: str) -> Any:
+def _open_capture(path: str) -> Capture:
 
     return Capture.open(path)
 
@@ -82,7 +82,7 @@ def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez(tmp, **arrays)
 
 
-def propose_to_file(detector: Any, capture: Any, frames: list[int], out: Path, *, model_id: str,
+def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out: Path, *, model_id: str,
                     progress: bool = True) -> Path:
     """Propose on ``frames`` into ``out`` (.npz), resumably: finished chunks wait in ``out.parts/`` until the
     whole file is written atomically, so an interrupted run loses nothing and never leaves a partial ``out``.

@@ -11,6 +11,7 @@ The lens model itself lives in ``limbtorch.lens``; this is the one module that t
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,10 +20,10 @@ import torch
 from kornia.geometry.camera import project_points
 from torch import Tensor
 
+from limbtorch import lens
 from limbtorch._check import as_index, check_floating, check_same_device, check_shape, check_tensor
 from limbtorch.lens import (
-    distort_with_jacobian,
-    distortion_bounds,
+    distort_points,
     fold_radius,
     newton_undistort,
     reprojection_error_px,
@@ -182,9 +183,24 @@ class CameraRig:
         view = torch.arange(self.num_views, device=self.device).repeat_interleave(4)
         return self.undistort(view, corners.repeat(self.num_views, 1)).norm(dim=-1).reshape(-1, 4).amax(1)
 
+    @functools.cached_property
     def distortion_bounds(self) -> tuple[Tensor, Tensor]:
-        """Per view, the distortion's largest slope within r_lim and r_lim (``limbtorch.lens.distortion_bounds``)."""
-        return distortion_bounds(self.dist, self.valid_radius, self.corner_radius())
+        """Per view, the distortion's largest slope within r_lim and r_lim (``limbtorch.lens.distortion_bounds``),
+        each (V,); computed on first use and kept with the rig (rigs are frozen)."""
+        return lens.distortion_bounds(self.dist, self.valid_radius, self.corner_radius())
+
+    def to_camera(self, points: Tensor) -> Tensor:
+        """World points in every camera's frame, ``R @ x + t``.
+
+        Args:
+            points: (*, N, 3) world frame, metres; dtype and device of the rig.
+
+        Returns:
+            (*, V, N, 3) camera frames, metres (+z forward).
+        """
+        check_shape(points, "* N 3", "points")
+        self._check_operand(points, "points")
+        return torch.einsum("vij,...nj->...vni", self.R, points) + self.t[:, None, :]
 
     def project(self, points: Tensor, *, within_image: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         """Project world points into every view.
@@ -199,16 +215,14 @@ class CameraRig:
             valid: (*, V, N) bool: finite, in front of the camera, inside the distortion's monotonic radius,
                 and (``within_image``) inside that camera's own image; invalid points get finite pixels.
         """
-        check_shape(points, "* N 3", "points")
-        self._check_operand(points, "points")
-        x_cam = torch.einsum("vij,...nj->...vni", self.R, points) + self.t[:, None, :]  # (*, V, N, 3)
+        x_cam = self.to_camera(points)  # (*, V, N, 3)
         depth = x_cam[..., 2]  # (*, V, N)
         in_front = (depth > MIN_DEPTH_M) & torch.isfinite(x_cam).all(-1)  # non-finite points: invalid, no NaN pixels
         safe = torch.where(in_front[..., None], x_cam, x_cam.new_tensor([0.0, 0.0, 1.0]))
         eye = torch.eye(3, dtype=points.dtype, device=points.device)
         xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates
         radius2 = xy_norm.square().sum(-1)  # (*, V, N)
-        xd, yd = distort_with_jacobian(xy_norm[..., 0], xy_norm[..., 1], tuple(self.dist[:, None].unbind(-1)))[:2]
+        xd, yd = distort_points(xy_norm[..., 0], xy_norm[..., 1], tuple(self.dist[:, None].unbind(-1)))
         f, c = self.K[:, None, [0, 1], [0, 1]], self.K[:, None, :2, 2]  # (V, 1, 2) each
         pixels = torch.stack([xd, yd], -1) * f + c  # (*, V, N, 2)
         valid = in_front & (radius2 <= self.valid_radius[:, None].square())

@@ -153,7 +153,8 @@ def log_likelihood_ratio(x: Tensor, limb: EigenModel, background: EigenModel) ->
 
 @dataclass(frozen=True)
 class EigenBank:
-    """L eigen models of one dimension D, zero-padded to a common M, so that all limbs score in one batch.
+    """L eigen models of one dimension D, zero-padded to a common M, so that all limbs score in one batch (derived
+    from the models: ``LimbModels`` stacks it again on ``to``, so it has no ``to`` of its own).
 
     mean: (L, D).
     basis: (L, D, M) principal directions, zero columns past each model's own M.
@@ -202,15 +203,10 @@ class EigenBank:
         dffs = (centred.square().sum(-1) - y2.sum(-1)).clamp_min(0)
         return -0.5 * (difs + dffs / self.rho[:, None]) + self.const[:, None]
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> EigenBank:
-        """A copy on ``device`` / in ``dtype``."""
-        return EigenBank(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.inv_eigenvalues,
-                                                                        self.rho, self.const)))
-
 
 @dataclass(frozen=True)
 class RatioBank:
-    """Log likelihood ratios of L (limb, background) model pairs in one matmul per batch.
+    """Log likelihood ratios of L (limb, background) model pairs in one matmul per batch (derived, as ``EigenBank``).
 
     With x~ = x - mu, y = phi^T x~ = phi^T x - phi^T mu and ||x~||^2 = ||x||^2 - 2 mu.x + ||mu||^2, both models'
     DIFS and DFFS come from x @ [phi_limb | phi_bg | mu_limb | mu_bg] and ||x||^2, without forming x~.
@@ -276,9 +272,3 @@ class RatioBank:
         dffs = (centred2 - in_space).clamp_min(0)
         logp = -0.5 * (difs + dffs / self.rho[:, None, :])  # (*, L, N, 2)
         return logp[..., 0] - logp[..., 1] + self.const[:, None]
-
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> RatioBank:
-        """A copy on ``device`` / in ``dtype``."""
-        return RatioBank(*(t.to(device=device, dtype=dtype) for t in (self.weights, self.offsets,
-                                                                        self.inv_eigenvalues, self.rho, self.const)),
-                         self.m1)

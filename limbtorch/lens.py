@@ -2,7 +2,7 @@
 and bounds on how far it moves points (for the carving's conservative tests).
 
 Distortion vectors are ``(k1, k2, p1, p2, k3[, k4, k5, k6[, s1, s2, s3, s4]])`` (P in 5, 8, 12); coordinates are
-undistorted normalised ``(x / z, y / z)`` in the camera frame. ``distort_with_jacobian`` is the reference form
+undistorted normalised ``(x / z, y / z)`` in the camera frame. ``distort_points`` is the reference form
 (out of place, differentiable: ``CameraRig.project``, ``undistort``, the bounds); ``distort_terms`` computes the
 same polynomial in place and skips absent terms, for the carving's hot loops.
 
@@ -17,49 +17,56 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["distort", "distort_terms", "distort_with_jacobian", "distortion_bounds", "fold_radius", "largest_slope",
+__all__ = ["distort", "distort_points", "distort_terms", "distortion_bounds", "fold_radius", "largest_slope",
            "newton_undistort", "pixel_margin", "reprojection_error_px", "ring_bounds"]
 
 _RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
 _RADIUS_GRID_STEPS = 40_000
 
 
-def distort_with_jacobian(x: Tensor, y: Tensor, coeffs: tuple[Tensor, ...]
-                           ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Brown-Conrady distortion of normalised points and its 2x2 Jacobian, componentwise.
+def distort_points(x: Tensor, y: Tensor, coeffs: tuple[Tensor, ...], *, jacobian: bool = False
+                   ) -> tuple[Tensor, ...]:
+    """Brown-Conrady distortion of normalised points (out of place, differentiable), and its 2x2 Jacobian.
 
     The same model as ``kornia.geometry.calibration.distort_points`` (without sensor tilt); the rational
     (k4-k6) and thin-prism (s1-s4) terms are computed only when the coefficient vector has them.
 
     Args:
-        x, y: (N,) undistorted normalised coordinates.
+        x, y: (N,) undistorted normalised coordinates (any shape broadcasting with the coefficients).
         coeffs: P (N,) coefficient tensors, P in {5, 8, 12}: k1, k2, p1, p2, k3[, k4, k5, k6[, s1, s2, s3, s4]].
+        jacobian: also return the Jacobian.
 
     Returns:
-        xd, yd (N,) distorted normalised coordinates and j00, j01, j10, j11 (N,), d(xd, yd)/d(x, y).
+        xd, yd (N,) distorted normalised coordinates; with ``jacobian`` also j00, j01, j10, j11 (N,),
+        d(xd, yd)/d(x, y).
     """
     k1, k2, p1, p2, k3 = coeffs[:5]
     r2 = x * x + y * y
     num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    if len(coeffs) >= 8:
+    rational = len(coeffs) >= 8
+    if rational:
         k4, k5, k6 = coeffs[5:8]
         den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
         g = num / den
-        dg = (dnum * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
     else:
-        g, dg = num, dnum
+        g = num
     xy2 = 2 * x * y
     xd = x * g + p1 * xy2 + p2 * (r2 + 2 * x * x)
     yd = y * g + p1 * (r2 + 2 * y * y) + p2 * xy2
+    prism = len(coeffs) >= 12
+    if prism:
+        s1, s2, s3, s4 = coeffs[8:12]
+        xd = xd + r2 * (s1 + s2 * r2)
+        yd = yd + r2 * (s3 + s4 * r2)
+    if not jacobian:
+        return xd, yd
+    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    dg = (dnum * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den) if rational else dnum
     cross = xy2 * dg + 2 * p1 * x + 2 * p2 * y
     j00 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
     j11 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
     j01, j10 = cross, cross
-    if len(coeffs) >= 12:
-        s1, s2, s3, s4 = coeffs[8:12]
-        xd = xd + r2 * (s1 + s2 * r2)
-        yd = yd + r2 * (s3 + s4 * r2)
+    if prism:
         sx, sy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)
         j00, j01 = j00 + x * sx, j01 + y * sx
         j10, j11 = j10 + x * sy, j11 + y * sy
@@ -123,7 +130,7 @@ def fold_radius(dist: Tensor) -> Tensor:
     radial[:, 2:4] = 0  # tangential and thin prism do not decide the fold
     radial[:, 8:] = 0
     coeffs = tuple(c[:, None] for c in radial.unbind(-1))  # P (V, 1), broadcast against the (S,) radii
-    slope = distort_with_jacobian(r.expand(d.shape[0], -1), torch.zeros_like(r), coeffs)[2]  # (V, S) dr_d/dr
+    slope = distort_points(r.expand(d.shape[0], -1), torch.zeros_like(r), coeffs, jacobian=True)[2]  # (V, S) dr_d/dr
     folds = slope <= 0
     first = torch.where(folds.any(1), folds.float().argmax(1), torch.full_like(folds[:, 0], -1, dtype=torch.long))
     prev = r[(first - 1).clamp_min(0)]
@@ -134,7 +141,7 @@ def newton_undistort(x: Tensor, y: Tensor, tx: Tensor, ty: Tensor, coeffs: tuple
             iters: int) -> tuple[Tensor, Tensor]:
     """``iters`` Newton steps towards distort(x, y) = (tx, ty), kept inside the fold radius ``r_max``; all (N,)."""
     for _ in range(iters):
-        xd, yd, j00, j01, j10, j11 = distort_with_jacobian(x, y, coeffs)
+        xd, yd, j00, j01, j10, j11 = distort_points(x, y, coeffs, jacobian=True)
         ex, ey = xd - tx, yd - ty
         det = j00 * j11 - j01 * j10  # a singular or non-finite Jacobian gives a zero step
         dx = torch.nan_to_num((j11 * ex - j01 * ey) / det, nan=0.0, posinf=0.0, neginf=0.0)
@@ -151,7 +158,7 @@ def newton_undistort(x: Tensor, y: Tensor, tx: Tensor, ty: Tensor, coeffs: tuple
 
 def reprojection_error_px(x: Tensor, y: Tensor, target: Tensor, coeffs: tuple[Tensor, ...], f: Tensor) -> Tensor:
     """(N,) pixel distance between distort(x, y) and the (N, 2) normalised target, focal lengths f (N, 2)."""
-    xd, yd = distort_with_jacobian(x, y, coeffs)[:2]
+    xd, yd = distort_points(x, y, coeffs)
     return torch.hypot((xd - target[:, 0]) * f[:, 0], (yd - target[:, 1]) * f[:, 1])
 
 
@@ -178,7 +185,7 @@ def distortion_bounds(dist: Tensor, valid_radius: Tensor, image_radius: Tensor) 
     unit = torch.stack(torch.meshgrid(rad, ang, indexing="ij"), -1).reshape(-1, 2)  # (S, 2) radius, angle
     xy = (r_lim[:, None, None] * unit[None, :, :1] * torch.stack([unit[:, 1].cos(), unit[:, 1].sin()], -1))
     x, y = xy[..., 0].t().double(), xy[..., 1].t().double()  # (S, V)
-    _, _, *jacobian = distort_with_jacobian(x, y, tuple(dist.double().unbind(1)))  # (S, V) each
+    _, _, *jacobian = distort_points(x, y, tuple(dist.double().unbind(1)), jacobian=True)  # (S, V) each
     return (largest_slope(*jacobian).amax(0) * 1.05).to(dist.dtype), r_lim  # 5 % for the gaps between samples
 
 
@@ -203,7 +210,7 @@ def ring_bounds(dist: Tensor, valid_radius: Tensor, r_lim: Tensor) -> tuple[Tens
     n_ang = 64
     ang = torch.arange(n_ang, dtype=torch.float64, device=device) * (2 * math.pi / n_ang)
     x, y = radii[..., None] * ang.cos(), radii[..., None] * ang.sin()  # (V, R, A)
-    xd, yd, j00, j01, j10, j11 = distort_with_jacobian(x, y, tuple(dist[:, :, None, None].unbind(1)))
+    xd, yd, j00, j01, j10, j11 = distort_points(x, y, tuple(dist[:, :, None, None].unbind(1)), jacobian=True)
     sym = (j00 + j11) / 2 - (((j00 - j11) / 2).square() + ((j01 + j10) / 2).square()).sqrt()  # (V, R, A)
     slope = largest_slope(j00, j01, j10, j11)
     size = (xd.square() + yd.square()).sqrt()  # (V, R, A)

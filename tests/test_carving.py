@@ -343,7 +343,7 @@ def test_no_clipping_by_a_lens_valid_at_every_radius() -> None:
     odd = CameraRig(rig.K, torch.tensor([[0.0, 0.0, 0.0, 0.0, -1e-9], [-0.2, 0.0, 0.0, 0.0, 0.0]],
                                         dtype=torch.float64), rig.R, rig.t, rig.image_size)
     assert not odd.valid_radius[0].isfinite() and odd.valid_radius[1].isfinite()
-    rings = ring_bounds(odd.dist, odd.valid_radius, odd.distortion_bounds()[1])
+    rings = ring_bounds(odd.dist, odd.valid_radius, odd.distortion_bounds[1])
     margin = pixel_margin(odd.K, rings, torch.full((1, 2), 0.2, dtype=torch.float64))
     assert margin[0, 0] == math.inf and margin[0, 1] < 0.1
 

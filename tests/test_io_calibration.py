@@ -152,7 +152,7 @@ def test_xml_fallback_parser_matches_cv2(tmp_path: Path, monkeypatch: pytest.Mon
         def __init__(self, *args: object) -> None:
             raise cv2.error("refused")
 
-    monkeypatch.setattr(calib.cv2, "FileStorage", Refuses)
+    monkeypatch.setattr(cv2, "FileStorage", Refuses)  # the global cv2 module, as the reader sees it
     assert_rig_equal(read_calibration(paths, units="mm", image_size=rig.sizes), expected, atol=1e-12)
 
 

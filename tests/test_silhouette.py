@@ -264,7 +264,7 @@ def test_shadows() -> None:
 
 def test_accelerator_path_gives_the_same_masks(monkeypatch: pytest.MonkeyPatch) -> None:
     # The CPU path decides most pixels by their dominant component; accelerators evaluate every mixture.
-    import limbtorch.silhouette as silhouette
+    import limbtorch.silhouette.model as silhouette
 
     bg = make_background(frames=12, size=(9, 11), seed=9)
     model = BackgroundModel.fit(bg)

@@ -154,6 +154,21 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
     validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)); ``fail`` (>= 0,
     of the broadcast shape) fails the points where it is positive. Returns bool of the broadcast shape."""
+    flat = masks[views.views[0]] if len(views.views) == 1 else masks.view(-1)  # one view's, or the frame's
+    idx = _pixel_index(t, b, views, fail, wide=flat.numel() >= 2 ** 31)
+    return flat.index_select(0, idx.view(-1)).view_as(idx)
+
+
+def _pixel_index(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = None, *, wide: bool = False
+                 ) -> Tensor:
+    """The carving's projection: where the points a + t b (as in ``_on_foreground``) round to in padded masks.
+
+    Returns the flat index of the nearest pixel, ``floor(u + 0.5) + 1`` and ``floor(v + 0.5) + 1``, into one
+    view's padded mask ((H+2)*(W+2)) when ``views`` holds one view, else into the frame's stacked padded masks
+    (V*(H+2)*(W+2), the view's rows offset). Points that are not valid (behind the camera, beyond the fold, or
+    ``fail`` > 0) land on the ring of background around the mask, as do points outside the image. int32
+    (int64 when ``wide``), of the broadcast shape.
+    """
     a = views.centre
     z = (t * b[2]).add_(a[2])  # t b + a, rounded twice (not addcmul, which rounds once: other pixels at edges)
     # Invalid points (z <= MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
@@ -171,26 +186,21 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     # clamped to >= 0, truncation is the floor.
     col = xd.mul_(views.fx).add_(views.cx).add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1).to(torch.int32)
     row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).to(torch.int32)
-    if len(views.views) == 1:
-        flat = masks[views.views[0]]  # ((H+2)*(W+2),)
-    else:
-        flat = masks.view(-1)  # (V*(H+2)*(W+2),) of the frame
+    if len(views.views) > 1:
         row.add_(views.row_offset)
-    if flat.numel() < 2 ** 31:
-        idx = row.mul_(views.wp).add_(col)
-    else:
-        idx = row.to(torch.int64).mul_(views.wp).add_(col)
-    return flat.index_select(0, idx.view(-1)).view_as(idx)
+    if not wide:
+        return row.mul_(views.wp).add_(col)
+    return row.to(torch.int64).mul_(views.wp).add_(col)
 
 
 @dataclass(frozen=True)
 class _ViewSet:
-    """Projection constants of n views, for rays from one source camera, as (n, 1) tensors of the rig's dtype
+    """Projection constants of n views, for points a + t b from one origin, as (n, 1) tensors of the rig's dtype
     and device (a Python float operand costs a conversion per operation).
 
     Attributes:
         views: the n views.
-        centre: (3, n, 1) the source camera's centre in each view's frame, metres.
+        centre: (3, n, 1) the origin (a source camera's centre, or the world origin) in each view's frame, metres.
         rotation: (n, 3, 3) the views' rotations (world to camera).
         fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
             masks).
@@ -239,18 +249,19 @@ def _walk_constants(rig: CameraRig) -> _Walk:
     first, rest = [], []
     for s in range(rig.num_views):
         others = tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
-        first.append(_view_set(rig, s, others[:1]) if others else None)
-        rest.append(_view_set(rig, s, others[1:]) if len(others) > 1 else None)
+        first.append(_view_set(rig, rig.centers[s], others[:1]) if others else None)
+        rest.append(_view_set(rig, rig.centers[s], others[1:]) if len(others) > 1 else None)
     return _Walk(tuple(first), tuple(rest))
 
 
-def _view_set(rig: CameraRig, own: int, views: tuple[int, ...]) -> _ViewSet:
-    """The constants of ``views`` for rays from camera ``own``."""
+def _view_set(rig: CameraRig, origin: Tensor, views: tuple[int, ...]) -> _ViewSet:
+    """The constants of ``views`` for points a + t b from ``origin`` (3,), world frame (a camera's centre for
+    its rays, the world origin for world points)."""
     h, w = rig.max_image_size
     sel = torch.tensor(views, device=rig.device)
     k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
     col = dict(device=rig.device, dtype=rig.dtype)
-    centre = (rot @ rig.centers[own] + rig.t[sel]).t()[..., None]  # (3, n, 1)
+    centre = (rot @ origin + rig.t[sel]).t()[..., None]  # (3, n, 1)
     one = torch.ones((), **col)
     return _ViewSet(
         views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,

@@ -19,8 +19,7 @@ from torch import Tensor
 from limbtorch._check import check_positive, check_shape
 from limbtorch.cameras import MIN_DEPTH_M, CameraRig
 from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _own_pixels, _padded
-from limbtorch.carving._walk import _R2_CAP
-from limbtorch.lens import distort
+from limbtorch.carving._walk import _pixel_index, _view_set
 
 __all__ = ["Hull", "visual_hull"]
 
@@ -162,7 +161,7 @@ def _settle(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], cel
     b, dev = masks.shape[0], rig.device
     state = torch.zeros(b, sizes[0] * sizes[1] * sizes[2], dtype=torch.int8, device=dev)
     limit = torch.tensor(sizes, device=dev)
-    sat, bounds = _summed_area(masks), rig.distortion_bounds()
+    sat, bounds = _summed_area(masks), rig.distortion_bounds
     c = coarse
     axes = [torch.arange(math.ceil(n / c), device=dev) for n in sizes]
     ijk = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (M, 3) block indices
@@ -199,51 +198,19 @@ def _flat(ijk: Tensor, sizes: list[int]) -> Tensor:
     return (ijk[:, 0] * sizes[1] + ijk[:, 1]) * sizes[2] + ijk[:, 2]
 
 
-# The model of ``CameraRig.project`` (valid = in front, inside the monotonic radius, inside the camera's own
-# image) written out for speed in a views x points layout: rows are views, so per-view constants broadcast as
-# (V, 1) and every operation runs over contiguous points.
-def _project_soa(pts: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """u, v (pixels), depth z and squared normalised radius r2, each (V, M), of (3, M) world points."""
-    xc = torch.addmm(rig.t.reshape(-1, 1), rig.R.reshape(-1, 3), pts).view(rig.num_views, 3, -1)  # (V, 3, M)
-    z = xc[:, 2]
-    iz = z.clamp_min(MIN_DEPTH_M).reciprocal()
-    x, y = xc[:, 0] * iz, xc[:, 1] * iz  # (V, M) normalised
-    r2 = torch.addcmul(x * x, y, y)
-    xd, yd = distort(x, y, r2.clamp_max(_R2_CAP), rig.dist[..., None])
-    u = xd.mul_(rig.K[:, 0, 0, None]).add_(rig.K[:, 0, 2, None])  # (V, M); in place: (V, 1) operands are cheap
-    v = yd.mul_(rig.K[:, 1, 1, None]).add_(rig.K[:, 1, 2, None])
-    return u, v, z, r2
-
-
-def _project_full(points: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """u, v, z, r2 of (M, 3) points, each (M, V)."""
-    out = _project_soa(points.t().contiguous(), rig)
-    return tuple(t.t() for t in out)  # type: ignore[return-value]
-
-
-def _pixel_index_soa(pts: Tensor, padded: Tensor, rig: CameraRig) -> tuple[Tensor, Tensor]:
-    """(V, M) int64 indices into one frame of ``padded`` (view offsets included) of the nearest pixels of
-    (3, M) points, and (V, M) bool validity apart from the image bounds (out-of-image points land on the ring
-    or in the padding of smaller cameras, both background)."""
-    hp, wp = padded.shape[-2:]
-    u, v, z, r2 = _project_soa(pts, rig)
-    ok = (z > MIN_DEPTH_M) & (r2 <= rig.valid_radius.square()[:, None])
-    col = u.add_(1.5).clamp_(0, wp - 1).to(torch.int32)  # floor(u + 0.5) + 1: truncation = floor here
-    row = v.add_(1.5).clamp_(0, hp - 1).to(torch.int32)
-    views = torch.arange(rig.num_views, device=pts.device, dtype=torch.int32)[:, None]
-    return row.mul_(wp).add_(col).add_(views * (hp * wp)).long(), ok
-
-
 def _consistent_shared(pts: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
-    """(B, N) bool: the same (3, N) points tested against the masks of every frame (projected once)."""
+    """(B, N) bool: the same (3, N) world points tested against the masks of every frame (projected once, by
+    the ray walk's ``_pixel_index`` with a = the world origin, t = 1, b = R p: the one fast projection)."""
     padded = _padded(masks)
     b, flat, per_frame = masks.shape[0], padded.reshape(-1), padded[0].numel()
     frames = torch.arange(b, device=pts.device)[:, None, None] * per_frame  # (B, 1, 1)
+    views = _view_set(rig, pts.new_zeros(3), tuple(range(rig.num_views)))
+    one = pts.new_ones(())
     out = []
     for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
-        idx, ok = _pixel_index_soa(pts[:, s:s + _CHUNK_POINTS], padded, rig)  # (V, m)
-        fg = torch.take(flat, idx + frames) & ok  # (B, V, m)
-        out.append(fg.view(torch.uint8).amin(1).bool())
+        rotated = (views.rotation @ pts[:, s:s + _CHUNK_POINTS]).transpose(0, 1)  # (3, V, m) R p in each view
+        idx = _pixel_index(one, rotated, views, wide=True)  # (V, m) into one frame's stacked padded masks
+        out.append(torch.take(flat, idx + frames).view(torch.uint8).amin(1).bool())  # (B, m)
     return torch.cat(out, 1)
 
 
@@ -270,7 +237,10 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
         foreground in every view), _UNSURE.
     """
     b, n_views, h, w = masks.shape
-    u, v, z, r2 = _project_full(centres, rig)  # (M, V)
+    pixels, depth, _ = rig.project(centres, within_image=False)  # (V, M, 2), (V, M)
+    cam = rig.to_camera(centres)  # (V, M, 3)
+    r2 = (cam[..., :2] / cam[..., 2:].clamp_min(MIN_DEPTH_M)).square().sum(-1).t()  # (M, V) normalised radius^2
+    u, v, z = pixels[..., 0].t(), pixels[..., 1].t(), depth.t()  # (M, V) each
     slope, r_lim = bounds  # (V,), (V,) from CameraRig.distortion_bounds
     r = r2.clamp_min(0).sqrt()
     dq = radius_m * (1 + r) / (z - 2 * radius_m).clamp_min(1e-12)  # (M, V) normalised displacement

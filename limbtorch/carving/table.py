@@ -42,6 +42,6 @@ def ray_table(rig: CameraRig) -> RayTable:
         raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
     directions, valid = pixel_rays(rig)  # (V, H, W, 3), (V, H, W)
     cam = torch.einsum("vab,vhwb->vhwa", rig.R, directions)  # (V, H, W, 3)
-    _, r_lim = rig.distortion_bounds()
+    _, r_lim = rig.distortion_bounds
     return RayTable(directions, valid, cam[..., :2] / cam[..., 2:], ring_bounds(rig.dist, rig.valid_radius, r_lim),
                     _walk_constants(rig))

@@ -1,0 +1,57 @@
+"""Local evidence of part hypotheses: the detector's likelihood ratios and silhouette coverage."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from limbtorch._check import check_shape
+from limbtorch.cameras import CameraRig
+from limbtorch.detector import Detector
+
+__all__ = ["score_limbs", "silhouette_coverage"]
+
+
+def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samples: int = 8) -> Tensor:
+    """Share of points along each segment that project onto the foreground, over all views.
+
+    Args:
+        masks: (B, V, H, W) bool silhouettes (e.g. ``detector.background.foreground(frames)``).
+        rig: the V cameras.
+        segments: (B, N, 2, 3) [proximal, distal] endpoints, world frame, metres.
+        samples: evenly spaced points per segment (both ends included).
+
+    Returns:
+        (B, N) in [0, 1]; a point outside a view's image counts as background in that view.
+    """
+    dims: dict[str, int] = {"V": rig.num_views}
+    h, w = rig.max_image_size
+    check_shape(masks, f"B V {h} {w}", "masks", dims)  # another size would look pixels up in the wrong places
+    check_shape(segments, "B N 2 3", "segments", dims)
+    if masks.dtype != torch.bool:
+        raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
+    t = torch.linspace(0, 1, samples, device=segments.device, dtype=segments.dtype)[:, None]  # (samples, 1)
+    pts = segments[..., :1, :] + t * (segments[..., 1:, :] - segments[..., :1, :])  # (B, N, samples, 3)
+    b, n = segments.shape[:2]
+    pix, _, valid = rig.project(pts.reshape(b, n * samples, 3).to(rig.dtype))  # (B, V, N*samples, 2)
+    h, w = masks.shape[-2:]
+    u = pix[..., 0].round().long().clamp(0, w - 1)
+    v = pix[..., 1].round().long().clamp(0, h - 1)
+    fg = torch.gather(masks.flatten(-2), 2, v * w + u) & valid  # (B, V, N*samples)
+    return fg.to(segments.dtype).reshape(b, rig.num_views, n, samples).mean((1, 3))  # (B, N)
+
+
+def score_limbs(detector: Detector, frames: Tensor, positions: Tensor) -> Tensor:
+    """Every limb's log likelihood ratio at its own 3D positions (``Detector.score_limbs``), with a large negative
+    finite value (-1e6) instead of -inf where a position falls outside some view, so that messages stay finite.
+
+    Args:
+        detector: a fitted ``limbtorch.Detector``.
+        frames: (B, V, 3, H, W) uint8 frames (or float images in [0, 1]).
+        positions: (B, L, N, 3) limb centres, world frame, metres, L = len(detector.limbs).
+
+    Returns:
+        (B, L, N) log ratio, in the dtype of ``positions``.
+    """
+    ratio = detector.score_limbs(frames, positions)
+    return torch.where(torch.isfinite(ratio), ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
