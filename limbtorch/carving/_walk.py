@@ -169,28 +169,42 @@ def _pixel_index(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = No
     ``fail`` > 0) land on the ring of background around the mask, as do points outside the image. int32
     (int64 when ``wide``), of the broadcast shape.
     """
-    a = views.centre
-    z = (t * b[2]).add_(a[2])  # t b + a, rounded twice (not addcmul, which rounds once: other pixels at edges)
-    # Invalid points (z <= MIN_DEPTH_M, r2 > radius2) go >= 1e16 px off the image (float compares are slow):
-    # depth_ok - z > 0 exactly when z < depth_ok, the smallest valid depth; r2 - radius2 > 0 when r2 > radius2.
-    off = torch.rsub(z, views.depth_ok).clamp_min_(0)
-    if fail is not None:
-        off.add_(fail)
-    iz = z.clamp_min_(MIN_DEPTH_M).reciprocal_()
-    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
-    r2 = (x * x).addcmul_(y, y)
-    off.add_((r2 - views.radius2).clamp_min_(0))
-    xd, yd = distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
-                            two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
-    # floor(u + 0.5) + 1 indexes the padded masks (the ring is 0, where the offset sends invalid points);
-    # clamped to >= 0, truncation is the floor.
-    col = xd.mul_(views.fx).add_(views.cx).add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1).to(torch.int32)
-    row = yd.mul_(views.fy).add_(views.cy).clamp_(0, views.hp - 1).to(torch.int32)
+    col, row, _, _, off = _project_views(t, b, views, fail)
+    col = col.add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1).to(torch.int32)
+    row = row.clamp_(0, views.hp - 1).to(torch.int32)
     if len(views.views) > 1:
         row.add_(views.row_offset)
     if not wide:
         return row.mul_(views.wp).add_(col)
     return row.to(torch.int64).mul_(views.wp).add_(col)
+
+
+def _project_views(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = None, *, depth: bool = False
+                   ) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor]:
+    """The carving's one fast projection, of the points a + t b (as in ``_on_foreground``) into ``views``.
+
+    Returns, each of the broadcast shape: u + 1.5 and v + 1.5 (pixels, so that truncation after clamping at 0
+    is ``floor(u + 0.5) + 1``, the padded masks' index), with ``depth`` the depth z (clamped below at
+    ``MIN_DEPTH_M``; else None: the ray walk reuses its memory), the
+    squared undistorted normalised radius r2 (clamped above at ``_R2_CAP``) and ``off``, > 0 exactly where the
+    point is not valid (z <= ``MIN_DEPTH_M``, r2 beyond the fold, or ``fail`` > 0).
+    """
+    a = views.centre
+    z = (t * b[2]).add_(a[2])  # t b + a, rounded twice (not addcmul, which rounds once: other pixels at edges)
+    # Invalid points (z <= MIN_DEPTH_M, r2 > radius2) are marked by off > 0, which sends them >= 1e16 px off the
+    # image in _pixel_index (float compares are slow): depth_ok - z > 0 exactly when z < depth_ok, the smallest
+    # valid depth; r2 - radius2 > 0 when r2 > radius2.
+    off = torch.rsub(z, views.depth_ok).clamp_min_(0)
+    if fail is not None:
+        off.add_(fail)
+    z = z.clamp_min_(MIN_DEPTH_M)
+    iz = z.reciprocal() if depth else z.reciprocal_()
+    x, y = (t * b[0]).add_(a[0]).mul_(iz), (t * b[1]).add_(a[1]).mul_(iz)
+    r2 = (x * x).addcmul_(y, y)
+    off.add_((r2 - views.radius2).clamp_min_(0))
+    xd, yd = distort_terms(x, y, r2.clamp_max_(_R2_CAP), present=views.dist, coeffs=views.dist_t,
+                            two_p1=views.two_p1, two_p2=views.two_p2, one=views.one)
+    return xd.mul_(views.fx).add_(views.cx), yd.mul_(views.fy).add_(views.cy), z if depth else None, r2, off
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from torch import Tensor
 from limbtorch._check import check_positive, check_shape
 from limbtorch.cameras import MIN_DEPTH_M, CameraRig
 from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _own_pixels, _padded
-from limbtorch.carving._walk import _pixel_index, _view_set
+from limbtorch.carving._walk import _pixel_index, _project_views, _view_set, _ViewSet
 
 __all__ = ["Hull", "visual_hull"]
 
@@ -137,16 +137,18 @@ def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel
 def _hull_occupancy(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], voxel_m: float,
                     coarse: int) -> Tensor:
     """(B, X, Y, Z) occupancy of voxel centres: ``_settle`` the grid, then test what is left voxel by voxel."""
-    state, ijk, pending = _settle(masks, rig, origin, sizes, voxel_m, coarse, whole=False)  # (B, X*Y*Z), ...
+    views = _view_set(rig, origin.new_zeros(3), tuple(range(rig.num_views)))  # world points: a = 0, b = R p
+    state, ijk, pending = _settle(masks, rig, views, origin, sizes, voxel_m, coarse, whole=False)  # (B, X*Y*Z), ...
     occ = state == _FULL
     if ijk.shape[0]:
         pts = (origin[:, None] + (ijk.t().to(rig.dtype) + 0.5) * voxel_m).contiguous()  # (3, n)
-        exact = _consistent_shared(pts, masks, rig)  # (B, n)
+        exact = _consistent_shared(pts, masks, views)  # (B, n)
         occ[:, _flat(ijk, sizes)] |= exact & pending
     return occ.reshape(masks.shape[0], *sizes)
 
 
-def _settle(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], cell_m: float, coarse: int, *,
+def _settle(masks: Tensor, rig: CameraRig, views: _ViewSet, origin: Tensor, sizes: list[int], cell_m: float,
+            coarse: int, *,
             whole: bool) -> tuple[Tensor, Tensor, Tensor]:
     """Settle the cells of a grid (side ``cell_m``, min corner ``origin``) coarse to fine.
 
@@ -169,7 +171,7 @@ def _settle(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], cel
     while c >= (1 if whole else 2):  # levels of the coarse-to-fine pass (log2(coarse) of them)
         centres = origin + (ijk.to(rig.dtype) * c + c / 2) * cell_m  # (M, 3) block centres
         radius = math.sqrt(3) / 2 * (c if whole else c - 1) * cell_m
-        st = _classify_cells(centres, radius, masks, sat, rig, bounds)  # (B, M)
+        st = _classify_cells(centres, radius, masks, sat, rig, views, bounds)  # (B, M)
         frame, cell = ((st == _FULL) & pending).nonzero().unbind(-1)  # every cell of these blocks is in
         sub = (ijk[cell, None] * c + _cube(c, dev)).reshape(-1, 3)  # (k*c^3, 3)
         ok = (sub < limit).all(-1)
@@ -198,13 +200,12 @@ def _flat(ijk: Tensor, sizes: list[int]) -> Tensor:
     return (ijk[:, 0] * sizes[1] + ijk[:, 1]) * sizes[2] + ijk[:, 2]
 
 
-def _consistent_shared(pts: Tensor, masks: Tensor, rig: CameraRig) -> Tensor:
+def _consistent_shared(pts: Tensor, masks: Tensor, views: _ViewSet) -> Tensor:
     """(B, N) bool: the same (3, N) world points tested against the masks of every frame (projected once, by
-    the ray walk's ``_pixel_index`` with a = the world origin, t = 1, b = R p: the one fast projection)."""
+    the carving's one fast projection, ``_pixel_index``, with a = the world origin, t = 1, b = R p)."""
     padded = _padded(masks)
     b, flat, per_frame = masks.shape[0], padded.reshape(-1), padded[0].numel()
     frames = torch.arange(b, device=pts.device)[:, None, None] * per_frame  # (B, 1, 1)
-    views = _view_set(rig, pts.new_zeros(3), tuple(range(rig.num_views)))
     one = pts.new_ones(())
     out = []
     for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
@@ -222,7 +223,7 @@ def _summed_area(masks: Tensor) -> Tensor:
     return sat.cumsum_(3).cumsum_(2)
 
 
-def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig,
+def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig, views: _ViewSet,
                     bounds: tuple[Tensor, Tensor]) -> Tensor:
     """Settle balls of ``radius_m`` around (M, 3) centres against (B, V, H, W) masks, conservatively.
 
@@ -237,10 +238,9 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
         foreground in every view), _UNSURE.
     """
     b, n_views, h, w = masks.shape
-    pixels, depth, _ = rig.project(centres, within_image=False)  # (V, M, 2), (V, M)
-    cam = rig.to_camera(centres)  # (V, M, 3)
-    r2 = (cam[..., :2] / cam[..., 2:].clamp_min(MIN_DEPTH_M)).square().sum(-1).t()  # (M, V) normalised radius^2
-    u, v, z = pixels[..., 0].t(), pixels[..., 1].t(), depth.t()  # (M, V) each
+    rotated = (views.rotation @ centres.t()).transpose(0, 1)  # (3, V, M)
+    col, row, z, r2, _ = _project_views(centres.new_ones(()), rotated, views, depth=True)  # (V, M) each
+    u, v, z, r2 = (col - 1.5).t(), (row - 1.5).t(), z.t(), r2.t()  # (M, V): u, v pixels; z clamped at MIN_DEPTH_M
     slope, r_lim = bounds  # (V,), (V,) from CameraRig.distortion_bounds
     r = r2.clamp_min(0).sqrt()
     dq = radius_m * (1 + r) / (z - 2 * radius_m).clamp_min(1e-12)  # (M, V) normalised displacement
