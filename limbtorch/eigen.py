@@ -128,6 +128,71 @@ class EigenModel:
                  - 0.5 * d * math.log(2 * math.pi))
         return -0.5 * (difs + dffs / self.rho) + const
 
+    def marginal_log_likelihood(self, x: Tensor, observed: Tensor) -> Tensor:
+        """Log density of the observed views of multi-view vectors: the exact marginal of the model's Gaussian.
+
+        The eigen model is a probabilistic PCA Gaussian N(mu, C) with C = Phi (Lambda - rho) Phi^T + rho I (its
+        log density over all D entries is ``log_likelihood``). A vector holds V views of D / V entries each
+        (view v: entries [v D / V, (v + 1) D / V), the crop layout); the marginal over the views in O is
+        N(mu_O, C_OO). With B = Phi_O (Lambda - rho)^(1/2) and d = x_O - mu_O (Woodbury, no D x D matrix):
+
+            d^T C_OO^-1 d = (|d|^2 - z^T (rho I + B^T B)^-1 z) / rho,   z = B^T d
+            log det C_OO = (|O| - M) log rho + log det (rho I + B^T B)
+
+        Each view pattern present (at most 2^V - 1 of them) is factored once per call (Cholesky, float64) and
+        its vectors solved together: a host sync per pattern, so this is for scoring with missing views, not
+        the all-views path (``log_likelihood``, ``RatioBank``).
+
+        Args:
+            x: (*, D) vectors, D divisible by V.
+            observed: (*, V) bool, the views to keep; at least one per vector.
+
+        Returns:
+            (*,) log density of the observed entries (a density over their |O| = D / V x (views in O) entries);
+            equal to ``log_likelihood`` where every view is observed.
+        """
+        check_tensor(x, "x")
+        check_tensor(observed, "observed")
+        if x.shape[-1] != self.dim:
+            raise ValueError(f"x: expected last dimension D={self.dim}, got shape {tuple(x.shape)}")
+        check_shape(observed, "* _", "observed")
+        if observed.dtype != torch.bool or observed.shape[:-1] != x.shape[:-1]:
+            raise ValueError(f"observed: expected a bool (*, V) mask with * = {tuple(x.shape[:-1])}, got "
+                             f"{observed.dtype} {tuple(observed.shape)}")
+        n_views = observed.shape[-1]
+        if n_views < 1 or self.dim % n_views:
+            raise ValueError(f"observed: V = {n_views} views must divide D = {self.dim}")
+        if not bool(observed.any(-1).all()):
+            raise ValueError("observed: expected at least one observed view per vector")
+        m, per_view = self.num_components, self.dim // n_views
+        obs = observed.reshape(-1, n_views)  # (N, V)
+        d = (x.reshape(-1, n_views, per_view).to(self.mean.dtype)
+             - self.mean.reshape(n_views, per_view))  # (N, V, D / V)
+        phi = self.basis.reshape(n_views, per_view, m)  # (V, D / V, M)
+        keep = obs.to(d.dtype)
+        y = torch.einsum("nvd,vdm,nv->nm", d, phi, keep)  # (N, M) Phi_O^T d
+        norm2 = (d.square().sum(-1) * keep).sum(-1)  # (N,) |d|^2
+        # rho, the mean of the discarded eigenvalues, is at most every kept one: the clamp only absorbs rounding
+        scale = (self.eigenvalues - self.rho).clamp_min(0).sqrt().double()  # (M,) (Lambda - rho)^(1/2)
+        code = (obs.long() << torch.arange(n_views, device=obs.device)).sum(-1)  # (N,) view pattern
+        patterns, which = torch.unique(code, return_inverse=True)  # (P,), (N,)
+        bits = ((patterns[:, None] >> torch.arange(n_views, device=obs.device)) & 1).double()  # (P, V)
+        gram = torch.einsum("vdm,vdk->vmk", phi.double(), phi.double())  # (V, M, M) per view Phi_v^T Phi_v
+        inner = scale[:, None] * torch.einsum("pv,vmk->pmk", bits, gram) * scale  # (P, M, M) B^T B
+        rho = self.rho.double()
+        chol = torch.linalg.cholesky(inner + rho * torch.eye(m, dtype=torch.float64, device=inner.device))
+        logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (P,) log det (rho I + B^T B)
+        z = y.double() * scale  # (N, M)
+        explained = z.new_empty(z.shape[0])  # (N,) z^T (rho I + B^T B)^-1 z
+        for p in range(patterns.numel()):  # the view patterns present (at most 2^V - 1), one solve each
+            sel = (which == p).nonzero()[:, 0]
+            zp = z.index_select(0, sel)  # (n_p, M)
+            explained[sel] = (zp * torch.cholesky_solve(zp.t(), chol[p]).t()).sum(-1)
+        quad = (norm2.double() - explained) / rho  # (N,)
+        entries = bits.sum(-1)[which] * per_view  # (N,) |O|
+        logp = -0.5 * (quad + (entries - m) * rho.log() + logdet[which] + entries * math.log(2 * math.pi))
+        return logp.to(self.mean.dtype).reshape(x.shape[:-1])
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> EigenModel:
         """A copy on ``device`` / in ``dtype``."""
         return EigenModel(*(t.to(device=device, dtype=dtype) for t in (self.mean, self.basis, self.eigenvalues,

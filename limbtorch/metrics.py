@@ -8,6 +8,7 @@ Every figure comes strict and left/right-tolerant: the tolerant one also accepts
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -134,15 +135,26 @@ def format_table(scores: LimbScores) -> str:
 
 
 def evaluate_capture(detector: Detector, capture: Capture, frames: list[int], *, progress: bool = True,
-                     batch: int = 10) -> tuple[Proposals, LimbScores]:
-    """Propose on ``frames`` (``batch`` at a time) and score against the capture's joints."""
+                     batch: int = 10, masks: Callable[[list[int], Tensor], Tensor] | None = None
+                     ) -> tuple[Proposals, LimbScores]:
+    """Propose on ``frames`` (``batch`` at a time) and score against the capture's joints.
+
+    Args:
+        masks: silhouettes from elsewhere: called with a batch's frame indices and its frames (B, V, 3, H, W),
+            returns (B, V, H, W) bool; default: the detector's background model.
+    """
     if capture.joints is None or capture.joint_names is None:
         raise ValueError("capture: evaluation needs 3D joints (capture.joints is None)")
     missing = [n for n in JOINT_NAMES if n not in capture.joint_names]
     if missing:
         raise ValueError(f"capture: joints lack {missing}")
-    parts = [detector.propose(capture.frames(frames[start : start + batch]))
-             for start in tqdm(range(0, len(frames), batch), desc="propose", disable=not progress, unit="batch")]
+    if masks is not None and not callable(masks):
+        raise TypeError(f"masks: expected a callable (frame indices, frames) -> masks, got {type(masks).__name__}")
+    parts = []
+    for start in tqdm(range(0, len(frames), batch), desc="propose", disable=not progress, unit="batch"):
+        index = frames[start : start + batch]
+        raw = capture.frames(index)
+        parts.append(detector.propose(raw, None if masks is None else masks(index, raw)))
     props = Proposals.cat(parts)
     order = [capture.joint_names.index(n) for n in JOINT_NAMES]
     truth = limb_poses(capture.joints[frames][:, order].double(), props.limbs)

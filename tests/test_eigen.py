@@ -176,3 +176,40 @@ def test_review_findings_model_values_and_fit_arguments():
             EigenModel.fit(data, max_components=bad)
     with pytest.raises(ValueError, match="explained_variance"):
         EigenModel.fit(data, explained_variance="0.5")
+
+
+def _numpy_marginal(model: EigenModel, x: np.ndarray, observed: np.ndarray) -> float:
+    """log N(x_O; mu_O, C_OO) with the full D x D covariance C = Phi (Lambda - rho) Phi^T + rho I, float64 numpy."""
+    phi, lam = model.basis.double().numpy(), model.eigenvalues.double().numpy()
+    rho, mu = float(model.rho), model.mean.double().numpy()
+    cov = phi @ np.diag(lam - rho) @ phi.T + rho * np.eye(phi.shape[0])
+    rows = np.repeat(observed, phi.shape[0] // observed.shape[0])
+    c, d = cov[np.ix_(rows, rows)], x[rows] - mu[rows]
+    sign, logdet = np.linalg.slogdet(c)
+    assert sign > 0
+    return float(-0.5 * (d @ np.linalg.solve(c, d) + logdet + rows.sum() * np.log(2 * np.pi)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_marginal_log_likelihood_matches_a_numpy_gaussian(seed: int) -> None:
+    # Random PPCA models (V = 4 views of 6 entries, M = 5) and every view pattern: the Woodbury form against the
+    # D x D Gaussian restricted to the observed rows.
+    g = torch.Generator().manual_seed(seed)
+    views, per_view = 4, 6
+    data = torch.randn(200, views * per_view, generator=g, dtype=torch.float64) @ torch.randn(
+        views * per_view, views * per_view, generator=g, dtype=torch.float64)
+    model = EigenModel.fit(data, max_components=5, explained_variance=1.0)
+    patterns = torch.tensor([[(p >> v) & 1 for v in range(views)] for p in range(1, 2 ** views)], dtype=torch.bool)
+    x = torch.randn(patterns.shape[0], views * per_view, generator=g, dtype=torch.float64) * 3
+    got = model.marginal_log_likelihood(x, patterns)  # (15,)
+    want = [_numpy_marginal(model, x[i].numpy(), patterns[i].numpy()) for i in range(patterns.shape[0])]
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-9, atol=1e-9)
+    everything = torch.ones(3, views, dtype=torch.bool)
+    torch.testing.assert_close(model.marginal_log_likelihood(x[:3], everything), model.log_likelihood(x[:3]),
+                               rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="observed"):
+        model.marginal_log_likelihood(x[:1], torch.zeros(1, views, dtype=torch.bool))
+    with pytest.raises(ValueError, match="observed"):
+        model.marginal_log_likelihood(x[:1], torch.ones(1, 5, dtype=torch.bool))  # 5 does not divide 24
+    with pytest.raises(ValueError, match="observed"):
+        model.marginal_log_likelihood(x[:1], torch.ones(1, views))

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+import limbtorch as lt
 from limbtorch.metrics import axis_error_deg, format_table, mirror_limb, score_proposals
 from limbtorch.proposals import Proposals
 
@@ -65,3 +66,24 @@ def test_median_error_is_inf_not_nan_when_most_frames_have_no_proposal():
     assert _masked_median(x, torch.ones_like(x, dtype=torch.bool)).tolist() == [math.inf]
     assert _masked_median(x, torch.zeros_like(x, dtype=torch.bool)).isnan().all()
     assert _masked_median(torch.tensor([[1.0], [3.0]]), torch.ones(2, 1, dtype=torch.bool)).tolist() == [2.0]
+
+
+def test_evaluate_capture_with_masks_from_elsewhere(capture, detector):
+    from limbtorch.metrics import evaluate_capture
+
+    test = [30, 31, 32]
+    seen = []
+
+    def true_masks(index, frames):
+        seen.append(list(index))
+        assert frames.shape[0] == len(index)
+        return capture.true_masks(index)
+
+    props, scores = evaluate_capture(detector, capture, test, progress=False, batch=2, masks=true_masks)
+    assert seen == [[30, 31], [32]] and props.num_frames == 3 and props.valid.any()
+    assert set(scores.as_dict()) == set(detector.limbs)
+    with pytest.raises(TypeError, match="masks"):
+        evaluate_capture(detector, capture, test, progress=False, masks=capture.true_masks([30]))
+    bare = lt.Capture.from_tensors(capture.rig, capture.frames([0, 1]))
+    with pytest.raises(ValueError, match="joints"):
+        evaluate_capture(detector, bare, [0], progress=False)

@@ -1,0 +1,103 @@
+"""Generalisation of the detector beyond its home protocol, on the built-in capture (4 views at 640x480):
+
+- G-place: subject 0, fit on frames 0-99 (half a lap of the circle walk), propose on 110-210 every 2nd frame
+  (the other half: the person elsewhere in the room, seen from other sides);
+- G-silhouette: the default protocol (fit 0-499, propose 500-599) with degraded silhouettes: ``arms_view0``,
+  the pixels of both arms (upper, lower arms and hands: the renderer's part labels) removed from view 0's
+  masks; ``eroded30``, holes: a random 30 % of every view's 16 x 16 pixel tiles cleared (seeded per batch);
+- the default protocol, unchanged (the masks the detector's background model gives).
+
+Every case reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and
+left/right-tolerant (``_lr``), and the share of the test limb centres inside the search regions. Targets
+(issue): G-place tolerant top-25 >= 90 % head and calves, >= 75 % each arm; tolerant best median <= 60 mm head
+and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall within 5 points of the clean run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+import limbtorch as lt
+from benchmarks._detector_setup import capture, fitted_detector
+from benchmarks.harness import Metric
+from limbtorch.body import JOINT_NAMES, LIMB_NAMES, limb_poses
+from limbtorch.metrics import evaluate_capture
+
+__all__ = ["cases"]
+
+_GROUP = "generalisation"
+_TILE_PX = 16  # the eroded30 case clears tiles of this side
+_ARMS = tuple(LIMB_NAMES.index(n) for n in ("left_upper_arm", "right_upper_arm", "left_lower_arm",
+                                            "right_lower_arm"))  # true_limbs labels (hands count as lower arms)
+
+
+def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[int],
+             masks: Callable[[list[int], torch.Tensor], torch.Tensor] | None) -> dict[str, float | str]:
+    _, scores = evaluate_capture(det, cap, test, progress=False, masks=masks)
+    order = [cap.joint_names.index(n) for n in JOINT_NAMES]
+    centre = limb_poses(cap.joints[test][:, order].to(det.rig.dtype), det.limbs).centre  # (T, L, 3)
+    boxes = det.models.boxes.to(centre)
+    inside = ((centre >= boxes[:, 0]) & (centre <= boxes[:, 1])).all(-1).double().mean(0)  # (L,)
+    out: dict[str, float | str] = {}
+    for (limb, f), share in zip(scores.as_dict().items(), inside.tolist(), strict=True):
+        short = limb.replace("left_", "L_").replace("right_", "R_")
+        out[f"{short}_top25"] = round(f["recall"], 3)
+        out[f"{short}_top25_lr"] = round(f["recall_tolerant"], 3)
+        out[f"{short}_best_mm"] = round(f["best_error_mm"], 1)
+        out[f"{short}_best_mm_lr"] = round(f["best_error_mm_tolerant"], 1)
+        out[f"{short}_in_region"] = round(share, 3)
+    return out
+
+
+def _g_place(quick: bool) -> dict[str, float | str]:
+    frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
+    cap = capture(seed=0, frames=frames)
+    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    out = _figures(det, cap, test, None)
+    met = sum((out[f"{k}_top25_lr"] >= (0.75 if "arm" in k else 0.9)) + (
+        out[f"{k}_best_mm_lr"] <= (100 if "arm" in k else 60))
+        for k in (n.replace("left_", "L_").replace("right_", "R_") for n in det.limbs))
+    out["targets_met"] = f"{met}/{2 * len(det.limbs)}"
+    return out
+
+
+def _degraded(how: str, cap: lt.synthetic.SyntheticCapture, det: lt.Detector
+              ) -> Callable[[list[int], torch.Tensor], torch.Tensor] | None:
+    """The masks of a G-silhouette case: the detector's own silhouettes, degraded."""
+    if how == "clean":
+        return None
+
+    def masks(index: list[int], frames: torch.Tensor) -> torch.Tensor:
+        fg = det.background.foreground(frames, prior_fg=det.config.fg_prior)  # (B, V, H, W)
+        if how == "arms_view0":
+            arms = torch.isin(cap.true_limbs(index)[:, 0].long(), torch.tensor(_ARMS))  # (B, H, W)
+            fg[:, 0] &= ~arms.to(fg.device)
+        else:  # eroded30: holes, a random 30 % of the 16 x 16 pixel tiles of every view cleared
+            b, v, h, w = fg.shape
+            g = torch.Generator().manual_seed(index[0])
+            tiles = torch.rand(b, v, -(-h // _TILE_PX), -(-w // _TILE_PX), generator=g) < 0.3
+            holes = tiles.repeat_interleave(_TILE_PX, 2).repeat_interleave(_TILE_PX, 3)[..., :h, :w]
+            fg &= ~holes.to(fg.device)
+        return fg
+
+    return masks
+
+
+def _g_silhouette(how: str, quick: bool) -> dict[str, float | str]:
+    frames, train = (120, 100) if quick else (600, 500)
+    cap = capture(seed=0, frames=frames)
+    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    return _figures(det, cap, list(range(train, frames)), _degraded(how, cap, det))
+
+
+def cases(quick: bool) -> list[Metric]:
+    """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
+    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "world (the paper's boxes)"}
+    out = [Metric(_GROUP, "g_place", lambda: _g_place(quick),
+                  {**params, "train": "0-99", "test": "110-210 every 2nd"})]
+    for how in ("clean", "arms_view0", "eroded30"):
+        out.append(Metric(_GROUP, f"g_silhouette_{how}", lambda h=how: _g_silhouette(h, quick),
+                          {**params, "train": "0-499", "test": "500-599", "masks": how}))
+    return out
