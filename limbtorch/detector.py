@@ -9,6 +9,7 @@ files are ``io.model``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -57,10 +58,12 @@ class Detector:
     # ------------------------------------------------------------------ building
     @classmethod
     def fit(cls, capture: Capture, frames: range | list[int] | None = None, config: DetectorConfig | None = None, *,
-            progress: bool = True) -> Detector:
+            progress: bool = True, masks: Tensor | Callable[[list[int], Tensor], Tensor] | None = None) -> Detector:
         """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints.
 
-        See ``limbtorch.training`` (``fit_limb_models``) for the steps.
+        ``masks``: silhouettes of the training frames from elsewhere (``training.fit_limb_models``), a
+        (T, V, H, W) bool tensor (row t for the t-th training frame) or a callable (frame indices, frames) ->
+        masks. See ``limbtorch.training`` (``fit_limb_models``) for the steps.
         """
         if not isinstance(capture, Capture):
             raise TypeError(f"capture: expected a Capture (Capture.open(folder)), got {type(capture).__name__}")
@@ -69,7 +72,7 @@ class Detector:
                             f"{type(config).__name__}")
 
         config = config or DetectorConfig()
-        background, models = fit_limb_models(capture, frames, config, progress=progress)
+        background, models = fit_limb_models(capture, frames, config, progress=progress, masks=masks)
         return cls(config, capture.rig, background, models)
 
     def with_background(self, background: BackgroundModel) -> Detector:

@@ -4,20 +4,22 @@
 2. Limb crops at the true limb centres of every training frame (frames where a limb's joints are missing are
    skipped for that limb), one multi-view vector each.
 3. Background crops: silhouette-consistent candidates of the same carving search (so the background model sees
-   what detection will show it), kept where they lie clear of the limb's surface; without silhouettes, random
-   box points clear of the limb.
+   what detection will show it), kept where they lie clear of the limb's surface; the silhouettes are the
+   capture's background model's, or given (``masks=``: a segmenter's); without any, random box points clear of
+   the limb.
 4. Eigen models of both; the pose table holds each training crop's coefficients with its true pose.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from limbtorch._check import check_non_negative, check_shape
+from limbtorch._check import check_non_negative, check_shape, check_tensor
 from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture, frame_indices
@@ -54,9 +56,20 @@ def segment_distance(points: Tensor, ends: Tensor) -> Tensor:
     return (points - (a + s.clamp(0, 1)[..., None] * ab)).norm(dim=-1)
 
 
+Silhouettes = Callable[[list[int], Tensor], Tensor]  # (frame indices, frames (B, V, 3, H, W)) -> (B, V, H, W)
+
+
 def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: DetectorConfig, *,
-                    progress: bool = True) -> tuple[BackgroundModel | None, LimbModels]:
+                    progress: bool = True, masks: Tensor | Silhouettes | None = None
+                    ) -> tuple[BackgroundModel | None, LimbModels]:
     """Fit the silhouette model and every limb's models on ``frames`` of ``capture`` (all frames when None).
+
+    Args:
+        masks: silhouettes of the training frames from elsewhere (a segmenter), so that the background models
+            see the carving search's candidates as detection will: a (T, V, H, W) bool tensor, row t for
+            ``frames[t]``, or a callable (frame indices, frames (B, V, 3, H, W) uint8) -> (B, V, H, W) bool.
+            Default: the capture's background model's silhouettes; without either, background crops come from
+            random points of the limb boxes.
 
     Returns:
         the background model (None when the capture has no background frames) and the ``LimbModels`` of
@@ -68,6 +81,7 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
     if len(frames) < 2:
         raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
     rig = capture.rig
+    given = _given_masks(masks, frames, rig)
     order = [capture.joint_names.index(n) if n in capture.joint_names else -1 for n in JOINT_NAMES]
     if min(order) < 0:
         missing = [n for n, i in zip(JOINT_NAMES, order, strict=True) if i < 0]
@@ -83,7 +97,8 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         background = BackgroundModel.fit(frames_bg, components=min(config.background_components, len(frames_bg)),
                                          dtype=torch.float32)  # float32 EM: half the time, ample for [0, 1]
     gen = torch.Generator(device=rig.device).manual_seed(config.seed)
-    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, background,
+    silhouettes = given if given is not None else _model_masks(background, config)
+    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, silhouettes,
                                                  config, gen, progress)
     appearance, bg_models, tables = [], [], []
     for i, name in enumerate(config.limbs):
@@ -112,12 +127,11 @@ def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
 
 
 def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
-                      extents: Tensor, background: BackgroundModel | None, config: DetectorConfig,
-                      gen: torch.Generator,
-                      progress: bool) -> tuple[Tensor, Tensor]:
+                      extents: Tensor, silhouettes: Silhouettes | None, config: DetectorConfig,
+                      gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
     """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none)."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
-    rays = ray_table(rig) if background is not None else None
+    rays = ray_table(rig) if silhouettes is not None else None
     limb_out, bg_out = [], []
     step = config.frames_per_batch
     for start in tqdm(range(0, len(frames), step), desc="fit: crops", disable=not progress, unit="batch"):
@@ -128,7 +142,8 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         ok = torch.isfinite(c).all(-1)  # (B, L)
         vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
-        points, valid = _background_points(raw, rig, boxes, ends[start : start + step].to(rig.device), background,
+        masks = None if silhouettes is None else silhouettes(idx, raw)  # (B, V, H, W)
+        points, valid = _background_points(raw, rig, boxes, ends[start : start + step].to(rig.device), masks,
                                            config, gen, rays)  # (B, L, S, 3), (B, L, S)
         b, _, s, _ = points.shape
         bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
@@ -138,13 +153,13 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
     return torch.cat(limb_out), torch.cat(bg_out)
 
 
-def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor, background: BackgroundModel | None,
+def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor, masks: Tensor | None,
                        config: DetectorConfig, gen: torch.Generator, rays: RayTable | None
                        ) -> tuple[Tensor, Tensor]:
-    """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S)."""
+    """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S); from
+    the carving search on ``masks`` (B, V, H, W), or random box points without them."""
     b, n_limbs = raw.shape[0], boxes.shape[0]
-    if background is not None:
-        masks = background.foreground(raw, prior_fg=config.fg_prior)
+    if masks is not None:
         n_rays = max(config.n_rays // _BACKGROUND_RAY_SHARE, 1)  # a few points per frame are kept: fewer rays do
         cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays)
         points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
@@ -157,3 +172,36 @@ def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor,
     clear = segment_distance(points, ends.to(points)) > (radius + config.background_clearance_m)[:, None]
     ok = valid & clear & torch.isfinite(ends).flatten(-2).all(-1)[..., None]
     return pick_valid(points, ok, config.background_per_frame, gen)
+
+
+def _model_masks(background: BackgroundModel | None, config: DetectorConfig) -> Silhouettes | None:
+    """The background model's silhouettes as a ``Silhouettes`` callable (None without a model)."""
+    if background is None:
+        return None
+    return lambda index, raw: background.foreground(raw, prior_fg=config.fg_prior)
+
+
+def _given_masks(masks: Tensor | Silhouettes | None, frames: list[int], rig: CameraRig) -> Silhouettes | None:
+    """``fit_limb_models``'s ``masks`` argument, checked, as a ``Silhouettes`` callable that checks its output."""
+    if masks is None:
+        return None
+    h, w = rig.max_image_size
+    if isinstance(masks, Tensor):
+        check_shape(masks, f"{len(frames)} {rig.num_views} {h} {w}", "masks")
+        if masks.dtype != torch.bool:
+            raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
+        row = {f: i for i, f in enumerate(frames)}
+        return lambda index, raw: masks[[row[f] for f in index]].to(rig.device)
+    if not callable(masks):
+        raise TypeError(f"masks: expected a (T, V, H, W) bool tensor or a callable (frame indices, frames) -> masks, "
+                        f"got {type(masks).__name__}")
+
+    def checked(index: list[int], raw: Tensor) -> Tensor:
+        out = masks(index, raw)
+        check_tensor(out, "masks")
+        check_shape(out, f"{len(index)} {rig.num_views} {h} {w}", "masks")
+        if out.dtype != torch.bool:
+            raise TypeError(f"masks: expected the callable to return dtype torch.bool, got {out.dtype}")
+        return out.to(rig.device)
+
+    return checked

@@ -69,3 +69,37 @@ def test_fit_limb_boxes_spans_the_finite_centres():
     centres = torch.tensor([[[0.0, 1.0, 2.0]], [[1.0, -1.0, math.nan]], [[0.5, 0.0, 3.0]]])
     boxes = fit_limb_boxes(centres, 0.1)  # (1, 2, 3); a row with a NaN is skipped
     torch.testing.assert_close(boxes, torch.tensor([[[-0.1, -0.1, 1.9], [0.6, 1.1, 3.1]]]))
+
+
+def test_fit_takes_silhouettes_from_elsewhere(capture, detector):
+    # A capture without empty-scene frames: given masks (a tensor or a callable) train the background models on
+    # the carving search's candidates, as detection will see them; without them, on random box points.
+    bare = lt.Capture.from_tensors(capture.rig, capture.frames(list(range(12))), joints=capture.joints[:12],
+                                   joint_names=capture.joint_names)
+    config = detector.config
+    tensor_fit = fit_limb_models(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(12))))
+    calls = []
+
+    def segmenter(index, frames):
+        calls.append(list(index))
+        return capture.true_masks(index)
+
+    callable_fit = fit_limb_models(bare, range(12), config, progress=False, masks=segmenter)
+    random_fit = fit_limb_models(bare, range(12), config, progress=False)
+    assert tensor_fit[0] is None and calls == [list(range(i, min(i + config.frames_per_batch, 12)))
+                                               for i in range(0, 12, config.frames_per_batch)]
+    for a, b, c in zip(tensor_fit[1].background, callable_fit[1].background, random_fit[1].background, strict=True):
+        assert torch.equal(a.mean, b.mean) and not torch.equal(a.mean, c.mean)
+    det = lt.Detector.fit(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(12))))
+    assert det.propose(capture.frames([3]), masks=capture.true_masks([3])).valid.any()
+    with pytest.raises(ValueError, match="masks"):
+        fit_limb_models(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(11))))
+    with pytest.raises(TypeError, match="masks"):
+        fit_limb_models(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(12))).float())
+    with pytest.raises(ValueError, match="masks"):  # the callable's output is checked too
+        fit_limb_models(bare, range(12), config, progress=False, masks=lambda index, frames: frames)
+    with pytest.raises(TypeError, match="masks"):
+        fit_limb_models(bare, range(12), config, progress=False,
+                        masks=lambda index, frames: capture.true_masks(index).float())
+    with pytest.raises(TypeError, match="masks"):
+        fit_limb_models(bare, range(12), config, progress=False, masks="segmenter")
