@@ -5,7 +5,9 @@
 - G-silhouette: the default protocol (fit 0-499, propose 500-599) with degraded silhouettes: ``arms_view0``,
   the pixels of both arms (upper, lower arms and hands: the renderer's part labels) removed from view 0's
   masks; ``eroded30``, holes: a random 30 % of every view's 16 x 16 pixel tiles cleared (seeded per batch);
-- the default protocol, unchanged (the masks the detector's background model gives).
+- the default protocol, unchanged (the masks the detector's background model gives);
+each G-silhouette case both with every view required (the paper) and with ``min_views=3`` (3 of the 4 views, each
+candidate scored on the views that see it by the eigen models' exact marginal).
 
 Every case reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and
 left/right-tolerant (``_lr``), and the share of the test limb centres inside the search regions. Targets
@@ -85,10 +87,10 @@ def _degraded(how: str, cap: lt.synthetic.SyntheticCapture, det: lt.Detector
     return masks
 
 
-def _g_silhouette(how: str, quick: bool) -> dict[str, float | str]:
+def _g_silhouette(how: str, quick: bool, min_views: int | None = None) -> dict[str, float | str]:
     frames, train = (120, 100) if quick else (600, 500)
     cap = capture(seed=0, frames=frames)
-    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}").with_config(min_views=min_views)
     return _figures(det, cap, list(range(train, frames)), _degraded(how, cap, det))
 
 
@@ -97,7 +99,10 @@ def cases(quick: bool) -> list[Metric]:
     params = {"views": 4, "size": [480, 640], "seed": 0, "search": "world (the paper's boxes)"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick),
                   {**params, "train": "0-99", "test": "110-210 every 2nd"})]
-    for how in ("clean", "arms_view0", "eroded30"):
-        out.append(Metric(_GROUP, f"g_silhouette_{how}", lambda h=how: _g_silhouette(h, quick),
-                          {**params, "train": "0-499", "test": "500-599", "masks": how}))
+    for min_views in (None, 3):  # the paper (every view), then 3 of the 4
+        for how in ("clean", "arms_view0", "eroded30"):
+            name = f"g_silhouette_{how}" + ("" if min_views is None else f"_k{min_views}")
+            out.append(Metric(_GROUP, name, lambda h=how, k=min_views: _g_silhouette(h, quick, k),
+                              {**params, "train": "0-499", "test": "500-599", "masks": how,
+                               "min_views": min_views or "all"}))
     return out

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from limbtorch import synthetic
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector
-from limbtorch.io._atomic import atomic_file
+from limbtorch.io import atomic_file
 from limbtorch.metrics import evaluate_capture, format_table
 from limbtorch.models import DetectorConfig
 from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png

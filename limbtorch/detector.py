@@ -133,8 +133,10 @@ class Detector:
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=cfg.fg_prior)  # type: ignore[union-attr]
         cand = sample_candidates(masks, self.rig, self.models.boxes, cfg.n_rays, cfg.step_m, gen,
-                                 rays=self.ray_table(), max_candidates=cfg.max_candidates)  # (B, L, N)
-        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points)
+                                 rays=self.ray_table(), max_candidates=cfg.max_candidates,
+                                 min_views=cfg.min_views)  # (B, L, N)
+        missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
+        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
@@ -176,7 +178,7 @@ class Detector:
         check_tensor(positions, "positions")
         check_shape(positions, f"{frames.shape[0]} {len(self.limbs)} N 3", "positions")
         if positions.numel() == 0:
-            return positions.new_zeros(positions.shape[:-1], dtype=torch.float32)
+            return torch.zeros(positions.shape[:-1], dtype=torch.float32, device=self.rig.device)
         images = to_float_images(frames, grey=self.config.grey)
         return score_points(images, self.rig, self.models, positions.to(device=self.rig.device, dtype=self.rig.dtype),
                             crop_size_px=self.config.crop_size_px, chunk_points=self.config.chunk_points)
@@ -237,8 +239,8 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: n_rays, step_m,
-        max_candidates, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are
-        fixed by fitting (ValueError)."""
+        max_candidates, min_views, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others
+        are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

@@ -15,9 +15,9 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from limbtorch._check import check_shape
+from limbtorch._check import check_count, check_shape
 from limbtorch.body import JOINT_NAMES, limb_poses
-from limbtorch.capture import Capture
+from limbtorch.capture import Capture, frame_indices
 from limbtorch.detector import Detector
 from limbtorch.proposals import Proposals
 
@@ -143,6 +143,14 @@ def evaluate_capture(detector: Detector, capture: Capture, frames: list[int], *,
         masks: silhouettes from elsewhere: called with a batch's frame indices and its frames (B, V, 3, H, W),
             returns (B, V, H, W) bool; default: the detector's background model.
     """
+    if not isinstance(detector, Detector):
+        raise TypeError(f"detector: expected a Detector, got {type(detector).__name__}")
+    if not isinstance(capture, Capture):
+        raise TypeError(f"capture: expected a Capture, got {type(capture).__name__}")
+    frames = frame_indices(frames, len(capture), "frames")
+    if not frames:
+        raise ValueError("frames: expected at least one frame to evaluate, got none")
+    check_count(batch, "batch")
     if capture.joints is None or capture.joint_names is None:
         raise ValueError("capture: evaluation needs 3D joints (capture.joints is None)")
     missing = [n for n in JOINT_NAMES if n not in capture.joint_names]

@@ -37,6 +37,9 @@ class DetectorConfig:
         step_m: step along each ray (the paper's 5 cm).
         max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
             search finds more; fixed so that scoring has a fixed cost).
+        min_views: a candidate must be on the silhouette of at least this many views (None: all V, the paper);
+            with fewer, each candidate is scored on the views that see it alone (the exact marginal of the eigen
+            models over those views), so a view whose silhouette misses a limb does not veto it.
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -61,6 +64,7 @@ class DetectorConfig:
     n_rays: int = 5000
     step_m: float = 0.05
     max_candidates: int = 2048
+    min_views: int | None = None
     top_k: int = 25
     refine_top: int = 5
     background_per_frame: int = 12
@@ -85,6 +89,10 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if self.min_views is not None:
+            object.__setattr__(self, "min_views", _as_int(self.min_views, "min_views"))
+            if self.min_views < 1:
+                raise ValueError(f"min_views: expected at least 1 view (or None: all), got {self.min_views}")
         if not isinstance(self.grey, bool):
             raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
         if isinstance(self.crop_size_px, str):
@@ -184,5 +192,5 @@ def _as_int(value: Any, name: str) -> int:
     raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
 
 
-RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "top_k", "refine_top", "fg_prior", "frames_per_batch",
-                   "chunk_points", "seed")  # DetectorConfig fields that with_config may change
+RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "min_views", "top_k", "refine_top", "fg_prior",
+                   "frames_per_batch", "chunk_points", "seed")  # DetectorConfig fields that with_config may change

@@ -17,25 +17,29 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape, check_tensor
+from limbtorch._check import check_count, check_positive, check_shape, check_tensor, check_unit_range
 from limbtorch.cameras import CameraRig
+from limbtorch.carving import foreground_views
 from limbtorch.crops import crop_views
-from limbtorch.eigen import RatioBank
+from limbtorch.eigen import EigenModel, RatioBank
 
 __all__ = ["ScoringModels", "refine_points", "score_points", "select_top"]
 
 
 class ScoringModels(Protocol):
     """What scoring reads of fitted limb models (``models.LimbModels`` has it): ``ratio``, the L (limb,
-    background) eigen pairs stacked, and ``extents`` (L, 2) each limb's crop (height_m, width_m)."""
+    background) eigen pairs stacked, ``extents`` (L, 2) each limb's crop (height_m, width_m), and the pairs
+    themselves (``appearance``, ``background``: the marginals over views with missing data)."""
 
     ratio: RatioBank
     extents: Tensor
+    appearance: tuple[EigenModel, ...]
+    background: tuple[EigenModel, ...]
 
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
-                 *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False
-                 ) -> Tensor | tuple[Tensor, Tensor]:
+                 *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False,
+                 masks: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
 
     Args:
@@ -47,22 +51,45 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
         crop_size_px: (h, w) samples of each view's crop (the models' D = V * C * h * w).
         chunk_points: points per crop-sampling call on the CPU.
         return_views: also return the crop vectors.
+        masks: optional (B, V, H, W) bool silhouettes: each point is then scored on the views that see it on
+            their silhouette (``carving.foreground_views``) alone, by the exact marginal of both eigen models'
+            Gaussians over those views (``EigenModel.marginal_log_likelihood``); views it misses are missing
+            data, not evidence. Without masks every view counts (the paper).
 
     Returns:
-        (B, L, N) log ratio, -inf where not valid or outside some view; with ``return_views`` also the crops
-        (V, B, L, N, C * h * w), view by view.
+        (B, L, N) log ratio, -inf where not valid, outside some view (without masks) or on no silhouette (with
+        masks); with ``return_views`` also the crops (V, B, L, N, C * h * w), view by view.
     """
-    n_limbs = models.extents.shape[0]
-    check_tensor(points, "points")
-    dims = check_shape(points, f"{images.shape[0]} {n_limbs} N 3", "points")
-    if valid is not None:
-        check_shape(valid, f"{images.shape[0]} {n_limbs} {dims['N']}", "valid")
-    scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points)
+    _check_scoring(images, rig, models, points, valid, masks)
+    scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks)
     return (scores, views) if return_views else scores
 
 
+def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
+                   masks: Tensor | None) -> None:
+    """The checks of ``score_points``."""
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    for name in ("ratio", "extents", "appearance", "background"):
+        if not hasattr(models, name):
+            raise TypeError(f"models: expected fitted limb models (LimbModels: ratio, extents, appearance, "
+                            f"background), got {type(models).__name__}")
+    dims: dict[str, int] = {"V": rig.num_views, "L": models.extents.shape[0]}
+    check_tensor(images, "images")
+    check_shape(images, "B V C H W", "images", dims)
+    check_unit_range(images, "images")
+    check_tensor(points, "points")
+    check_shape(points, "B L N 3", "points", dims)
+    for name, mask, spec in (("valid", valid, "B L N"), ("masks", masks, "B V H W")):
+        if mask is not None:
+            check_tensor(mask, name)
+            check_shape(mask, spec, name, dims)
+            if mask.dtype != torch.bool:
+                raise TypeError(f"{name}: expected dtype torch.bool, got {mask.dtype}")
+
+
 def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
-           crop_size_px: tuple[int, int], chunk_points: int) -> tuple[Tensor, Tensor]:
+           crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
@@ -70,10 +97,36 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
                                chunk_points=chunk_points)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
     ratio = models.ratio.log_ratio_views(views)  # (B, L, N)
-    ok = inside.reshape(b, n_limbs, n) & torch.isfinite(ratio)
+    if masks is None:
+        ok = inside.reshape(b, n_limbs, n)
+    else:
+        observed = foreground_views(masks, rig, points)  # (B, L, N, V)
+        ok = observed.any(-1)
+        ratio = _with_missing_views(ratio, views, observed & ok[..., None] & ~observed.all(-1, keepdim=True), models)
+    ok = ok & torch.isfinite(ratio)
     if valid is not None:
         ok = ok & valid
     return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), views
+
+
+def _with_missing_views(ratio: Tensor, views: Tensor, partial: Tensor, models: ScoringModels) -> Tensor:
+    """``ratio`` (B, L, N) with the points that some but not all views see (``partial`` (B, L, N, V): the views
+    that do, all False elsewhere) scored by the marginal log likelihood ratio over those views. One pass per
+    limb over its partial points (a host sync: this path runs only with missing views)."""
+    rows = partial.any(-1)  # (B, L, N)
+    if not bool(rows.any()):
+        return ratio
+    ratio = ratio.clone()
+    for limb in range(ratio.shape[1]):  # the L limbs' own model pairs
+        frame, point = rows[:, limb].nonzero().unbind(1)
+        if frame.numel() == 0:
+            continue
+        x = views[:, frame, limb, point].transpose(0, 1).flatten(1)  # (P, D): the crops of view 1, 2, ...
+        seen = partial[frame, limb, point]  # (P, V)
+        a, g = models.appearance[limb], models.background[limb]
+        ratio[frame, limb, point] = (a.marginal_log_likelihood(x, seen)
+                                     - g.marginal_log_likelihood(x, seen)).to(ratio.dtype)
+    return ratio
 
 
 def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -85,13 +138,17 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
     Returns:
         points (B, L, K, 3), scores (B, L, K), views (V, B, L, K, D / V), K = min(k, N).
     """
+    check_count(k, "k")
+    dims = check_shape(scores, "B L N", "scores")
+    check_shape(points, "B L N 3", "points", dims)
+    check_shape(views, "_ B L N _", "views", dims)
     top, idx = scores.topk(min(k, scores.shape[-1]), dim=-1)  # (B, L, K)
     return _take(points, idx), top, _take_views(views, idx)
 
 
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
-                  chunk_points: int = 256) -> tuple[Tensor, Tensor, Tensor]:
+                  chunk_points: int = 256, masks: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
     Args:
@@ -99,19 +156,27 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
         points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
         count: how many of the best points to refine (at most K).
+        masks: as in ``score_points`` (the grid points scored on the views that see them).
 
     Returns:
         points (B, L, K, 3), scores (B, L, K) and views (V, B, L, K, D / V), sorted by score; a point whose score
         is -inf stays as it is.
     """
+    check_count(count, "count", minimum=0)
+    check_positive(step_m, "step_m", "a positive length in metres")
+    dims = check_shape(scores, "B L K", "scores")
+    check_shape(points, "B L K 3", "points", dims)
+    check_shape(views, "_ B L K _", "views", dims)
     b, n_limbs, _, _ = points.shape
     r = min(count, points.shape[2])
+    if r == 0:
+        return points, scores, views
     s = torch.tensor([-1.0, 0.0, 1.0], device=points.device, dtype=points.dtype) * step_m / 3
     offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # (27, 3)
     grid = (points[:, :, :r, None] + offsets).reshape(b, n_limbs, -1, 3)  # (B, L, R*27, 3)
     alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
     grid_scores, grid_views = _score(images, rig, models, grid, alive.reshape(b, n_limbs, -1), crop_size_px,
-                                     chunk_points)
+                                     chunk_points, masks)
     best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
     pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])

@@ -161,7 +161,7 @@ def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor,
     b, n_limbs = raw.shape[0], boxes.shape[0]
     if masks is not None:
         n_rays = max(config.n_rays // _BACKGROUND_RAY_SHARE, 1)  # a few points per frame are kept: fewer rays do
-        cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays)
+        cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays, min_views=config.min_views)
         points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
     else:
         n = config.n_rays * 4

@@ -138,8 +138,9 @@ def pixel_lookup(rig: CameraRig, mask: Tensor, view: int, point: Tensor) -> bool
 
 
 def carve_rays_loop(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
-                    generator: torch.Generator, n_steps: int) -> tuple[Tensor, Tensor]:
-    """The ray sampler one frame, limb, ray, step and view at a time, with the same random draws.
+                    generator: torch.Generator, n_steps: int, min_views: int | None = None) -> tuple[Tensor, Tensor]:
+    """The ray sampler one frame, limb, ray, step and view at a time, with the same random draws; a step is
+    kept where it is foreground in at least ``min_views`` views (default all), its own view included.
 
     Returns points (B, L, R * S, 3) (zeros where not valid) and valid (B, L, R * S).
     """
@@ -176,14 +177,17 @@ def carve_rays_loop(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
                     if not near <= t <= far:
                         continue
                     p = o + t * d
-                    if all(pixel_lookup(rig, own[vv], vv, p) for vv in range(n_views)):
+                    seen = sum(pixel_lookup(rig, own[vv], vv, p) for vv in range(n_views))
+                    if seen >= (n_views if min_views is None else min_views):
                         points[f, lb, r * n_steps + s] = p
                         valid[f, lb, r * n_steps + s] = True
     return points, valid
 
 
-def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float) -> Tensor:
-    """(B, X, Y, Z) occupancy, voxel by voxel and view by view (centres at min + (i + 0.5) * voxel_m)."""
+def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, min_views: int | None = None
+                     ) -> Tensor:
+    """(B, X, Y, Z) occupancy, voxel by voxel and view by view (centres at min + (i + 0.5) * voxel_m): foreground
+    in at least ``min_views`` views (default all)."""
     b, n_views = masks.shape[:2]
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
     out = torch.zeros(b, *sizes, dtype=torch.bool)
@@ -192,7 +196,8 @@ def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float)
             for j in range(sizes[1]):
                 for k in range(sizes[2]):
                     centre = box[0] + (torch.tensor([i, j, k], dtype=box.dtype) + 0.5) * voxel_m
-                    out[f, i, j, k] = all(pixel_lookup(rig, masks[f, v], v, centre) for v in range(n_views))
+                    seen = sum(pixel_lookup(rig, masks[f, v], v, centre) for v in range(n_views))
+                    out[f, i, j, k] = seen >= (n_views if min_views is None else min_views)
     return out
 
 

@@ -722,3 +722,58 @@ def test_pick_compact_takes_a_uniform_subset_per_group():
         p, _ = pick_compact(group, points, 3, 4, g)
         kept += torch.isin(points[:, 0], p[2, :, 0]).double()
     assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()
+
+
+@pytest.mark.parametrize("min_views", [1, 2, 3])
+def test_k_of_v_ray_sampler_matches_loop_reference(min_views: int) -> None:
+    # k of V: a step is kept where at least min_views views (its own included) see foreground; view 2's
+    # silhouette is cut in half, so fewer views keep more candidates, and every count is the loop's.
+    masks, rig, boxes = make_scene(frames=2, views=3, size=(30, 40))
+    masks[:, 2, :, :20] = False
+    n_rays, step, n_steps = 8, 0.1, 11
+    cand = sample_candidates(masks, rig, boxes, n_rays, step, torch.Generator().manual_seed(5), max_steps=n_steps,
+                             min_views=min_views, rays=ray_table(rig))
+    points, valid = reference.carve_rays_loop(masks, rig, boxes, n_rays, step, torch.Generator().manual_seed(5),
+                                             n_steps, min_views=min_views)
+    assert torch.equal(cand.valid, valid) and valid.any()
+    assert_close(cand.points[valid], points[valid], atol=1e-9, rtol=0)
+    every = sample_candidates(masks, rig, boxes, n_rays, step, torch.Generator().manual_seed(5), max_steps=n_steps)
+    assert (cand.valid | ~every.valid).all() and (min_views == 3) == torch.equal(cand.valid, every.valid)
+
+
+@pytest.mark.parametrize("min_views", [1, 2])
+def test_k_of_v_visual_hull_matches_loop_and_dense(min_views: int) -> None:
+    masks, rig, _ = make_scene(frames=2, views=3, size=(30, 40))
+    masks[:, 1, 10:] = False  # view 1 misses the lower part
+    box = torch.tensor([[-0.4, -0.4, 0.6], [0.4, 0.35, 1.4]], dtype=torch.float64)
+    hull = visual_hull(masks, rig, box, 0.1, min_views=min_views)
+    looped = reference.visual_hull_loop(masks, rig, box, 0.1, min_views=min_views)
+    assert torch.equal(hull.occupied, looped) and looped.any()
+    assert torch.equal(visual_hull(masks, rig, box, 0.1, min_views=min_views, coarse=1).occupied, hull.occupied)
+    assert hull.occupied.sum() > visual_hull(masks, rig, box, 0.1).occupied.sum()
+    cand = sample_candidates(masks, rig, box[None], 10, 0.1, 0, sampler="hull", min_views=min_views)
+    assert cand.valid.any()
+
+
+def test_min_views_errors() -> None:
+    masks, rig, boxes = make_scene(frames=1, views=3, size=(30, 40))
+    for bad, error in ((0, ValueError), (4, ValueError), (2.5, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="min_views"):
+            sample_candidates(masks, rig, boxes, 10, 0.05, 0, min_views=bad)
+        with pytest.raises(error, match="min_views"):
+            visual_hull(masks, rig, boxes[0], 0.1, min_views=bad)
+
+
+def test_ray_table_of_another_rig_is_refused_and_hull_subsets_have_n() -> None:
+    # Found in review: a table of other cameras of the same image size had been used silently (its walk
+    # constants, not the rig's). The hull sampler with max_candidates gives N = max_candidates, as rays do.
+    masks, rig, boxes = make_scene(frames=1, views=3, size=(30, 40))
+    moved = CameraRig(rig.K, rig.dist, rig.R, rig.t + 0.05, rig.image_size)
+    with pytest.raises(ValueError, match="rays"):
+        sample_candidates(masks, rig, boxes, 10, 0.05, 0, rays=ray_table(moved))
+    same = CameraRig(rig.K.clone(), rig.dist.clone(), rig.R.clone(), rig.t.clone(), rig.image_size)
+    assert sample_candidates(masks, rig, boxes, 10, 0.05, 0, rays=ray_table(same)).valid.any()
+    for sampler in ("rays", "hull"):
+        cand = sample_candidates(masks, rig, boxes, 10, 0.05, 0, sampler=sampler, max_candidates=5000)
+        assert cand.points.shape[2] == cand.valid.shape[2] == 5000 and cand.valid.any()
+        assert torch.equal(cand.valid, torch.arange(5000) < cand.valid.sum(-1, keepdim=True))  # valid ones first

@@ -193,3 +193,24 @@ def test_score_limbs_scores_every_limb_at_once(capture, detector):
     with pytest.raises(TypeError, match="positions"):
         detector.score_limbs(frames, pos.numpy())
 
+
+
+def test_min_views_lets_a_ragged_view_miss_a_limb(capture, detector):
+    # k of V: with view 0's silhouette losing its top half, the paper's rule (every view) finds no head or arm
+    # candidates there; min_views = 3 keeps them, scored on the views that see them. min_views = V is the paper.
+    frames = capture.frames([_TRAIN, _TRAIN + 2])
+    masks = capture.true_masks([_TRAIN, _TRAIN + 2])
+    masks[:, 0, : masks.shape[-2] // 2] = False
+    every = detector.propose(frames, masks=masks)
+    assert torch.equal(detector.with_config(min_views=4).propose(frames, masks=masks).log_ratio, every.log_ratio)
+    three = detector.with_config(min_views=3).propose(frames, masks=masks)
+    head = detector.limbs.index("head")
+    assert three.valid[:, head].sum() > every.valid[:, head].sum()
+    assert not torch.isnan(three.log_ratio).any() and (torch.isfinite(three.log_ratio) == three.valid).all()
+    with pytest.raises(ValueError, match="min_views"):
+        lt.DetectorConfig(min_views=0)
+    with pytest.raises(TypeError, match="min_views"):
+        lt.DetectorConfig(min_views=2.5)
+    with pytest.raises(ValueError, match="min_views"):
+        detector.with_config(min_views=5).propose(frames, masks=masks)
+    assert lt.DetectorConfig.from_json(lt.DetectorConfig(min_views=3).to_json()).min_views == 3

@@ -1,6 +1,7 @@
 """The package's import graph runs one way: no circles, nothing imported from a layer above, no private names
-across modules (DESIGN.md, "Imports run one way"). Every import counts: module level, inside functions and
-under ``TYPE_CHECKING``. Benchmarks and examples use the public API only.
+across modules (../shared/DESIGN.md, "Imports run one way"). Every import counts: module level, inside functions
+and under ``TYPE_CHECKING``. A private module (``_name.py``) is its package's: only modules inside that package
+import it. Benchmarks and examples use the public API only.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ _ROOT = Path(__file__).resolve().parents[1]
 
 # Layers, lowest first. A module may import from its own layer or below; within a layer only the cycle check
 # applies. Modules are matched by their dotted name or by a package prefix ("limbtorch.carving" covers its
-# modules); the longest match wins.
+# modules), the longest match winning; the root package's entry matches the root ``__init__`` alone.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch._version", "limbtorch._check"),
     ("limbtorch.lens",),
@@ -71,12 +72,13 @@ def imports(name: str, path: Path, modules: dict[str, Path]) -> list[tuple[str, 
     return found
 
 
-def layer_of(name: str) -> int:
+def layer_of(name: str, root: str = "limbtorch") -> int:
     """Index into ``LAYERS`` of the longest matching entry."""
     best, layer = -1, None
     for i, entries in enumerate(LAYERS):
         for entry in entries:
-            if (name == entry or name.startswith(entry + ".")) and len(entry) > best:
+            prefix = entry != root and name.startswith(entry + ".")
+            if (name == entry or prefix) and len(entry) > best:
                 best, layer = len(entry), i
     if layer is None:
         raise KeyError(f"{name}: in no layer of LAYERS; add it")
@@ -85,6 +87,16 @@ def layer_of(name: str) -> int:
 
 def _private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _private_module_owner(target: str) -> str | None:
+    """The package that owns the innermost private module on ``target``'s path (None: no private module)."""
+    parts = target.split(".")
+    owner = None
+    for i in range(1, len(parts)):
+        if _private(parts[i]):
+            owner = ".".join(parts[:i])
+    return owner
 
 
 def layout_problems(root: Path, package: str = "limbtorch", layers: bool = True) -> list[str]:
@@ -100,6 +112,9 @@ def layout_problems(root: Path, package: str = "limbtorch", layers: bool = True)
                 graph[name].add(target)
             if layers and layer_of(target) > layer_of(name):
                 problems.append(f"{where}: {name} imports {target}, a layer above it")
+            owner = _private_module_owner(target)
+            if owner is not None and not (name == owner or name.startswith(owner + ".")):
+                problems.append(f"{where}: {name} imports {target}, private to {owner}")
             if _private(imported):
                 there = _package_of(target, modules)
                 shared = here == there and here != package  # helpers shared inside one subpackage
@@ -206,11 +221,34 @@ def test_private_names_across_modules_are_caught(tmp_path: Path) -> None:
         "pkg/e.py:1: pkg.e imports the private name _y of pkg.sub.c"]
 
 
+def test_private_modules_stay_in_their_package(tmp_path: Path) -> None:
+    # Found in review: a private module imported from outside its package had passed.
+    _write(tmp_path, {"pkg/__init__.py": "", "pkg/_base.py": "X = 1\n", "pkg/a.py": "from pkg._base import X\n",
+                      "pkg/sub/__init__.py": "", "pkg/sub/_impl.py": "Y = 1\n",
+                      "pkg/sub/b.py": "from pkg.sub._impl import Y\nfrom pkg._base import X\n",
+                      "pkg/c.py": "from pkg.sub._impl import Y\n", "pkg/d.py": "import pkg.sub._impl\n",
+                      "pkg/e.py": "from pkg.sub import _impl\n"})
+    assert layout_problems(tmp_path, "pkg", layers=False) == [
+        "pkg/c.py:1: pkg.c imports pkg.sub._impl, private to pkg.sub",
+        "pkg/d.py:1: pkg.d imports pkg.sub._impl, private to pkg.sub",
+        "pkg/e.py:1: pkg.e imports pkg.sub._impl, private to pkg.sub"]
+
+
+def test_an_unlisted_module_is_no_top_layer_module() -> None:
+    # Found in review: the root package's entry had matched every module, so a new module sat on top unseen.
+    with pytest.raises(KeyError, match="limbtorch.brandnew"):
+        layer_of("limbtorch.brandnew")
+    assert layer_of("limbtorch") == len(LAYERS) - 1
+
+
 @pytest.mark.parametrize("folder", ["benchmarks", "examples"])
 def test_benchmarks_and_examples_use_the_public_api(folder: str) -> None:
     bad = []
     for path in sorted((_ROOT / folder).rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                bad += [f"{path.relative_to(_ROOT)}:{node.lineno}: import {a.name}" for a in node.names
+                        if a.name.startswith("limbtorch") and any(_private(p) for p in a.name.split("."))]
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("limbtorch"):
                 names = [a.name for a in node.names]
                 if any(_private(p) for p in node.module.split(".")) or any(_private(n) for n in names):

@@ -85,3 +85,58 @@ def test_refine_points_matches_a_brute_force_search(capture, detector):
                                            points, scores, step, 2)
     assert torch.equal(got_s, want_s) and torch.equal(got_p[torch.isfinite(got_s)], want_p[torch.isfinite(want_s)])
     assert (got_s[..., :-1] >= got_s[..., 1:]).all()
+
+
+def test_scoring_refuses_bad_input(capture, detector):
+    # Found in review: these had failed deep inside (AttributeError, reshape and topk errors) or been accepted.
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 4)
+    size = detector.config.crop_size_px
+    rig, models = detector.rig, detector.models
+    with pytest.raises(ValueError, match="images"):
+        score_points(images[0], rig, models, points, crop_size_px=size)
+    with pytest.raises(ValueError, match="images"):
+        score_points(images * 255, rig, models, points, crop_size_px=size)
+    with pytest.raises(TypeError, match="rig"):
+        score_points(images, "rig", models, points, crop_size_px=size)
+    with pytest.raises(TypeError, match="models"):
+        score_points(images, rig, None, points, crop_size_px=size)
+    with pytest.raises(TypeError, match="valid"):
+        score_points(images, rig, models, points, valid.float(), crop_size_px=size)
+    with pytest.raises(ValueError, match="masks"):
+        score_points(images, rig, models, points, crop_size_px=size, masks=torch.ones(1, 4, 9, 9, dtype=torch.bool))
+    scores, views = score_points(images, rig, models, points, valid, crop_size_px=size, return_views=True)
+    with pytest.raises(ValueError, match="k"):
+        select_top(points, scores, views, 0)
+    with pytest.raises(ValueError, match="points"):
+        select_top(points[:, :, :2], scores, views, 2)
+    with pytest.raises(ValueError, match="count"):
+        refine_points(images, rig, models, points, scores, views, step_m=0.05, count=-2, crop_size_px=size)
+    with pytest.raises(ValueError, match="step_m"):
+        refine_points(images, rig, models, points, scores, views, step_m=math.nan, count=2, crop_size_px=size)
+    same = refine_points(images, rig, models, points, scores, views, step_m=0.05, count=0, crop_size_px=size)
+    assert same[1] is scores  # nothing to refine
+
+
+def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, detector):
+    # A view whose silhouette misses a point is missing data: that point's score is the marginal log ratio over
+    # the views that see it; points every view sees keep the all-views score.
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 6, seed=2)
+    masks = capture.true_masks([_TRAIN])
+    masks[:, 1, : masks.shape[-2] // 2] = False  # view 1 loses its top half (the head and arms)
+    size = detector.config.crop_size_px
+    plain, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+                                return_views=True)
+    marginal = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size, masks=masks)
+    seen = lt.carving.foreground_views(masks, detector.rig, points)  # (B, L, N, V)
+    full, partial = valid & seen.all(-1), valid & seen.any(-1) & ~seen.all(-1)
+    assert partial.any() and full.any()
+    assert torch.equal(marginal[full], plain[full])
+    for b, limb, n in partial.nonzero().tolist():
+        x = views[:, b, limb, n].flatten()[None]  # (1, D)
+        obs = seen[b, limb, n][None]
+        want = (detector.models.appearance[limb].marginal_log_likelihood(x, obs)
+                - detector.models.background[limb].marginal_log_likelihood(x, obs))
+        torch.testing.assert_close(marginal[b, limb, n], want[0], rtol=1e-5, atol=1e-3)
+    assert (marginal[~(valid & seen.any(-1))] == -math.inf).all()

@@ -11,8 +11,8 @@ validity), rounded to the nearest pixel (``floor(u + 0.5)``, pixel centres at in
 
 from limbtorch.carving.box import ray_box_intersect
 from limbtorch.carving.hull import Hull, visual_hull
-from limbtorch.carving.sample import Candidates, pick_compact, pick_valid, sample_candidates
+from limbtorch.carving.sample import Candidates, foreground_views, pick_compact, pick_valid, sample_candidates
 from limbtorch.carving.table import RayTable, ray_table
 
-__all__ = ["Candidates", "Hull", "RayTable", "pick_compact", "pick_valid", "ray_box_intersect", "ray_table",
-           "sample_candidates", "visual_hull"]
+__all__ = ["Candidates", "Hull", "RayTable", "foreground_views", "pick_compact", "pick_valid", "ray_box_intersect",
+           "ray_table", "sample_candidates", "visual_hull"]

@@ -54,3 +54,14 @@ def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     if (boxes[:, 0] > boxes[:, 1]).any():
         raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {boxes.tolist()}")
+
+
+def _min_views(min_views: object, rig: CameraRig) -> int:
+    """``min_views`` as an int in [1, V] (None: V, every view, the paper); ValueError/TypeError otherwise."""
+    if min_views is None:
+        return rig.num_views
+    if isinstance(min_views, bool) or not isinstance(min_views, int):
+        raise TypeError(f"min_views: expected an int or None, got {type(min_views).__name__} {min_views!r}")
+    if not 1 <= min_views <= rig.num_views:
+        raise ValueError(f"min_views: expected 1 to V = {rig.num_views} views, got {min_views}")
+    return min_views

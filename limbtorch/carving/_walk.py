@@ -93,8 +93,9 @@ def _argsort_small(key: Tensor, bound: int) -> Tensor:
 
 
 def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
-                step_m: float, walk: _Walk) -> tuple[Tensor, Tensor, Tensor]:
-    """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
+                step_m: float, walk: _Walk, need: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps of one frame's rays from camera ``own`` that are foreground in every other view (or, with
+    ``need``, in at least that many of the others: ``_count_views``).
 
     The first other view (``_Walk.first``) tests each chunk's steps at once (``_first_view``); the remaining
     views test its survivors, all chunks and views in one pass. The own view is not tested: a point on the ray of a
@@ -112,7 +113,9 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
     first_view, rest = walk.first[own], walk.rest[own]
-    found = [_first_view(per_ray, rays, width, ragged, first_view, flat, step_m)
+    if need is not None:  # k of V: every other view on every step, counted (no compaction between views)
+        first_view, rest = walk.others[own], None
+    found = [_first_view(per_ray, rays, width, ragged, first_view, flat, step_m, need)
              for rays, width, ragged in chunks]
     # (m,) each: ray, offset from its first k, t
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
@@ -129,19 +132,22 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
 
 
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _ViewSet | None, flat: Tensor,
-                step_m: float) -> tuple[Tensor, Tensor, Tensor]:
+                step_m: float, need: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """The Rc x Sc steps of a chunk of ``rays`` (Rc,) foreground in ``view`` (the first other view of their
     camera, or None: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
     ray by ray.
 
-    The steps are laid out (Sc, Rc): the per-ray operands broadcast along rows of Rc (Sc is short)."""
+    With ``need``, ``view`` holds every other view and a step is kept where at least ``need`` of them are
+    foreground. The steps are laid out (Sc, Rc): the per-ray operands broadcast along rows of Rc (Sc is short)."""
     chunk = per_ray.index_select(1, rays)  # (6, Rc)
     mid, first, count = chunk[:3, None]  # (1, Rc) each
     k = torch.arange(width, device=chunk.device, dtype=chunk.dtype)[:, None] + first  # (Sc, Rc)
     past = (k - (first + count - 1)).clamp_min_(0) if ragged else None  # > 0 for steps past the ray's end
     t = k.mul_(step_m).add_(mid)  # as in _step_range
-    if view is not None:
+    if view is not None and need is not None:
+        keep = _count_views(t, chunk[3:], view, flat, past, need)  # (Sc, Rc)
+    elif view is not None:
         keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat, past)  # (Sc, Rc)
     else:
         keep = past == 0 if past is not None else torch.ones_like(t, dtype=torch.bool)
@@ -157,6 +163,20 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     flat = masks[views.views[0]] if len(views.views) == 1 else masks.view(-1)  # one view's, or the frame's
     idx = _pixel_index(t, b, views, fail, wide=flat.numel() >= 2 ** 31)
     return flat.index_select(0, idx.view(-1)).view_as(idx)
+
+
+def _count_views(t: Tensor, dirs: Tensor, views: _ViewSet, masks: Tensor, past: Tensor | None, need: int) -> Tensor:
+    """(Sc, Rc) bool: the steps t (Sc, Rc) along directions (3, Rc) foreground in at least ``need`` of ``views``
+    (and not past their ray's end)."""
+    n = len(views.views)
+    b = (views.rotation @ dirs)[:, :, None].expand(-1, -1, t.shape[0], -1).transpose(0, 1)  # (3, n, Sc, Rc)
+    flat_t = t.reshape(-1)  # (Sc*Rc,)
+    fail = None if past is None else past.reshape(-1)
+    fg = _on_foreground(flat_t, b.reshape(3, n, -1), views, masks, fail)  # (n, Sc*Rc)
+    keep = fg.sum(0) >= need
+    if past is not None:  # need = 0 keeps every step: those past the ray's end must still go
+        keep &= fail == 0
+    return keep.view_as(t)
 
 
 def _pixel_index(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = None, *, wide: bool = False
@@ -251,21 +271,23 @@ class _Walk:
     every step and ``rest[s]`` the remaining views (None for one or two cameras: nothing left). The other
     views come most nearly perpendicular first (the smallest |cos| between optical axes): a view facing the
     source (or facing away) rejects the fewest (the carving benchmark's rays from camera 2: 30 k survivors of
-    camera 1's test, 53 k of camera 0's, which faces it)."""
+    camera 1's test, 53 k of camera 0's, which faces it). ``others[s]``: all of them in one set."""
 
     first: tuple[_ViewSet | None, ...]
     rest: tuple[_ViewSet | None, ...]
+    others: tuple[_ViewSet | None, ...]  # every other view at once (the k-of-V walk); None for one camera
 
 
 def _walk_constants(rig: CameraRig) -> _Walk:
     """The ``_Walk`` of ``rig`` (read from the device once: a ray table holds it, see ``carving.ray_table``)."""
     cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
-    first, rest = [], []
+    first, rest, every = [], [], []
     for s in range(rig.num_views):
         others = tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
         first.append(_view_set(rig, rig.centers[s], others[:1]) if others else None)
         rest.append(_view_set(rig, rig.centers[s], others[1:]) if len(others) > 1 else None)
-    return _Walk(tuple(first), tuple(rest))
+        every.append(_view_set(rig, rig.centers[s], others) if others else None)
+    return _Walk(tuple(first), tuple(rest), tuple(every))
 
 
 def _view_set(rig: CameraRig, origin: Tensor, views: tuple[int, ...]) -> _ViewSet:

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from limbtorch._check import check_positive, check_shape
 from limbtorch.cameras import MIN_DEPTH_M, CameraRig
-from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _own_pixels, _padded
+from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _min_views, _own_pixels, _padded
 from limbtorch.carving._walk import _pixel_index, _project_views, _view_set, _ViewSet
 
 __all__ = ["Hull", "visual_hull"]
@@ -78,7 +78,8 @@ class Hull:
         return Hull(self.occupied.to(device=device), self.origin.to(device=device, dtype=dtype), self.voxel_m)
 
 
-def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, coarse: int = 8) -> Hull:
+def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, coarse: int = 8,
+                min_views: int | None = None) -> Hull:
     """Dense carving: every voxel centre of a box tested against every view's silhouette.
 
     Exact, but coarse-to-fine: cells of ``coarse``^3 voxels are first settled as a whole where a bound on how
@@ -94,6 +95,8 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
             (ceil(extent / voxel_m) voxels per axis).
         voxel_m: voxel side, metres.
         coarse: voxels per cell side of the first pass, a power of two (the result does not depend on it).
+        min_views: a voxel is kept where its centre is foreground in at least this many views (default: all V,
+            the visual hull; fewer tolerates views whose silhouette misses part of the person).
 
     Returns:
         ``Hull`` with occupied (B, X, Y, Z) (B = 1 for (V, H, W) masks).
@@ -104,6 +107,7 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
     check_shape(box, "2 3", "box")
     _check_boxes(box[None], "box")
     check_positive(voxel_m, "voxel_m", _LENGTH)
+    need = _min_views(min_views, rig)
     masks = _own_pixels(masks, rig)
     box = box.to(device=rig.device, dtype=rig.dtype)
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
@@ -113,15 +117,15 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
         raise ValueError(f"voxel_m: {voxel_m} m makes a grid of {sizes} voxels (at most 2^31); pass a larger voxel_m")
     if masks.shape[0] == 0:
         return Hull(torch.zeros(0, *sizes, dtype=torch.bool, device=rig.device), box[0].clone(), float(voxel_m))
-    occupied = _hull_occupancy(masks, rig, box[0], sizes, float(voxel_m), coarse)  # (B, X, Y, Z)
+    occupied = _hull_occupancy(masks, rig, box[0], sizes, float(voxel_m), coarse, need)  # (B, X, Y, Z)
     return Hull(occupied, box[0].clone(), float(voxel_m))
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
-                     gen: torch.Generator) -> tuple[Tensor, Tensor]:
+                     gen: torch.Generator, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The hull sampler (``sample_candidates(sampler="hull")``): points (B, L, n, 3) and valid (B, L, n)."""
     union = torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)])  # (2, 3)
-    hull = visual_hull(masks, rig, union, voxel_m)
+    hull = visual_hull(masks, rig, union, voxel_m, min_views=min_views)
     centres = hull.centres().reshape(-1, 3)  # (X*Y*Z, 3)
     inside = ((centres >= boxes[:, None, 0]) & (centres <= boxes[:, None, 1])).all(-1)  # (L, X*Y*Z)
     eligible = hull.occupied.flatten(1)[:, None] & inside  # (B, L, X*Y*Z)
@@ -135,20 +139,21 @@ def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel
 
 
 def _hull_occupancy(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], voxel_m: float,
-                    coarse: int) -> Tensor:
+                    coarse: int, min_views: int) -> Tensor:
     """(B, X, Y, Z) occupancy of voxel centres: ``_settle`` the grid, then test what is left voxel by voxel."""
     views = _view_set(rig, origin.new_zeros(3), tuple(range(rig.num_views)))  # world points: a = 0, b = R p
-    state, ijk, pending = _settle(masks, rig, views, origin, sizes, voxel_m, coarse, whole=False)  # (B, X*Y*Z), ...
+    state, ijk, pending = _settle(masks, rig, views, origin, sizes, voxel_m, coarse, min_views,
+                                  whole=False)  # (B, X*Y*Z), ...
     occ = state == _FULL
     if ijk.shape[0]:
         pts = (origin[:, None] + (ijk.t().to(rig.dtype) + 0.5) * voxel_m).contiguous()  # (3, n)
-        exact = _consistent_shared(pts, masks, views)  # (B, n)
+        exact = _consistent_shared(pts, masks, views, min_views)  # (B, n)
         occ[:, _flat(ijk, sizes)] |= exact & pending
     return occ.reshape(masks.shape[0], *sizes)
 
 
 def _settle(masks: Tensor, rig: CameraRig, views: _ViewSet, origin: Tensor, sizes: list[int], cell_m: float,
-            coarse: int, *,
+            coarse: int, min_views: int, *,
             whole: bool) -> tuple[Tensor, Tensor, Tensor]:
     """Settle the cells of a grid (side ``cell_m``, min corner ``origin``) coarse to fine.
 
@@ -171,7 +176,7 @@ def _settle(masks: Tensor, rig: CameraRig, views: _ViewSet, origin: Tensor, size
     while c >= (1 if whole else 2):  # levels of the coarse-to-fine pass (log2(coarse) of them)
         centres = origin + (ijk.to(rig.dtype) * c + c / 2) * cell_m  # (M, 3) block centres
         radius = math.sqrt(3) / 2 * (c if whole else c - 1) * cell_m
-        st = _classify_cells(centres, radius, masks, sat, rig, views, bounds)  # (B, M)
+        st = _classify_cells(centres, radius, masks, sat, rig, views, bounds, min_views)  # (B, M)
         frame, cell = ((st == _FULL) & pending).nonzero().unbind(-1)  # every cell of these blocks is in
         sub = (ijk[cell, None] * c + _cube(c, dev)).reshape(-1, 3)  # (k*c^3, 3)
         ok = (sub < limit).all(-1)
@@ -200,8 +205,9 @@ def _flat(ijk: Tensor, sizes: list[int]) -> Tensor:
     return (ijk[:, 0] * sizes[1] + ijk[:, 1]) * sizes[2] + ijk[:, 2]
 
 
-def _consistent_shared(pts: Tensor, masks: Tensor, views: _ViewSet) -> Tensor:
-    """(B, N) bool: the same (3, N) world points tested against the masks of every frame (projected once, by
+def _consistent_shared(pts: Tensor, masks: Tensor, views: _ViewSet, min_views: int) -> Tensor:
+    """(B, N) bool: the same (3, N) world points foreground in at least ``min_views`` views of each frame (projected
+    once, by
     the carving's one fast projection, ``_pixel_index``, with a = the world origin, t = 1, b = R p)."""
     padded = _padded(masks)
     b, flat, per_frame = masks.shape[0], padded.reshape(-1), padded[0].numel()
@@ -211,7 +217,8 @@ def _consistent_shared(pts: Tensor, masks: Tensor, views: _ViewSet) -> Tensor:
     for s in range(0, pts.shape[1], _CHUNK_POINTS):  # memory chunks
         rotated = (views.rotation @ pts[:, s:s + _CHUNK_POINTS]).transpose(0, 1)  # (3, V, m) R p in each view
         idx = _pixel_index(one, rotated, views, wide=True)  # (V, m) into one frame's stacked padded masks
-        out.append(torch.take(flat, idx + frames).view(torch.uint8).amin(1).bool())  # (B, m)
+        fg = torch.take(flat, idx + frames).view(torch.uint8)  # (B, V, m)
+        out.append(fg.amin(1).bool() if min_views == fg.shape[1] else fg.sum(1) >= min_views)  # (B, m)
     return torch.cat(out, 1)
 
 
@@ -224,7 +231,7 @@ def _summed_area(masks: Tensor) -> Tensor:
 
 
 def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor, rig: CameraRig, views: _ViewSet,
-                    bounds: tuple[Tensor, Tensor]) -> Tensor:
+                    bounds: tuple[Tensor, Tensor], min_views: int) -> Tensor:
     """Settle balls of ``radius_m`` around (M, 3) centres against (B, V, H, W) masks, conservatively.
 
     Each view bounds the distance in pixels between the projection of the centre and that of any point of
@@ -264,6 +271,10 @@ def _classify_cells(centres: Tensor, radius_m: float, masks: Tensor, sat: Tensor
     count = torch.where(nonempty, count, 0)
     whole = (cols[0] >= 0) & (rows[0] >= 0) & (cols[1] < size[:, 1]) & (rows[1] < size[:, 0])  # (M, V)
     area = (cols[1] - cols[0] + 1) * (rows[1] - rows[0] + 1)
-    empty = (sure & (count == 0)).any(-1)  # (B, M)
-    full = (sure & whole & (count == area)).all(-1)
+    if min_views == n_views:
+        empty = (sure & (count == 0)).any(-1)  # (B, M)
+        full = (sure & whole & (count == area)).all(-1)
+    else:  # k of V: empty where more than V - k views are surely empty, full where k are surely full
+        empty = (sure & (count == 0)).sum(-1) > n_views - min_views
+        full = (sure & whole & (count == area)).sum(-1) >= min_views
     return torch.where(empty, _EMPTY, torch.where(full, _FULL, _UNSURE)).to(torch.int8)

@@ -20,7 +20,7 @@ from limbtorch.carving.table import RayTable
 
 
 def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                gen: torch.Generator, table: RayTable | None) -> tuple[Tensor, Tensor]:
+                gen: torch.Generator, table: RayTable | None, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
@@ -29,7 +29,9 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     (``_silhouette_boxes``, ``_box_interval``: only steps that would fail are left out, see
     ``lens.pixel_margin``).
     Only the steps left on each segment are made (``_step_range``), in chunks of rays of one frame and one
-    source view (``_groups``), tested by ``_walk_group``.
+    source view (``_groups``), tested by ``_walk_group``. With ``min_views`` < V a step is kept where it is
+    foreground in at least that many views (its own view counts: a point on a foreground pixel's ray projects
+    onto it), and segments are not cut to the silhouette boxes (that cut assumes every view must agree).
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -52,7 +54,8 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     lo, hi = t_near, t_far
-    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None else None
+    k_of_v = min_views is not None and min_views < v
+    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None and not k_of_v else None
     if boxes_2d is not None:  # only the part of each segment that projects into every view's silhouette box
         cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d)
         lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
@@ -65,7 +68,8 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     walk = table.walk if table is not None else _walk_constants(rig)
     index, points = [], []
     for f, cam, chunks in _groups(count, frame * v + own, v):
-        ray, step, pts = _walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk)
+        ray, step, pts = _walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk,
+                                     min_views - 1 if k_of_v else None)
         index.append(ray * n_steps + step)
         points.append(pts)
     if not index:

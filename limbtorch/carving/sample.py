@@ -8,14 +8,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import as_generator, check_count, check_positive, check_shape
+from limbtorch._check import as_generator, check_count, check_positive, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
-from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _own_pixels, _steps_to_cover
+from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _min_views, _own_pixels, _steps_to_cover
 from limbtorch.carving.hull import _hull_candidates
 from limbtorch.carving.rays import _ray_search
 from limbtorch.carving.table import RayTable
 
-__all__ = ["Candidates", "pick_compact", "pick_valid", "sample_candidates"]
+__all__ = ["Candidates", "foreground_views", "pick_compact", "pick_valid", "sample_candidates"]
 
 
 @dataclass(frozen=True)
@@ -40,14 +40,14 @@ class Candidates:
 def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
                       generator: torch.Generator | int, *, max_steps: int | None = None, sampler: str = "rays",
                       rays: RayTable | None = None, voxel_m: float | None = None,
-                      max_candidates: int | None = None) -> Candidates:
+                      max_candidates: int | None = None, min_views: int | None = None) -> Candidates:
     """Silhouette-consistent candidates for every frame and limb at once (the paper's carving search).
 
     ``sampler="rays"``: for every frame and limb draw ``n_rays`` (view uniform, then a foreground pixel of it
     uniform), back-project the pixel centres, clip each ray to that limb's box, step along the segment from
     its midpoint outwards (offsets 0, +1, -1, +2, ... times ``step_m``) and keep the points that are
-    foreground in every view. ``sampler="hull"``: draw N of the voxel centres of the dense hull
-    (``visual_hull`` at ``voxel_m``, default ``step_m``) that lie in the limb's box, uniformly without
+    foreground in every view (or in ``min_views`` of them). ``sampler="hull"``: draw N of the voxel centres of
+    the dense hull (``visual_hull`` at ``voxel_m``, default ``step_m``) that lie in the limb's box, uniformly without
     replacement (all of them, padded, when fewer). Both give N = n_rays * S, or with ``max_candidates`` a
     uniform random subset of at most that many valid candidates per frame and limb, N = ``max_candidates``
     (the detector's fixed scoring cost; the ray sampler then never forms the padded layout).
@@ -66,6 +66,8 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         rays: a ``ray_table(rig)`` to look rays up instead of back-projecting (faster when reused).
         voxel_m: voxel side of the hull sampler (default ``step_m``).
         max_candidates: keep a random subset of at most this many valid candidates per frame and limb.
+        min_views: keep the points foreground in at least this many views (default: all V, the paper; fewer
+            tolerates a view whose silhouette misses part of the person). In [1, V].
 
     Returns:
         ``Candidates`` with points (B, L, N, 3) and valid (B, L, N) (with ``max_candidates`` the valid ones
@@ -89,6 +91,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
                          "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
     if max_candidates is not None:
         check_count(max_candidates, "max_candidates")
+    need = _min_views(min_views, rig)
     gen = as_generator(generator)
     if rays is not None and not isinstance(rays, RayTable):
         raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
@@ -100,29 +103,28 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
         check_positive(vox, "voxel_m", _LENGTH)
-        points, valid = _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen)
+        points, valid = _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen, need)
         if max_candidates is None:
             return Candidates(points, valid)
-        return Candidates(*pick_valid(points, valid, max_candidates, gen))
-    if rays is not None and (rays.directions.shape[:3] != masks.shape[1:] or rays.directions.device != rig.device
-                             or rays.directions.dtype != rig.dtype or rays.normalized.shape[:3] != masks.shape[1:]
-                             or rays.normalized.dtype != rig.dtype or rays.normalized.device != rig.device):
-        raise ValueError(f"rays: expected a ray table of this rig, (V, H, W) = {tuple(masks.shape[1:])}, "
-                         f"{rig.dtype} on {rig.device}; got {tuple(rays.directions.shape[:3])}, "
-                         f"{rays.directions.dtype} on {rays.directions.device}")
+        points, valid = pick_valid(points, valid, max_candidates, gen)  # (B, L, min(k, N), ...)
+        pad = max_candidates - valid.shape[-1]
+        return Candidates(torch.nn.functional.pad(points, (0, 0, 0, pad)), torch.nn.functional.pad(valid, (0, pad)))
+    if rays is not None and not rays.matches(rig):
+        raise ValueError(f"rays: expected a ray table of this rig ({rig}, on {rig.device}), got one of {rays.rig} on "
+                         f"{rays.rig.device}; build it with ray_table(rig)")
     if max_candidates is None:
-        return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
-    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays)
+        return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
     b, n_limbs = dims["B"], boxes.shape[0]
     group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
     return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, gen, shape=(b, n_limbs)))
 
 
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                    gen: torch.Generator, table: RayTable | None) -> Candidates:
+                    gen: torch.Generator, table: RayTable | None, min_views: int) -> Candidates:
     """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
     b, n_limbs = masks.shape[0], boxes.shape[0]
-    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, min_views)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
     points.index_copy_(0, index, found)
@@ -136,12 +138,13 @@ def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator
     Args:
         points: (B, L, N, 3) candidates; valid: (B, L, N) bool.
         k: subset size (min(k, N) kept).
-        generator: source of the random keys (on the points' device).
+        generator: source of the random keys (drawn on its device, then moved to the points').
 
     Returns:
         points (B, L, k', 3) and valid (B, L, k'): the valid ones first, k' = min(k, N).
     """
-    keys = torch.rand(valid.shape, generator=generator, device=valid.device).masked_fill(~valid, -1.0)
+    keys = torch.rand(valid.shape, generator=generator, device=generator.device).to(valid.device)
+    keys = keys.masked_fill(~valid, -1.0)
     top, idx = keys.topk(min(k, keys.shape[-1]), dim=-1)  # (B, L, k')
     return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
 
@@ -153,13 +156,13 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
     Args:
         group: (M,) int64 group of each point, in [0, n_groups); points: (M, 3).
         n_groups: G; k: subset size per group.
-        generator: source of the random keys (on the points' device).
+        generator: source of the random keys (drawn on its device, then moved to the points').
         shape: optional shape to give the G groups (e.g. (B, L)).
 
     Returns:
         points (*shape, k, 3) and valid (*shape, k), the valid ones first.
     """
-    key = torch.randint(0, 1 << 40, group.shape, generator=generator, device=group.device)
+    key = torch.randint(0, 1 << 40, group.shape, generator=generator, device=generator.device).to(group.device)
     order = (group * (1 << 40) + key).argsort(stable=True)  # by group, at random within each
     group = group[order]
     counts = torch.bincount(group, minlength=n_groups)  # (G,)
@@ -171,3 +174,28 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
     valid[group[keep], rank[keep]] = True
     shape = (n_groups,) if shape is None else shape
     return out.reshape(*shape, k, 3), valid.reshape(*shape, k)
+
+
+def foreground_views(masks: Tensor, rig: CameraRig, points: Tensor) -> Tensor:
+    """Which views see each point on their silhouette: valid (``CameraRig.project``) and nearest pixel foreground.
+
+    Args:
+        masks: (B, V, H, W) bool, (H, W) = ``rig.max_image_size``.
+        rig: the V cameras.
+        points: (B, *, 3) world frame, metres (frame b's points tested against frame b's masks).
+
+    Returns:
+        (B, *, V) bool.
+    """
+    dims = _check_masks(masks, rig)
+    check_tensor(points, "points")
+    if points.dim() < 2 or points.shape[0] != dims["B"] or points.shape[-1] != 3:
+        raise ValueError(f"points: expected shape ({dims['B']}, ..., 3), got {tuple(points.shape)}")
+    lead = points.shape[1:-1]
+    flat = points.reshape(dims["B"], -1, 3).to(device=rig.device, dtype=rig.dtype)  # (B, N, 3)
+    pixels, _, ok = rig.project(flat)  # (B, V, N, 2), (B, V, N)
+    h, w = rig.max_image_size
+    col = (pixels[..., 0] + 0.5).floor().clamp(0, w - 1).long()  # (B, V, N); valid points lie inside anyway
+    row = (pixels[..., 1] + 0.5).floor().clamp(0, h - 1).long()
+    fg = torch.gather(masks.flatten(2), 2, row * w + col) & ok  # (B, V, N)
+    return fg.transpose(1, 2).reshape(dims["B"], *lead, rig.num_views)

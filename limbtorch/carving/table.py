@@ -27,6 +27,7 @@ class RayTable:
             (x / z, y / z).
         rings: ``limbtorch.lens.ring_bounds`` of the rig's lenses (the silhouette boxes' pixel margin).
         walk: the ray walk's view order and projection constants.
+        rig: the cameras the table was built for (``matches``).
     """
 
     directions: Tensor
@@ -34,6 +35,17 @@ class RayTable:
     normalized: Tensor
     rings: tuple[Tensor, Tensor, Tensor, Tensor] = field(repr=False)
     walk: _Walk = field(repr=False)
+    rig: CameraRig = field(repr=False)
+
+    def matches(self, rig: CameraRig) -> bool:
+        """Whether the table was built for these cameras (the same rig, or one of equal K, dist, R, t and sizes
+        on the same device in the same dtype)."""
+        own = self.rig
+        if own is rig:
+            return True
+        if (own.device, own.dtype, own.sizes, own.dist.shape) != (rig.device, rig.dtype, rig.sizes, rig.dist.shape):
+            return False
+        return all(torch.equal(getattr(own, f), getattr(rig, f)) for f in ("K", "dist", "R", "t"))
 
 
 def ray_table(rig: CameraRig) -> RayTable:
@@ -44,4 +56,4 @@ def ray_table(rig: CameraRig) -> RayTable:
     cam = torch.einsum("vab,vhwb->vhwa", rig.R, directions)  # (V, H, W, 3)
     _, r_lim = rig.distortion_bounds
     return RayTable(directions, valid, cam[..., :2] / cam[..., 2:], ring_bounds(rig.dist, rig.valid_radius, r_lim),
-                    _walk_constants(rig))
+                    _walk_constants(rig), rig)

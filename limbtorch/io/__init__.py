@@ -1,5 +1,7 @@
-"""File formats: calibrations, frame sources (videos, image folders), joints files."""
+"""File formats: calibrations, frame sources (videos, image folders), joints files; ``atomic_file``, how every
+writer here replaces a file (a temporary file renamed into place)."""
 
+from limbtorch.io._atomic import atomic_file
 from limbtorch.io.calibration import (
     read_calibration,
     read_easymocap,
@@ -15,6 +17,7 @@ from limbtorch.io.joints import read_joints, write_joints
 __all__ = [
     "ImageFolderFrames",
     "VideoFrames",
+    "atomic_file",
     "open_frames",
     "read_calibration",
     "read_easymocap",
