@@ -256,8 +256,10 @@ def test_sample_candidates_table_equals_direct_rays() -> None:
     assert_close(a.points, b.points, atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("min_views", [None, 3, 2])
 @pytest.mark.parametrize("k1", [-0.2, -0.35])
-def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pytest.MonkeyPatch, k1: float) -> None:
+def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pytest.MonkeyPatch, k1: float,
+                                                              min_views: int | None) -> None:
     # With a ray table, each ray's steps are first clipped to the part of its segment that projects into every
     # other view's silhouette box (in undistorted coordinates, widened by a pixel margin); the exact tests then
     # give the same candidates as without the clipping, for mild and strong barrel distortion (both fold), an
@@ -277,12 +279,14 @@ def test_clipping_rays_to_the_silhouette_boxes_changes_nothing(monkeypatch: pyte
     _, _, _, fg, counts = rays._draw_pixels(masks, torch.zeros(3, 1, 1, dtype=torch.float64),
                                                torch.zeros(3, 1, 1, dtype=torch.float64))
     assert cull._silhouette_boxes(masks, rig, table, fg, counts) is not None  # the clipping is on here
-    clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
+    clipped = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table,
+                                min_views=min_views)
     monkeypatch.setattr(cull, "_CULL_AREA", 0.0)  # no box qualifies: no clipping
     assert cull._silhouette_boxes(masks, rig, table, fg, counts) is None
-    plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table)
+    plain = sample_candidates(masks, rig, boxes, 300, 0.02, torch.Generator().manual_seed(0), rays=table,
+                              min_views=min_views)
     assert torch.equal(clipped.valid, plain.valid) and torch.equal(clipped.points, plain.points)
-    assert clipped.valid[:2].any() and not clipped.valid[2].any()
+    assert clipped.valid[:2].any() and (min_views is not None or not clipped.valid[2].any())
 
 
 def _clipped_and_plain(monkeypatch: pytest.MonkeyPatch, masks: torch.Tensor, rig: CameraRig, box: torch.Tensor,

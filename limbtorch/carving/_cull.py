@@ -65,7 +65,8 @@ def _segment_minima(values: Tensor, counts: Tensor, *, scatter: bool | None = No
     return torch.stack([part.amin(1) if part.shape[1] else none for part in values.split(counts.tolist(), 1)])
 
 
-def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -> tuple[Tensor, Tensor]:
+def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor, need: int | None = None
+                  ) -> tuple[Tensor, Tensor]:
     """For (B, M) rays from the centres of cameras ``own`` along (B, M, 3) ``dirs``: the interval [lo, hi]
     of t whose points lie inside the (B, V, 4) undistorted boxes of every other view (NaN boxes are left
     out), widened by 0.1 mm + 1e-4 |t| against rounding; empty intervals have lo > hi. Returns (B, M) each.
@@ -76,6 +77,10 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     with beta > 0 bounds t below by -alpha / beta, one with beta < 0 above; the sides of the own view and of
     unusable boxes get -alpha = -inf, which bounds nothing. |alpha| < 1e-30 counts as +1e-30 (a wider
     interval), so that beta = +-0 never gives 0 x inf; NaN bounds (non-finite directions) bound nothing.
+
+    With ``need`` (k of V: the points must lie in at least ``need`` of the other views' boxes), each view's own
+    interval is formed and [lo, hi] spans the points inside ``need`` of them: lo the (need + 1)-th smallest of
+    the views' lower ends (the own view's is -inf), hi the (need + 1)-th largest of their upper ends.
     """
     n_views, (b, m) = rig.num_views, own.shape
     usable = ~boxes_2d[..., 0].isnan()  # (B, V)
@@ -92,6 +97,12 @@ def _box_interval(rig: CameraRig, own: Tensor, dirs: Tensor, boxes_2d: Tensor) -
     inv = torch.bmm((normals @ rig.R).view(b, 4 * n_views, 3), dirs.transpose(1, 2)).reciprocal_()  # (B, 4V, M)
     cut.mul_(inv)  # -alpha / beta; a side parallel to the ray (beta = +-0): +-inf, empty or unbounded
     bound = inv.mul_(math.inf)  # sign(beta) inf (1 / beta keeps the sign of a zero): + for a lower bound
-    lo = torch.minimum(cut, bound).amax(1).nan_to_num_(nan=-math.inf, posinf=math.inf, neginf=-math.inf)  # (B, M)
-    hi = torch.maximum(cut, bound).amin(1).nan_to_num_(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+    if need is None:
+        lo = torch.minimum(cut, bound).amax(1).nan_to_num_(nan=-math.inf, posinf=math.inf, neginf=-math.inf)  # (B, M)
+        hi = torch.maximum(cut, bound).amin(1).nan_to_num_(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+    else:
+        per_lo = torch.minimum(cut, bound).view(b, n_views, 4, m).amax(2).nan_to_num_(nan=-math.inf)  # (B, V, M)
+        per_hi = torch.maximum(cut, bound).view(b, n_views, 4, m).amin(2).nan_to_num_(nan=math.inf)
+        lo = per_lo.sort(1).values[:, need]  # (B, M)
+        hi = per_hi.sort(1, descending=True).values[:, need]
     return lo * (1 - 1e-4 * lo.sign()) - 1e-4, hi * (1 + 1e-4 * hi.sign()) + 1e-4  # +-inf stay +-inf

@@ -31,7 +31,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     Only the steps left on each segment are made (``_step_range``), in chunks of rays of one frame and one
     source view (``_groups``), tested by ``_walk_group``. With ``min_views`` < V a step is kept where it is
     foreground in at least that many views (its own view counts: a point on a foreground pixel's ray projects
-    onto it), and segments are not cut to the silhouette boxes (that cut assumes every view must agree).
+    onto it), and segments are cut to the part inside at least that many views' silhouette boxes.
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -55,9 +55,10 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     lo, hi = t_near, t_far
     k_of_v = min_views is not None and min_views < v
-    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None and not k_of_v else None
+    boxes_2d = _silhouette_boxes(masks, rig, table, fg, counts) if table is not None else None
     if boxes_2d is not None:  # only the part of each segment that projects into every view's silhouette box
-        cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d)
+        cull_lo, cull_hi = _box_interval(rig, view.reshape(b, -1), dirs.reshape(b, -1, 3), boxes_2d,
+                                         min_views - 1 if k_of_v else None)
         lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
     mid, first, count = _step_range(t_near, t_far, lo, hi, depth, step_m, n_steps)
     count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long().flatten()  # (B*L*R,) steps per ray
