@@ -1,5 +1,6 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
-candidates per limb; the metric reports how many), against a naive reference that scores the same candidates
+candidates per limb; the metric reports how many), the same with ``min_views=3`` (k of V), against a naive
+reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
 machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
 (``crop_views``) against a bare ``grid_sample`` of the same size, and eigen scoring
@@ -80,6 +81,7 @@ def cases(quick: bool) -> list[Case | Metric]:
     cap = capture(seed=0)
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
     frames = cap.frames([550])
+    k_of_v = det.with_config(min_views=3)  # 3 of the 4 views (each candidate scored on the views that see it)
     images, points, valid = _stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
     extents = det.models.extents.repeat_interleave(n, 0)
@@ -102,6 +104,8 @@ def cases(quick: bool) -> list[Case | Metric]:
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_min_views3", lambda: k_of_v.propose(frames), {**params, "min_views": 3},
+             reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
              {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1),
         Case(_GROUP, "bare_grid_sample", lambda: F.grid_sample(bare_input, bare_grid, align_corners=False),
