@@ -21,8 +21,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.lens",),
     ("limbtorch.cameras",),
     ("limbtorch.body",),
-    ("limbtorch.silhouette", "limbtorch.carving", "limbtorch.crops", "limbtorch.eigen", "limbtorch.pose",
-     "limbtorch.scoring", "limbtorch.proposals"),  # the stages
+    ("limbtorch.silhouette", "limbtorch.carving", "limbtorch.person", "limbtorch.crops", "limbtorch.eigen",
+     "limbtorch.pose", "limbtorch.scoring", "limbtorch.proposals"),  # the stages
     ("limbtorch.models",),  # fitted-model types
     ("limbtorch.io",),
     ("limbtorch.capture",),
