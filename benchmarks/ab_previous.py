@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 import limbtorch as lt
-from limbtorch import body
+from benchmarks.bm_carving import scene
 from limbtorch.carving import ray_table, sample_candidates, visual_hull
 from limbtorch.viz import reproject_hull
 
@@ -69,13 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         old = load_previous(args.rev, Path(tmp))
-        cap = lt.synthetic.make_capture(frames=1, views=4, size=(480, 640), seed=0, background_frames=0)
-        rig = cap.rig.to(dtype=torch.float32)
+        rig, masks, box = scene()
         rig_old = old.CameraRig(rig.K, rig.dist, rig.R, rig.t, rig.image_size, rig.names)
-        masks = cap.true_masks([0])
-        pelvis = cap.joints[0, body.JOINT_NAMES.index("pelvis")].float()
-        box = torch.stack([torch.cat([pelvis[:2] - 1.0, pelvis.new_zeros(1)]),
-                           torch.cat([pelvis[:2] + 1.0, pelvis.new_full((1,), 2.0)])])
         table, table_old = ray_table(rig), old.carving.ray_table(rig_old)
         hull = visual_hull(masks, rig, box, 0.02)
         hull_old = old.carving.visual_hull(masks, rig_old, box, 0.02)

@@ -11,24 +11,30 @@ import torch
 
 from benchmarks.harness import Case, Metric
 from limbtorch import body
+from limbtorch.cameras import CameraRig
 from limbtorch.carving import ray_box_intersect, ray_table, sample_candidates, visual_hull
 from limbtorch.viz import reproject_hull
 
-__all__ = ["cases"]
+__all__ = ["cases", "scene"]
 
 _GROUP = "carving"
 
 
-def cases(quick: bool) -> list[Case | Metric]:
+def scene(size: tuple[int, int] = (480, 640)) -> tuple[CameraRig, torch.Tensor, torch.Tensor]:
+    """The carving benchmark's scene: the built-in capture's float32 rig (4 views), frame 0's exact masks
+    (1, V, H, W) and a (2, 3) box 2 m on a side around the person, from the floor up."""
     from limbtorch.synthetic import make_capture
 
-    size = (120, 160) if quick else (480, 640)
     cap = make_capture(frames=1, views=4, size=size, seed=0, background_frames=0)
-    rig = cap.rig.to(dtype=torch.float32)
-    masks = cap.true_masks([0])  # (1, V, H, W)
     pelvis = cap.joints[0, body.JOINT_NAMES.index("pelvis")].float()
     box = torch.stack([torch.cat([pelvis[:2] - 1.0, pelvis.new_zeros(1)]), torch.cat([pelvis[:2] + 1.0,
                                                                                         pelvis.new_full((1,), 2.0)])])
+    return cap.rig.to(dtype=torch.float32), cap.true_masks([0]), box
+
+
+def cases(quick: bool) -> list[Case | Metric]:
+    size = (120, 160) if quick else (480, 640)
+    rig, masks, box = scene(size)
     table = ray_table(rig)
     n_rays, n_steps, step = (2000 if quick else 20000), 40, 0.05
     params = {"views": rig.num_views, "size": list(size), "rays": n_rays, "steps": n_steps, "step_m": step}

@@ -9,7 +9,6 @@ files are ``io.model``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,7 @@ from limbtorch.pose import lookup_poses
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
-from limbtorch.training import fit_limb_models
+from limbtorch.training import Silhouettes, fit_limb_models
 
 __all__ = ["Detector"]
 
@@ -58,7 +57,7 @@ class Detector:
     # ------------------------------------------------------------------ building
     @classmethod
     def fit(cls, capture: Capture, frames: range | list[int] | None = None, config: DetectorConfig | None = None, *,
-            progress: bool = True, masks: Tensor | Callable[[list[int], Tensor], Tensor] | None = None) -> Detector:
+            progress: bool = True, masks: Tensor | Silhouettes | None = None) -> Detector:
         """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints.
 
         ``masks``: silhouettes of the training frames from elsewhere (``training.fit_limb_models``), a

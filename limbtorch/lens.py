@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["distort", "distort_points", "distort_terms", "distortion_bounds", "fold_radius", "largest_slope",
+__all__ = ["distort_points", "distort_terms", "distortion_bounds", "fold_radius", "largest_slope",
            "newton_undistort", "pixel_margin", "reprojection_error_px", "ring_bounds"]
 
 _RADIUS_GRID_MAX = 20.0  # normalised radius (tan of ~87 deg) up to which the distortion is checked for folding
@@ -71,14 +71,6 @@ def distort_points(x: Tensor, y: Tensor, coeffs: tuple[Tensor, ...], *, jacobian
         j00, j01 = j00 + x * sx, j01 + y * sx
         j10, j11 = j10 + x * sy, j11 + y * sy
     return xd, yd, j00, j01, j10, j11
-
-
-def distort(x: Tensor, y: Tensor, r2: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
-    """OpenCV's distortion of normalised coordinates; ``dist[:, i]`` must broadcast against x (P in 5, 8, 12);
-    x and y are overwritten."""
-    coeffs = dist.unbind(1)
-    return distort_terms(x, y, r2, present=(1.0,) * len(coeffs), coeffs=coeffs, two_p1=2 * coeffs[2],
-                          two_p2=2 * coeffs[3], one=1.0)
 
 
 def distort_terms(x: Tensor, y: Tensor, r2: Tensor, *, present: tuple[float, ...], coeffs: tuple[Tensor, ...],

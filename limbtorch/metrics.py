@@ -8,7 +8,6 @@ Every figure comes strict and left/right-tolerant: the tolerant one also accepts
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -20,6 +19,7 @@ from limbtorch.body import JOINT_NAMES, limb_poses
 from limbtorch.capture import Capture, frame_indices
 from limbtorch.detector import Detector
 from limbtorch.proposals import Proposals
+from limbtorch.training import Silhouettes
 
 __all__ = ["LimbScores", "axis_error_deg", "evaluate_capture", "format_table", "mirror_limb", "score_proposals"]
 
@@ -135,7 +135,7 @@ def format_table(scores: LimbScores) -> str:
 
 
 def evaluate_capture(detector: Detector, capture: Capture, frames: list[int], *, progress: bool = True,
-                     batch: int = 10, masks: Callable[[list[int], Tensor], Tensor] | None = None
+                     batch: int = 10, masks: Silhouettes | None = None
                      ) -> tuple[Proposals, LimbScores]:
     """Propose on ``frames`` (``batch`` at a time) and score against the capture's joints.
 

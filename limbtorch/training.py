@@ -30,7 +30,7 @@ from limbtorch.models import DetectorConfig, LimbModels
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["fit_limb_boxes", "fit_limb_models", "segment_distance"]
+__all__ = ["Silhouettes", "fit_limb_boxes", "fit_limb_models", "segment_distance"]
 
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
 

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from limbtorch.lens import distort, distort_points, distort_terms, fold_radius, newton_undistort
+from limbtorch.lens import distort_points, distort_terms, fold_radius, newton_undistort
 
 
 def _coefficients(p: int, g: torch.Generator) -> torch.Tensor:
@@ -23,10 +23,11 @@ def test_in_place_form_equals_the_reference_form(p: int) -> None:
     dist = _coefficients(p, g)
     x, y = (torch.rand(2, 500, generator=g, dtype=torch.float64) - 0.5).unbind()
     want = distort_points(x, y, tuple(dist.unbind()))
-    got = distort(x.clone(), y.clone(), x * x + y * y, dist[None].expand(500, p))
+    coeffs = tuple(dist.unbind())
+    got = distort_terms(x.clone(), y.clone(), x * x + y * y, present=(1.0,) * p, coeffs=coeffs,
+                        two_p1=2 * coeffs[2], two_p2=2 * coeffs[3], one=1.0)  # every term
     torch.testing.assert_close(got, want, rtol=1e-14, atol=1e-15)
     present = tuple(float(c != 0) for c in dist.tolist())
-    coeffs = tuple(dist.unbind())
     skipped = distort_terms(x.clone(), y.clone(), x * x + y * y, present=present, coeffs=coeffs,
                             two_p1=2 * coeffs[2], two_p2=2 * coeffs[3], one=1.0)
     torch.testing.assert_close(skipped, want, rtol=1e-14, atol=1e-15)

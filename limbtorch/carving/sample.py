@@ -193,9 +193,11 @@ def foreground_views(masks: Tensor, rig: CameraRig, points: Tensor) -> Tensor:
         raise ValueError(f"points: expected shape ({dims['B']}, ..., 3), got {tuple(points.shape)}")
     lead = points.shape[1:-1]
     flat = points.reshape(dims["B"], -1, 3).to(device=rig.device, dtype=rig.dtype)  # (B, N, 3)
-    pixels, _, ok = rig.project(flat)  # (B, V, N, 2), (B, V, N)
+    pixels, _, ok = rig.project(flat, within_image=False)  # (B, V, N, 2), (B, V, N)
     h, w = rig.max_image_size
-    col = (pixels[..., 0] + 0.5).floor().clamp(0, w - 1).long()  # (B, V, N); valid points lie inside anyway
-    row = (pixels[..., 1] + 0.5).floor().clamp(0, h - 1).long()
-    fg = torch.gather(masks.flatten(2), 2, row * w + col) & ok  # (B, V, N)
+    col, row = (pixels + 0.5).floor().unbind(-1)  # (B, V, N) the nearest pixel, as the carving rounds
+    size = rig.image_size[:, None].to(col.dtype)  # (V, 1, 2) each camera's own (H, W)
+    ok = ok & (col >= 0) & (row >= 0) & (col < size[..., 1]) & (row < size[..., 0])
+    index = (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long()
+    fg = torch.gather(masks.flatten(2), 2, index) & ok  # (B, V, N)
     return fg.transpose(1, 2).reshape(dims["B"], *lead, rig.num_views)
