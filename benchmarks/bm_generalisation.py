@@ -9,14 +9,19 @@
 each G-silhouette case both with every view required (the paper) and with ``min_views=3`` (3 of the 4 views, each
 candidate scored on the views that see it by the eigen models' exact marginal).
 
-Every case reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and
-left/right-tolerant (``_lr``), and the share of the test limb centres inside the search regions. Targets
+Every case runs the default person-relative search (``g_place_world``: the paper's world boxes, for comparison) and
+reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and left/right-tolerant
+(``_lr``), the share of the test limb centres inside the search regions (each frame's own boxes) and the cost of
+finding the person (``locate_ms_per_frame``: the coarse hull on the detector's silhouettes, 4-frame batches, median
+of 5 runs; 0 for the world boxes). Targets
 (issue): G-place tolerant top-25 >= 90 % head and calves, >= 75 % each arm; tolerant best median <= 60 mm head
 and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall within 5 points of the clean run.
 """
 
 from __future__ import annotations
 
+import statistics
+import time
 from collections.abc import Callable
 
 import torch
@@ -30,19 +35,43 @@ from limbtorch.metrics import evaluate_capture
 __all__ = ["cases"]
 
 _GROUP = "generalisation"
+_BATCH = 4  # frames per search-box call (the detector's frames_per_batch)
 _TILE_PX = 16  # the eroded30 case clears tiles of this side
 _ARMS = tuple(LIMB_NAMES.index(n) for n in ("left_upper_arm", "right_upper_arm", "left_lower_arm",
                                             "right_lower_arm"))  # true_limbs labels (hands count as lower arms)
 
 
+def _search_figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[int],
+                    masks: Callable[[list[int], torch.Tensor], torch.Tensor] | None) -> tuple[torch.Tensor, float]:
+    """(L,) share of the test limb centres inside each frame's search boxes, and ms per frame to find the person."""
+    order = [cap.joint_names.index(n) for n in JOINT_NAMES]
+    centre = limb_poses(cap.joints[test][:, order].to(det.rig.dtype), det.limbs).centre  # (T, L, 3)
+    inside = []
+    for start in range(0, len(test), _BATCH):
+        index = test[start : start + _BATCH]
+        frames = cap.frames(index)
+        silhouettes = None if masks is None else masks(index, frames)
+        boxes, found = det.search_boxes(frames, silhouettes)  # (B, L, 2, 3), (B,)
+        c = centre[start : start + _BATCH].to(boxes)
+        inside.append(((c >= boxes[:, :, 0]) & (c <= boxes[:, :, 1])).all(-1) & found[:, None])
+    if det.config.search == "world":
+        return torch.cat(inside).double().mean(0), 0.0
+    frames = cap.frames(test[:_BATCH])
+    fg = det.background.foreground(frames, prior_fg=det.config.fg_prior) if masks is None else masks(test[:_BATCH],
+                                                                                                       frames)
+    seconds = []
+    for _ in range(5):
+        start = time.perf_counter()
+        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.min_views)
+        seconds.append(time.perf_counter() - start)
+    return torch.cat(inside).double().mean(0), 1e3 * statistics.median(seconds) / len(frames)
+
+
 def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[int],
              masks: Callable[[list[int], torch.Tensor], torch.Tensor] | None) -> dict[str, float | str]:
     _, scores = evaluate_capture(det, cap, test, progress=False, masks=masks)
-    order = [cap.joint_names.index(n) for n in JOINT_NAMES]
-    centre = limb_poses(cap.joints[test][:, order].to(det.rig.dtype), det.limbs).centre  # (T, L, 3)
-    boxes = det.models.boxes.to(centre)
-    inside = ((centre >= boxes[:, 0]) & (centre <= boxes[:, 1])).all(-1).double().mean(0)  # (L,)
-    out: dict[str, float | str] = {}
+    inside, locate_ms = _search_figures(det, cap, test, masks)
+    out: dict[str, float | str] = {"locate_ms_per_frame": round(locate_ms, 2)}
     for (limb, f), share in zip(scores.as_dict().items(), inside.tolist(), strict=True):
         short = limb.replace("left_", "L_").replace("right_", "R_")
         out[f"{short}_top25"] = round(f["recall"], 3)
@@ -53,10 +82,10 @@ def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[in
     return out
 
 
-def _g_place(quick: bool) -> dict[str, float | str]:
+def _g_place(quick: bool, search: str) -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
-    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    det = fitted_detector(cap, range(train), lt.DetectorConfig(search=search), f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     met = sum((out[f"{k}_top25_lr"] >= (0.75 if "arm" in k else 0.9)) + (
         out[f"{k}_best_mm_lr"] <= (100 if "arm" in k else 60))
@@ -96,9 +125,11 @@ def _g_silhouette(how: str, quick: bool, min_views: int | None = None) -> dict[s
 
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
-    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "world (the paper's boxes)"}
-    out = [Metric(_GROUP, "g_place", lambda: _g_place(quick),
-                  {**params, "train": "0-99", "test": "110-210 every 2nd"})]
+    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person"}
+    place = {"train": "0-99", "test": "110-210 every 2nd"}
+    out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
+           Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world"),
+                  {**params, **place, "search": "world (the paper's boxes)"})]
     for min_views in (None, 3):  # the paper (every view), then 3 of the 4
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views is None else f"_k{min_views}")

@@ -48,6 +48,9 @@ class Detector:
                                        or background.image_size != rig.max_image_size):
             raise ValueError(f"background: expected {rig.num_views} views of {rig.max_image_size}, got "
                              f"{background.num_views} of {background.image_size}")
+        if config.search == "person" and models.search is None:
+            raise ValueError("config: search='person' needs person-relative regions, and these models were fitted "
+                             "for the world boxes only; use search='world' or fit with search='person'")
         self.config = config
         self.rig = rig
         self.background = background
@@ -131,9 +134,11 @@ class Detector:
         images = to_float_images(frames, grey=cfg.grey)  # (B, V, C, H, W)
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=cfg.fg_prior)  # type: ignore[union-attr]
-        cand = sample_candidates(masks, self.rig, self.models.boxes, cfg.n_rays, cfg.step_m, gen,
-                                 rays=self.ray_table(), max_candidates=cfg.max_candidates,
-                                 min_views=cfg.min_views)  # (B, L, N)
+        boxes, found = self._search_boxes(masks)  # (L or B, L, 2, 3), (B,)
+        cand = sample_candidates(masks, self.rig, boxes, cfg.n_rays, cfg.step_m, gen, rays=self.ray_table(),
+                                 max_candidates=cfg.max_candidates, min_views=cfg.min_views)  # (B, L, N)
+        if found is not None:  # a frame where nobody was found has no candidates
+            cand = replace(cand, valid=cand.valid & found[:, None, None])
         missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
@@ -143,6 +148,28 @@ class Detector:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
         return self._with_pose(points, scores, views)
+
+    def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,
+        and (B,) bool, whether a person was found (``config.search="person"``: each limb's region about the person
+        located in that frame; "world": the fitted boxes in every frame, found True). Arguments as ``propose``."""
+        frames, masks = self._check_inputs(frames, masks)
+        if masks is None:
+            masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
+        boxes, found = self._search_boxes(masks)
+        if found is None:
+            return boxes.expand(masks.shape[0], -1, -1, -1), torch.ones(masks.shape[0], dtype=torch.bool,
+                                                                         device=boxes.device)
+        return boxes, found
+
+    def _search_boxes(self, masks: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The search boxes of (B, V, H, W) silhouettes: (B, L, 2, 3) and found (B,) for the person-relative
+        search, the world boxes (L, 2, 3) and None for the paper's."""
+        if self.config.search == "world":
+            return self.models.boxes, None
+        search = self.models.search
+        where = search.locate(masks, self.rig, self.config.person_voxel_m, self.config.min_views)  # type: ignore
+        return search.boxes(where), where.found  # type: ignore[union-attr]
 
     def ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, built once per detector (the search reuses them)."""

@@ -15,9 +15,12 @@ from torch import Tensor
 from limbtorch._check import check_shape
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
+from limbtorch.person import PersonSearch
 from limbtorch.pose import PoseBank, PoseTable
 
-__all__ = ["RUN_TIME_FIELDS", "DetectorConfig", "LimbModels"]
+__all__ = ["RUN_TIME_FIELDS", "SEARCHES", "DetectorConfig", "LimbModels"]
+
+SEARCHES = ("person", "world")  # DetectorConfig.search: person-relative regions, or the paper's world boxes
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,14 @@ class DetectorConfig:
         crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
         grey: crops from luma (True) or RGB (False).
         explained_variance: share of variance the eigen models keep (the paper's 80 %).
-        box_margin_m: growth of each limb's box (the span of its training centres) on every side.
+        search: where each limb is searched for. "person" (default): in a region relative to the person, who is
+            located in every frame from the silhouettes alone (``limbtorch.person``; the region learned relative
+            to the person located the same way in training), so limbs are found wherever the person stands;
+            "world": in the paper's fixed boxes, the span of the training centres (the test frames must repeat
+            the training places).
+        person_voxel_m: voxel side of the coarse visual hull that locates the person, metres.
+        box_margin_m: growth of each limb's box or region (the span of its training centres or offsets) on every
+            side.
         n_rays: rays per limb and frame for the carving search.
         step_m: step along each ray (the paper's 5 cm).
         max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
@@ -60,6 +70,8 @@ class DetectorConfig:
     crop_scale: float = 1.2
     grey: bool = True
     explained_variance: float = 0.8
+    search: str = "person"
+    person_voxel_m: float = 0.1
     box_margin_m: float = 0.15
     n_rays: int = 5000
     step_m: float = 0.05
@@ -84,8 +96,8 @@ class DetectorConfig:
                   "background_fit_frames", "frames_per_batch", "chunk_points", "seed")
         for name in counts:
             object.__setattr__(self, name, _as_int(getattr(self, name), name))
-        for name in ("crop_scale", "explained_variance", "box_margin_m", "step_m", "background_clearance_m",
-                     "fg_prior"):
+        for name in ("crop_scale", "explained_variance", "person_voxel_m", "box_margin_m", "step_m",
+                     "background_clearance_m", "fg_prior"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
@@ -93,6 +105,8 @@ class DetectorConfig:
             object.__setattr__(self, "min_views", _as_int(self.min_views, "min_views"))
             if self.min_views < 1:
                 raise ValueError(f"min_views: expected at least 1 view (or None: all), got {self.min_views}")
+        if self.search not in SEARCHES:
+            raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
         if not isinstance(self.grey, bool):
             raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
         if isinstance(self.crop_size_px, str):
@@ -106,7 +120,8 @@ class DetectorConfig:
             raise ValueError(f"limbs: expected distinct limb names, got {self.limbs}")
         if self.refine_top < 0:
             raise ValueError(f"refine_top: expected a non-negative count, got {self.refine_top}")
-        positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "n_rays": self.n_rays,
+        positive = {"crop_scale": self.crop_scale, "step_m": self.step_m, "person_voxel_m": self.person_voxel_m,
+                    "n_rays": self.n_rays,
                     "top_k": self.top_k, "max_candidates": self.max_candidates,
                     "background_per_frame": self.background_per_frame,
                     "background_fit_frames": self.background_fit_frames, "frames_per_batch": self.frames_per_batch,
@@ -140,10 +155,11 @@ class DetectorConfig:
 class LimbModels:
     """Fitted per-limb state, L limbs in ``config.limbs`` order.
 
-    boxes: (L, 2, 3) where each limb's centre can be, metres.
+    boxes: (L, 2, 3) where each limb's centre can be, metres (the paper's world-fixed search, ``search="world"``).
     extents: (L, 2) crop (height_m, width_m).
     appearance: L eigen models of limb crops; background: L eigen models of non-limb crops.
     poses: L pose tables.
+    search: the person-relative search regions (``search="person"``); None when fitted for the world boxes only.
     ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
     bank: (derived) the appearance models stacked (the pose lookup's coefficients of all limbs at once).
     pose_bank: (derived) the pose tables stacked.
@@ -154,6 +170,7 @@ class LimbModels:
     appearance: tuple[EigenModel, ...]
     background: tuple[EigenModel, ...]
     poses: tuple[PoseTable, ...]
+    search: PersonSearch | None = None
     ratio: RatioBank = field(init=False, repr=False)
     bank: EigenBank = field(init=False, repr=False)
     pose_bank: PoseBank = field(init=False, repr=False)
@@ -169,6 +186,10 @@ class LimbModels:
             raise ValueError("boxes: expected finite [min_xyz, max_xyz] with min <= max")
         if not bool(((self.extents > 0) & (self.extents < math.inf)).all()):
             raise ValueError("extents: expected positive finite crop sizes")
+        if self.search is not None:
+            if not isinstance(self.search, PersonSearch):
+                raise TypeError(f"search: expected a PersonSearch or None, got {type(self.search).__name__}")
+            check_shape(self.search.regions, f"{n_limbs} 2 3", "search.regions")
         bank = EigenBank.stack(self.appearance)
         object.__setattr__(self, "ratio", RatioBank.pair(bank, EigenBank.stack(self.background)))
         object.__setattr__(self, "bank", bank)
@@ -179,7 +200,8 @@ class LimbModels:
         return LimbModels(self.boxes.to(device=device, dtype=dtype), self.extents.to(device=device, dtype=dtype),
                           tuple(m.to(device, dtype) for m in self.appearance),
                           tuple(m.to(device, dtype) for m in self.background),
-                          tuple(p.to(device, dtype) for p in self.poses))
+                          tuple(p.to(device, dtype) for p in self.poses),
+                          None if self.search is None else self.search.to(device, dtype))
 
 
 def _as_int(value: Any, name: str) -> int:
@@ -192,5 +214,5 @@ def _as_int(value: Any, name: str) -> int:
     raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
 
 
-RUN_TIME_FIELDS = ("n_rays", "step_m", "max_candidates", "min_views", "top_k", "refine_top", "fg_prior",
+RUN_TIME_FIELDS = ("search", "n_rays", "step_m", "max_candidates", "min_views", "top_k", "refine_top", "fg_prior",
                    "frames_per_batch", "chunk_points", "seed")  # DetectorConfig fields that with_config may change

@@ -1,8 +1,8 @@
-"""Where the person is, from the silhouettes alone: the coarse visual hull's largest blob, its centre and height.
+"""Where the person is, from the silhouettes alone (the coarse visual hull's largest blob: its centre and height),
+and the limb search regions relative to it.
 
-This is the frame a person-relative search is relative to (issue 14; not yet used by ``Detector``): the same
-estimator on training and test frames, so a limb's region can be learned relative to the person and searched
-wherever the person stands.
+The same estimator runs on training and test frames, so each limb's region is learned relative to the located
+person (with the estimator's own bias and noise) and searched wherever the person stands: ``PersonSearch``.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_positive, check_shape
+from limbtorch._check import check_non_negative, check_positive, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import visual_hull
 
-__all__ = ["PersonLocation", "locate_person"]
+__all__ = ["PersonLocation", "PersonSearch", "fit_person_search", "locate_person"]
 
 
 @dataclass(frozen=True)
@@ -66,8 +66,7 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     check_positive(voxel_m, "voxel_m", "a positive length in metres")
     check_positive(radius_m, "radius_m", "a positive length in metres")
     check_positive(min_volume_m3, "min_volume_m3", "a positive volume in cubic metres")
-    if isinstance(up_axis, bool) or up_axis not in (0, 1, 2):
-        raise ValueError(f"up_axis: expected 0, 1 or 2 (x, y or z up), got {up_axis!r}")
+    _check_up_axis(up_axis)
     hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views)
     occ = hull.occupied.movedim(up_axis + 1, -1)  # (B, P, Q, U): two floor axes, then up
     columns = occ.sum(-1, dtype=torch.float32)  # (B, P, Q) voxels per floor cell
@@ -96,3 +95,94 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     zero = centre.new_zeros(())
     return PersonLocation(torch.where(found[:, None], centre, zero), torch.where(found, low, zero),
                           torch.where(found, high, zero), volume_m3, found)
+
+
+@dataclass(frozen=True)
+class PersonSearch:
+    """Each limb's search region relative to the located person (learned by ``fit_person_search``).
+
+    Attributes:
+        regions: (L, 2, 3) each limb's box [min_xyz, max_xyz] relative to the person's centre
+            (``PersonLocation.centre``), world axes, metres. Across the floor it is a square about the centre (the
+            limb's farthest training offset plus a margin): the person's heading is not estimated, so a region
+            holds the limb whichever way the person faces; along the up axis it spans the training offsets.
+        volume: (2, 3) the box the person is looked for in, world frame, metres.
+        up_axis: the world axis that points up (0, 1 or 2).
+    """
+
+    regions: Tensor
+    volume: Tensor
+    up_axis: int
+
+    def __post_init__(self) -> None:
+        check_tensor(self.regions, "regions")
+        check_shape(self.regions, "L 2 3", "regions")
+        check_shape(self.volume, "2 3", "volume")
+        _check_up_axis(self.up_axis)
+        for name, box in (("regions", self.regions), ("volume", self.volume)):
+            if not bool(torch.isfinite(box).all()) or bool((box[..., 0, :] > box[..., 1, :]).any()):
+                raise ValueError(f"{name}: expected finite [min_xyz, max_xyz] with min <= max")
+
+    def locate(self, masks: Tensor, rig: CameraRig, voxel_m: float, min_views: int | None = None) -> PersonLocation:
+        """``locate_person`` in this search's volume, along its up axis."""
+        return locate_person(masks, rig, self.volume.to(rig.dtype), voxel_m=voxel_m, up_axis=self.up_axis,
+                             min_views=min_views)
+
+    def boxes(self, where: PersonLocation) -> Tensor:
+        """(B, L, 2, 3) every limb's search box in each frame, world frame, metres: its region about the person's
+        centre. A frame where nobody was found gets empty boxes (a point at the volume's min corner)."""
+        regions = self.regions.to(where.centre)
+        boxes = where.centre[:, None, None, :] + regions  # (B, L, 2, 3)
+        nowhere = self.volume[0].to(where.centre).expand_as(boxes)
+        return torch.where(where.found[:, None, None, None], boxes, nowhere)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PersonSearch:
+        """A copy on ``device`` / in ``dtype``."""
+        return PersonSearch(self.regions.to(device=device, dtype=dtype), self.volume.to(device=device, dtype=dtype),
+                            self.up_axis)
+
+
+def fit_person_search(centres: Tensor, where: PersonLocation, volume: Tensor, up_axis: int, margin_m: float
+                      ) -> PersonSearch:
+    """Learn each limb's region relative to the located person from training frames.
+
+    Args:
+        centres: (T, L, 3) true limb centres, world frame, metres (NaN: the limb is missing in that frame).
+        where: the person located in the same T frames (``locate_person``; frames where nobody was found are
+            left out).
+        volume: (2, 3) the box the person is looked for in.
+        up_axis: the world axis that points up.
+        margin_m: growth of every region on each side, metres.
+
+    Returns:
+        ``PersonSearch``: across the floor the square of half-side (farthest offset + margin) about the centre,
+        along the up axis the span of the offsets grown by the margin. ValueError when nobody was found in any
+        frame, or a limb has no finite centre in the frames where the person was found.
+    """
+    check_shape(centres, "T L 3", "centres")
+    check_non_negative(margin_m, "margin_m", "a non-negative finite distance")
+    _check_up_axis(up_axis)
+    if where.centre.shape[0] != centres.shape[0]:
+        raise ValueError(f"where: expected the person located in the {centres.shape[0]} frames of centres, got "
+                         f"{where.centre.shape[0]}")
+    if not bool(where.found.any()):
+        raise ValueError("where: no person was found in any training frame (empty or inconsistent silhouettes)")
+    offsets = centres[where.found] - where.centre[where.found, None].to(centres)  # (T', L, 3)
+    seen = torch.isfinite(offsets).all(-1)  # (T', L)
+    unseen = (~seen).all(0).nonzero()[:, 0].tolist()
+    if unseen:
+        raise ValueError(f"centres: limbs {unseen} have no finite centre in the frames where the person was found")
+    floor = [a for a in range(3) if a != up_axis]
+    reach = torch.where(seen, offsets[..., floor].norm(dim=-1), 0.0).amax(0) + margin_m  # (L,)
+    up = offsets[..., up_axis]
+    inf = up.new_tensor(float("inf"))
+    lo, hi = torch.where(seen, up, inf).amin(0) - margin_m, torch.where(seen, up, -inf).amax(0) + margin_m
+    regions = torch.zeros(offsets.shape[1], 2, 3, dtype=centres.dtype, device=centres.device)
+    regions[:, 0, floor], regions[:, 1, floor] = -reach[:, None], reach[:, None]
+    regions[:, 0, up_axis], regions[:, 1, up_axis] = lo, hi
+    return PersonSearch(regions, volume.to(centres), up_axis)
+
+
+def _check_up_axis(up_axis: object) -> None:
+    if isinstance(up_axis, bool) or up_axis not in (0, 1, 2):
+        raise ValueError(f"up_axis: expected 0, 1 or 2 (x, y or z up), got {up_axis!r}")

@@ -1,6 +1,8 @@
 """Fitting a detector from a capture with 3D joints (Bhatia et al. 2004, Sec. 3 "Training").
 
-1. Limb boxes: the span of each limb's training centres, grown by a margin.
+1. Limb boxes: the span of each limb's training centres, grown by a margin (the paper's world-fixed search); and,
+   for the person-relative search, the person located in every training frame from its silhouettes
+   (``limbtorch.person``) and each limb's region relative to them.
 2. Limb crops at the true limb centres of every training frame (frames where a limb's joints are missing are
    skipped for that limb), one multi-view vector each.
 3. Background crops: silhouette-consistent candidates of the same carving search (so the background model sees
@@ -27,12 +29,15 @@ from limbtorch.carving import RayTable, pick_valid, ray_table, sample_candidates
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import EigenModel
 from limbtorch.models import DetectorConfig, LimbModels
+from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, locate_person
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["Silhouettes", "fit_limb_boxes", "fit_limb_models", "segment_distance"]
+__all__ = ["Silhouettes", "fit_limb_boxes", "fit_limb_models", "person_volume", "segment_distance", "up_axis_of"]
 
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
+_VOLUME_REACH_M = 4.0  # the person is looked for at most this far across the floor from the training joints
+_VOLUME_FLOOR_M, _VOLUME_HEAD_M = 0.3, 0.5  # and this far below and above them
 
 def fit_limb_boxes(centres: Tensor, margin_m: float) -> Tensor:
     """(L, 2, 3) boxes spanning (T, L, 3) limb centres (NaN ignored), grown by ``margin_m``; ValueError for a limb
@@ -67,7 +72,8 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
     Args:
         masks: silhouettes of the training frames from elsewhere (a segmenter), so that the background models
             see the carving search's candidates as detection will: a (T, V, H, W) bool tensor, row t for
-            ``frames[t]``, or a callable (frame indices, frames (B, V, 3, H, W) uint8) -> (B, V, H, W) bool.
+            ``frames[t]``, or a callable (frame indices, frames (B, V, 3, H, W) uint8) -> (B, V, H, W) bool (with
+            ``search="person"`` it is called twice per batch of frames: to locate the person, then for the crops).
             Default: the capture's background model's silhouettes; without either, background crops come from
             random points of the limb boxes.
 
@@ -98,8 +104,15 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
                                          dtype=torch.float32)  # float32 EM: half the time, ample for [0, 1]
     gen = torch.Generator(device=rig.device).manual_seed(config.seed)
     silhouettes = given if given is not None else _model_masks(background, config)
+    search = None
+    if config.search == "person":
+        if silhouettes is None:
+            raise ValueError("capture: search='person' locates the person from the training frames' silhouettes, "
+                             "and this capture has no background frames; pass masks= (a segmenter's silhouettes) or "
+                             "fit with DetectorConfig(search='world')")
+        search = _fit_search(capture, frames, joints, poses.centre, silhouettes, config, progress)
     limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, silhouettes,
-                                                 config, gen, progress)
+                                                 search, config, gen, progress)
     appearance, bg_models, tables = [], [], []
     for i, name in enumerate(config.limbs):
         x, keep = limb_vectors[:, i], limb_vectors[:, i].isfinite().all(-1)
@@ -115,7 +128,54 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
-    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables))
+    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search)
+
+
+def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Tensor, silhouettes: Silhouettes,
+                config: DetectorConfig, progress: bool) -> PersonSearch:
+    """The person-relative search: the person located in every training frame (a first pass over the frames'
+    silhouettes), each limb's region the span of its centres' offsets from them."""
+    rig = capture.rig
+    up = up_axis_of(joints)
+    volume = person_volume(rig, joints, up)
+    located = []
+    step = config.frames_per_batch
+    for start in tqdm(range(0, len(frames), step), desc="fit: person", disable=not progress, unit="batch"):
+        idx = frames[start : start + step]
+        masks = silhouettes(idx, capture.frames(idx).to(rig.device))
+        located.append(locate_person(masks, rig, volume, voxel_m=config.person_voxel_m, up_axis=up,
+                                     min_views=config.min_views))
+    where = PersonLocation(*(torch.cat([getattr(w, f) for w in located]) for f in PersonLocation.__dataclass_fields__))
+    return fit_person_search(centres.to(rig.device), where, volume, up, config.box_margin_m)
+
+
+def up_axis_of(joints: Tensor) -> int:
+    """The world axis that points up (0, 1 or 2), from (T, J, 3) joints in ``JOINT_NAMES`` order: the axis of the
+    mean direction from the ankles to the head top (either sign: only the axis matters to the search)."""
+    head = joints[:, JOINT_NAMES.index("head_top")]
+    feet = joints[:, [JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")]].mean(1)
+    rise = (head - feet)[torch.isfinite(head - feet).all(-1)]  # (T', 3)
+    if rise.shape[0] == 0:
+        raise ValueError("capture: no training frame has the head top and both ankles (the up axis is unknown)")
+    return int(rise.mean(0).abs().argmax())
+
+
+def person_volume(rig: CameraRig, joints: Tensor, up_axis: int) -> Tensor:
+    """(2, 3) the box a person is looked for in: across the floor the span of the camera centres and of the training
+    joints (the cameras surround the capture area), at most ``_VOLUME_REACH_M`` from the joints; along the up axis
+    the joints' span grown by ``_VOLUME_FLOOR_M`` below and ``_VOLUME_HEAD_M`` above (a world with the up axis
+    pointing down swaps the two)."""
+    seen = joints.reshape(-1, 3)
+    seen = seen[torch.isfinite(seen).all(-1)].to(rig.dtype)
+    lo, hi = seen.amin(0), seen.amax(0)
+    cams = rig.centers.to(rig.dtype)
+    box_lo = torch.maximum(torch.minimum(lo, cams.amin(0)), lo - _VOLUME_REACH_M)
+    box_hi = torch.minimum(torch.maximum(hi, cams.amax(0)), hi + _VOLUME_REACH_M)
+    rise = float((joints[:, JOINT_NAMES.index("head_top"), up_axis] - joints[:, JOINT_NAMES.index("pelvis"),
+                                                                             up_axis]).nanmean())
+    below, above = (_VOLUME_FLOOR_M, _VOLUME_HEAD_M) if rise >= 0 else (_VOLUME_HEAD_M, _VOLUME_FLOOR_M)
+    box_lo[up_axis], box_hi[up_axis] = lo[up_axis] - below, hi[up_axis] + above
+    return torch.stack([box_lo, box_hi])
 
 
 def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
@@ -127,9 +187,10 @@ def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
 
 
 def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
-                      extents: Tensor, silhouettes: Silhouettes | None, config: DetectorConfig,
-                      gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
-    """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none)."""
+                      extents: Tensor, silhouettes: Silhouettes | None, search: PersonSearch | None,
+                      config: DetectorConfig, gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
+    """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none); background
+    candidates in each frame's person-relative boxes with a ``search``, else in the world ``boxes``."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
     rays = ray_table(rig) if silhouettes is not None else None
     limb_out, bg_out = [], []
@@ -143,8 +204,11 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
         masks = None if silhouettes is None else silhouettes(idx, raw)  # (B, V, H, W)
-        points, valid = _background_points(raw, rig, boxes, ends[start : start + step].to(rig.device), masks,
-                                           config, gen, rays)  # (B, L, S, 3), (B, L, S)
+        where = None if search is None else search.boxes(search.locate(masks, rig, config.person_voxel_m,
+                                                                         config.min_views))  # (B, L, 2, 3)
+        points, valid = _background_points(raw, rig, boxes if where is None else where,
+                                           ends[start : start + step].to(rig.device), masks, config, gen,
+                                           rays)  # (B, L, S, 3), (B, L, S)
         b, _, s, _ = points.shape
         bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
                                          extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points)
@@ -157,8 +221,9 @@ def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor,
                        config: DetectorConfig, gen: torch.Generator, rays: RayTable | None
                        ) -> tuple[Tensor, Tensor]:
     """Up to S = background_per_frame non-limb points per frame and limb: (B, L, S, 3) and valid (B, L, S); from
-    the carving search on ``masks`` (B, V, H, W), or random box points without them."""
-    b, n_limbs = raw.shape[0], boxes.shape[0]
+    the carving search in ``boxes`` ((L, 2, 3), or (B, L, 2, 3) per frame) on ``masks`` (B, V, H, W), or random
+    points of the (L, 2, 3) boxes without them."""
+    b, n_limbs = raw.shape[0], boxes.shape[-3]
     if masks is not None:
         n_rays = max(config.n_rays // _BACKGROUND_RAY_SHARE, 1)  # a few points per frame are kept: fewer rays do
         cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays, min_views=config.min_views)

@@ -140,12 +140,14 @@ def pixel_lookup(rig: CameraRig, mask: Tensor, view: int, point: Tensor) -> bool
 def carve_rays_loop(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
                     generator: torch.Generator, n_steps: int, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The ray sampler one frame, limb, ray, step and view at a time, with the same random draws; a step is
-    kept where it is foreground in at least ``min_views`` views (default all), its own view included.
+    kept where it is foreground in at least ``min_views`` views (default all), its own view included. ``boxes``:
+    (L, 2, 3), or (B, L, 2, 3) per frame.
 
     Returns points (B, L, R * S, 3) (zeros where not valid) and valid (B, L, R * S).
     """
     b, n_views, h, w = masks.shape
-    n_limbs = boxes.shape[0]
+    boxes = boxes.expand(b, *boxes.shape[-3:]) if boxes.dim() == 3 else boxes
+    n_limbs = boxes.shape[1]
     u = torch.rand(2, b, n_limbs, n_rays, generator=generator, device=generator.device).double()
     points = torch.zeros(b, n_limbs, n_rays * n_steps, 3, dtype=rig.dtype)
     valid = torch.zeros(b, n_limbs, n_rays * n_steps, dtype=torch.bool)
@@ -167,7 +169,7 @@ def carve_rays_loop(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
                 if not bool(ok[0]):
                     continue
                 o, d = origin[0], direction[0]
-                near, far, hit = ray_box_faces(o.tolist(), d.tolist(), boxes[lb].tolist())
+                near, far, hit = ray_box_faces(o.tolist(), d.tolist(), boxes[f, lb].tolist())
                 if not hit:
                     continue
                 mid = 0.5 * (near + far)

@@ -228,6 +228,33 @@ def test_sample_candidates_matches_loop_reference(dtype: torch.dtype, device: to
     assert_close(cand.points.cpu()[both], points[both], atol=1e-9 if dtype == torch.float64 else 1e-4, rtol=0)
 
 
+def test_per_frame_boxes_match_the_loop_reference_and_shared_boxes() -> None:
+    masks, rig, boxes = make_scene(frames=3, views=3, size=(30, 40))
+    shift = torch.tensor([[0.0, 0.0, 0.0], [0.15, -0.1, 0.05], [-0.2, 0.1, -0.1]], dtype=boxes.dtype)
+    per_frame = boxes[None] + shift[:, None, None]  # (B, L, 2, 3): each frame its own boxes
+    n_rays, step, n_steps = 6, 0.1, 11
+    cand = sample_candidates(masks, rig, per_frame, n_rays, step, torch.Generator().manual_seed(5), max_steps=n_steps)
+    points, valid = reference.carve_rays_loop(masks, rig, per_frame, n_rays, step, torch.Generator().manual_seed(5),
+                                             n_steps)
+    assert cand.valid.sum() > 20 and torch.equal(cand.valid, valid)
+    assert_close(cand.points[valid], points[valid], atol=1e-9, rtol=0)
+    inside = ((cand.points >= per_frame[:, :, None, 0]) & (cand.points <= per_frame[:, :, None, 1])).all(-1)
+    assert inside[cand.valid].all()
+    # The same boxes in every frame, given per frame, give what the shared (L, 2, 3) boxes give.
+    for sampler in ("rays", "hull"):
+        shared = sample_candidates(masks, rig, boxes, n_rays, step, 7, sampler=sampler, max_candidates=50)
+        expanded = sample_candidates(masks, rig, boxes.expand(3, -1, -1, -1), n_rays, step, 7, sampler=sampler,
+                                     max_candidates=50)
+        assert torch.equal(shared.valid, expanded.valid) and torch.equal(shared.points, expanded.points)
+    hull = sample_candidates(masks, rig, per_frame, n_rays, step, 7, sampler="hull", max_candidates=50)
+    inside = ((hull.points >= per_frame[:, :, None, 0]) & (hull.points <= per_frame[:, :, None, 1])).all(-1)
+    assert hull.valid.sum() > 20 and inside[hull.valid].all()
+    with pytest.raises(ValueError, match="boxes"):
+        sample_candidates(masks, rig, per_frame[:2], n_rays, step, 7)  # 2 frames of boxes for 3 frames of masks
+    with pytest.raises(ValueError, match="inverted"):
+        sample_candidates(masks, rig, per_frame.flip(2), n_rays, step, 7)
+
+
 def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
     # Rays are walked in chunks sorted by segment length; neither the chunk size nor the order changes the
     # candidates, and the detector's compact search holds exactly the padded layout's valid points.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -72,13 +73,21 @@ def test_score_matches_proposals(capture, detector):
 def test_without_background_needs_masks(capture, detector):
     bare = lt.Capture.from_tensors(capture.rig, capture.frames(list(range(12))),
                                    joints=capture.joints[:12], joint_names=capture.joint_names)
-    det = lt.Detector.fit(bare, range(12), detector.config, progress=False)
-    assert det.background is None
+    with pytest.raises(ValueError, match="search='world'"):  # nothing to locate the person with in training
+        lt.Detector.fit(bare, range(12), detector.config, progress=False)
+    det = lt.Detector.fit(bare, range(12), replace(detector.config, search="world"), progress=False)
+    assert det.background is None and det.models.search is None
     with pytest.raises(ValueError, match="masks"):
         det.propose(capture.frames([3]))
     assert det.propose(capture.frames([3]), masks=capture.true_masks([3])).valid.any()
     with_bg = det.with_background(detector.background)
     assert with_bg.propose(capture.frames([3])).valid.any()
+    with pytest.raises(ValueError, match="world boxes only"):
+        det.with_config(search="person")
+    # The training frames' silhouettes given, the person-relative search is fitted on them.
+    det = lt.Detector.fit(bare, range(12), detector.config, progress=False, masks=capture.true_masks(list(range(12))))
+    assert det.models.search is not None
+    assert det.propose(capture.frames([3]), masks=capture.true_masks([3])).valid.any()
 
 
 def test_bad_inputs(capture, detector):
@@ -111,7 +120,9 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     cfg, models = detector.config, detector.models
     gen = torch.Generator().manual_seed(cfg.seed)
     images = lt.crops.to_float_images(frames, grey=cfg.grey)
-    cand = sample_candidates(masks, detector.rig, models.boxes, cfg.n_rays, cfg.step_m, gen,
+    where = models.search.locate(masks, detector.rig, cfg.person_voxel_m)  # the person-relative search
+    assert where.found.all()
+    cand = sample_candidates(masks, detector.rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, gen,
                              rays=ray_table(detector.rig), max_candidates=cfg.max_candidates)
     crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points)
     scores, views = score_points(images, detector.rig, models, cand.points, cand.valid, return_views=True, **crops)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -85,9 +86,9 @@ def test_fit_takes_silhouettes_from_elsewhere(capture, detector):
         return capture.true_masks(index)
 
     callable_fit = fit_limb_models(bare, range(12), config, progress=False, masks=segmenter)
-    random_fit = fit_limb_models(bare, range(12), config, progress=False)
-    assert tensor_fit[0] is None and calls == [list(range(i, min(i + config.frames_per_batch, 12)))
-                                               for i in range(0, 12, config.frames_per_batch)]
+    random_fit = fit_limb_models(bare, range(12), replace(config, search="world"), progress=False)
+    batches = [list(range(i, min(i + config.frames_per_batch, 12))) for i in range(0, 12, config.frames_per_batch)]
+    assert tensor_fit[0] is None and calls == batches + batches  # locating the person, then the crops
     for a, b, c in zip(tensor_fit[1].background, callable_fit[1].background, random_fit[1].background, strict=True):
         assert torch.equal(a.mean, b.mean) and not torch.equal(a.mean, c.mean)
     det = lt.Detector.fit(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(12))))

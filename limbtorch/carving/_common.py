@@ -27,11 +27,11 @@ def _padded(masks: Tensor) -> Tensor:
 
 
 def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
-    """Steps from the midpoint outwards that cover every segment of (L, 2, 3) boxes: 1 + 2 floor(d / 2 step)
+    """Steps from the midpoint outwards that cover every segment of (..., 2, 3) boxes: 1 + 2 floor(d / 2 step)
     with d the longest box diagonal (1 for no boxes)."""
-    if boxes.shape[0] == 0:
+    if boxes.numel() == 0:
         return 1
-    diag = float((boxes[:, 1] - boxes[:, 0]).norm(dim=-1).max())
+    diag = float((boxes[..., 1, :] - boxes[..., 0, :]).norm(dim=-1).max())
     return 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
 
 
@@ -52,8 +52,11 @@ def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
         raise TypeError(f"{name}: expected a floating-point tensor, got dtype {boxes.dtype}")
     if not torch.isfinite(boxes).all():
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
-    if (boxes[:, 0] > boxes[:, 1]).any():
-        raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {boxes.tolist()}")
+    inverted = (boxes[..., 0, :] > boxes[..., 1, :]).any(-1)
+    if inverted.any():
+        first = boxes[tuple(inverted.nonzero()[0])].tolist()
+        raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {int(inverted.sum())} inverted "
+                         f"box(es), the first {first}")
 
 
 def _min_views(min_views: object, rig: CameraRig) -> int:

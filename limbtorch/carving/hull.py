@@ -123,11 +123,12 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
                      gen: torch.Generator, min_views: int | None = None) -> tuple[Tensor, Tensor]:
-    """The hull sampler (``sample_candidates(sampler="hull")``): points (B, L, n, 3) and valid (B, L, n)."""
-    union = torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)])  # (2, 3)
+    """The hull sampler (``sample_candidates(sampler="hull")``) in (B, L, 2, 3) ``boxes``: points (B, L, n, 3) and
+    valid (B, L, n)."""
+    union = torch.stack([boxes[:, :, 0].flatten(0, 1).amin(0), boxes[:, :, 1].flatten(0, 1).amax(0)])  # (2, 3)
     hull = visual_hull(masks, rig, union, voxel_m, min_views=min_views)
     centres = hull.centres().reshape(-1, 3)  # (X*Y*Z, 3)
-    inside = ((centres >= boxes[:, None, 0]) & (centres <= boxes[:, None, 1])).all(-1)  # (L, X*Y*Z)
+    inside = ((centres >= boxes[..., None, 0, :]) & (centres <= boxes[..., None, 1, :])).all(-1)  # (B, L, X*Y*Z)
     eligible = hull.occupied.flatten(1)[:, None] & inside  # (B, L, X*Y*Z)
     keys = torch.rand(eligible.shape, generator=gen, device=gen.device).to(eligible.device)
     k = min(n, keys.shape[-1])

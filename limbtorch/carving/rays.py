@@ -33,11 +33,14 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     foreground in at least that many views (its own view counts: a point on a foreground pixel's ray projects
     onto it), and segments are cut to the part inside at least that many views' silhouette boxes.
 
+    Args:
+        boxes: (B, L, 2, 3) every frame's limb boxes (``sample_candidates`` expands shared ones).
+
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
     """
     b, v, h, w = masks.shape
-    n_limbs = boxes.shape[0]
+    n_limbs = boxes.shape[1]  # boxes: (B, L, 2, 3)
     u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
     view, pixel, ok, fg, counts = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,), (B*V,)
     if table is not None:
@@ -50,7 +53,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
         dirs, ok = dirs.reshape(b, n_limbs, n_rays, 3), ok & good.reshape(ok.shape)
     own = view.flatten()
     origins = rig.centers.index_select(0, own).reshape(dirs.shape)  # (B, L, R, 3)
-    t_near, t_far, hit = _ray_box(origins, dirs, boxes[:, None])  # (B, L, R); NaN directions (not ok) miss
+    t_near, t_far, hit = _ray_box(origins, dirs, boxes[:, :, None])  # (B, L, R); NaN directions (not ok) miss
     depth = (rig.R[:, 2].index_select(0, own).reshape(dirs.shape) * dirs).sum(-1)  # (B, L, R) own depth per unit t
     frame = torch.arange(b, device=rig.device).repeat_interleave(n_limbs * n_rays)  # (B*L*R,)
     lo, hi = t_near, t_far

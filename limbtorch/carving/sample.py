@@ -56,7 +56,8 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         masks: (B, V, H, W) bool silhouettes, (H, W) = ``rig.max_image_size``; pixels outside a camera's own
             image are ignored.
         rig: the V cameras (points are computed in its dtype).
-        boxes: (L, 2, 3) limb boxes [min_xyz, max_xyz], metres.
+        boxes: (L, 2, 3) limb boxes [min_xyz, max_xyz], metres, the same in every frame, or (B, L, 2, 3), each
+            frame's own (a person-relative search: ``limbtorch.person.PersonSearch.boxes``).
         n_rays: R, rays per frame and limb.
         step_m: step along the rays, metres.
         generator: a ``torch.Generator`` (or an int seed for a CPU one); draws are made on its device.
@@ -74,18 +75,21 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         first); an empty silhouette, a box no ray crosses or a box behind the cameras gives no valid candidates.
     """
     dims = _check_masks(masks, rig)
-    check_shape(boxes, "L 2 3", "boxes", dims)
+    check_tensor(boxes, "boxes")
+    check_shape(boxes, "L 2 3" if boxes.dim() == 3 else "B L 2 3", "boxes", dims)
     _check_boxes(boxes)
     check_count(n_rays, "n_rays")
     check_positive(step_m, "step_m", _LENGTH)
     if sampler not in ("rays", "hull"):
         raise ValueError(f"sampler: expected 'rays' or 'hull', got {sampler!r}")
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
+    boxes = boxes.expand(dims["B"], *boxes.shape[-3:]) if boxes.dim() == 3 else boxes  # (B, L, 2, 3)
     if max_steps is None:
         max_steps = _steps_to_cover(boxes, step_m)
     else:
         check_count(max_steps, "max_steps")
-    n_padded = dims["B"] * boxes.shape[0] * n_rays * max_steps
+    n_limbs = boxes.shape[1]
+    n_padded = dims["B"] * n_limbs * n_rays * max_steps
     if n_padded >= 2 ** 31:
         raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray, B x L x n_rays x S = {n_padded} "
                          "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
@@ -97,8 +101,8 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
     if n_padded == 0:  # no frames or no limbs
         n = n_rays * max_steps if max_candidates is None else max_candidates
-        return Candidates(torch.zeros(dims["B"], boxes.shape[0], n, 3, dtype=rig.dtype, device=rig.device),
-                          torch.zeros(dims["B"], boxes.shape[0], n, dtype=torch.bool, device=rig.device))
+        return Candidates(torch.zeros(dims["B"], n_limbs, n, 3, dtype=rig.dtype, device=rig.device),
+                          torch.zeros(dims["B"], n_limbs, n, dtype=torch.bool, device=rig.device))
     masks = _own_pixels(masks, rig)
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
@@ -115,7 +119,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     if max_candidates is None:
         return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
     index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
-    b, n_limbs = dims["B"], boxes.shape[0]
+    b = dims["B"]
     group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
     return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, gen, shape=(b, n_limbs)))
 
@@ -123,7 +127,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
                     gen: torch.Generator, table: RayTable | None, min_views: int) -> Candidates:
     """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
-    b, n_limbs = masks.shape[0], boxes.shape[0]
+    b, n_limbs = masks.shape[0], boxes.shape[1]
     index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, min_views)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)

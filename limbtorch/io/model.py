@@ -7,6 +7,7 @@ No pickle: a model file from a stranger cannot run code. Foreign, truncated and 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -19,13 +20,15 @@ from limbtorch.cameras import CameraRig
 from limbtorch.eigen import EigenModel
 from limbtorch.io._atomic import atomic_file
 from limbtorch.models import DetectorConfig, LimbModels
+from limbtorch.person import PersonSearch
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the person-relative search (search.regions, search.volume, search_up_axis); 1 reads as
+# search="world"
 
 
 def _flatten(prefix: str, state: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -44,6 +47,8 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
                "limbs.boxes": models.boxes.contiguous().cpu(), "limbs.extents": models.extents.contiguous().cpu()}
     if background is not None:
         tensors.update(_flatten("background", background.state_dict()))
+    if models.search is not None:
+        tensors.update(_flatten("search", {"regions": models.search.regions, "volume": models.search.volume}))
     for i, name in enumerate(config.limbs):
         tensors.update(_flatten(f"appearance.{name}", models.appearance[i].state_dict()))
         tensors.update(_flatten(f"background_model.{name}", models.background[i].state_dict()))
@@ -51,6 +56,8 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "limbtorch_version": __version__,
                 "config": config.to_json(), "limbs": json.dumps(list(config.limbs)),
                 "has_background": json.dumps(background is not None)}
+    if models.search is not None:
+        metadata["search_up_axis"] = str(models.search.up_axis)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path) as tmp:
@@ -95,6 +102,8 @@ def load_model(path: str | Path, device: torch.device | str | None = None
                          f"upgrade limbtorch (file written by limbtorch {meta.get('limbtorch_version')})")
     try:
         config = DetectorConfig.from_json(meta["config"])
+        if "search" not in json.loads(meta["config"]):  # format 1: the paper's world boxes were all there was
+            config = replace(config, search="world")
         rig = CameraRig.from_state_dict(_section(tensors, "rig"))
         background = (BackgroundModel.from_state_dict(_section(tensors, "background"))
                       if json.loads(meta.get("has_background", "false")) else None)
@@ -102,7 +111,9 @@ def load_model(path: str | Path, device: torch.device | str | None = None
         bg_models = tuple(EigenModel.from_state_dict(_section(tensors, f"background_model.{n}"))
                           for n in config.limbs)
         poses = tuple(PoseTable.from_state_dict(_section(tensors, f"pose.{n}")) for n in config.limbs)
-        models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses)
+        search = (PersonSearch(tensors["search.regions"], tensors["search.volume"], int(meta["search_up_axis"]))
+                  if "search_up_axis" in meta else None)
+        models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses, search)
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
     if device is not None:
