@@ -1,12 +1,15 @@
 """Shared inputs of the detector benchmarks: the built-in capture and a detector fitted on it, cached on disk.
 
 Fitting on 500 frames at 640x480 takes minutes, so a fitted model is kept in ``benchmarks/.cache/`` (git-ignored)
-under a name that holds every setting it depends on; delete the folder to refit.
+under a name that holds every setting it depends on (the config less ``_RUN_ONLY``, the settings fitting never
+reads); delete the folder to refit.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import limbtorch as lt
@@ -14,6 +17,7 @@ import limbtorch as lt
 __all__ = ["capture", "fitted_detector"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
+_RUN_ONLY = ("occlusion", "top_k", "refine_top", "max_candidates")  # DetectorConfig fields training does not read
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:
@@ -22,11 +26,15 @@ def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) ->
 
 
 def fitted_detector(cap: lt.Capture, train: range, config: lt.DetectorConfig, key: str) -> lt.Detector:
-    """A detector fitted on ``train`` frames of ``cap``, loaded from the cache when fitted before."""
-    digest = hashlib.sha256(f"{key}|{list(train)}|{config.to_json()}|{lt.__version__}".encode()).hexdigest()[:12]
+    """A detector fitted on ``train`` frames of ``cap``, loaded from the cache when fitted before (with ``config``'s
+    run-time settings)."""
+    fitting = json.dumps({k: v for k, v in asdict(config).items() if k not in _RUN_ONLY})
+    digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}".encode()).hexdigest()[:12]
     path = _CACHE / f"detector-{digest}.safetensors"
     if path.exists():
-        return lt.Detector.load(path)
+        det = lt.Detector.load(path)
+        return lt.Detector(replace(det.config, **{k: getattr(config, k) for k in _RUN_ONLY}), det.rig,
+                           det.background, det.models)
     det = lt.Detector.fit(cap, train, config, progress=False)
     _CACHE.mkdir(exist_ok=True)
     det.save(path)

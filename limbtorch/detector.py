@@ -19,14 +19,14 @@ from torch import Tensor
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
-from limbtorch.carving import RayTable, ray_table, sample_candidates
+from limbtorch.carving import Hull, RayTable, ray_table, sample_candidates, visual_hull
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.pose import lookup_poses
 from limbtorch.proposals import Proposals
-from limbtorch.scoring import refine_points, score_points, select_top
+from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
@@ -140,7 +140,8 @@ class Detector:
         if found is not None:  # a frame where nobody was found has no candidates
             cand = replace(cand, valid=cand.valid & found[:, None, None])
         missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
-        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None)
+        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None,
+                     occluders=self._occluders(masks, boxes) if cfg.occlusion else None)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
@@ -170,6 +171,13 @@ class Detector:
         search = self.models.search
         where = search.locate(masks, self.rig, self.config.person_voxel_m, self.config.min_views)  # type: ignore
         return search.boxes(where), where.found  # type: ignore[union-attr]
+
+    def _occluders(self, masks: Tensor, boxes: Tensor) -> Hull:
+        """The person's hull in the batch's search boxes (L or B, L, 2, 3), grown by the occlusion clearance, at half
+        ``person_voxel_m`` (what ``config.occlusion`` reasons with)."""
+        flat = boxes.reshape(-1, 2, 3)
+        union = torch.stack([flat[:, 0].amin(0) - OCCLUSION_CLEARANCE_M, flat[:, 1].amax(0) + OCCLUSION_CLEARANCE_M])
+        return visual_hull(masks, self.rig, union, self.config.person_voxel_m / 2, min_views=self.config.min_views)
 
     def ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, built once per detector (the search reuses them)."""
@@ -264,9 +272,9 @@ class Detector:
         return cls(*load_model(path, device=device))
 
     def with_config(self, **changes: Any) -> Detector:
-        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: n_rays, step_m,
-        max_candidates, min_views, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others
-        are fixed by fitting (ValueError)."""
+        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: search, n_rays, step_m,
+        max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the
+        others are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

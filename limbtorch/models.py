@@ -50,6 +50,10 @@ class DetectorConfig:
         min_views: a candidate must be on the silhouette of at least this many views (None: all V, the paper);
             with fewer, each candidate is scored on the views that see it alone (the exact marginal of the eigen
             models over those views), so a view whose silhouette misses a limb does not veto it.
+        occlusion: score each candidate without the views in which it is hidden behind the person's own body (the
+            visual hull at half ``person_voxel_m`` on the line of sight: ``carving.hidden_views``), by the exact
+            marginal of the eigen models over the views left (the paper's suggested self-occlusion reasoning). Off
+            by default: on the built-in capture it costs accuracy (``benchmarks`` ``generalisation`` group).
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -77,6 +81,7 @@ class DetectorConfig:
     step_m: float = 0.05
     max_candidates: int = 2048
     min_views: int | None = None
+    occlusion: bool = False
     top_k: int = 25
     refine_top: int = 5
     background_per_frame: int = 12
@@ -107,8 +112,9 @@ class DetectorConfig:
                 raise ValueError(f"min_views: expected at least 1 view (or None: all), got {self.min_views}")
         if self.search not in SEARCHES:
             raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
-        if not isinstance(self.grey, bool):
-            raise TypeError(f"grey: expected a bool, got {type(self.grey).__name__}")
+        for name in ("grey", "occlusion"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if isinstance(self.crop_size_px, str):
             raise TypeError(f"crop_size_px: expected (h, w) ints, got {self.crop_size_px!r}")
         object.__setattr__(self, "crop_size_px", tuple(_as_int(v, "crop_size_px") for v in self.crop_size_px))
@@ -214,5 +220,6 @@ def _as_int(value: Any, name: str) -> int:
     raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
 
 
-RUN_TIME_FIELDS = ("search", "n_rays", "step_m", "max_candidates", "min_views", "top_k", "refine_top", "fg_prior",
-                   "frames_per_batch", "chunk_points", "seed")  # DetectorConfig fields that with_config may change
+# DetectorConfig fields that with_config may change
+RUN_TIME_FIELDS = ("search", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top",
+                   "fg_prior", "frames_per_batch", "chunk_points", "seed")

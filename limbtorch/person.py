@@ -46,7 +46,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
                   radius_m: float = 0.6, min_volume_m3: float = 0.01, min_views: int | None = None
                   ) -> PersonLocation:
     """Locate the person in every frame: the visual hull of the silhouettes over ``volume`` at ``voxel_m``; on the
-    floor plane, the column neighbourhood (``radius_m``) holding the most hull voxels is the person (a second
+    floor plane, the square of half-side ``radius_m`` / 2 holding the most hull voxels seeds the person, and every
+    hull voxel within ``radius_m`` of the seed across the floor is theirs (a second
     person, a shadow or a stray blob elsewhere is left out); their voxels give the centre and the height.
 
     Args:
@@ -71,7 +72,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     occ = hull.occupied.movedim(up_axis + 1, -1)  # (B, P, Q, U): two floor axes, then up
     columns = occ.sum(-1, dtype=torch.float32)  # (B, P, Q) voxels per floor cell
     reach = max(1, round(radius_m / voxel_m))
-    dense = torch.nn.functional.avg_pool2d(columns[:, None], 2 * reach + 1, stride=1, padding=reach,
+    core = max(1, round(radius_m / (2 * voxel_m)))  # the seed's window: smaller than the gap between two people
+    dense = torch.nn.functional.avg_pool2d(columns[:, None], 2 * core + 1, stride=1, padding=core,
                                            count_include_pad=True)[:, 0]  # (B, P, Q)
     b, p, q = dense.shape
     seed = dense.flatten(1).argmax(1)  # (B,) the densest neighbourhood's cell

@@ -19,11 +19,13 @@ from torch import Tensor
 
 from limbtorch._check import check_count, check_positive, check_shape, check_tensor, check_unit_range
 from limbtorch.cameras import CameraRig
-from limbtorch.carving import foreground_views
+from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import crop_views
 from limbtorch.eigen import EigenModel, RatioBank
 
-__all__ = ["ScoringModels", "refine_points", "score_points", "select_top"]
+__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "refine_points", "score_points", "select_top"]
+
+OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
 
 class ScoringModels(Protocol):
@@ -39,7 +41,7 @@ class ScoringModels(Protocol):
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
                  *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False,
-                 masks: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
+                 masks: Tensor | None = None, occluders: Hull | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
 
     Args:
@@ -55,13 +57,20 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
             their silhouette (``carving.foreground_views``) alone, by the exact marginal of both eigen models'
             Gaussians over those views (``EigenModel.marginal_log_likelihood``); views it misses are missing
             data, not evidence. Without masks every view counts (the paper).
+        occluders: optional (B, X, Y, Z) hull of the person (``carving.visual_hull``): the views in which a point
+            is hidden behind it (``carving.hidden_views``, beyond ``OCCLUSION_CLEARANCE_M``) are missing data too
+            (the paper's suggested self-occlusion reasoning); a point hidden in every view it is seen in is scored
+            on those views all the same.
 
     Returns:
         (B, L, N) log ratio, -inf where not valid, outside some view (without masks) or on no silhouette (with
         masks); with ``return_views`` also the crops (V, B, L, N, C * h * w), view by view.
     """
     _check_scoring(images, rig, models, points, valid, masks)
-    scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks)
+    if occluders is not None and not isinstance(occluders, Hull):
+        raise TypeError(f"occluders: expected a Hull (carving.visual_hull) or None, got {type(occluders).__name__}")
+    scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks,
+                           occluders)
     return (scores, views) if return_views else scores
 
 
@@ -89,7 +98,8 @@ def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points
 
 
 def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
-           crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
+           crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None,
+           occluders: Hull | None = None) -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
@@ -97,11 +107,18 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
                                chunk_points=chunk_points)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
     ratio = models.ratio.log_ratio_views(views)  # (B, L, N)
-    if masks is None:
+    if masks is None and occluders is None:
         ok = inside.reshape(b, n_limbs, n)
     else:
-        observed = foreground_views(masks, rig, points)  # (B, L, N, V)
-        ok = observed.any(-1)
+        if masks is None:  # every view counts where the point is inside every image
+            ok = inside.reshape(b, n_limbs, n)
+            observed = ok[..., None].expand(-1, -1, -1, rig.num_views)
+        else:
+            observed = foreground_views(masks, rig, points)  # (B, L, N, V)
+            ok = observed.any(-1)
+        if occluders is not None:
+            seen = observed & ~hidden_views(occluders, rig, points, clearance_m=OCCLUSION_CLEARANCE_M)
+            observed = torch.where(seen.any(-1, keepdim=True), seen, observed)  # hidden everywhere: all the same
         ratio = _with_missing_views(ratio, views, observed & ok[..., None] & ~observed.all(-1, keepdim=True), models)
     ok = ok & torch.isfinite(ratio)
     if valid is not None:
@@ -148,7 +165,8 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
 
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
-                  chunk_points: int = 256, masks: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                  chunk_points: int = 256, masks: Tensor | None = None, occluders: Hull | None = None
+                  ) -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
     Args:
@@ -156,7 +174,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
         points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
         count: how many of the best points to refine (at most K).
-        masks: as in ``score_points`` (the grid points scored on the views that see them).
+        masks, occluders: as in ``score_points`` (the grid points scored on the views that see them).
 
     Returns:
         points (B, L, K, 3), scores (B, L, K) and views (V, B, L, K, D / V), sorted by score; a point whose score
@@ -176,7 +194,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     grid = (points[:, :, :r, None] + offsets).reshape(b, n_limbs, -1, 3)  # (B, L, R*27, 3)
     alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
     grid_scores, grid_views = _score(images, rig, models, grid, alive.reshape(b, n_limbs, -1), crop_size_px,
-                                     chunk_points, masks)
+                                     chunk_points, masks, occluders)
     best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
     pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])

@@ -302,3 +302,29 @@ def segment_distance_one(point: Tensor, ends: Tensor) -> float:
     (within |segment| / 40,000 of the true distance)."""
     t = torch.linspace(0, 1, 20001, dtype=point.dtype)[:, None]
     return float((point - (ends[0] + t * (ends[1] - ends[0]))).norm(dim=-1).min())
+
+
+def hidden_views_loop(occupied: Tensor, origin: Tensor, voxel_m: float, centers: Tensor, points: Tensor,
+                      clearance_m: float, reach_m: float) -> Tensor:
+    """``carving.hidden_views`` one point, view and sample at a time: (B, N, V) bool for (B, N, 3) points against
+    the (B, X, Y, Z) occupancy of a grid from ``origin``."""
+    b, n, _ = points.shape
+    step = voxel_m / 2
+    count = max(1, int((reach_m - clearance_m) / step) + 1)
+    out = torch.zeros(b, n, centers.shape[0], dtype=torch.bool)
+    for f in range(b):
+        for i in range(n):
+            p = points[f, i].double()
+            for v in range(centers.shape[0]):
+                towards = centers[v].double() - p
+                length = float(towards.norm())
+                for s in range(count):
+                    d = clearance_m + step * s
+                    if d >= length:
+                        continue
+                    q = p + towards / length * d
+                    ijk = [math.floor((float(q[a]) - float(origin[a])) / voxel_m) for a in range(3)]
+                    if all(0 <= ijk[a] < occupied.shape[1 + a] for a in range(3)) and bool(occupied[(f, *ijk)]):
+                        out[f, i, v] = True
+                        break
+    return out

@@ -14,6 +14,7 @@ from limbtorch.cameras import CameraRig, look_at
 from limbtorch.carving import (
     Candidates,
     Hull,
+    hidden_views,
     pick_compact,
     pick_valid,
     ray_box_intersect,
@@ -808,3 +809,29 @@ def test_ray_table_of_another_rig_is_refused_and_hull_subsets_have_n() -> None:
         cand = sample_candidates(masks, rig, boxes, 10, 0.05, 0, sampler=sampler, max_candidates=5000)
         assert cand.points.shape[2] == cand.valid.shape[2] == 5000 and cand.valid.any()
         assert torch.equal(cand.valid, torch.arange(5000) < cand.valid.sum(-1, keepdim=True))  # valid ones first
+
+
+# ---------------------------------------------------------------------- self-occlusion
+def test_hull_contains_and_hidden_views_match_loops() -> None:
+    rig = make_rig(4, (60, 80))
+    masks = sphere_masks(rig, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), torch.tensor([0.3]))
+    hull = visual_hull(masks, rig, torch.tensor([[-0.6, -0.6, 0.4], [0.6, 0.6, 1.6]], dtype=torch.float64), 0.05)
+    g = torch.Generator().manual_seed(3)
+    points = torch.rand(1, 60, 3, generator=g, dtype=torch.float64) * 1.6 - 0.8 + torch.tensor([0.0, 0.0, 1.0])
+    ijk = ((points - hull.origin) / hull.voxel_m).floor().long()
+    sizes = torch.tensor(hull.occupied.shape[1:])
+    inside = ((ijk >= 0) & (ijk < sizes)).all(-1)[0]
+    want = torch.tensor([bool(hull.occupied[(0, *ijk[0, i].tolist())]) if inside[i] else False for i in range(60)])
+    assert torch.equal(hull.contains(points)[0], want) and want.any() and (~want).any()
+    hidden = hidden_views(hull, rig, points, clearance_m=0.1, reach_m=1.2)
+    loop = reference.hidden_views_loop(hull.occupied, hull.origin, hull.voxel_m, rig.centers, points, 0.1, 1.2)
+    assert torch.equal(hidden, loop) and hidden.any() and (~hidden).any()
+    # A point just behind the sphere as camera 0 sees it is hidden in view 0, not in the view facing it.
+    behind = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) - 0.45 * (rig.centers[0] - torch.tensor(
+        [0.0, 0.0, 1.0], dtype=torch.float64)).div(3.0)
+    seen = hidden_views(hull, rig, behind[None, None], clearance_m=0.1)[0, 0]
+    assert bool(seen[0]) and not bool(seen[2])
+    with pytest.raises(ValueError, match="points"):
+        hidden_views(hull, rig, points[0], clearance_m=0.1)
+    with pytest.raises(ValueError, match="clearance_m"):
+        hidden_views(hull, rig, points, clearance_m=-1.0)

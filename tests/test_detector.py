@@ -57,6 +57,53 @@ def test_masks_argument_and_empty_frame(capture, detector):
     assert detector.propose(frames, masks=true).valid.any()
 
 
+def _truth(capture, detector, index):
+    order = [capture.joint_names.index(n) for n in lt.body.JOINT_NAMES]
+    return lt.body.limb_poses(capture.joints[index][:, order], detector.limbs).centre  # (B, L, 3)
+
+
+def test_person_search_follows_the_person_and_keeps_one_of_two(capture, detector):
+    # The search boxes sit on the located person: each frame's true limb centres lie in its own boxes.
+    index = [0, 9, 18, 27]  # a quarter lap apart
+    boxes, found = detector.search_boxes(capture.frames(index), capture.true_masks(index))
+    truth = _truth(capture, detector, index).to(boxes)
+    assert found.all() and ((truth >= boxes[:, :, 0]) & (truth <= boxes[:, :, 1])).all()
+    world, everywhere = detector.with_config(search="world").search_boxes(capture.frames(index),
+                                                                         capture.true_masks(index))
+    assert everywhere.all() and torch.equal(world, detector.models.boxes.expand(4, -1, -1, -1))
+    # Two people (the silhouettes of frames 0 and 35 together, 1.5 m apart): the search keeps to one of them,
+    # the denser blob; its boxes hold that person's limbs and not the other's head.
+    two = capture.true_masks([0]) | capture.true_masks([35])
+    boxes, found = detector.search_boxes(capture.frames([0]), two)
+    truth = _truth(capture, detector, [0, 35]).to(boxes)  # (2, L, 3)
+    inside = ((truth >= boxes[:, :, 0]) & (truth <= boxes[:, :, 1])).all(-1)  # (2, L): person, limb
+    head = detector.limbs.index("head")
+    assert found.all() and inside.all(1).any() and not inside[:, head].all()
+    assert detector.propose(capture.frames([0]), masks=two).valid.any()
+
+
+def test_a_person_partly_outside_every_view_gives_what_is_seen(capture, detector):
+    # The top third of every image cleared (the head and shoulders out of every view): no error, the person is
+    # still found from what is left, the calves are still proposed where they are.
+    frames, masks = capture.frames([_TRAIN]), capture.true_masks([_TRAIN])
+    cut = masks.clone()
+    cut[..., : masks.shape[-2] // 3, :] = False
+    _, found = detector.search_boxes(frames, cut)
+    props = detector.propose(frames, masks=cut)
+    truth = _truth(capture, detector, [_TRAIN]).to(props.position)
+    calves = [detector.limbs.index("left_calf"), detector.limbs.index("right_calf")]
+    err = (props.position[0, calves, 0] - truth[0, calves]).norm(dim=-1)
+    assert found.all() and props.valid[0, calves].all() and (err < 0.15).all(), err
+    assert not props.position.isnan().any() and not props.log_ratio.isnan().any()
+
+
+def test_occlusion_scores_hidden_views_as_missing(capture, detector):
+    frames, masks = capture.frames([_TRAIN]), capture.true_masks([_TRAIN])
+    plain = detector.propose(frames, masks=masks)
+    hidden = detector.with_config(occlusion=True).propose(frames, masks=masks)
+    assert hidden.valid.any() and not torch.equal(hidden.log_ratio, plain.log_ratio)
+
+
 def test_score_matches_proposals(capture, detector):
     frames = capture.frames([_TRAIN])
     props = detector.propose(frames, masks=capture.true_masks([_TRAIN]))

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
 import limbtorch as lt
 from limbtorch.body import JOINT_NAMES
-from limbtorch.person import locate_person
+from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, locate_person
+from tests.conftest import assert_close
 from tests.test_carving import make_rig, sphere_masks
 
 _ROOM = torch.tensor([[-3.5, -3.5, 0.0], [3.5, 3.5, 2.3]], dtype=torch.float64)  # the built-in circle walk's area
@@ -51,3 +55,56 @@ def test_locate_person_errors():
         locate_person(masks, rig, box, voxel_m=0.0)
     with pytest.raises(ValueError, match="min_views"):
         locate_person(masks, rig, box, min_views=5)
+
+
+def test_fit_person_search_regions_hold_the_offsets_at_any_heading():
+    g = torch.Generator().manual_seed(0)
+    t, n_limbs = 30, 3
+    where = PersonLocation(torch.rand(t, 3, generator=g, dtype=torch.float64) * 4, torch.zeros(t, dtype=torch.float64),
+                           torch.full((t,), 1.8, dtype=torch.float64), torch.ones(t, dtype=torch.float64),
+                           torch.ones(t, dtype=torch.bool))
+    offsets = torch.randn(t, n_limbs, 3, generator=g, dtype=torch.float64) * 0.3
+    centres = where.centre[:, None] + offsets
+    centres[4, 1] = math.nan  # a missing limb is left out
+    volume = torch.tensor([[-1.0, -1.0, -0.5], [5.0, 5.0, 3.0]], dtype=torch.float64)
+    search = fit_person_search(centres, where, volume, up_axis=2, margin_m=0.1)
+    seen = torch.isfinite(centres).all(-1)
+    reach = torch.where(seen, offsets[..., :2].norm(dim=-1), 0.0).amax(0) + 0.1
+    up = offsets[..., 2].masked_fill(~seen, math.nan)
+    assert_close(search.regions[:, 1, :2], reach[:, None].expand(-1, 2), atol=1e-12, rtol=0)
+    assert_close(search.regions[:, 0, :2], -reach[:, None].expand(-1, 2), atol=1e-12, rtol=0)
+    assert_close(search.regions[:, 0, 2], torch.from_numpy(np.nanmin(up.numpy(), 0)) - 0.1, atol=1e-12, rtol=0)
+    assert_close(search.regions[:, 1, 2], torch.from_numpy(np.nanmax(up.numpy(), 0)) + 0.1, atol=1e-12, rtol=0)
+    # Any heading: the training offsets turned about the up axis stay inside each frame's boxes.
+    angle = torch.tensor(2.0, dtype=torch.float64)
+    turn = torch.tensor([[angle.cos(), -angle.sin(), 0], [angle.sin(), angle.cos(), 0], [0, 0, 1]])
+    elsewhere = PersonLocation(where.centre + torch.tensor([0.7, -0.4, 0.0], dtype=torch.float64), where.low,
+                               where.high, where.volume_m3, where.found.clone())
+    elsewhere.found[3] = False
+    boxes = search.boxes(elsewhere)  # (T, L, 2, 3)
+    moved = elsewhere.centre[:, None] + offsets @ turn.T
+    inside = ((moved >= boxes[:, :, 0]) & (moved <= boxes[:, :, 1])).all(-1)
+    assert inside[seen & elsewhere.found[:, None]].all()
+    assert torch.equal(boxes[3], volume[0].expand(n_limbs, 2, 3))  # nobody found: an empty box
+    assert search.to(dtype=torch.float32).regions.dtype == torch.float32
+
+
+def test_fit_person_search_and_person_search_errors():
+    where = PersonLocation(torch.zeros(2, 3), torch.zeros(2), torch.zeros(2), torch.zeros(2),
+                           torch.zeros(2, dtype=torch.bool))
+    centres = torch.zeros(2, 1, 3)
+    volume = torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]])
+    with pytest.raises(ValueError, match="no person"):
+        fit_person_search(centres, where, volume, 2, 0.1)
+    found = PersonLocation(*(f for f in (where.centre, where.low, where.high, where.volume_m3)),
+                           torch.ones(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="limbs \\[0\\]"):
+        fit_person_search(torch.full((2, 1, 3), math.nan), found, volume, 2, 0.1)
+    with pytest.raises(ValueError, match="where"):
+        fit_person_search(torch.zeros(3, 1, 3), found, volume, 2, 0.1)
+    with pytest.raises(ValueError, match="margin_m"):
+        fit_person_search(centres, found, volume, 2, -0.1)
+    with pytest.raises(ValueError, match="up_axis"):
+        PersonSearch(torch.zeros(1, 2, 3), volume, 3)
+    with pytest.raises(ValueError, match="regions"):
+        PersonSearch(torch.ones(1, 2, 3) * torch.tensor([[1.0], [-1.0]]), volume, 2)  # min > max

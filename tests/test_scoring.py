@@ -10,7 +10,7 @@ import torch
 
 import limbtorch as lt
 from limbtorch.carving import pick_valid, sample_candidates
-from limbtorch.scoring import refine_points, score_points, select_top
+from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
 from tests import reference
 from tests.conftest import SMALL_TRAIN as _TRAIN
 
@@ -140,3 +140,29 @@ def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, d
                 - detector.models.background[limb].marginal_log_likelihood(x, obs))
         torch.testing.assert_close(marginal[b, limb, n], want[0], rtol=1e-5, atol=1e-3)
     assert (marginal[~(valid & seen.any(-1))] == -math.inf).all()
+
+
+def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture, detector):
+    # A view in which a point is hidden behind the person's hull is missing data: the marginal over the others.
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 12, seed=4)
+    masks = capture.true_masks([_TRAIN])
+    box = torch.tensor([[-3.0, -3.0, -0.2], [3.0, 3.0, 2.2]], dtype=detector.rig.dtype)
+    hull = lt.carving.visual_hull(masks, detector.rig, box, 0.05)
+    size = detector.config.crop_size_px
+    plain, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+                                return_views=True)
+    occluded = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size, occluders=hull)
+    hidden = lt.carving.hidden_views(hull, detector.rig, points, clearance_m=OCCLUSION_CLEARANCE_M)  # (B, L, N, V)
+    seen = torch.where(hidden.all(-1, keepdim=True), torch.ones_like(hidden), ~hidden)
+    full, partial = valid & seen.all(-1), valid & ~seen.all(-1)
+    assert partial.any() and full.any()
+    assert torch.equal(occluded[full], plain[full])
+    for b, limb, n in partial.nonzero().tolist():
+        x = views[:, b, limb, n].flatten()[None]  # (1, D)
+        obs = seen[b, limb, n][None]
+        want = (detector.models.appearance[limb].marginal_log_likelihood(x, obs)
+                - detector.models.background[limb].marginal_log_likelihood(x, obs))
+        torch.testing.assert_close(occluded[b, limb, n].double(), want[0].double(), rtol=1e-5, atol=1e-3)
+    with pytest.raises(TypeError, match="occluders"):
+        score_points(images, detector.rig, detector.models, points, crop_size_px=size, occluders=masks)

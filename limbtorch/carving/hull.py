@@ -73,6 +73,16 @@ class Hull:
         box = torch.stack([torch.stack(lo, -1), torch.stack(hi, -1)], 1)  # (B, 2, 3)
         return torch.where(nonempty[:, None, None], box, box.new_zeros(())), nonempty
 
+    def contains(self, points: Tensor) -> Tensor:
+        """Whether (B, N, 3) points (world frame, metres; frame b's in frame b's hull) lie in an occupied voxel:
+        (B, N) bool, False outside the grid."""
+        sizes = torch.tensor(self.occupied.shape[1:], device=points.device)
+        ijk = ((points - self.origin.to(points)) / self.voxel_m).floor()  # (B, N, 3)
+        inside = ((ijk >= 0) & (ijk < sizes)).all(-1)
+        ijk = ijk.clamp_min(0).long().minimum(sizes - 1)
+        flat = (ijk[..., 0] * sizes[1] + ijk[..., 1]) * sizes[2] + ijk[..., 2]  # (B, N)
+        return torch.gather(self.occupied.flatten(1), 1, flat) & inside
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Hull:
         """A copy on ``device`` with the origin cast to ``dtype``."""
         return Hull(self.occupied.to(device=device), self.origin.to(device=device, dtype=dtype), self.voxel_m)
