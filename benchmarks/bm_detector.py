@@ -1,5 +1,6 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
-candidates per limb; the metric reports how many), the same with ``min_views=3`` (k of V), against a naive
+candidates per limb; the metric reports how many) with the default person-relative search, the same with the paper's
+world boxes (``search="world"``, the same models), with ``min_views=3`` (k of V) and with ``occlusion``, against a naive
 reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
 machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
@@ -29,7 +30,8 @@ def _stage_inputs(det, frames):
     """Silhouettes, the carving search and the candidate subset of one frame, as ``propose`` makes them."""
     cfg = det.config
     masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
-    cand = sample_candidates(masks, det.rig, det.models.boxes, cfg.n_rays, cfg.step_m,
+    boxes, _ = det.search_boxes(frames, masks)
+    cand = sample_candidates(masks, det.rig, boxes, cfg.n_rays, cfg.step_m,
                              torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
                              max_candidates=cfg.max_candidates)
     return to_float_images(frames, grey=cfg.grey), cand.points, cand.valid
@@ -82,6 +84,7 @@ def cases(quick: bool) -> list[Case | Metric]:
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
     frames = cap.frames([550])
     k_of_v = det.with_config(min_views=3)  # 3 of the 4 views (each candidate scored on the views that see it)
+    world, occlusion = det.with_config(search="world"), det.with_config(occlusion=True)
     images, points, valid = _stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
     extents = det.models.extents.repeat_interleave(n, 0)
@@ -104,6 +107,10 @@ def cases(quick: bool) -> list[Case | Metric]:
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames), {**params, "search": "world"},
+             reference="propose_one_frame", items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_occlusion", lambda: occlusion.propose(frames), {**params, "occlusion": True},
+             reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_min_views3", lambda: k_of_v.propose(frames), {**params, "min_views": 3},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
