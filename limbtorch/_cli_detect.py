@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import shutil
+import sys
 import time
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,27 +31,41 @@ __all__ = ["parse_frames", "propose_to_file", "register"]
 _CHUNK_FRAMES = 10  # frames per resumable chunk of `limbtorch propose`
 
 
-def parse_frames(text: str | None, length: int) -> list[int]:
-    """``"a:b"`` / ``"a:b:s"`` / ``"i,j,k"`` / None (all) -> frame indices within ``length``."""
+def parse_frames(text: str | None, numbers: Sequence[int] | int) -> list[int]:
+    """``--frames`` as positions into a capture whose frames carry ``numbers`` (``Capture.frame_numbers``, the
+    numbers in the image file names; an int n stands for 0 .. n-1). ``"a:b"`` / ``"a:b:s"`` select the frame
+    numbers in range(a, b, s), ``"i,j,k"`` those numbers, None every frame. A number inside the capture's span that
+    it lacks (an image some camera is missing) is left out, with a warning naming it; one beyond the span, a step
+    of 0 or nothing selected is a ValueError."""
+    numbers = list(range(numbers)) if isinstance(numbers, int) else [int(n) for n in numbers]
     if text is None:
-        return list(range(length))
+        return list(range(len(numbers)))
+    last = max(numbers)
+    expected = f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' of frame numbers 0-{last}"
     try:
         if ":" in text:
             parts = [int(p) if p else None for p in text.split(":")]
-            bounds = [b for b in parts[:2] if b is not None]
-            if len(parts) > 3 or any(not 0 <= b <= length for b in bounds) or (len(parts) == 3 and parts[2] == 0):
+            a, b = (parts[0] or 0), (last + 1 if parts[1] is None else parts[1])
+            step = 1 if len(parts) < 3 or parts[2] is None else parts[2]
+            if len(parts) > 3 or step <= 0 or not 0 <= a <= last + 1 or not 0 <= b <= last + 1:
                 raise ValueError
-            frames = list(range(length))[slice(*parts)]
+            wanted = list(range(a, b, step))
         else:
-            frames = [int(p) for p in text.split(",")]
+            wanted = [int(p) for p in text.split(",")]
     except ValueError as err:
-        raise ValueError(f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' within the capture's {length} frames, "
-                         f"got {text!r}") from err
-    bad = [f for f in frames if not 0 <= f < length]
-    if bad:
-        raise ValueError(f"--frames: {bad} out of range for {length} frames")
+        raise ValueError(f"{expected}, got {text!r}") from err
+    beyond = [n for n in wanted if not 0 <= n <= last]
+    if beyond:
+        raise ValueError(f"--frames: {beyond[:5]} out of range: the capture's frames are numbered 0-{last}")
+    position = {n: i for i, n in enumerate(numbers)}
+    lacking = [n for n in wanted if n not in position]
+    if lacking:
+        warnings.warn(f"--frames: the capture has no frame {', '.join(map(str, lacking[:10]))}"
+                      f"{' ...' if len(lacking) > 10 else ''} (an image missing in some camera); left out",
+                      stacklevel=2)
+    frames = [position[n] for n in wanted if n in position]
     if not frames:
-        raise ValueError(f"--frames: {text!r} selects none of the capture's {length} frames")
+        raise ValueError(f"--frames: {text!r} selects none of the capture's frames (numbered 0-{last})")
     return frames
 
 
@@ -59,7 +77,37 @@ def _check_output_file(path: str) -> Path:
     parent = next((p for p in out.absolute().parents if p.exists()), None)
     if parent is not None and not parent.is_dir():
         raise ValueError(f"--output: {parent} is a file, so {out} cannot be created")
+    if parent is not None and not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"--output: {parent} is not writable, so {out} cannot be written")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise ValueError(f"--output: {out} exists and is not writable")
     return out
+
+
+def _check_not_an_input(out: Path, *, files: Sequence[str] = (), folders: Sequence[str] = ()) -> None:
+    """Refuse an output that is one of the command's input files or lies inside an input folder (it would replace
+    what the command reads: the model, the ground truth, a frame)."""
+    target = out.resolve()
+    for f in files:
+        if target == Path(f).resolve():
+            raise ValueError(f"--output: {out} is the input {f}; write the result elsewhere")
+    for d in folders:
+        root = Path(d).resolve()
+        if target == root or root in target.parents:
+            raise ValueError(f"--output: {out} lies inside {d}, which the command reads; write the result elsewhere")
+
+
+def _content_key(model: Path, capture: Path) -> str:
+    """What a resumed ``propose`` depends on: the model file's content (SHA-256) and every file of the capture
+    folder (relative path, size, modification time)."""
+    digest = hashlib.sha256()
+    with open(model, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    for path in sorted(p for p in capture.rglob("*") if p.is_file()):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(capture)}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
 
 
 def _check_same_cameras(detector: Detector, capture: Capture) -> None:
@@ -84,13 +132,21 @@ def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out: Path, *, model_id: str,
                     progress: bool = True) -> Path:
-    """Propose on ``frames`` into ``out`` (.npz), resumably: finished chunks wait in ``out.parts/`` until the
-    whole file is written atomically, so an interrupted run loses nothing and never leaves a partial ``out``.
+    """Propose on ``frames`` (positions in ``capture``) into ``out`` (.npz), resumably: finished chunks wait in
+    ``out.parts/`` until the whole file is written atomically, so an interrupted run loses nothing and never leaves
+    a partial ``out``. Chunks resume only for the same ``model_id`` (what the results depend on: ``_content_key``
+    in the CLI) and frames; others left there are removed. Its ``frames`` array holds each row's frame number
+    (``Capture.frame_numbers``).
     """
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = out.with_name(out.name + ".parts")
     parts.mkdir(exist_ok=True)
-    job = hashlib.sha256(json.dumps({"model": model_id, "frames": frames}).encode()).hexdigest()[:16]
+    numbers = capture.frame_numbers
+    job = hashlib.sha256(json.dumps({"model": model_id, "frames": [numbers[i] for i in frames]}).encode()
+                         ).hexdigest()[:16]
+    for stale in parts.iterdir():  # chunks of another job (other model, frames or capture files) never resume
+        if not stale.name.startswith(job):
+            stale.unlink()
     fields = ("position", "axis", "rotation", "log_ratio", "train_index", "valid")
     chunks = [frames[i : i + _CHUNK_FRAMES] for i in range(0, len(frames), _CHUNK_FRAMES)]
     for c, chunk in enumerate(tqdm(chunks, desc="propose", disable=not progress, unit="chunk")):
@@ -101,7 +157,7 @@ def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out
         _save_npz_atomic(part, {f: getattr(props, f).cpu().numpy() for f in fields})
     loaded = [np.load(parts / f"{job}-{c:06d}.npz") for c in range(len(chunks))]
     arrays = {f: np.concatenate([p[f] for p in loaded]) for f in fields}
-    arrays["frames"] = np.asarray(frames, dtype=np.int64)
+    arrays["frames"] = np.asarray([numbers[i] for i in frames], dtype=np.int64)  # the files' frame numbers
     arrays["limbs"] = np.asarray(detector.limbs)
     _save_npz_atomic(out, arrays)
     shutil.rmtree(parts)
@@ -111,8 +167,9 @@ def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out
 def _cmd_fit(args: argparse.Namespace) -> int:
 
     _check_output_file(args.output)
+    _check_not_an_input(Path(args.output), folders=[args.capture])
     cap = _open_capture(args.capture)
-    frames = parse_frames(args.frames, len(cap))
+    frames = parse_frames(args.frames, cap.frame_numbers)
     det = Detector.fit(cap, frames, DetectorConfig(seed=args.seed))
     det.save(args.output)
     print(f"wrote {args.output}: {det}")
@@ -122,13 +179,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 def _cmd_propose(args: argparse.Namespace) -> int:
 
     _check_output_file(args.output)
+    _check_not_an_input(Path(args.output), files=[args.model], folders=[args.capture])
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
     _check_same_cameras(det, cap)
-    frames = parse_frames(args.frames, len(cap))
-    stat = Path(args.model).stat()
-    model_id = f"{Path(args.model).resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{Path(args.capture).resolve()}"
-    out = propose_to_file(det, cap, frames, Path(args.output), model_id=model_id)
+    frames = parse_frames(args.frames, cap.frame_numbers)
+    model_id = _content_key(Path(args.model), Path(args.capture))
+    try:
+        out = propose_to_file(det, cap, frames, Path(args.output), model_id=model_id)
+    except KeyboardInterrupt:
+        parts = Path(args.output).with_name(Path(args.output).name + ".parts")
+        kept = len(list(parts.glob("*.npz"))) * _CHUNK_FRAMES if parts.is_dir() else 0
+        print(f"limbtorch propose: interrupted; {min(kept, len(frames))} of {len(frames)} frames kept in {parts}; "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
     print(f"wrote {out}: {len(frames)} frames x {len(det.limbs)} limbs x top-{det.config.top_k}")
     return 0
 
@@ -138,7 +202,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
     _check_same_cameras(det, cap)
-    _, scores = evaluate_capture(det, cap, parse_frames(args.frames, len(cap)))
+    _, scores = evaluate_capture(det, cap, parse_frames(args.frames, cap.frame_numbers))
     print(format_table(scores))
     return 0
 

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from limbtorch._check import check_count, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
+from limbtorch.io import ordinary_mode
 from limbtorch.io.calibration import read_calibration, write_calibration
 from limbtorch.io.frames import natural_key, open_frames
 from limbtorch.io.joints import read_joints, write_joints
@@ -178,6 +179,7 @@ class Capture:
             return found["frames"].sizes  # type: ignore[union-attr]
 
         rig = read_calibration(calib, units=units, image_size=video_sizes)
+        _warn_unused_media(root, ("video", "frames", "background"), rig.names)
         bgs = [_camera_media(root, ("background",), n, False) for n in rig.names]
         return cls._assemble(rig, found["frames"], _all_or_none(bgs, rig.names), joints, None)  # type: ignore[arg-type]
 
@@ -194,6 +196,9 @@ class Capture:
         names, positions = None, None
         if joints is not None:
             names, positions, joints_fps = read_joints(joints)
+            numbers = list(getattr(frames, "numbers", range(len(frames))))
+            if positions.shape[0] != len(frames) and positions.shape[0] > max(numbers):
+                positions = positions[numbers]  # frames some camera lacks: the joints rows of those present
             if positions.shape[0] != len(frames):
                 raise ValueError(f"{joints}: positions: expected {len(frames)} frames (those of the videos), got "
                                  f"{positions.shape[0]}")
@@ -221,6 +226,7 @@ class Capture:
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
         try:
+            os.chmod(tmp, ordinary_mode(folder=True))  # mkdtemp makes 0700
             write_calibration(tmp / "calibration.json", self.rig.to("cpu", torch.float64))
             _write_pngs(tmp / "frames", self.rig, self._frames, len(self), chunk)
             if self.has_background:
@@ -241,6 +247,12 @@ class Capture:
 
     def __len__(self) -> int:
         return len(self._frames)
+
+    @property
+    def frame_numbers(self) -> list[int]:
+        """Each frame's number, by position: an image folder's file numbers (``000005.png`` is frame 5 even when
+        an earlier image is missing; ``frames(i)`` reads position i), 0, 1, ... for videos and tensors."""
+        return list(getattr(self._frames, "numbers", range(len(self))))
 
     @property
     def has_background(self) -> bool:
@@ -385,6 +397,18 @@ def _camera_media(root: Path, dirs: Sequence[str], cam: str, required: bool) -> 
         tried = ", ".join(f"{d}/{cam}.mp4|.avi or {d}/{cam}/" for d in dirs)
         raise FileNotFoundError(f"{root}: no frames for camera {cam!r} (looked for {tried})")
     return None
+
+
+def _warn_unused_media(root: Path, dirs: Sequence[str], names: Sequence[str]) -> None:
+    """Warn naming the videos and image folders under ``root/<dir>/`` of no calibrated camera (a calibration with
+    fewer cameras than the capture's recordings opens as the smaller rig)."""
+    known = set(names)
+    unused = sorted(f"{d}/{p.name}" for d in dirs if (root / d).is_dir() for p in (root / d).iterdir()
+                    if (p.is_dir() or p.suffix.lower() in _VIDEO_EXTS) and (p.stem if p.is_file() else p.name)
+                    not in known and not p.name.startswith("."))
+    if unused:
+        warnings.warn(f"{root}: {', '.join(unused)} belong to no camera of the calibration ({', '.join(names)}); "
+                      "left out", stacklevel=3)
 
 
 def _write_pngs(folder: Path, rig: CameraRig, source: FrameSource, count: int, chunk: int) -> None:

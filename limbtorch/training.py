@@ -33,7 +33,8 @@ from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, lo
 from limbtorch.pose import PoseTable
 from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["Silhouettes", "fit_limb_boxes", "fit_limb_models", "person_volume", "segment_distance", "up_axis_of"]
+__all__ = ["Silhouettes", "check_joint_units", "fit_limb_boxes", "fit_limb_models", "person_volume",
+           "segment_distance", "up_axis_of"]
 
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
 _VOLUME_REACH_M = 4.0  # the person is looked for at most this far across the floor from the training joints
@@ -93,6 +94,7 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         missing = [n for n, i in zip(JOINT_NAMES, order, strict=True) if i < 0]
         raise ValueError(f"capture: joints lack {missing}")
     joints = capture.joints[frames][:, order].to(rig.dtype)  # (T, J, 3)
+    check_joint_units(joints, rig)
     poses = limb_poses(joints, config.limbs)
     ends = limb_endpoints(joints, config.limbs)  # (T, L, 2, 3)
     boxes = fit_limb_boxes(poses.centre, config.box_margin_m).to(rig.device)
@@ -129,6 +131,38 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
     return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search)
+
+
+_HEIGHT_M = (0.8, 2.5)  # a standing person's head-top-to-ankle extent, metres
+_UNITS = (("millimetres", 1000.0), ("centimetres", 100.0), ("inches", 1 / 0.0254))
+
+
+def check_joint_units(joints: Tensor, rig: CameraRig) -> None:
+    """Refuse joints in the wrong unit before any work: the person's median height (head top above the ankles)
+    must be 0.8-2.5 m and the cameras' median distance to the pelvis 0.3-100 m. The error names the likely unit
+    (a studio in millimetres would otherwise make search boxes kilometres across)."""
+    head = joints[:, JOINT_NAMES.index("head_top")]
+    feet = joints[:, [JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")]].mean(1)
+    heights = (head - feet).norm(dim=-1)
+    heights = heights[torch.isfinite(heights)]
+    if heights.numel() == 0:
+        return  # no frame shows head and ankles: the limbs' own checks report what is missing
+    height = float(heights.median())
+    if not _HEIGHT_M[0] <= height <= _HEIGHT_M[1]:
+        likely = [name for name, scale in _UNITS if _HEIGHT_M[0] <= height / scale <= _HEIGHT_M[1]]
+        hint = f"they look like {likely[0]} (divide by {dict(_UNITS)[likely[0]]:g})" if likely else \
+            "check their unit and scale"
+        raise ValueError(f"capture: joints: the person is {height:.4g} units tall (head top above the ankles), not "
+                         f"{_HEIGHT_M[0]}-{_HEIGHT_M[1]} m; joints must be metres: {hint}, or open the capture with "
+                         "the right units")
+    pelvis = joints[:, JOINT_NAMES.index("pelvis")]
+    pelvis = pelvis[torch.isfinite(pelvis).all(-1)]
+    if pelvis.numel():
+        distance = float((rig.centers.to(pelvis)[None] - pelvis[:, None]).norm(dim=-1).median())
+        if not 0.3 <= distance <= 100.0:
+            raise ValueError(f"capture: the cameras are {distance:.4g} m from the person (median); the joints are "
+                             "metres, so the calibration's translations are probably in another unit (open the "
+                             "capture with units='mm' or 'cm')")
 
 
 def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Tensor, silhouettes: Silhouettes,

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -71,10 +78,41 @@ def test_propose_and_evaluate_commands(folder, model, tmp_path, capsys):
     assert "| head |" in capsys.readouterr().out
 
 
+def test_a_deleted_image_keeps_every_frame_its_number(folder, model, tmp_path):
+    # Issue 18 item 1: without joints, deleting cam2/000007.png had relabelled frames 8-19 as 7-18.
+    broken = tmp_path / "capture"
+    shutil.copytree(folder, broken)
+    (broken / "joints.npz").unlink()
+    (broken / "frames" / lt.Capture.open(folder).rig.names[2] / "000007.png").unlink()
+    with pytest.warns(UserWarning, match="000007"):
+        cap = lt.Capture.open(broken)
+    assert len(cap) == 23 and cap.frame_numbers == [*range(7), *range(8, 24)]
+    assert torch.equal(cap.frames([7]), lt.Capture.open(folder).frames([8]))  # position 7 is frame 8
+    out = tmp_path / "p.npz"
+    with pytest.warns(UserWarning, match="no frame 7"), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "image folders hold different frames")
+        assert main(["propose", str(model), str(broken), "-o", str(out), "--frames", "5:10"]) == 0
+    data = np.load(out)
+    assert data["frames"].tolist() == [5, 6, 8, 9]
+    whole = lt.Detector.load(model).propose(lt.Capture.open(folder).frames([5, 6, 8, 9]))
+    np.testing.assert_array_equal(data["position"], whole.position.numpy())
+    # With joints, the rows of the frames present are used (joints.npz keeps a row for every frame number).
+    shutil.copy(folder / "joints.npz", broken / "joints.npz")
+    with pytest.warns(UserWarning):
+        cap = lt.Capture.open(broken)
+    assert torch.equal(cap.joints[7], lt.Capture.open(folder).joints[8])
+
+
 def test_parse_frames_and_errors():
     assert _cli_detect.parse_frames(None, 4) == [0, 1, 2, 3]
     assert _cli_detect.parse_frames("1:7:2", 10) == [1, 3, 5]
     assert _cli_detect.parse_frames("2,5", 10) == [2, 5]
+    with pytest.warns(UserWarning, match="no frame 6, 7, 8"):
+        assert _cli_detect.parse_frames("4:", [2, 4, 5, 9]) == [1, 2, 3]  # positions of frames 4, 5 and 9
+    with pytest.warns(UserWarning, match="no frame 3"):
+        assert _cli_detect.parse_frames("2,3,9", [2, 4, 5, 9]) == [0, 3]
+    with pytest.raises(ValueError, match="out of range"):
+        _cli_detect.parse_frames("10", [2, 4, 5, 9])
     with pytest.raises(ValueError, match="--frames"):
         _cli_detect.parse_frames("a:b", 10)
     with pytest.raises(ValueError, match="--frames"):
@@ -104,3 +142,102 @@ def test_review_findings_clear_errors_before_any_work(folder, model, tmp_path, c
     (tmp_path / "exists").mkdir()
     assert main(["synth", str(tmp_path / "exists")]) == 1
     assert "error" in capsys.readouterr().err
+
+
+def test_a_changed_capture_is_never_resumed_from_stale_chunks(folder, model, tmp_path, monkeypatch):
+    # Issue 18 item 3: after a failed run, frames 0-9 replaced by the empty room came back with the old proposals.
+    work = tmp_path / "capture"
+    shutil.copytree(folder, work)
+    out = tmp_path / "p.npz"
+    calls = {"n": 0}
+    real = lt.Detector.propose
+
+    def failing_second_chunk(self, frames, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise ValueError("disk full")
+        return real(self, frames, *args, **kwargs)
+
+    monkeypatch.setattr(lt.Detector, "propose", failing_second_chunk)
+    assert main(["propose", str(model), str(work), "-o", str(out), "--frames", "0:20"]) == 1
+    assert len(list((tmp_path / "p.npz.parts").iterdir())) == 1  # frames 0-9 kept
+    monkeypatch.setattr(lt.Detector, "propose", real)
+    cap = lt.Capture.open(work)
+    for cam in cap.rig.names:  # frames 0-9 of every camera become the empty background
+        for i in range(10):
+            shutil.copy(work / "background" / cam / "000000.png", work / "frames" / cam / f"{i:06d}.png")
+    assert main(["propose", str(model), str(work), "-o", str(out), "--frames", "0:20"]) == 0
+    fresh = tmp_path / "fresh.npz"
+    assert main(["propose", str(model), str(work), "-o", str(fresh), "--frames", "0:20"]) == 0
+    np.testing.assert_array_equal(np.load(out)["valid"], np.load(fresh)["valid"])
+    assert not np.load(out)["valid"][:10].any()
+
+
+def test_outputs_never_replace_inputs_and_get_ordinary_permissions(folder, model, tmp_path, capsys):
+    # Issue 18 items 4 and 5: -o naming the model or a file of the capture had replaced it; files were 0600.
+    work = tmp_path / "capture"
+    shutil.copytree(folder, work)
+    copy = tmp_path / "m.safetensors"
+    shutil.copy(model, copy)
+    before = copy.read_bytes()
+    assert main(["propose", str(copy), str(work), "-o", str(copy)]) == 1
+    assert "is the input" in capsys.readouterr().err and copy.read_bytes() == before
+    truth = (work / "joints.npz").read_bytes()
+    assert main(["fit", str(work), "-o", str(work / "joints.npz")]) == 1
+    assert main(["propose", str(copy), str(work), "-o", str(work / "p.npz")]) == 1
+    assert "lies inside" in capsys.readouterr().err and (work / "joints.npz").read_bytes() == truth
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "p.npz"
+        assert main(["propose", str(copy), str(work), "-o", str(out), "--frames", "0:2"]) == 0
+        lt.Detector.load(copy).save(tmp_path / "again.safetensors")
+        saved = lt.Capture.open(work).save(tmp_path / "saved")
+        for path in (out, tmp_path / "again.safetensors", saved / "calibration.json", saved / "joints.npz"):
+            assert stat.S_IMODE(path.stat().st_mode) == 0o644, path
+        assert stat.S_IMODE(saved.stat().st_mode) == 0o755
+    finally:
+        os.umask(old)
+
+
+def test_small_faults_found_as_a_new_user(folder, model, tmp_path, capsys, monkeypatch):
+    # Issue 18 item 7: a corrupt PNG gave a traceback; Ctrl-C a traceback; unused frame folders passed silently;
+    # an unwritable -o was found only after fitting.
+    work = tmp_path / "capture"
+    shutil.copytree(folder, work)
+    cam = lt.Capture.open(work).rig.names[1]
+    (work / "frames" / cam / "000003.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    assert main(["propose", str(model), str(work), "-o", str(tmp_path / "p.npz"), "--frames", "0:5"]) == 1
+    err = capsys.readouterr().err
+    assert "000003.png: cannot be read as an image" in err and "Traceback" not in err
+    shutil.copytree(work / "frames" / cam, work / "frames" / "extra_cam")
+    with pytest.warns(UserWarning, match="frames/extra_cam belong to no camera"):
+        lt.Capture.open(work)
+    monkeypatch.setattr(lt.Detector, "propose", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert main(["propose", str(model), str(folder), "-o", str(tmp_path / "q.npz"), "--frames", "0:5"]) == 130
+    assert "interrupted; 0 of 5 frames kept" in capsys.readouterr().err
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):  # root ignores the mode bits
+            pytest.skip("running as root: a read-only folder is still writable")
+        assert main(["fit", str(folder), "-o", str(locked / "m.safetensors")]) == 1
+        assert "not writable" in capsys.readouterr().err
+    finally:
+        locked.chmod(0o700)
+
+
+def test_joints_in_millimetres_get_a_clear_error_under_a_memory_limit(folder, tmp_path):
+    # Issue 18 item 2: millimetre joints had grown `fit` to ~24 GB (killed, rc 137, no message).
+    work = tmp_path / "capture"
+    shutil.copytree(folder, work)
+    names, positions, fps = lt.io.read_joints(work / "joints.npz")
+    lt.io.write_joints(work / "joints.npz", names, positions * 1000, fps)
+    script = ("import resource, sys\n"
+              "resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))\n"
+              "from limbtorch.cli import main\n"
+              f"sys.exit(main(['fit', {str(work)!r}, '-o', {str(tmp_path / 'm.safetensors')!r}]))\n")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1, run.stderr[-2000:]
+    assert "look like millimetres" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "m.safetensors").exists()

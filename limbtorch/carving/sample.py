@@ -17,6 +17,8 @@ from limbtorch.carving.table import RayTable
 
 __all__ = ["Candidates", "foreground_views", "pick_compact", "pick_valid", "sample_candidates"]
 
+_MAX_PADDED_BYTES = 2 ** 31  # the padded (B, L, R * S) layout is refused beyond this, before it is allocated
+
 
 @dataclass(frozen=True)
 class Candidates:
@@ -90,9 +92,13 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
         check_count(max_steps, "max_steps")
     n_limbs = boxes.shape[1]
     n_padded = dims["B"] * n_limbs * n_rays * max_steps
-    if n_padded >= 2 ** 31:
-        raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray, B x L x n_rays x S = {n_padded} "
-                         "padded candidates (at most 2^31); pass a larger step_m, fewer n_rays or a max_steps")
+    padded_bytes = n_padded * (3 * rig.K.element_size() + 1)  # the padded layout's points and valid flags
+    if n_padded >= 2 ** 31 or (max_candidates is None and padded_bytes > _MAX_PADDED_BYTES):
+        raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray over boxes up to "
+                         f"{_longest_diagonal(boxes):.1f} m across, B x L x n_rays x S = {n_padded} padded candidates "
+                         f"({padded_bytes / 2 ** 30:.1f} GiB; at most 2^31 and {_MAX_PADDED_BYTES / 2 ** 30:.0f} GiB): "
+                         "boxes that large suggest millimetres or centimetres read as metres; otherwise pass a larger "
+                         "step_m, fewer n_rays, a max_steps or max_candidates")
     if max_candidates is not None:
         check_count(max_candidates, "max_candidates")
     need = _min_views(min_views, rig)
@@ -122,6 +128,11 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     b = dims["B"]
     group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
     return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, gen, shape=(b, n_limbs)))
+
+
+def _longest_diagonal(boxes: Tensor) -> float:
+    """The longest diagonal of (..., 2, 3) boxes, metres."""
+    return float((boxes[..., 1, :] - boxes[..., 0, :]).norm(dim=-1).max()) if boxes.numel() else 0.0
 
 
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,

@@ -1,7 +1,7 @@
 """File formats: calibrations, frame sources (videos, image folders), joints files; ``atomic_file``, how every
 writer here replaces a file (a temporary file renamed into place)."""
 
-from limbtorch.io._atomic import atomic_file
+from limbtorch.io._atomic import atomic_file, ordinary_mode
 from limbtorch.io.calibration import (
     read_calibration,
     read_easymocap,
@@ -18,6 +18,7 @@ __all__ = [
     "ImageFolderFrames",
     "VideoFrames",
     "atomic_file",
+    "ordinary_mode",
     "open_frames",
     "read_calibration",
     "read_easymocap",

@@ -1,9 +1,10 @@
 """Frame sources on disk: one video per camera (OpenCV) or one image folder per camera.
 
 Both implement :class:`~limbtorch.capture.FrameSource`: ``len`` and ``read(indices) -> (B, V, 3, H, W)`` uint8
-RGB, each view padded at the bottom/right to the largest camera size. Videos that differ in length are cut to
-their common time span, image folders to the file names every folder holds (matched by name, so one missing
-image does not shift a camera), each with a warning. A missing or unreadable file raises at open time.
+RGB (indices are positions 0 .. len-1; ``numbers`` holds each position's frame number), each view padded at the
+bottom/right to the largest camera size. Videos that differ in length are cut to their common time span, image
+folders to the file names every folder holds (matched by name, so one missing image does not shift a camera and
+the frames after it keep their numbers), each with a warning. A missing or unreadable file raises at open time.
 """
 
 from __future__ import annotations
@@ -171,6 +172,7 @@ class VideoFrames(_PaddedSource):
         self._lookup = [_unique_lookup(p) for p in stamps]
         self.decoded = _synchronise(stamps, rates, self.paths)  # (V, T)
         self.length = self.decoded.shape[1]
+        self.numbers = list(range(self.length))
 
     def _open(self, v: int) -> cv2.VideoCapture:
         cap = self._caps[v]
@@ -226,7 +228,7 @@ class VideoFrames(_PaddedSource):
         frame = cap.retrieve()[1] if ok else None
         if frame is None:
             self._next[v] = -(2**62)  # unknown position: seek next time
-            raise RuntimeError(f"{self.paths[v]}: could not decode frame {d}")
+            raise ValueError(f"{self.paths[v]}: could not decode frame {d} (corrupt or truncated video?)")
         return frame
 
     def read(self, indices: Sequence[int]) -> Tensor:
@@ -272,6 +274,10 @@ class ImageFolderFrames(_PaddedSource):
     Args:
         folders: V folders, in camera order.
         sizes: each camera's (H, W), checked against the first image; None: the images' own.
+
+    Attributes:
+        numbers: each frame's number, the last digit run of its file name (``000005.png`` is frame 5, whatever is
+            missing before it); positions 0, 1, ... when some name has none or two names share one.
     """
 
     def __init__(self, folders: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None) -> None:
@@ -294,6 +300,7 @@ class ImageFolderFrames(_PaddedSource):
         self.sizes = _check_sizes(own, sizes, self.paths)
         self.files = _match_by_name(self.files, self.paths)
         self.length = len(self.files[0])
+        self.numbers = _file_numbers(self.files[0])
         self.fps: float | None = None
 
     def read(self, indices: Sequence[int]) -> Tensor:
@@ -303,13 +310,22 @@ class ImageFolderFrames(_PaddedSource):
         for v, files in enumerate(self.files):  # I/O: one image file per frame and view
             for b, i in enumerate(idx):
                 img = cv2.imread(str(files[i]), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise RuntimeError(f"{files[i]}: cannot be read as an image")
+                if img is None:  # truncated, corrupt or deleted since the folder was opened
+                    raise ValueError(f"{files[i]}: cannot be read as an image (corrupt or truncated file?)")
                 self._put(out, b, v, img, str(files[i]))
         return out
 
     def __repr__(self) -> str:
         return f"ImageFolderFrames(views={len(self.paths)}, frames={self.length}, sizes={self.sizes})"
+
+
+def _file_numbers(files: list[Path]) -> list[int]:
+    """The frame number of each file (the last digit run of its stem), or positions when they are not unique."""
+    runs = [re.findall(r"\d+", p.stem) for p in files]
+    numbers = [int(r[-1]) if r else -1 for r in runs]
+    if min(numbers, default=0) < 0 or len(set(numbers)) != len(numbers):
+        return list(range(len(files)))
+    return numbers
 
 
 def _match_by_name(files: list[list[Path]], folders: list[Path]) -> list[list[Path]]:
