@@ -27,7 +27,7 @@ class PersonLocation:
         centre: (B, 3) centroid of the person's hull voxels, world frame, metres (zeros where not found).
         low: (B,) the hull's lowest and high (B,) its highest extent along the up axis, metres (the feet, the head).
         volume_m3: (B,) the hull's volume, cubic metres.
-        found: (B,) bool: a blob of at least the minimum volume was found.
+        found: (B,) bool: a blob of a person's volume (``min_volume_m3`` to ``max_volume_m3``) was found.
     """
 
     centre: Tensor
@@ -43,8 +43,8 @@ class PersonLocation:
 
 
 def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: float = 0.1, up_axis: int = 2,
-                  radius_m: float = 0.6, min_volume_m3: float = 0.01, min_views: int | None = None
-                  ) -> PersonLocation:
+                  radius_m: float = 0.6, min_volume_m3: float = 0.01, max_volume_m3: float = 1.0,
+                  min_views: int | None = None) -> PersonLocation:
     """Locate the person in every frame: the visual hull of the silhouettes over ``volume`` at ``voxel_m``; on the
     floor plane, the square of half-side ``radius_m`` / 2 holding the most hull voxels seeds the person, and every
     hull voxel within ``radius_m`` of the seed across the floor is theirs (a second
@@ -58,6 +58,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
         up_axis: the world axis that points up (0, 1 or 2: x, y or z; the built-in capture's is z).
         radius_m: horizontal radius around the densest column that belongs to the person.
         min_volume_m3: a smaller blob is no person (``found`` False; its frame gives no centre).
+        max_volume_m3: nor is a larger one (a person's hull is 0.1-0.2 m^3 at 0.1 m voxels from 4 views; an
+            all-black or overexposed frame reads as foreground everywhere and fills the volume: ~3 m^3).
         min_views: passed to ``visual_hull`` (default: every view).
 
     Returns:
@@ -67,6 +69,7 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     check_positive(voxel_m, "voxel_m", "a positive length in metres")
     check_positive(radius_m, "radius_m", "a positive length in metres")
     check_positive(min_volume_m3, "min_volume_m3", "a positive volume in cubic metres")
+    check_positive(max_volume_m3, "max_volume_m3", "a positive volume in cubic metres")
     _check_up_axis(up_axis)
     hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views)
     occ = hull.occupied.movedim(up_axis + 1, -1)  # (B, P, Q, U): two floor axes, then up
@@ -84,7 +87,7 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     person = occ & near[..., None]  # (B, P, Q, U)
     count = person.flatten(1).sum(1)  # (B,)
     volume_m3 = count.to(hull.origin.dtype) * voxel_m ** 3
-    found = volume_m3 >= min_volume_m3
+    found = (volume_m3 >= min_volume_m3) & (volume_m3 <= max_volume_m3)
     centres = hull.centres().movedim(up_axis, -2)  # (P, Q, U, 3), same order as ``occ``
     weights = person.to(centres.dtype)  # (B, P, Q, U)
     total = weights.flatten(1).sum(1).clamp_min(1)  # (B,)

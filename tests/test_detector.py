@@ -272,3 +272,15 @@ def test_min_views_lets_a_ragged_view_miss_a_limb(capture, detector):
     with pytest.raises(ValueError, match="min_views"):
         detector.with_config(min_views=5).propose(frames, masks=masks)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(min_views=3).to_json()).min_views == 3
+
+
+def test_an_all_black_frame_gives_no_valid_proposals(capture, detector):
+    # Issue 18 item 7: all-black frames read as foreground everywhere and gave 175 "valid" proposals (log ratios
+    # -1,700 to -11,000). The person search finds no person-sized blob there: nothing valid.
+    black = torch.zeros_like(capture.frames([_TRAIN]))
+    masks = detector.background.foreground(black)
+    assert masks.all()
+    _, found = detector.search_boxes(black)
+    props = detector.propose(black)
+    assert not found.any() and not props.valid.any() and not props.position.isnan().any()
+    assert detector.propose(capture.frames([_TRAIN])).valid.any()
