@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import limbtorch.capture as capture_module
 from limbtorch.capture import Capture
@@ -220,8 +222,12 @@ def test_image_folders_natural_order_and_unequal_length(tmp_path: Path) -> None:
     assert len(src) == 2 and grey_levels(src.read([0, 1])).tolist() == [[0.0, 0.0], [40.0, 40.0]]
     (tmp_path / "d").mkdir()
     cv2.imwrite(str(tmp_path / "d" / "other.png"), np.zeros((8, 10, 3), np.uint8))
-    with pytest.raises(ValueError, match="no image file name is in every folder"):
+    with pytest.raises(ValueError, match="d name their images without frame numbers"):
         ImageFolderFrames([tmp_path / "a", tmp_path / "d"])
+    (tmp_path / "e").mkdir()
+    cv2.imwrite(str(tmp_path / "e" / "frame_7.png"), np.zeros((8, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="no frame number is in every folder"):
+        ImageFolderFrames([tmp_path / "a", tmp_path / "e"])
     (tmp_path / "c").mkdir()
     for k in (2, 10, 1):
         cv2.imwrite(str(tmp_path / "c" / f"frame_{k}.png"), np.full((8, 10, 3), k, np.uint8))
@@ -420,3 +426,51 @@ def test_read_joints_refuses_non_numeric_fps_and_npy_files(tmp_path: Path) -> No
     np.save(tmp_path / "j.npy", np.zeros((1, 1, 3)))
     with pytest.raises(ValueError, match="j.npy"):
         read_joints(tmp_path / "j.npy")
+
+
+# ------------------------------------------------------------------------------------------- folder reader property
+_OPS = st.sampled_from(["keep", "keep", "keep", "delete", "corrupt", "rename"])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(views=st.integers(1, 3), count=st.integers(1, 7), data=st.data())
+def test_every_frame_read_from_a_folder_names_the_file_it_came_from(tmp_path_factory, views, count, data) -> None:
+    # Issue 18: missing, extra, corrupt and renamed frame files. Every image encodes the frame number its file
+    # name states; whatever was done to the folders, each frame returned carries that number (or reading it is a
+    # ValueError naming the file), and no frame is shifted onto another's number.
+    root = tmp_path_factory.mktemp("folders")
+    folders = []
+    for v in range(views):
+        folder = root / f"cam{v}"
+        folder.mkdir()
+        for k in range(count):
+            op = data.draw(_OPS, label=f"cam{v} frame {k}")
+            if op == "delete":
+                continue
+            number = k + 100 if op == "rename" else k  # renamed: the file now names (and holds) frame k + 100
+            path = folder / f"{number:06d}.png"
+            cv2.imwrite(str(path), np.full((4, 6, 3), number, np.uint8))
+            if op == "corrupt":
+                path.write_bytes(path.read_bytes()[:20])  # truncated
+        if data.draw(st.booleans(), label=f"cam{v} extras"):
+            (folder / "notes.txt").write_text("not an image")
+            (folder / "000003.png.bak").write_bytes(b"backup")
+        folders.append(folder)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            source = ImageFolderFrames(folders)
+    except ValueError as err:  # nothing in common, an unreadable first image, no image at all: said clearly
+        assert any(s in str(err) for s in ("in every folder", "cannot be read", "no .png")), err
+        return
+    assert len(source.numbers) == len(source) == len(set(source.numbers))
+    for v, files in enumerate(source.files):
+        for i, path in enumerate(files):
+            assert int(path.stem) == source.numbers[i] and path.parent == folders[v]
+    for i, number in enumerate(source.numbers):
+        try:
+            frame = source.read([i])
+        except ValueError as err:
+            assert ".png: cannot be read as an image" in str(err)
+            continue
+        assert (frame[0, :, :, :4, :6] == number).all(), (number, frame[0, :, 0, 0, 0])

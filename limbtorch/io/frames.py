@@ -276,31 +276,40 @@ class ImageFolderFrames(_PaddedSource):
         sizes: each camera's (H, W), checked against the first image; None: the images' own.
 
     Attributes:
-        numbers: each frame's number, the last digit run of its file name (``000005.png`` is frame 5, whatever is
-            missing before it); positions 0, 1, ... when some name has none or two names share one.
+        numbers: each frame's number, the last digit run of its file names (``000005.png`` is frame 5, whatever is
+            missing before it), the numbers every folder holds; folders whose names hold no numbers at all are
+            numbered 0, 1, ... in natural order (every folder or none).
+        files: per folder, the file of each frame.
     """
 
     def __init__(self, folders: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None) -> None:
         self.paths = [Path(f) for f in folders]
         if not self.paths:
             raise ValueError("folders: expected at least one image folder, got none")
-        self.files: list[list[Path]] = []
+        numbered: list[dict[int, Path]] = []
         own = []
         for folder in self.paths:
             if not folder.is_dir():
                 raise FileNotFoundError(f"{folder}: image folder not found")
-            files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
+            files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
+                           key=natural_key)
             if not files:
                 raise ValueError(f"{folder}: no {'/'.join(IMAGE_SUFFIXES)} images in the folder")
-            first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
-            if first is None:
-                raise ValueError(f"{files[0]}: cannot be read as an image")
-            self.files.append(files)
-            own.append((int(first.shape[0]), int(first.shape[1])))
+            numbered.append(_number_files(folder, files))
+            first = next(iter(numbered[-1].values()))
+            image = cv2.imread(str(first), cv2.IMREAD_COLOR)
+            if image is None:
+                raise ValueError(f"{first}: cannot be read as an image (corrupt or truncated file?)")
+            own.append((int(image.shape[0]), int(image.shape[1])))
         self.sizes = _check_sizes(own, sizes, self.paths)
-        self.files = _match_by_name(self.files, self.paths)
-        self.length = len(self.files[0])
-        self.numbers = _file_numbers(self.files[0])
+        plain = [folder.name for folder, files in zip(self.paths, numbered, strict=True)
+                 if not any(re.search(r"\d", p.stem) for p in files.values())]
+        if plain and len(plain) < len(self.paths):
+            raise ValueError(f"image folders: {', '.join(plain)} name their images without frame numbers and the "
+                             "others with; expected the same naming in every folder")
+        self.numbers = _common_numbers(numbered, self.paths)
+        self.files: list[list[Path]] = [[files[n] for n in self.numbers] for files in numbered]
+        self.length = len(self.numbers)
         self.fps: float | None = None
 
     def read(self, indices: Sequence[int]) -> Tensor:
@@ -319,33 +328,47 @@ class ImageFolderFrames(_PaddedSource):
         return f"ImageFolderFrames(views={len(self.paths)}, frames={self.length}, sizes={self.sizes})"
 
 
-def _file_numbers(files: list[Path]) -> list[int]:
-    """The frame number of each file (the last digit run of its stem), or positions when they are not unique."""
+def _number_files(folder: Path, files: list[Path]) -> dict[int, Path]:
+    """Frame number -> file of one folder, ascending: the last digit run of each file name (``000005.png`` and
+    ``frame_5.jpg`` are frame 5). A folder whose names hold no numbers is numbered in natural order; files without
+    a number among numbered ones are left out with a warning; two files claiming one number raise ValueError."""
     runs = [re.findall(r"\d+", p.stem) for p in files]
-    numbers = [int(r[-1]) if r else -1 for r in runs]
-    if min(numbers, default=0) < 0 or len(set(numbers)) != len(numbers):
-        return list(range(len(files)))
-    return numbers
+    if not any(runs):
+        return dict(enumerate(files))
+    loose = [p.name for p, r in zip(files, runs, strict=True) if not r]
+    if loose:
+        warnings.warn(f"{folder}: {', '.join(loose[:3])}{' ...' if len(loose) > 3 else ''} hold no frame number in "
+                      "the name; left out", stacklevel=4)
+    out: dict[int, Path] = {}
+    for path, run in zip(files, runs, strict=True):
+        if run:
+            number = int(run[-1])
+            if number in out:
+                raise ValueError(f"{folder}: {out[number].name} and {path.name} both name frame {number}")
+            out[number] = path
+    return dict(sorted(out.items()))
 
 
-def _match_by_name(files: list[list[Path]], folders: list[Path]) -> list[list[Path]]:
-    """The images every folder holds, matched by file stem (``000005.png`` is frame 5 in every camera), in the
-    first folder's order; warns naming what some folders lack, raises when no frame is in all of them."""
-    stems = [[p.stem for p in f] for f in files]
-    if all(s == stems[0] for s in stems):
-        return files
-    common = set(stems[0]).intersection(*stems[1:])
+def _common_numbers(numbered: list[dict[int, Path]], folders: list[Path]) -> list[int]:
+    """The frame numbers every folder holds, ascending; warns naming what some folders lack, raises when no frame
+    is in all of them."""
+    sets = [set(n) for n in numbered]
+    common = sorted(set.intersection(*sets))
+    union = set().union(*sets)
+    if len(common) == len(union):
+        return common
     if not common:
-        raise ValueError(f"image folders: no image file name is in every folder ({', '.join(map(str, folders))})")
+        raise ValueError(f"image folders: no frame number is in every folder ({', '.join(map(str, folders))})")
+    name = {n: files[n].stem for files in reversed(numbered) for n in files}  # a file name of each number
     lacking = []
-    union = set().union(*stems)
-    for folder, s in zip(folders, stems, strict=True):
-        missing = sorted(union - set(s), key=lambda n: natural_key(Path(n)))
+    for folder, s in zip(folders, sets, strict=True):
+        missing = sorted(union - s)
         if missing:
-            lacking.append(f"{folder.name} lacks {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+            shown = ", ".join(name[n] for n in missing[:3])
+            lacking.append(f"{folder.name} lacks {shown}{' ...' if len(missing) > 3 else ''}")
     warnings.warn(f"image folders hold different frames: using the {len(common)} that every folder has, matched by "
-                  f"file name; {'; '.join(lacking)}", stacklevel=3)
-    return [[p for p in f if p.stem in common] for f in files]
+                  f"frame number; {'; '.join(lacking)}", stacklevel=4)
+    return common
 
 
 def open_frames(paths: Sequence[str | Path], sizes: Sequence[Sequence[int]] | None = None
