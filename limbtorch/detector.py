@@ -19,7 +19,7 @@ from torch import Tensor
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
-from limbtorch.carving import Hull, RayTable, ray_table, sample_candidates, visual_hull
+from limbtorch.carving import Hull, RayTable, frame_keys, ray_table, sample_candidates, visual_hull
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
@@ -105,14 +105,16 @@ class Detector:
             frames: (V, 3, H, W) or (B, V, 3, H, W) uint8 RGB (e.g. ``capture.frames(i)``), padded to the rig's
                 largest image.
             masks: optional (B, V, H, W) bool silhouettes from elsewhere (then no background model is needed).
-            generator: randomness of the carving search; default: a fresh generator seeded with
-                ``config.seed``, so the same call (same frames, same batch) gives the same proposals.
+            generator: randomness of the carving search. Default: each frame's own counter-based stream, keyed by
+                ``config.seed`` and the frame's pixels (``carving.frame_keys``), so a frame gets the same
+                proposals whatever it is batched with (alone, in a chunk, resumed, on another worker). A
+                ``torch.Generator``: one stream for the whole call (proposals then depend on the batch).
 
         Returns:
             ``Proposals`` (B, L, K) sorted by log ratio; a frame without foreground gives valid all False.
         """
         frames, masks = self._check_inputs(frames, masks)
-        gen = as_generator(self.config.seed if generator is None else generator, frames.device)
+        gen = None if generator is None else as_generator(generator, frames.device)
         if frames.shape[0] == 0:
             return self._no_proposals()
         step = self.config.frames_per_batch
@@ -129,13 +131,14 @@ class Detector:
                          torch.zeros(0, n_limbs, k, dtype=torch.int64, device=self.rig.device),
                          torch.zeros(0, n_limbs, k, dtype=torch.bool, device=self.rig.device))
 
-    def _propose_batch(self, frames: Tensor, masks: Tensor | None, gen: torch.Generator) -> Proposals:
+    def _propose_batch(self, frames: Tensor, masks: Tensor | None, gen: torch.Generator | None) -> Proposals:
         cfg = self.config
         images = to_float_images(frames, grey=cfg.grey)  # (B, V, C, H, W)
         if masks is None:
             masks = self.background.foreground(frames, prior_fg=cfg.fg_prior)  # type: ignore[union-attr]
         boxes, found = self._search_boxes(masks)  # (L or B, L, 2, 3), (B,)
-        cand = sample_candidates(masks, self.rig, boxes, cfg.n_rays, cfg.step_m, gen, rays=self.ray_table(),
+        draws = frame_keys(frames, cfg.seed) if gen is None else gen  # per-frame streams by default
+        cand = sample_candidates(masks, self.rig, boxes, cfg.n_rays, cfg.step_m, draws, rays=self.ray_table(),
                                  max_candidates=cfg.max_candidates, min_views=cfg.min_views)  # (B, L, N)
         if found is not None:  # a frame where nobody was found has no candidates
             cand = replace(cand, valid=cand.valid & found[:, None, None])

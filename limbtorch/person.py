@@ -88,11 +88,17 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     count = person.flatten(1).sum(1)  # (B,)
     volume_m3 = count.to(hull.origin.dtype) * voxel_m ** 3
     found = (volume_m3 >= min_volume_m3) & (volume_m3 <= max_volume_m3)
-    centres = hull.centres().movedim(up_axis, -2)  # (P, Q, U, 3), same order as ``occ``
-    weights = person.to(centres.dtype)  # (B, P, Q, U)
-    total = weights.flatten(1).sum(1).clamp_min(1)  # (B,)
-    centre = torch.einsum("bpqu,pqud->bd", weights, centres) / total[:, None]  # (B, 3)
-    level = centres[0, 0, :, up_axis]  # (U,) voxel centre heights
+    # The centroid from exact integer index sums (the same in any batch, unlike a float matmul's blocking).
+    total = count.clamp_min(1)  # (B,)
+    axes = [a for a in range(3) if a != up_axis] + [up_axis]  # the world axis of each dim of ``person``
+    centre = torch.zeros(b, 3, dtype=hull.origin.dtype, device=occ.device)
+    for dim, axis in enumerate(axes):
+        others = [d + 1 for d in range(3) if d != dim]
+        per_index = person.sum(others)  # (B, n) int64 voxels at each index along the dim
+        index_sum = (per_index * torch.arange(per_index.shape[1], device=occ.device)).sum(1)  # (B,) exact
+        centre[:, axis] = hull.origin[axis] + (index_sum.to(centre.dtype) / total + 0.5) * voxel_m
+    level = hull.origin[up_axis] + (torch.arange(occ.shape[-1], device=occ.device, dtype=centre.dtype) + 0.5
+                                    ) * voxel_m  # (U,) voxel centre heights
     has = person.flatten(1, 2).any(1)  # (B, U) levels holding person voxels
     inf = level.new_tensor(float("inf"))
     low = torch.where(has, level, inf).amin(1) - voxel_m / 2

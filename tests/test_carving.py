@@ -835,3 +835,21 @@ def test_hull_contains_and_hidden_views_match_loops() -> None:
         hidden_views(hull, rig, points[0], clearance_m=0.1)
     with pytest.raises(ValueError, match="clearance_m"):
         hidden_views(hull, rig, points, clearance_m=-1.0)
+
+
+def test_per_frame_keys_make_each_frames_candidates_its_own() -> None:
+    # Issue 18 item 6: with one generator per call a frame's candidates depended on its batch; with per-frame keys
+    # a frame gets the same candidates alone or with others, in any order, for both samplers.
+    masks, rig, boxes = make_scene(frames=3, views=3, size=(30, 40))
+    keys = torch.tensor([11, 22, 33])
+    for sampler, extra in (("rays", {"max_candidates": 40}), ("rays", {}), ("hull", {"max_candidates": 40})):
+        batch = sample_candidates(masks, rig, boxes, 8, 0.1, keys, sampler=sampler, max_steps=9, **extra)
+        assert batch.valid.sum() > 20
+        for order in ([1], [2, 0]):
+            part = sample_candidates(masks[order], rig, boxes, 8, 0.1, keys[order], sampler=sampler, max_steps=9,
+                                     **extra)
+            assert torch.equal(part.valid, batch.valid[order]) and torch.equal(part.points, batch.points[order])
+    with pytest.raises(ValueError, match="generator"):
+        sample_candidates(masks, rig, boxes, 8, 0.1, keys[:2])
+    with pytest.raises(TypeError, match="generator"):
+        sample_candidates(masks, rig, boxes, 8, 0.1, keys.int())

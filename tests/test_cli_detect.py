@@ -65,9 +65,8 @@ def test_propose_resumes_and_never_leaves_a_partial_file(folder, model, tmp_path
     data = np.load(out)
     assert data["position"].shape == (8, 7, 4, 3) and data["frames"].tolist() == list(range(8))
     assert not (tmp_path / "props.npz.parts").exists()
-    # the search draws per call, so the reference proposes the same chunks (frames 0-2, 3-5, 6-7)
-    chunks = [real(cap.frames(list(range(i, min(i + 3, 8))))).log_ratio.numpy() for i in (0, 3, 6)]
-    np.testing.assert_array_equal(data["log_ratio"], np.concatenate(chunks))
+    # each frame draws from its own stream: the resumed chunks equal one call over all eight frames
+    np.testing.assert_array_equal(data["log_ratio"], real(cap.frames(list(range(8)))).log_ratio.numpy())
 
 
 def test_propose_and_evaluate_commands(folder, model, tmp_path, capsys):

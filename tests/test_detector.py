@@ -165,11 +165,11 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
     masks = capture.true_masks([_TRAIN, _TRAIN + 3])
     cfg, models = detector.config, detector.models
-    gen = torch.Generator().manual_seed(cfg.seed)
+    keys = limbtorch.carving.frame_keys(frames, cfg.seed)  # each frame's own stream of draws
     images = lt.crops.to_float_images(frames, grey=cfg.grey)
     where = models.search.locate(masks, detector.rig, cfg.person_voxel_m)  # the person-relative search
     assert where.found.all()
-    cand = sample_candidates(masks, detector.rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, gen,
+    cand = sample_candidates(masks, detector.rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, keys,
                              rays=ray_table(detector.rig), max_candidates=cfg.max_candidates)
     crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points)
     scores, views = score_points(images, detector.rig, models, cand.points, cand.valid, return_views=True, **crops)
@@ -284,3 +284,19 @@ def test_an_all_black_frame_gives_no_valid_proposals(capture, detector):
     props = detector.propose(black)
     assert not found.any() and not props.valid.any() and not props.position.isnan().any()
     assert detector.propose(capture.frames([_TRAIN])).valid.any()
+
+
+def test_a_frames_proposals_do_not_depend_on_its_batch(capture, detector):
+    # Issue 18 item 6: `--frames 5:15` gave rows 7-19 mm away from the same frames in a full run (one stream of
+    # draws per call). Each frame now draws from its own stream: alone, in a batch, in another order or with
+    # another frames_per_batch, it gets the same proposals.
+    index = [_TRAIN, _TRAIN + 1, _TRAIN + 2, _TRAIN + 5]
+    frames = capture.frames(index)
+    whole = detector.propose(frames)
+    for order in ([2], [3, 0], [1, 2, 3]):
+        part = detector.propose(frames[order])
+        assert torch.equal(part.position, whole.position[order]) and torch.equal(part.log_ratio,
+                                                                                 whole.log_ratio[order])
+    other = detector.with_config(frames_per_batch=3).propose(frames)
+    assert torch.equal(other.position, whole.position)
+    assert not torch.equal(detector.with_config(seed=1).propose(frames).position, whole.position)

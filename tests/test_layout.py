@@ -17,7 +17,7 @@ _ROOT = Path(__file__).resolve().parents[1]
 # applies. Modules are matched by their dotted name or by a package prefix ("limbtorch.carving" covers its
 # modules), the longest match winning; the root package's entry matches the root ``__init__`` alone.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("limbtorch._version", "limbtorch._check"),
+    ("limbtorch._version", "limbtorch._check", "limbtorch._random"),
     ("limbtorch.lens",),
     ("limbtorch.cameras",),
     ("limbtorch.body",),

@@ -7,10 +7,53 @@ import math
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_same_device, check_shape, check_tensor
+from limbtorch._check import as_generator, check_same_device, check_shape, check_tensor
+from limbtorch._random import random_bits, uniform
 from limbtorch.cameras import CameraRig
 
 _LENGTH = "a positive length in metres"  # what step_m and voxel_m must be
+_STREAM = 1 << 48  # counter offset between a sampler's kinds of draws (pixel draws, subset keys)
+
+
+class _Draws:
+    """Where a sampler's randomness comes from: one ``torch.Generator`` for the whole batch, or per-frame keys
+    (B,) int64 whose counter-based streams (``limbtorch._random``) make each frame's draws its own."""
+
+    def __init__(self, source: object, frames: int) -> None:
+        self.keys: Tensor | None = None
+        self.generator: torch.Generator | None = None
+        if isinstance(source, Tensor):
+            check_shape(source, f"{frames}", "generator")
+            if source.dtype != torch.int64:
+                raise TypeError(f"generator: expected per-frame keys of dtype torch.int64, got {source.dtype}")
+            self.keys = source
+        else:
+            self.generator = as_generator(source)
+
+    def uniform(self, shape: tuple[int, ...], frame_dim: int, device: torch.device, stream: int = 0) -> Tensor:
+        """float64 uniforms in [0, 1) of ``shape`` (its ``frame_dim`` axis runs over the B frames) on ``device``;
+        from the generator, in ``torch.rand``'s order (float32 values), or per frame from its key."""
+        if self.generator is not None:
+            return torch.rand(shape, generator=self.generator, device=self.generator.device).to(device,
+                                                                                                   torch.float64)
+        rest = shape[:frame_dim] + (1,) + shape[frame_dim + 1:]
+        counters = torch.arange(math.prod(rest), device=device, dtype=torch.int64).reshape(rest) + stream * _STREAM
+        keys = self.keys.to(device).reshape([-1 if d == frame_dim else 1 for d in range(len(shape))])
+        return uniform(keys, counters)
+
+    def bits(self, frame: Tensor, identity: Tensor, count_bits: int, stream: int = 0) -> Tensor:
+        """(M,) int64 random values in [0, 2^count_bits) for M items of frames ``frame`` (M,), each named within
+        its frame by ``identity`` (M,) int64 (a counter that does not depend on the batch)."""
+        if self.generator is not None:
+            return torch.randint(0, 1 << count_bits, frame.shape, generator=self.generator,
+                                 device=self.generator.device).to(frame.device)
+        keys = self.keys.to(frame.device).index_select(0, frame)
+        return random_bits(keys, identity + stream * _STREAM) & ((1 << count_bits) - 1)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the generator draws (the keys' device with keys)."""
+        return self.generator.device if self.generator is not None else self.keys.device  # type: ignore[union-attr]
 
 
 # ---------------------------------------------------------------------- validation

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from limbtorch._check import check_positive, check_shape
 from limbtorch.cameras import MIN_DEPTH_M, CameraRig
-from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _min_views, _own_pixels, _padded
+from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _Draws, _min_views, _own_pixels, _padded
 from limbtorch.carving._walk import _pixel_index, _project_views, _view_set, _ViewSet
 
 __all__ = ["Hull", "visual_hull"]
@@ -132,7 +132,7 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
 
 
 def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel_m: float,
-                     gen: torch.Generator, min_views: int | None = None) -> tuple[Tensor, Tensor]:
+                     draws: _Draws, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The hull sampler (``sample_candidates(sampler="hull")``) in (B, L, 2, 3) ``boxes``: points (B, L, n, 3) and
     valid (B, L, n)."""
     union = torch.stack([boxes[:, :, 0].flatten(0, 1).amin(0), boxes[:, :, 1].flatten(0, 1).amax(0)])  # (2, 3)
@@ -140,7 +140,7 @@ def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel
     centres = hull.centres().reshape(-1, 3)  # (X*Y*Z, 3)
     inside = ((centres >= boxes[..., None, 0, :]) & (centres <= boxes[..., None, 1, :])).all(-1)  # (B, L, X*Y*Z)
     eligible = hull.occupied.flatten(1)[:, None] & inside  # (B, L, X*Y*Z)
-    keys = torch.rand(eligible.shape, generator=gen, device=gen.device).to(eligible.device)
+    keys = draws.uniform(tuple(eligible.shape), 0, eligible.device)
     k = min(n, keys.shape[-1])
     top, idx = keys.masked_fill(~eligible, -1.0).topk(k, dim=-1)  # (B, L, k) random order
     points, valid = centres[idx], top >= 0  # (B, L, k, 3), (B, L, k)

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from limbtorch.cameras import CameraRig
-from limbtorch.carving._common import _padded
+from limbtorch.carving._common import _Draws, _padded
 from limbtorch.carving._cull import _box_interval, _silhouette_boxes
 from limbtorch.carving._walk import _groups, _step_range, _walk_constants, _walk_group
 from limbtorch.carving.box import _ray_box
@@ -20,7 +20,7 @@ from limbtorch.carving.table import RayTable
 
 
 def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                gen: torch.Generator, table: RayTable | None, min_views: int | None = None) -> tuple[Tensor, Tensor]:
+                draws: _Draws, table: RayTable | None, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
@@ -41,7 +41,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     """
     b, v, h, w = masks.shape
     n_limbs = boxes.shape[1]  # boxes: (B, L, 2, 3)
-    u = torch.rand(2, b, n_limbs, n_rays, generator=gen, device=gen.device).to(rig.device, torch.float64)
+    u = draws.uniform((2, b, n_limbs, n_rays), 1, rig.device)  # (view, pixel) uniforms of every ray
     view, pixel, ok, fg, counts = _draw_pixels(masks, u[0], u[1])  # (B, L, R) each, (F,), (B*V,)
     if table is not None:
         flat_pixel = (view * (h * w) + pixel).flatten()  # (B*L*R,) into the table's (V*H*W) pixels

@@ -8,9 +8,17 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import as_generator, check_count, check_positive, check_shape, check_tensor
+from limbtorch._check import check_count, check_positive, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
-from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _min_views, _own_pixels, _steps_to_cover
+from limbtorch.carving._common import (
+    _LENGTH,
+    _check_boxes,
+    _check_masks,
+    _Draws,
+    _min_views,
+    _own_pixels,
+    _steps_to_cover,
+)
 from limbtorch.carving.hull import _hull_candidates
 from limbtorch.carving.rays import _ray_search
 from limbtorch.carving.table import RayTable
@@ -40,7 +48,7 @@ class Candidates:
 
 
 def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float,
-                      generator: torch.Generator | int, *, max_steps: int | None = None, sampler: str = "rays",
+                      generator: torch.Generator | int | Tensor, *, max_steps: int | None = None, sampler: str = "rays",
                       rays: RayTable | None = None, voxel_m: float | None = None,
                       max_candidates: int | None = None, min_views: int | None = None) -> Candidates:
     """Silhouette-consistent candidates for every frame and limb at once (the paper's carving search).
@@ -62,7 +70,9 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
             frame's own (a person-relative search: ``limbtorch.person.PersonSearch.boxes``).
         n_rays: R, rays per frame and limb.
         step_m: step along the rays, metres.
-        generator: a ``torch.Generator`` (or an int seed for a CPU one); draws are made on its device.
+        generator: a ``torch.Generator`` (or an int seed for a CPU one; draws are made on its device), one stream
+            for the batch; or (B,) int64 keys, one per frame (``frame_keys``): each frame's draws
+            then come from its own counter-based stream, so its candidates do not depend on the other frames.
         max_steps: S, steps per ray; default ``1 + 2 * floor(d / (2 step_m))`` with d the longest box diagonal
             (every segment fits).
         sampler: "rays" or "hull".
@@ -102,7 +112,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     if max_candidates is not None:
         check_count(max_candidates, "max_candidates")
     need = _min_views(min_views, rig)
-    gen = as_generator(generator)
+    draws = _Draws(generator, dims["B"])
     if rays is not None and not isinstance(rays, RayTable):
         raise TypeError(f"rays: expected a RayTable (ray_table(rig)) or None, got {type(rays).__name__}")
     if n_padded == 0:  # no frames or no limbs
@@ -113,21 +123,24 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     if sampler == "hull":
         vox = step_m if voxel_m is None else voxel_m
         check_positive(vox, "voxel_m", _LENGTH)
-        points, valid = _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, gen, need)
+        points, valid = _hull_candidates(masks, rig, boxes, n_rays * max_steps, vox, draws, need)
         if max_candidates is None:
             return Candidates(points, valid)
-        points, valid = pick_valid(points, valid, max_candidates, gen)  # (B, L, min(k, N), ...)
+        keys = draws.uniform(tuple(valid.shape), 0, valid.device, stream=1)
+        points, valid = pick_valid(points, valid, max_candidates, keys=keys)  # (B, L, min(k, N), ...)
         pad = max_candidates - valid.shape[-1]
         return Candidates(torch.nn.functional.pad(points, (0, 0, 0, pad)), torch.nn.functional.pad(valid, (0, pad)))
     if rays is not None and not rays.matches(rig):
         raise ValueError(f"rays: expected a ray table of this rig ({rig}, on {rig.device}), got one of {rays.rig} on "
                          f"{rays.rig.device}; build it with ray_table(rig)")
     if max_candidates is None:
-        return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
-    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, gen, rays, need)
-    b = dims["B"]
+        return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, draws, rays, need)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, draws, rays, need)
+    b, per_frame = dims["B"], n_limbs * n_rays * max_steps
     group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
-    return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, gen, shape=(b, n_limbs)))
+    frame = torch.div(index, per_frame, rounding_mode="floor")
+    keys = draws.bits(frame, index - frame * per_frame, 40, stream=1)  # named within the frame
+    return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, keys=keys, shape=(b, n_limbs)))
 
 
 def _longest_diagonal(boxes: Tensor) -> float:
@@ -136,10 +149,10 @@ def _longest_diagonal(boxes: Tensor) -> float:
 
 
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                    gen: torch.Generator, table: RayTable | None, min_views: int) -> Candidates:
+                    draws: _Draws, table: RayTable | None, min_views: int) -> Candidates:
     """The ray sampler in the padded (B, L, R * S) layout of ``Candidates``."""
     b, n_limbs = masks.shape[0], boxes.shape[1]
-    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, gen, table, min_views)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, n_steps, draws, table, min_views)
     points = torch.zeros(b * n_limbs * n_rays * n_steps, 3, dtype=rig.dtype, device=rig.device)
     valid = torch.zeros(b * n_limbs * n_rays * n_steps, dtype=torch.bool, device=rig.device)
     points.index_copy_(0, index, found)
@@ -147,25 +160,28 @@ def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, s
     return Candidates(points.reshape(b, n_limbs, -1, 3), valid.reshape(b, n_limbs, -1))
 
 
-def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def pick_valid(points: Tensor, valid: Tensor, k: int, generator: torch.Generator | None = None, *,
+               keys: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """A uniform random subset of at most ``k`` valid candidates per frame and limb, as fixed-size tensors.
 
     Args:
         points: (B, L, N, 3) candidates; valid: (B, L, N) bool.
         k: subset size (min(k, N) kept).
         generator: source of the random keys (drawn on its device, then moved to the points').
+        keys: (B, L, N) random keys in [0, 1) to use instead (one of the two).
 
     Returns:
         points (B, L, k', 3) and valid (B, L, k'): the valid ones first, k' = min(k, N).
     """
-    keys = torch.rand(valid.shape, generator=generator, device=generator.device).to(valid.device)
-    keys = keys.masked_fill(~valid, -1.0)
+    if keys is None:
+        keys = torch.rand(valid.shape, generator=generator, device=generator.device)  # type: ignore[union-attr]
+    keys = keys.to(valid.device).masked_fill(~valid, -1.0)
     top, idx = keys.topk(min(k, keys.shape[-1]), dim=-1)  # (B, L, k')
     return torch.gather(points, 2, idx[..., None].expand(-1, -1, -1, 3)), top >= 0
 
 
-def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator: torch.Generator, *,
-                 shape: tuple[int, ...] | None = None) -> tuple[Tensor, Tensor]:
+def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator: torch.Generator | None = None, *,
+                 shape: tuple[int, ...] | None = None, keys: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``pick_valid`` for candidates given as a list: a uniform random subset of at most ``k`` points per group.
 
     Args:
@@ -173,12 +189,15 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
         n_groups: G; k: subset size per group.
         generator: source of the random keys (drawn on its device, then moved to the points').
         shape: optional shape to give the G groups (e.g. (B, L)).
+        keys: (M,) int64 random keys in [0, 2^40) to use instead of the generator's.
 
     Returns:
         points (*shape, k, 3) and valid (*shape, k), the valid ones first.
     """
-    key = torch.randint(0, 1 << 40, group.shape, generator=generator, device=generator.device).to(group.device)
-    order = (group * (1 << 40) + key).argsort(stable=True)  # by group, at random within each
+    if keys is None:
+        keys = torch.randint(0, 1 << 40, group.shape, generator=generator,
+                             device=generator.device)  # type: ignore[union-attr]
+    order = (group * (1 << 40) + keys.to(group.device)).argsort(stable=True)  # by group, at random within each
     group = group[order]
     counts = torch.bincount(group, minlength=n_groups)  # (G,)
     rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]
