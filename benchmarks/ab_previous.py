@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         table, table_old = ray_table(rig), old.carving.ray_table(rig_old)
         hull = visual_hull(masks, rig, box, 0.02)
         hull_old = old.carving.visual_hull(masks, rig_old, box, 0.02)
-        reproject_old = getattr(old.carving, "reproject_hull", None) or old.viz.reproject_hull
+        reproject_old = (getattr(old.carving, "reproject_hull", None)
+                         or importlib.import_module(f"{old.__name__}.viz").reproject_hull)
 
         def rays(sample: Callable, r: object, t: object, **kw: object) -> object:
             return sample(masks, r, box[None], 20000, 0.05, torch.Generator().manual_seed(0), max_steps=40, rays=t,

@@ -853,3 +853,14 @@ def test_per_frame_keys_make_each_frames_candidates_its_own() -> None:
         sample_candidates(masks, rig, boxes, 8, 0.1, keys[:2])
     with pytest.raises(TypeError, match="generator"):
         sample_candidates(masks, rig, boxes, 8, 0.1, keys.int())
+
+
+def test_the_padded_layout_is_refused_before_it_is_allocated() -> None:
+    # Issue 18 item 2: boxes kilometres across (millimetres read as metres) had asked for 8 GB here.
+    masks, rig, boxes = make_scene(frames=2, views=3, size=(30, 40))
+    huge = boxes * 1000
+    with pytest.raises(ValueError, match=r"GiB.*millimetres"):
+        sample_candidates(masks, rig, huge, 5000, 0.05, 0)
+    assert sample_candidates(masks, rig, huge, 50, 0.05, 0, max_candidates=16).valid.shape == (2, 2, 16)
+    with pytest.raises(ValueError, match="GiB of occupancy"):
+        visual_hull(masks, rig, huge[0], 0.05)

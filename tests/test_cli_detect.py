@@ -8,6 +8,7 @@ import stat
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,14 +217,12 @@ def test_small_faults_found_as_a_new_user(folder, model, tmp_path, capsys, monke
     assert "interrupted; 0 of 5 frames kept" in capsys.readouterr().err
     locked = tmp_path / "locked"
     locked.mkdir()
-    locked.chmod(0o500)
-    try:
-        if os.access(locked, os.W_OK):  # root ignores the mode bits
-            pytest.skip("running as root: a read-only folder is still writable")
-        assert main(["fit", str(folder), "-o", str(locked / "m.safetensors")]) == 1
-        assert "not writable" in capsys.readouterr().err
-    finally:
-        locked.chmod(0o700)
+    real_access = os.access
+    monkeypatch.setattr(_cli_detect.os, "access", lambda path, mode: real_access(path, mode) and Path(path) != locked)
+    fitted = []
+    monkeypatch.setattr(lt.Detector, "fit", lambda *a, **k: fitted.append(1))
+    assert main(["fit", str(folder), "-o", str(locked / "m.safetensors")]) == 1  # a read-only folder (as if)
+    assert "is not writable" in capsys.readouterr().err and not fitted  # refused before any fitting
 
 
 def test_joints_in_millimetres_get_a_clear_error_under_a_memory_limit(folder, tmp_path):

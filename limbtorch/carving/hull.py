@@ -25,6 +25,7 @@ __all__ = ["Hull", "visual_hull"]
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
 _EMPTY, _FULL, _UNSURE = 0, 1, 2
+_MAX_GRID_BYTES = 2 ** 31  # frames x voxels (one state byte each) beyond this is refused before allocation
 
 
 @dataclass(frozen=True)
@@ -123,8 +124,10 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
     sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
     if not isinstance(coarse, int) or coarse < 1 or coarse & (coarse - 1):
         raise ValueError(f"coarse: expected a power of two (1, 2, 4, ...), got {coarse!r}")
-    if math.prod(sizes) >= 2 ** 31:
-        raise ValueError(f"voxel_m: {voxel_m} m makes a grid of {sizes} voxels (at most 2^31); pass a larger voxel_m")
+    if math.prod(sizes) >= 2 ** 31 or masks.shape[0] * math.prod(sizes) > _MAX_GRID_BYTES:
+        raise ValueError(f"voxel_m: {voxel_m} m makes a grid of {sizes} voxels for {masks.shape[0]} frames (at most "
+                         f"2^31 voxels and {_MAX_GRID_BYTES // 2 ** 30} GiB of occupancy, checked before it is made); "
+                         "pass a larger voxel_m, a smaller box (millimetres read as metres?) or fewer frames at once")
     if masks.shape[0] == 0:
         return Hull(torch.zeros(0, *sizes, dtype=torch.bool, device=rig.device), box[0].clone(), float(voxel_m))
     occupied = _hull_occupancy(masks, rig, box[0], sizes, float(voxel_m), coarse, need)  # (B, X, Y, Z)
