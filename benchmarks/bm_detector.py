@@ -1,6 +1,7 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
-candidates per limb; the metric reports how many) with the default person-relative search, the same with the paper's
-world boxes (``search="world"``, the same models), with ``min_views=3`` (k of V) and with ``occlusion``, against a naive
+candidates per limb; the metric reports how many) with the default person-relative search and per-view appearance,
+the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the
+same fitted models), with ``min_views=3`` (k of V) and with ``occlusion``, against a naive
 reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
 machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
@@ -50,7 +51,7 @@ def _counts(det, frames) -> dict[str, float | str]:
     images, points, valid = _stage_inputs(det, frames)
     per_limb = valid.sum(-1)[0]
     batched = score_points(images, det.rig, det.models, points, valid, crop_size_px=det.config.crop_size_px,
-                           chunk_points=det.config.chunk_points)
+                           chunk_points=det.config.chunk_points, appearance=det.config.appearance)
     subset = slice(0, 64)
     looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset])
     ok = torch.isfinite(looped)
@@ -84,7 +85,8 @@ def cases(quick: bool) -> list[Case | Metric]:
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
     frames = cap.frames([550])
     k_of_v = det.with_config(min_views=3)  # 3 of the 4 views (each candidate scored on the views that see it)
-    world, occlusion = det.with_config(search="world"), det.with_config(occlusion=True)
+    world, occlusion = det.with_config(search="world", appearance="composite"), det.with_config(occlusion=True)
+    composite = det.with_config(appearance="composite")
     images, points, valid = _stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
     extents = det.models.extents.repeat_interleave(n, 0)
@@ -107,8 +109,11 @@ def cases(quick: bool) -> list[Case | Metric]:
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
-        Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames), {**params, "search": "world"},
-             reference="propose_one_frame", items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
+             {**params, "search": "world", "appearance": "composite"}, reference="propose_one_frame", items=1,
+             repeats=5),
+        Case(_GROUP, "propose_one_frame_composite", lambda: composite.propose(frames),
+             {**params, "appearance": "composite"}, reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_occlusion", lambda: occlusion.propose(frames), {**params, "occlusion": True},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_min_views3", lambda: k_of_v.propose(frames), {**params, "min_views": 3},

@@ -9,8 +9,9 @@
 each G-silhouette case both with every view required (the paper) and with ``min_views=3`` (3 of the 4 views, each
 candidate scored on the views that see it by the eigen models' exact marginal).
 
-Every case runs the default person-relative search (``g_place_world``: the paper's world boxes, for comparison;
-``g_place_occlusion``: views in which a candidate is hidden behind the person's hull scored as missing) and
+Every case runs the default person-relative search and view-relative appearance (``g_place_composite``: the paper's
+multi-view composite appearance; ``g_place_world``: the paper's world boxes and composite, the paper's detector;
+``g_place_occlusion``: views in which a candidate is hidden behind the person's hull left out) and
 reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and left/right-tolerant
 (``_lr``), the share of the test limb centres inside the search regions (each frame's own boxes) and the cost of
 finding the person (``locate_ms_per_frame``: the coarse hull on the detector's silhouettes, 4-frame batches, median
@@ -83,10 +84,11 @@ def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[in
     return out
 
 
-def _g_place(quick: bool, search: str, occlusion: bool = False) -> dict[str, float | str]:
+def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views") -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
-    det = fitted_detector(cap, range(train), lt.DetectorConfig(search=search, occlusion=occlusion), f"seed0-{frames}")
+    config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance)
+    det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     met = sum((out[f"{k}_top25_lr"] >= (0.75 if "arm" in k else 0.9)) + (
         out[f"{k}_best_mm_lr"] <= (100 if "arm" in k else 60))
@@ -126,13 +128,15 @@ def _g_silhouette(how: str, quick: bool, min_views: int | None = None) -> dict[s
 
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
-    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person"}
+    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views"}
     place = {"train": "0-99", "test": "110-210 every 2nd"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
+           Metric(_GROUP, "g_place_composite", lambda: _g_place(quick, "person", appearance="composite"),
+                  {**params, **place, "appearance": "composite (the paper's)"}),
            Metric(_GROUP, "g_place_occlusion", lambda: _g_place(quick, "person", occlusion=True),
                   {**params, **place, "occlusion": True}),
-           Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world"),
-                  {**params, **place, "search": "world (the paper's boxes)"})]
+           Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite"),
+                  {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite"})]
     for min_views in (None, 3):  # the paper (every view), then 3 of the 4
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views is None else f"_k{min_views}")

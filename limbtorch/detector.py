@@ -48,6 +48,9 @@ class Detector:
                                        or background.image_size != rig.max_image_size):
             raise ValueError(f"background: expected {rig.num_views} views of {rig.max_image_size}, got "
                              f"{background.num_views} of {background.image_size}")
+        if config.appearance == "views" and models.view_ratio is None:
+            raise ValueError("config: appearance='views' needs single-view models, and these models have none (fitted "
+                             "by an older limbtorch); use appearance='composite' or fit again")
         if config.search == "person" and models.search is None:
             raise ValueError("config: search='person' needs person-relative regions, and these models were fitted "
                              "for the world boxes only; use search='world' or fit with search='person'")
@@ -144,7 +147,7 @@ class Detector:
             cand = replace(cand, valid=cand.valid & found[:, None, None])
         missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None,
-                     occluders=self._occluders(masks, boxes) if cfg.occlusion else None)
+                     occluders=self._occluders(masks, boxes) if cfg.occlusion else None, appearance=cfg.appearance)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
@@ -218,7 +221,8 @@ class Detector:
             return torch.zeros(positions.shape[:-1], dtype=torch.float32, device=self.rig.device)
         images = to_float_images(frames, grey=self.config.grey)
         return score_points(images, self.rig, self.models, positions.to(device=self.rig.device, dtype=self.rig.dtype),
-                            crop_size_px=self.config.crop_size_px, chunk_points=self.config.chunk_points)
+                            crop_size_px=self.config.crop_size_px, chunk_points=self.config.chunk_points,
+                            appearance=self.config.appearance)
 
     def score(self, frames: Tensor, limb_name: str, positions: Tensor) -> Tensor:
         """Log likelihood ratio of limb hypotheses at arbitrary 3D positions (the tracker's local evidence).
@@ -242,7 +246,12 @@ class Detector:
         pts = positions.to(self.rig.dtype)
         vectors, inside = crop_vectors(images, self.rig, pts, tuple(self.models.extents[i].tolist()),
                                        self.config.crop_size_px, chunk_points=self.config.chunk_points)
-        ratio = log_likelihood_ratio(vectors, self.models.appearance[i], self.models.background[i])  # (B, N)
+        if self.config.appearance == "views":  # each view's crop by the single-view pair, summed over the views
+            per_view = vectors.unflatten(-1, (self.rig.num_views, -1))  # (B, N, V, D / V)
+            ratio = log_likelihood_ratio(per_view, self.models.view_appearance[i],  # type: ignore[index]
+                                         self.models.view_background[i]).sum(-1)  # type: ignore[index]
+        else:
+            ratio = log_likelihood_ratio(vectors, self.models.appearance[i], self.models.background[i])  # (B, N)
         return torch.where(inside, ratio, ratio.new_tensor(-math.inf))
 
     def _check_inputs(self, frames: Tensor, masks: Tensor | None, *, need_background: bool = True
@@ -275,9 +284,9 @@ class Detector:
         return cls(*load_model(path, device=device))
 
     def with_config(self, **changes: Any) -> Detector:
-        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: search, n_rays, step_m,
-        max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the
-        others are fixed by fitting (ValueError)."""
+        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, n_rays,
+        step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points,
+        seed); the others are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

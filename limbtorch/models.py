@@ -18,9 +18,10 @@ from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.person import PersonSearch
 from limbtorch.pose import PoseBank, PoseTable
 
-__all__ = ["RUN_TIME_FIELDS", "SEARCHES", "DetectorConfig", "LimbModels"]
+__all__ = ["APPEARANCES", "RUN_TIME_FIELDS", "SEARCHES", "DetectorConfig", "LimbModels"]
 
 SEARCHES = ("person", "world")  # DetectorConfig.search: person-relative regions, or the paper's world boxes
+APPEARANCES = ("views", "composite")  # DetectorConfig.appearance: per-view models summed, or the paper's composite
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,10 @@ class DetectorConfig:
             median errors 0.5-4 mm smaller (subject 0: 6-13 mm instead of 7-16 mm).
         crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
         grey: crops from luma (True) or RGB (False).
+        appearance: how a candidate's crops are scored. "views" (default): one eigen model pair per limb over
+            single-view crops pooled from every training camera, the views' log ratios summed (a model tied to no
+            camera index, so a limb seen from another side than in training still scores); "composite": the
+            paper's multi-view composite, the V crops concatenated in camera order and scored as one vector.
         explained_variance: share of variance the eigen models keep (the paper's 80 %).
         search: where each limb is searched for. "person" (default): in a region relative to the person, who is
             located in every frame from the silhouettes alone (``limbtorch.person``; the region learned relative
@@ -73,6 +78,7 @@ class DetectorConfig:
     crop_size_px: tuple[int, int] = (8, 8)
     crop_scale: float = 1.2
     grey: bool = True
+    appearance: str = "views"
     explained_variance: float = 0.8
     search: str = "person"
     person_voxel_m: float = 0.1
@@ -110,6 +116,8 @@ class DetectorConfig:
             object.__setattr__(self, "min_views", _as_int(self.min_views, "min_views"))
             if self.min_views < 1:
                 raise ValueError(f"min_views: expected at least 1 view (or None: all), got {self.min_views}")
+        if self.appearance not in APPEARANCES:
+            raise ValueError(f"appearance: expected one of {APPEARANCES}, got {self.appearance!r}")
         if self.search not in SEARCHES:
             raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
         for name in ("grey", "occlusion"):
@@ -166,6 +174,8 @@ class LimbModels:
     appearance: L eigen models of limb crops; background: L eigen models of non-limb crops.
     poses: L pose tables.
     search: the person-relative search regions (``search="person"``); None when fitted for the world boxes only.
+    view_appearance, view_background: L eigen models each of single-view crops (D / V), pooled over the training
+        cameras (``appearance="views"``); None in models fitted before they existed.
     ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
     bank: (derived) the appearance models stacked (the pose lookup's coefficients of all limbs at once).
     pose_bank: (derived) the pose tables stacked.
@@ -177,7 +187,10 @@ class LimbModels:
     background: tuple[EigenModel, ...]
     poses: tuple[PoseTable, ...]
     search: PersonSearch | None = None
+    view_appearance: tuple[EigenModel, ...] | None = None
+    view_background: tuple[EigenModel, ...] | None = None
     ratio: RatioBank = field(init=False, repr=False)
+    view_ratio: RatioBank | None = field(init=False, repr=False)
     bank: EigenBank = field(init=False, repr=False)
     pose_bank: PoseBank = field(init=False, repr=False)
 
@@ -196,6 +209,18 @@ class LimbModels:
             if not isinstance(self.search, PersonSearch):
                 raise TypeError(f"search: expected a PersonSearch or None, got {type(self.search).__name__}")
             check_shape(self.search.regions, f"{n_limbs} 2 3", "search.regions")
+        if (self.view_appearance is None) != (self.view_background is None):
+            raise ValueError("view_appearance, view_background: expected both or neither")
+        view_ratio = None
+        if self.view_appearance is not None:
+            if not (len(self.view_appearance) == len(self.view_background) == n_limbs):  # type: ignore[arg-type]
+                raise ValueError(f"view_appearance, view_background: expected {n_limbs} models each")
+            view_ratio = RatioBank.pair(EigenBank.stack(self.view_appearance),
+                                        EigenBank.stack(self.view_background))  # type: ignore[arg-type]
+            if self.appearance[0].mean.shape[0] % view_ratio.weights.shape[1]:
+                raise ValueError(f"view_appearance: expected models of D / V entries, D = "
+                                 f"{self.appearance[0].mean.shape[0]}, got {view_ratio.weights.shape[1]}")
+        object.__setattr__(self, "view_ratio", view_ratio)
         bank = EigenBank.stack(self.appearance)
         object.__setattr__(self, "ratio", RatioBank.pair(bank, EigenBank.stack(self.background)))
         object.__setattr__(self, "bank", bank)
@@ -207,7 +232,9 @@ class LimbModels:
                           tuple(m.to(device, dtype) for m in self.appearance),
                           tuple(m.to(device, dtype) for m in self.background),
                           tuple(p.to(device, dtype) for p in self.poses),
-                          None if self.search is None else self.search.to(device, dtype))
+                          None if self.search is None else self.search.to(device, dtype),
+                          *(None if m is None else tuple(e.to(device, dtype) for e in m)
+                            for m in (self.view_appearance, self.view_background)))
 
 
 def _as_int(value: Any, name: str) -> int:
@@ -221,5 +248,5 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("search", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top",
-                   "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k",
+                   "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")

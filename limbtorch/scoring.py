@@ -30,18 +30,21 @@ OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its 
 
 class ScoringModels(Protocol):
     """What scoring reads of fitted limb models (``models.LimbModels`` has it): ``ratio``, the L (limb,
-    background) eigen pairs stacked, ``extents`` (L, 2) each limb's crop (height_m, width_m), and the pairs
-    themselves (``appearance``, ``background``: the marginals over views with missing data)."""
+    background) eigen pairs stacked, ``extents`` (L, 2) each limb's crop (height_m, width_m), the pairs
+    themselves (``appearance``, ``background``: the marginals over views with missing data), and ``view_ratio``, the
+    single-view pairs stacked (``appearance="views"``; None when not fitted)."""
 
     ratio: RatioBank
     extents: Tensor
     appearance: tuple[EigenModel, ...]
     background: tuple[EigenModel, ...]
+    view_ratio: RatioBank | None
 
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
                  *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False,
-                 masks: Tensor | None = None, occluders: Hull | None = None) -> Tensor | tuple[Tensor, Tensor]:
+                 masks: Tensor | None = None, occluders: Hull | None = None, appearance: str = "composite"
+                 ) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
 
     Args:
@@ -61,6 +64,9 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
             is hidden behind it (``carving.hidden_views``, beyond ``OCCLUSION_CLEARANCE_M``) are missing data too
             (the paper's suggested self-occlusion reasoning); a point hidden in every view it is seen in is scored
             on those views all the same.
+        appearance: "composite" (the paper's multi-view vector, missing views by the exact marginal) or "views"
+            (each view's crop scored by the limb's single-view pair, ``models.view_ratio``, and the log ratios of the
+            views that count summed: independent views, so a missing view simply drops out).
 
     Returns:
         (B, L, N) log ratio, -inf where not valid, outside some view (without masks) or on no silhouette (with
@@ -69,8 +75,9 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
     _check_scoring(images, rig, models, points, valid, masks)
     if occluders is not None and not isinstance(occluders, Hull):
         raise TypeError(f"occluders: expected a Hull (carving.visual_hull) or None, got {type(occluders).__name__}")
+    _check_appearance(appearance, models)
     scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks,
-                           occluders)
+                           occluders, appearance)
     return (scores, views) if return_views else scores
 
 
@@ -97,21 +104,27 @@ def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points
                 raise TypeError(f"{name}: expected dtype torch.bool, got {mask.dtype}")
 
 
+def _check_appearance(appearance: object, models: ScoringModels) -> None:
+    if appearance not in ("composite", "views"):
+        raise ValueError(f"appearance: expected 'composite' or 'views', got {appearance!r}")
+    if appearance == "views" and getattr(models, "view_ratio", None) is None:
+        raise ValueError("appearance: 'views' needs single-view models (models.view_ratio), and these models have "
+                         "none (fitted by an older limbtorch); use 'composite' or fit again")
+
+
 def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
            crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None,
-           occluders: Hull | None = None) -> tuple[Tensor, Tensor]:
+           occluders: Hull | None = None, appearance: str = "composite") -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
     views, inside = crop_views(images, rig, points.reshape(b, n_limbs * n, 3), extents, crop_size_px,
                                chunk_points=chunk_points)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
-    ratio = models.ratio.log_ratio_views(views)  # (B, L, N)
-    if masks is None and occluders is None:
-        ok = inside.reshape(b, n_limbs, n)
-    else:
+    observed = None  # (B, L, N, V) the views that count; None: every view
+    ok = inside.reshape(b, n_limbs, n)
+    if masks is not None or occluders is not None:
         if masks is None:  # every view counts where the point is inside every image
-            ok = inside.reshape(b, n_limbs, n)
             observed = ok[..., None].expand(-1, -1, -1, rig.num_views)
         else:
             observed = foreground_views(masks, rig, points)  # (B, L, N, V)
@@ -119,7 +132,15 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
         if occluders is not None:
             seen = observed & ~hidden_views(occluders, rig, points, clearance_m=OCCLUSION_CLEARANCE_M)
             observed = torch.where(seen.any(-1, keepdim=True), seen, observed)  # hidden everywhere: all the same
-        ratio = _with_missing_views(ratio, views, observed & ok[..., None] & ~observed.all(-1, keepdim=True), models)
+    if appearance == "views":
+        per_view = torch.stack([models.view_ratio.log_ratio_views(views[v : v + 1])  # type: ignore[union-attr]
+                                for v in range(views.shape[0])], -1)  # (B, L, N, V)
+        ratio = per_view.sum(-1) if observed is None else torch.where(observed, per_view, 0.0).sum(-1)
+    else:
+        ratio = models.ratio.log_ratio_views(views)  # (B, L, N)
+        if observed is not None:
+            ratio = _with_missing_views(ratio, views, observed & ok[..., None] & ~observed.all(-1, keepdim=True),
+                                        models)
     ok = ok & torch.isfinite(ratio)
     if valid is not None:
         ok = ok & valid
@@ -165,8 +186,8 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
 
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
-                  chunk_points: int = 256, masks: Tensor | None = None, occluders: Hull | None = None
-                  ) -> tuple[Tensor, Tensor, Tensor]:
+                  chunk_points: int = 256, masks: Tensor | None = None, occluders: Hull | None = None,
+                  appearance: str = "composite") -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
     Args:
@@ -174,7 +195,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
         points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
         count: how many of the best points to refine (at most K).
-        masks, occluders: as in ``score_points`` (the grid points scored on the views that see them).
+        masks, occluders, appearance: as in ``score_points`` (the grid points scored on the views that see them).
 
     Returns:
         points (B, L, K, 3), scores (B, L, K) and views (V, B, L, K, D / V), sorted by score; a point whose score
@@ -193,8 +214,9 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     offsets = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # (27, 3)
     grid = (points[:, :, :r, None] + offsets).reshape(b, n_limbs, -1, 3)  # (B, L, R*27, 3)
     alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
+    _check_appearance(appearance, models)
     grid_scores, grid_views = _score(images, rig, models, grid, alive.reshape(b, n_limbs, -1), crop_size_px,
-                                     chunk_points, masks, occluders)
+                                     chunk_points, masks, occluders, appearance)
     best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
     pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])

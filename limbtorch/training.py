@@ -9,7 +9,8 @@
    what detection will show it), kept where they lie clear of the limb's surface; the silhouettes are the
    capture's background model's, or given (``masks=``: a segmenter's); without any, random box points clear of
    the limb.
-4. Eigen models of both; the pose table holds each training crop's coefficients with its true pose.
+4. Eigen models of both, twice: of the multi-view composite (the paper's; the pose table holds each training crop's
+   coefficients with its true pose) and of single-view crops pooled over the cameras (``appearance="views"``).
 """
 
 from __future__ import annotations
@@ -115,7 +116,8 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         search = _fit_search(capture, frames, joints, poses.centre, silhouettes, config, progress)
     limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, silhouettes,
                                                  search, config, gen, progress)
-    appearance, bg_models, tables = [], [], []
+    appearance, bg_models, tables, view_models, view_bg = [], [], [], [], []
+    n_views = rig.num_views
     for i, name in enumerate(config.limbs):
         x, keep = limb_vectors[:, i], limb_vectors[:, i].isfinite().all(-1)
         if int(keep.sum()) < 2:
@@ -127,10 +129,16 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
             raise ValueError(f"capture: too few background samples for limb {name!r}; widen n_rays or frames")
         bg_models.append(EigenModel.fit(bg, explained_variance=config.explained_variance))
         appearance.append(model)
+        # The view-relative pair: every training camera's crop is a sample of the same single-view model.
+        view_models.append(EigenModel.fit(x[keep].reshape(-1, x.shape[-1] // n_views),
+                                          explained_variance=config.explained_variance))
+        view_bg.append(EigenModel.fit(bg.reshape(-1, x.shape[-1] // n_views),
+                                      explained_variance=config.explained_variance))
         tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
-    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search)
+    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search,
+                                  tuple(view_models), tuple(view_bg))
 
 
 _HEIGHT_M = (0.8, 2.5)  # a standing person's head-top-to-ankle extent, metres

@@ -226,14 +226,18 @@ def crop_one(image: Tensor, rig, view: int, point: Tensor, extent_m: tuple[float
     return crop, bool(valid[view, 0])
 
 
-def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor) -> Tensor:
+def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor, appearance: str | None = None
+                          ) -> Tensor:
     """(B, L, N) log ratios of candidates, each cropped and scored alone (-inf where not valid).
 
     Args:
         det: a fitted ``Detector``.
         images: (B, V, C, H, W) float images.
         points: (B, L, N, 3) candidates; valid: (B, L, N).
+        appearance: "composite" (the V crops as one vector) or "views" (each crop by the single-view pair,
+            summed); default the detector's.
     """
+    appearance = det.config.appearance if appearance is None else appearance
     b, n_limbs, n, _ = points.shape
     out = torch.full((b, n_limbs, n), -math.inf, dtype=torch.float32)
     for bi in range(b):
@@ -249,7 +253,10 @@ def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor) ->
                                         det.config.crop_size_px)
                     crops.append(crop.flatten())
                     inside = inside and ok
-                if inside:
+                if inside and appearance == "views":
+                    pair = det.models.view_appearance[li], det.models.view_background[li]
+                    out[bi, li, ni] = sum(float(pair[0].log_likelihood(x) - pair[1].log_likelihood(x)) for x in crops)
+                elif inside:
                     x = torch.cat(crops)
                     out[bi, li, ni] = float(limb_model.log_likelihood(x) - bg_model.log_likelihood(x))
     return out

@@ -171,7 +171,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     assert where.found.all()
     cand = sample_candidates(masks, detector.rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, keys,
                              rays=ray_table(detector.rig), max_candidates=cfg.max_candidates)
-    crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points)
+    crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance)
     scores, views = score_points(images, detector.rig, models, cand.points, cand.valid, return_views=True, **crops)
     points, scores, views = select_top(cand.points, scores, views, cfg.top_k)
     points, scores, views = refine_points(images, detector.rig, models, points, scores, views, step_m=cfg.step_m,

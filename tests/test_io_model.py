@@ -93,3 +93,27 @@ def test_inconsistent_model_files_are_refused(detector, tmp_path):
         save_file({**tensors, **change}, str(tmp_path / "bad.safetensors"), metadata=meta)
         with pytest.raises(ValueError, match="bad.safetensors"):  # had loaded, then proposed for 4 of 7 limbs
             lt.Detector.load(tmp_path / "bad.safetensors")
+
+
+def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, detector, tmp_path):
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    loaded = lt.Detector.load(path)
+    assert loaded.config.appearance == "views"
+    for a, b in zip(loaded.models.view_appearance, detector.models.view_appearance, strict=True):
+        assert torch.equal(a.basis, b.basis) and torch.equal(a.mean, b.mean)
+    # A file written before the single-view models (format 2): no view tensors, no "appearance" in its config.
+    tensors = {k: v for k, v in load_file(path).items() if not k.startswith(("view_appearance.", "view_background."))}
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    config = json.loads(meta["config"])
+    del config["appearance"]
+    older = tmp_path / "older.safetensors"
+    save_file(tensors, str(older), metadata={**meta, "config": json.dumps(config), "format_version": "2"})
+    old = lt.Detector.load(older)
+    assert old.config.appearance == "composite" and old.models.view_ratio is None
+    frames = capture.frames([_TRAIN + 1])
+    composite = detector.with_config(appearance="composite").propose(frames)
+    assert torch.equal(old.propose(frames).log_ratio, composite.log_ratio)
+    with pytest.raises(ValueError, match="appearance='views' needs single-view models"):
+        old.with_config(appearance="views")

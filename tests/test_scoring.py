@@ -29,12 +29,13 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
     masks = capture.true_masks([_TRAIN])
     cand = lt.carving.sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
     points, valid = pick_valid(cand.points, cand.valid, 5, g)
-    batched = score_points(images, detector.rig, detector.models, points, valid,
-                           crop_size_px=detector.config.crop_size_px)
-    looped = reference.score_candidates_loop(detector, images, points, valid)
-    assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
-    ok = torch.isfinite(looped)
-    torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
+    for appearance in ("composite", "views"):
+        batched = score_points(images, detector.rig, detector.models, points, valid,
+                               crop_size_px=detector.config.crop_size_px, appearance=appearance)
+        looped = reference.score_candidates_loop(detector, images, points, valid, appearance)
+        assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
+        ok = torch.isfinite(looped)
+        torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
 
 
 def test_score_points_views_and_validity(capture, detector):
@@ -166,3 +167,28 @@ def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture
         torch.testing.assert_close(occluded[b, limb, n].double(), want[0].double(), rtol=1e-5, atol=1e-3)
     with pytest.raises(TypeError, match="occluders"):
         score_points(images, detector.rig, detector.models, points, crop_size_px=size, occluders=masks)
+
+
+def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
+    # appearance="views": each view's crop scored by the limb's single-view pair, the views that count summed.
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    points, valid = _candidates(capture, detector, 6, seed=3)
+    masks = capture.true_masks([_TRAIN])
+    masks[:, 2, : masks.shape[-2] // 2] = False  # view 2 loses its top half: some points are seen by 3 views
+    size, models = detector.config.crop_size_px, detector.models
+    every, views = score_points(images, detector.rig, models, points, valid, crop_size_px=size, return_views=True,
+                                appearance="views")
+    seen = score_points(images, detector.rig, models, points, valid, crop_size_px=size, masks=masks,
+                        appearance="views")
+    observed = lt.carving.foreground_views(masks, detector.rig, points)  # (B, L, N, V)
+    assert (valid & observed.any(-1) & ~observed.all(-1)).any()
+    for b, limb, n in valid.nonzero().tolist():
+        per_view = [float(models.view_appearance[limb].log_likelihood(views[v, b, limb, n])
+                          - models.view_background[limb].log_likelihood(views[v, b, limb, n]))
+                    for v in range(views.shape[0])]
+        assert math.isclose(float(every[b, limb, n]), sum(per_view), rel_tol=1e-4, abs_tol=1e-2)
+        if observed[b, limb, n].any():
+            want = sum(r for r, o in zip(per_view, observed[b, limb, n].tolist(), strict=True) if o)
+            assert math.isclose(float(seen[b, limb, n]), want, rel_tol=1e-4, abs_tol=1e-2)
+    with pytest.raises(ValueError, match="appearance"):
+        score_points(images, detector.rig, models, points, crop_size_px=size, appearance="camera")

@@ -27,8 +27,8 @@ from limbtorch.silhouette import BackgroundModel
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
-FORMAT_VERSION = 2  # 2: the person-relative search (search.regions, search.volume, search_up_axis); 1 reads as
-# search="world"
+FORMAT_VERSION = 3  # 3: single-view models (view_appearance.<limb>, view_background.<limb>; older files read as
+# appearance="composite"); 2: the person-relative search (search.*; format 1 reads as search="world")
 
 
 def _flatten(prefix: str, state: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -53,6 +53,9 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
         tensors.update(_flatten(f"appearance.{name}", models.appearance[i].state_dict()))
         tensors.update(_flatten(f"background_model.{name}", models.background[i].state_dict()))
         tensors.update(_flatten(f"pose.{name}", models.poses[i].state_dict()))
+        if models.view_appearance is not None:
+            tensors.update(_flatten(f"view_appearance.{name}", models.view_appearance[i].state_dict()))
+            tensors.update(_flatten(f"view_background.{name}", models.view_background[i].state_dict()))  # type: ignore
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "limbtorch_version": __version__,
                 "config": config.to_json(), "limbs": json.dumps(list(config.limbs)),
                 "has_background": json.dumps(background is not None)}
@@ -104,6 +107,8 @@ def load_model(path: str | Path, device: torch.device | str | None = None
         config = DetectorConfig.from_json(meta["config"])
         if "search" not in json.loads(meta["config"]):  # format 1: the paper's world boxes were all there was
             config = replace(config, search="world")
+        if "appearance" not in json.loads(meta["config"]):  # formats 1-2: the paper's composite only
+            config = replace(config, appearance="composite")
         rig = CameraRig.from_state_dict(_section(tensors, "rig"))
         background = (BackgroundModel.from_state_dict(_section(tensors, "background"))
                       if json.loads(meta.get("has_background", "false")) else None)
@@ -113,7 +118,12 @@ def load_model(path: str | Path, device: torch.device | str | None = None
         poses = tuple(PoseTable.from_state_dict(_section(tensors, f"pose.{n}")) for n in config.limbs)
         search = (PersonSearch(tensors["search.regions"], tensors["search.volume"], int(meta["search_up_axis"]))
                   if "search_up_axis" in meta else None)
-        models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses, search)
+        views = None, None
+        if any(k.startswith("view_appearance.") for k in tensors):
+            views = tuple(tuple(EigenModel.from_state_dict(_section(tensors, f"{kind}.{n}")) for n in config.limbs)
+                          for kind in ("view_appearance", "view_background"))
+        models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses, search,
+                            *views)
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
     if device is not None:
