@@ -40,23 +40,23 @@ def parse_frames(text: str | None, numbers: Sequence[int] | int) -> list[int]:
     numbers = list(range(numbers)) if isinstance(numbers, int) else [int(n) for n in numbers]
     if text is None:
         return list(range(len(numbers)))
-    last = max(numbers)
-    expected = f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' of frame numbers 0-{last}"
+    first, last = min(numbers), max(numbers)
+    expected = f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' of frame numbers {first}-{last}"
     try:
         if ":" in text:
             parts = [int(p) if p else None for p in text.split(":")]
-            a, b = (parts[0] or 0), (last + 1 if parts[1] is None else parts[1])
+            a, b = (first if parts[0] is None else parts[0]), (last + 1 if parts[1] is None else parts[1])
             step = 1 if len(parts) < 3 or parts[2] is None else parts[2]
-            if len(parts) > 3 or step <= 0 or not 0 <= a <= last + 1 or not 0 <= b <= last + 1:
+            if len(parts) > 3 or step <= 0 or not first <= a <= last + 1 or not first <= b <= last + 1:
                 raise ValueError
             wanted = list(range(a, b, step))
         else:
             wanted = [int(p) for p in text.split(",")]
     except ValueError as err:
         raise ValueError(f"{expected}, got {text!r}") from err
-    beyond = [n for n in wanted if not 0 <= n <= last]
+    beyond = [n for n in wanted if not first <= n <= last]
     if beyond:
-        raise ValueError(f"--frames: {beyond[:5]} out of range: the capture's frames are numbered 0-{last}")
+        raise ValueError(f"--frames: {beyond[:5]} out of range: the capture's frames are numbered {first}-{last}")
     position = {n: i for i, n in enumerate(numbers)}
     lacking = [n for n in wanted if n not in position]
     if lacking:
@@ -65,7 +65,7 @@ def parse_frames(text: str | None, numbers: Sequence[int] | int) -> list[int]:
                       stacklevel=2)
     frames = [position[n] for n in wanted if n in position]
     if not frames:
-        raise ValueError(f"--frames: {text!r} selects none of the capture's frames (numbered 0-{last})")
+        raise ValueError(f"--frames: {text!r} selects none of the capture's frames (numbered {first}-{last})")
     return frames
 
 

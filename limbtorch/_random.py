@@ -44,8 +44,8 @@ def uniform(keys: Tensor, counters: Tensor) -> Tensor:
 
 def frame_keys(frames: Tensor, seed: int) -> Tensor:
     """(B,) int64 key of each of (B, ...) frames: ``seed`` mixed with a fingerprint of the frame's pixels (a fixed
-    sample of its values), so equal frames get equal keys and different frames different ones, whatever the
-    batch. Float frames in [0, 1] are read as their 8-bit levels."""
+    sample of its values, every stride-th), so equal frames get equal keys, frames that differ in the sample get
+    different ones, whatever the batch. Float frames in [0, 1] are read as their 8-bit levels."""
     flat = frames.reshape(frames.shape[0], -1)
     stride = max(1, flat.shape[1] // _FINGERPRINT_SAMPLES)
     sample = flat[:, ::stride]
@@ -54,4 +54,5 @@ def frame_keys(frames: Tensor, seed: int) -> Tensor:
     sample = sample.to(torch.int64)
     weights = mix(torch.arange(sample.shape[1], device=sample.device, dtype=torch.int64))
     fingerprint = (sample * weights).sum(1)  # wraps modulo 2^64
+    seed = (int(seed) + (1 << 63)) % (1 << 64) - (1 << 63)  # any int seed, as a signed 64-bit word
     return mix(fingerprint + mix(torch.tensor(seed, dtype=torch.int64, device=sample.device)))

@@ -18,7 +18,7 @@ from limbtorch._check import check_count, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 from limbtorch.io import ordinary_mode
 from limbtorch.io.calibration import read_calibration, write_calibration
-from limbtorch.io.frames import natural_key, open_frames
+from limbtorch.io.frames import ImageFolderFrames, natural_key, open_frames
 from limbtorch.io.joints import read_joints, write_joints
 
 __all__ = ["Capture", "FrameSource", "TensorFrames", "FrameIndex"]
@@ -197,8 +197,9 @@ class Capture:
         if joints is not None:
             names, positions, joints_fps = read_joints(joints)
             numbers = list(getattr(frames, "numbers", range(len(frames))))
-            if positions.shape[0] != len(frames) and positions.shape[0] > max(numbers):
-                positions = positions[numbers]  # frames some camera lacks: the joints rows of those present
+            by_number = isinstance(frames, ImageFolderFrames) and numbers[0] == 0 and positions.shape[0] > numbers[-1]
+            if positions.shape[0] != len(frames) and by_number:
+                positions = positions[numbers]  # images some camera lacks: row n is frame n, the rows of those present
             if positions.shape[0] != len(frames):
                 raise ValueError(f"{joints}: positions: expected {len(frames)} frames (those of the videos), got "
                                  f"{positions.shape[0]}")

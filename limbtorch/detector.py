@@ -19,7 +19,7 @@ from torch import Tensor
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
-from limbtorch.carving import Hull, RayTable, frame_keys, ray_table, sample_candidates, visual_hull
+from limbtorch.carving import Hull, RayTable, frame_keys, lattice_box, ray_table, sample_candidates, visual_hull
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
@@ -146,8 +146,9 @@ class Detector:
         if found is not None:  # a frame where nobody was found has no candidates
             cand = replace(cand, valid=cand.valid & found[:, None, None])
         missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
+        occluders = self._occluders(masks, boxes, found) if cfg.occlusion else None
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None,
-                     occluders=self._occluders(masks, boxes) if cfg.occlusion else None, appearance=cfg.appearance)
+                     occluders=occluders, appearance=cfg.appearance)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
@@ -178,12 +179,17 @@ class Detector:
         where = search.locate(masks, self.rig, self.config.person_voxel_m, self.config.min_views)  # type: ignore
         return search.boxes(where), where.found  # type: ignore[union-attr]
 
-    def _occluders(self, masks: Tensor, boxes: Tensor) -> Hull:
-        """The person's hull in the batch's search boxes (L or B, L, 2, 3), grown by the occlusion clearance, at half
-        ``person_voxel_m`` (what ``config.occlusion`` reasons with)."""
-        flat = boxes.reshape(-1, 2, 3)
-        union = torch.stack([flat[:, 0].amin(0) - OCCLUSION_CLEARANCE_M, flat[:, 1].amax(0) + OCCLUSION_CLEARANCE_M])
-        return visual_hull(masks, self.rig, union, self.config.person_voxel_m / 2, min_views=self.config.min_views)
+    def _occluders(self, masks: Tensor, boxes: Tensor, found: Tensor | None) -> Hull:
+        """The person's hull in the batch's search boxes (L or B, L, 2, 3; those of frames with a person, ``found``),
+        grown by the occlusion clearance, at half ``person_voxel_m`` on the world lattice (what
+        ``config.occlusion`` reasons with). Its extent follows the batch: a frame's hidden views can differ where a
+        line of sight leaves its own boxes."""
+        flat = (boxes if found is None or boxes.dim() == 3 else boxes[found]).reshape(-1, 2, 3)  # not the empty ones
+        if flat.shape[0] == 0:
+            flat = boxes.reshape(-1, 2, 3)
+        voxel = self.config.person_voxel_m / 2
+        grown = flat + flat.new_tensor([-OCCLUSION_CLEARANCE_M, OCCLUSION_CLEARANCE_M])[:, None]
+        return visual_hull(masks, self.rig, lattice_box(grown, voxel), voxel, min_views=self.config.min_views)
 
     def ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, built once per detector (the search reuses them)."""

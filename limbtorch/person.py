@@ -56,7 +56,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
         volume: (2, 3) [min_xyz, max_xyz] box the person can be in (e.g. the capture area), metres.
         voxel_m: the hull's voxel side, metres.
         up_axis: the world axis that points up (0, 1 or 2: x, y or z; the built-in capture's is z).
-        radius_m: horizontal radius around the densest column that belongs to the person.
+        radius_m: horizontal radius around the seed (the densest square of half-side radius_m / 2) within which the
+            hull voxels are the person's.
         min_volume_m3: a smaller blob is no person (``found`` False; its frame gives no centre).
         max_volume_m3: nor is a larger one (a person's hull is 0.1-0.2 m^3 at 0.1 m voxels from 4 views; an
             all-black or overexposed frame reads as foreground everywhere and fills the volume: ~3 m^3).

@@ -207,14 +207,14 @@ def person_volume(rig: CameraRig, joints: Tensor, up_axis: int) -> Tensor:
     joints (the cameras surround the capture area), at most ``_VOLUME_REACH_M`` from the joints; along the up axis
     the joints' span grown by ``_VOLUME_FLOOR_M`` below and ``_VOLUME_HEAD_M`` above (a world with the up axis
     pointing down swaps the two)."""
-    seen = joints.reshape(-1, 3)
-    seen = seen[torch.isfinite(seen).all(-1)].to(rig.dtype)
+    seen = joints.reshape(-1, 3).to(device=rig.device, dtype=rig.dtype)
+    seen = seen[torch.isfinite(seen).all(-1)]
     lo, hi = seen.amin(0), seen.amax(0)
     cams = rig.centers.to(rig.dtype)
     box_lo = torch.maximum(torch.minimum(lo, cams.amin(0)), lo - _VOLUME_REACH_M)
     box_hi = torch.minimum(torch.maximum(hi, cams.amax(0)), hi + _VOLUME_REACH_M)
-    rise = float((joints[:, JOINT_NAMES.index("head_top"), up_axis] - joints[:, JOINT_NAMES.index("pelvis"),
-                                                                             up_axis]).nanmean())
+    rise = float((joints[:, JOINT_NAMES.index("head_top"), up_axis]
+                  - joints[:, JOINT_NAMES.index("pelvis"), up_axis]).nanmean())
     below, above = (_VOLUME_FLOOR_M, _VOLUME_HEAD_M) if rise >= 0 else (_VOLUME_HEAD_M, _VOLUME_FLOOR_M)
     box_lo[up_axis], box_hi[up_axis] = lo[up_axis] - below, hi[up_axis] + above
     return torch.stack([box_lo, box_hi])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 import warnings
 from pathlib import Path
 
@@ -474,3 +475,26 @@ def test_every_frame_read_from_a_folder_names_the_file_it_came_from(tmp_path_fac
             assert ".png: cannot be read as an image" in str(err)
             continue
         assert (frame[0, :, :, :4, :6] == number).all(), (number, frame[0, :, 0, 0, 0])
+
+
+def test_joints_rows_follow_frame_numbers_only_for_folders_numbered_from_zero(tmp_path: Path) -> None:
+    # Found in review: folders numbered from 1 with a missing image had shifted every joint by a frame.
+    cap = synthetic_capture(frames=4, background=0)
+    cap.save(tmp_path / "cap")
+    for start, gone, ok in ((0, 2, True), (1, 4, False)):  # numbered from 0 with a gap; from 1 lacking the last
+        work = tmp_path / f"from{start}"
+        shutil.copytree(tmp_path / "cap", work)
+        for cam in cap.rig.names:
+            for k in reversed(range(4)):
+                (work / "frames" / cam / f"{k:06d}.png").rename(work / "frames" / cam / f"{k + start:06d}.png")
+        (work / "frames" / cap.rig.names[0] / f"{gone:06d}.png").unlink()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if ok:
+                opened = Capture.open(work)
+                want = cap.joints[[0, 1, 3]].to(opened.joints)
+                assert opened.frame_numbers == [0, 1, 3]
+                assert torch.allclose(opened.joints, want, atol=1e-6, equal_nan=True)
+            else:
+                with pytest.raises(ValueError, match="positions: expected 3 frames"):
+                    Capture.open(work)

@@ -864,3 +864,17 @@ def test_the_padded_layout_is_refused_before_it_is_allocated() -> None:
     assert sample_candidates(masks, rig, huge, 50, 0.05, 0, max_candidates=16).valid.shape == (2, 2, 16)
     with pytest.raises(ValueError, match="GiB of occupancy"):
         visual_hull(masks, rig, huge[0], 0.05)
+
+
+def test_hull_contains_is_false_for_nan_and_far_points_and_the_hull_sampler_keys_by_lattice() -> None:
+    # Found in review: NaN or far points had given an index of -2^63 in Hull.contains; the hull sampler's grid had
+    # followed the batch's boxes, so a frame's hull candidates had depended on its batch.
+    masks, rig, boxes = make_scene(frames=2, views=3, size=(30, 40))
+    hull = visual_hull(masks, rig, torch.tensor([[-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]], dtype=torch.float64), 0.1)
+    odd = torch.tensor([[[0.0, 0.0, math.nan], [1e30, 0.0, 1.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    assert hull.contains(odd.expand(2, -1, -1))[:, :2].tolist() == [[False, False], [False, False]]
+    keys = torch.tensor([5, 6])
+    shifted = torch.stack([boxes, boxes + torch.tensor([0.13, 0.0, 0.0], dtype=boxes.dtype)])  # (B, L, 2, 3)
+    both = sample_candidates(masks, rig, shifted, 8, 0.1, keys, sampler="hull", max_candidates=30)
+    alone = sample_candidates(masks[:1], rig, shifted[:1], 8, 0.1, keys[:1], sampler="hull", max_candidates=30)
+    assert both.valid[0].sum() > 10 and torch.equal(both.points[0], alone.points[0])

@@ -13,10 +13,10 @@ validity), rounded to the nearest pixel (``floor(u + 0.5)``, pixel centres at in
 
 from limbtorch._random import frame_keys
 from limbtorch.carving.box import ray_box_intersect
-from limbtorch.carving.hull import Hull, visual_hull
+from limbtorch.carving.hull import Hull, lattice_box, visual_hull
 from limbtorch.carving.occlusion import hidden_views
 from limbtorch.carving.sample import Candidates, foreground_views, pick_compact, pick_valid, sample_candidates
 from limbtorch.carving.table import RayTable, ray_table
 
-__all__ = ["Candidates", "Hull", "RayTable", "foreground_views", "frame_keys", "hidden_views", "pick_compact",
-           "pick_valid", "ray_box_intersect", "ray_table", "sample_candidates", "visual_hull"]
+__all__ = ["Candidates", "Hull", "RayTable", "foreground_views", "frame_keys", "hidden_views", "lattice_box",
+           "pick_compact", "pick_valid", "ray_box_intersect", "ray_table", "sample_candidates", "visual_hull"]

@@ -50,10 +50,14 @@ class _Draws:
         keys = self.keys.to(frame.device).index_select(0, frame)
         return random_bits(keys, identity + stream * _STREAM) & ((1 << count_bits) - 1)
 
-    @property
-    def device(self) -> torch.device:
-        """Where the generator draws (the keys' device with keys)."""
-        return self.generator.device if self.generator is not None else self.keys.device  # type: ignore[union-attr]
+    def uniform_at(self, counters: Tensor, shape: tuple[int, ...], device: torch.device) -> Tensor:
+        """(B, *counters.shape) float64 uniforms (``shape``) of the items named by int64 ``counters`` in every frame
+        (names that do not depend on the batch); from the generator, ``torch.rand`` of ``shape``."""
+        if self.generator is not None:
+            return torch.rand(shape, generator=self.generator, device=self.generator.device).to(device,
+                                                                                                   torch.float64)
+        keys = self.keys.to(device).reshape(-1, *([1] * counters.dim()))  # type: ignore[union-attr]
+        return uniform(keys, counters.to(device)[None])
 
 
 # ---------------------------------------------------------------------- validation

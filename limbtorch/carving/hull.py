@@ -21,7 +21,7 @@ from limbtorch.cameras import MIN_DEPTH_M, CameraRig
 from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _Draws, _min_views, _own_pixels, _padded
 from limbtorch.carving._walk import _pixel_index, _project_views, _view_set, _ViewSet
 
-__all__ = ["Hull", "visual_hull"]
+__all__ = ["Hull", "lattice_box", "visual_hull"]
 
 _CHUNK_POINTS = 1 << 16  # points projected at a time: keeps the (chunk, V) temporaries in cache (5x faster)
 _EMPTY, _FULL, _UNSURE = 0, 1, 2
@@ -79,8 +79,8 @@ class Hull:
         (B, N) bool, False outside the grid."""
         sizes = torch.tensor(self.occupied.shape[1:], device=points.device)
         ijk = ((points - self.origin.to(points)) / self.voxel_m).floor()  # (B, N, 3)
-        inside = ((ijk >= 0) & (ijk < sizes)).all(-1)
-        ijk = ijk.clamp_min(0).long().minimum(sizes - 1)
+        inside = ((ijk >= 0) & (ijk < sizes)).all(-1)  # False for NaN and far-away points
+        ijk = torch.where(inside[..., None], ijk, 0.0).long()
         flat = (ijk[..., 0] * sizes[1] + ijk[..., 1]) * sizes[2] + ijk[..., 2]  # (B, N)
         return torch.gather(self.occupied.flatten(1), 1, flat) & inside
 
@@ -138,18 +138,29 @@ def _hull_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n: int, voxel
                      draws: _Draws, min_views: int | None = None) -> tuple[Tensor, Tensor]:
     """The hull sampler (``sample_candidates(sampler="hull")``) in (B, L, 2, 3) ``boxes``: points (B, L, n, 3) and
     valid (B, L, n)."""
-    union = torch.stack([boxes[:, :, 0].flatten(0, 1).amin(0), boxes[:, :, 1].flatten(0, 1).amax(0)])  # (2, 3)
+    union = lattice_box(boxes.reshape(-1, 2, 3), voxel_m)  # (2, 3) on the world lattice: the same voxels in any batch
     hull = visual_hull(masks, rig, union, voxel_m, min_views=min_views)
     centres = hull.centres().reshape(-1, 3)  # (X*Y*Z, 3)
     inside = ((centres >= boxes[..., None, 0, :]) & (centres <= boxes[..., None, 1, :])).all(-1)  # (B, L, X*Y*Z)
     eligible = hull.occupied.flatten(1)[:, None] & inside  # (B, L, X*Y*Z)
-    keys = draws.uniform(tuple(eligible.shape), 0, eligible.device)
+    lattice = (centres / voxel_m).floor().long() + (1 << 20)  # (X*Y*Z, 3) each voxel's world lattice cell
+    cell = (lattice[:, 0] << 42) + (lattice[:, 1] << 21) + lattice[:, 2]  # a name that does not depend on the grid
+    limb = torch.arange(boxes.shape[1], device=cell.device)[:, None]
+    keys = draws.uniform_at(cell * 64 + limb, tuple(eligible.shape), eligible.device)  # (wraps: only a name)
     k = min(n, keys.shape[-1])
     top, idx = keys.masked_fill(~eligible, -1.0).topk(k, dim=-1)  # (B, L, k) random order
     points, valid = centres[idx], top >= 0  # (B, L, k, 3), (B, L, k)
     points = torch.where(valid[..., None], points, points.new_zeros(()))
     pad = n - k
     return torch.nn.functional.pad(points, (0, 0, 0, pad)), torch.nn.functional.pad(valid, (0, pad))
+
+
+def lattice_box(boxes: Tensor, voxel_m: float) -> Tensor:
+    """(2, 3) the box spanning (N, 2, 3) ``boxes``, grown to the world lattice of side ``voxel_m`` (corners at integer
+    multiples of it), so that a grid over it has the same voxel centres whatever else the boxes hold."""
+    lo = torch.floor(boxes[:, 0].amin(0) / voxel_m) * voxel_m
+    hi = torch.ceil(boxes[:, 1].amax(0) / voxel_m) * voxel_m
+    return torch.stack([lo, torch.maximum(hi, lo + voxel_m)])
 
 
 def _hull_occupancy(masks: Tensor, rig: CameraRig, origin: Tensor, sizes: list[int], voxel_m: float,

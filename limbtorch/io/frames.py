@@ -3,8 +3,9 @@
 Both implement :class:`~limbtorch.capture.FrameSource`: ``len`` and ``read(indices) -> (B, V, 3, H, W)`` uint8
 RGB (indices are positions 0 .. len-1; ``numbers`` holds each position's frame number), each view padded at the
 bottom/right to the largest camera size. Videos that differ in length are cut to their common time span, image
-folders to the file names every folder holds (matched by name, so one missing image does not shift a camera and
-the frames after it keep their numbers), each with a warning. A missing or unreadable file raises at open time.
+folders to the frame numbers every folder holds (matched by the number in the file name, so one missing image does
+not shift a camera and the frames after it keep their numbers), each with a warning. A missing or unreadable file
+raises at open time.
 """
 
 from __future__ import annotations
