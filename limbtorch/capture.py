@@ -355,7 +355,7 @@ _VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
 
 def _find_calibration(root: Path) -> Path | None:
-    for name in ("calibration.json", "calibration.yml", "calibration.yaml", "calibration.xml"):
+    for name in ("calibration.json", "calibration.toml", "calibration.yml", "calibration.yaml", "calibration.xml"):
         if (root / name).is_file():
             return root / name
     if (root / "intri.yml").is_file():

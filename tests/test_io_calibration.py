@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import limbtorch as lt
 from limbtorch.cameras import CameraRig, look_at
 from limbtorch.io import calibration as calib
 from limbtorch.io import read_calibration, read_easymocap, read_middlebury_par, read_opencv_cameras, write_calibration
@@ -355,3 +356,78 @@ def test_write_calibration_refuses_names_it_could_not_read_back(tmp_path) -> Non
             write_calibration(tmp_path / name, rig)
     assert list(tmp_path.iterdir()) == []
     assert_rig_equal(read_calibration(write_calibration(tmp_path / "c.json", rig)), rig)
+
+
+# ------------------------------------------------------------------------------------------- camera TOML
+_POSE2SIM_TOML = """
+[cam_left]
+name = "cam_left"
+size = [ 1920.0, 1080.0,]
+matrix = [ [ 1500.5, 0.0, 960.2,], [ 0.0, 1498.0, 540.7,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.12, 0.05, 0.001, -0.0005,]
+rotation = [ 0.1, -0.6, 0.05,]
+translation = [ 0.3, -0.2, 3.5,]
+fisheye = false
+
+[cam_right]
+name = "cam_right"
+size = [ 1280, 720,]
+matrix = [ [ 1000.0, 0.0, 640.0,], [ 0.0, 1000.0, 360.0,], [ 0.0, 0.0, 1.0,],]
+distortions = [ 0.0, 0.0, 0.0, 0.0, 0.0,]
+rotation = [ -0.05, 0.7, 0.0,]
+translation = [ -0.4, 0.1, 3.2,]
+fisheye = false
+
+[metadata]
+adjusted = false
+error = 0.0
+"""
+
+
+def test_camera_toml_round_trip_and_a_pose2sim_file(tmp_path: Path) -> None:
+    rig = make_rig()
+    rig = CameraRig(rig.K, rig.dist[:, :5], rig.R, rig.t, rig.image_size, rig.names)
+    path = lt.io.write_camera_toml(tmp_path / "calibration.toml", rig)
+    back = read_calibration(path)
+    assert_rig_equal(back, rig, atol=1e-12)  # R through Rodrigues and back
+    assert read_calibration(tmp_path).names == rig.names  # a folder holding calibration.toml
+    pose2sim = tmp_path / "Calib_scene.toml"
+    pose2sim.write_text(_POSE2SIM_TOML)
+    cams = read_calibration(pose2sim)
+    assert cams.names == ("cam_left", "cam_right") and cams.sizes == ((1080, 1920), (720, 1280))
+    assert cams.dist.shape[-1] >= 4 and float(cams.K[0, 0, 2]) == 960.2
+    # Projection equals OpenCV's with the same Rodrigues vector, translation and distortion.
+    point = np.array([[0.2, -0.1, 0.4]])
+    want = cv2.projectPoints(point, np.array([0.1, -0.6, 0.05]), np.array([0.3, -0.2, 3.5]),
+                             np.array([[1500.5, 0.0, 960.2], [0.0, 1498.0, 540.7], [0.0, 0.0, 1.0]]),
+                             np.array([-0.12, 0.05, 0.001, -0.0005]))[0].reshape(2)
+    pixels, _, valid = cams.project(torch.tensor(point)[None])
+    assert bool(valid[0, 0, 0]) and np.allclose(pixels[0, 0, 0].numpy(), want, atol=1e-6)
+
+
+def test_camera_toml_refusals_and_unit_warning(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(_POSE2SIM_TOML.replace("fisheye = false", "fisheye = true", 1))
+    with pytest.raises(ValueError, match=r"\[cam_left\]: fisheye = true"):
+        read_calibration(path)
+    path.write_text(_POSE2SIM_TOML.replace('distortions = [ -0.12, 0.05, 0.001, -0.0005,]', 'distortions = [ 0.1,]'))
+    with pytest.raises(ValueError, match="distortions: expected 4 or 5"):
+        read_calibration(path)
+    path.write_text(_POSE2SIM_TOML.replace("rotation = [ 0.1, -0.6, 0.05,]\n", "", 1))
+    with pytest.raises(ValueError, match="missing field rotation"):
+        read_calibration(path)
+    path.write_text("[metadata]\nadjusted = false\n")
+    with pytest.raises(ValueError, match="no camera tables"):
+        read_calibration(path)
+    path.write_text("not = [toml")
+    with pytest.raises(ValueError, match="not a readable TOML"):
+        read_calibration(path)
+    mm = _POSE2SIM_TOML.replace("[ 0.3, -0.2, 3.5,]", "[ 300.0, -200.0, 3500.0,]").replace(
+        "[ -0.4, 0.1, 3.2,]", "[ -400.0, 100.0, 3200.0,]")
+    path.write_text(mm)
+    with pytest.warns(UserWarning, match="millimetres"):
+        read_calibration(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rig = read_calibration(path, units="mm")
+    assert abs(float(rig.t[0, 2]) - 3.5) < 1e-12

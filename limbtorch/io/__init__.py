@@ -4,12 +4,14 @@ writer here replaces a file (a temporary file renamed into place)."""
 from limbtorch.io._atomic import atomic_file, ordinary_mode
 from limbtorch.io.calibration import (
     read_calibration,
+    read_camera_toml,
     read_easymocap,
     read_filestorage,
     read_limbtorch_json,
     read_middlebury_par,
     read_opencv_cameras,
     write_calibration,
+    write_camera_toml,
 )
 from limbtorch.io.frames import ImageFolderFrames, VideoFrames, open_frames
 from limbtorch.io.joints import read_joints, write_joints
@@ -21,6 +23,7 @@ __all__ = [
     "ordinary_mode",
     "open_frames",
     "read_calibration",
+    "read_camera_toml",
     "read_easymocap",
     "read_filestorage",
     "read_joints",
@@ -28,5 +31,6 @@ __all__ = [
     "read_middlebury_par",
     "read_opencv_cameras",
     "write_calibration",
+    "write_camera_toml",
     "write_joints",
 ]

@@ -12,6 +12,7 @@ from limbtorch.io.calibration._common import (
     PathLike,
     _scale,
 )
+from limbtorch.io.calibration.camera_toml import read_camera_toml
 from limbtorch.io.calibration.easymocap import read_easymocap
 from limbtorch.io.calibration.limbtorch_json import read_limbtorch_json
 from limbtorch.io.calibration.middlebury import read_middlebury_par
@@ -28,9 +29,10 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
     """Read a calibration in any supported format, dispatching on what ``path_or_paths`` is.
 
     - ``*.json``: limbtorch JSON (its own ``units`` field; ``units`` must agree when given).
+    - ``*.toml``: the anipose/Pose2Sim camera TOML (no unit in the file: ``units``, default metres).
     - ``*_par.txt``: Middlebury (``image_size`` default (480, 640)).
     - a folder with ``intri.yml`` + ``extri.yml``, or ``intri.yml`` itself: EasyMocap.
-    - a folder with ``calibration.json`` or ``calibration.{yml,yaml,xml}``: that file.
+    - a folder with ``calibration.json``, ``calibration.toml`` or ``calibration.{yml,yaml,xml}``: that file.
     - ``*.xml`` / ``*.yml`` / ``*.yaml``, or a list of them: OpenCV FileStorage, one file per camera (a single
       file with a ``names`` list and ``K_<cam>`` ... keys is read as EasyMocap intri + extri in one file).
 
@@ -52,10 +54,11 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
     if path.is_dir():
         if (path / "intri.yml").is_file():
             return read_easymocap(path, units=units, image_size=image_size)
-        for name in ("calibration.json", "calibration.yml", "calibration.yaml", "calibration.xml"):
+        for name in ("calibration.json", "calibration.toml", "calibration.yml", "calibration.yaml", "calibration.xml"):
             if (path / name).is_file():
                 return read_calibration(path / name, units=units, image_size=image_size)
-        raise FileNotFoundError(f"{path}: no calibration found (calibration.json/.yml/.xml or intri.yml+extri.yml)")
+        raise FileNotFoundError(f"{path}: no calibration found (calibration.json/.toml/.yml/.xml or "
+                                "intri.yml+extri.yml)")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: calibration file not found")
     suffix = path.suffix.lower()
@@ -67,6 +70,8 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
             if file_units != units:
                 raise ValueError(f"{path}: units: the file says {file_units!r}, the call says {units!r}")
         return rig
+    if suffix == ".toml":
+        return read_camera_toml(path, units=units, image_size=image_size)
     if path.name.endswith("_par.txt"):
         return read_middlebury_par(path, (480, 640) if image_size is None else image_size, units=units)
     if path.name in ("intri.yml", "intri.yaml"):
@@ -75,5 +80,5 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
         if "names" in read_filestorage(path):  # EasyMocap-style keys, intrinsics and extrinsics in one file
             return read_easymocap(path, path, units=units, image_size=image_size)
         return read_opencv_cameras([path], units=units, image_size=image_size)
-    raise ValueError(f"{path}: format: unknown calibration format (expected .json, .xml, .yml, intri.yml or "
+    raise ValueError(f"{path}: format: unknown calibration format (expected .json, .toml, .xml, .yml, intri.yml or "
                      "*_par.txt)")
