@@ -133,8 +133,10 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
             seen = observed & ~hidden_views(occluders, rig, points, clearance_m=OCCLUSION_CLEARANCE_M)
             observed = torch.where(seen.any(-1, keepdim=True), seen, observed)  # hidden everywhere: all the same
     if appearance == "views":
-        per_view = torch.stack([models.view_ratio.log_ratio_views(views[v : v + 1])  # type: ignore[union-attr]
-                                for v in range(views.shape[0])], -1)  # (B, L, N, V)
+        # the V views as a batch dimension of one single-view block: one matmul for all views
+        stacked = views.flatten(0, 1)[None]  # (1, V * B, L, N, D / V)
+        bank = models.view_ratio  # type: ignore[union-attr]
+        per_view = bank.log_ratio_views(stacked).unflatten(0, views.shape[:2]).movedim(0, -1)  # (B, L, N, V)
         ratio = per_view.sum(-1) if observed is None else torch.where(observed, per_view, 0.0).sum(-1)
     else:
         ratio = models.ratio.log_ratio_views(views)  # (B, L, N)

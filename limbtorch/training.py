@@ -107,15 +107,16 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
                                          dtype=torch.float32)  # float32 EM: half the time, ample for [0, 1]
     gen = torch.Generator(device=rig.device).manual_seed(config.seed)
     silhouettes = given if given is not None else _model_masks(background, config)
-    search = None
+    search, frame_boxes = None, None
     if config.search == "person":
         if silhouettes is None:
             raise ValueError("capture: search='person' locates the person from the training frames' silhouettes, "
                              "and this capture has no background frames; pass masks= (a segmenter's silhouettes) or "
                              "fit with DetectorConfig(search='world')")
-        search = _fit_search(capture, frames, joints, poses.centre, silhouettes, config, progress)
-    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends, boxes, extents, silhouettes,
-                                                 search, config, gen, progress)
+        search, frame_boxes = _fit_search(capture, frames, joints, poses.centre, silhouettes, config, progress)
+    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends,
+                                                 boxes if search is None else frame_boxes, extents, silhouettes,
+                                                 config, gen, progress)
     appearance, bg_models, tables, view_models, view_bg = [], [], [], [], []
     n_views = rig.num_views
     for i, name in enumerate(config.limbs):
@@ -149,9 +150,7 @@ def check_joint_units(joints: Tensor, rig: CameraRig) -> None:
     """Refuse joints in the wrong unit before any work: the person's median height (head top above the ankles)
     must be 0.8-2.5 m and the cameras' median distance to the pelvis 0.3-100 m. The error names the likely unit
     (a studio in millimetres would otherwise make search boxes kilometres across)."""
-    head = joints[:, JOINT_NAMES.index("head_top")]
-    feet = joints[:, [JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")]].mean(1)
-    heights = (head - feet).norm(dim=-1)
+    heights = _rise(joints).norm(dim=-1)
     heights = heights[torch.isfinite(heights)]
     if heights.numel() == 0:
         return  # no frame shows head and ankles: the limbs' own checks report what is missing
@@ -174,9 +173,10 @@ def check_joint_units(joints: Tensor, rig: CameraRig) -> None:
 
 
 def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Tensor, silhouettes: Silhouettes,
-                config: DetectorConfig, progress: bool) -> PersonSearch:
+                config: DetectorConfig, progress: bool) -> tuple[PersonSearch, Tensor]:
     """The person-relative search: the person located in every training frame (a first pass over the frames'
-    silhouettes), each limb's region the span of its centres' offsets from them."""
+    silhouettes), each limb's region the span of its centres' offsets from them; and the (T, L, 2, 3) search boxes
+    of the training frames (where the background candidates are drawn)."""
     rig = capture.rig
     up = up_axis_of(joints)
     volume = person_volume(rig, joints, up)
@@ -188,15 +188,22 @@ def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Te
         located.append(locate_person(masks, rig, volume, voxel_m=config.person_voxel_m, up_axis=up,
                                      min_views=config.min_views))
     where = PersonLocation(*(torch.cat([getattr(w, f) for w in located]) for f in PersonLocation.__dataclass_fields__))
-    return fit_person_search(centres.to(rig.device), where, volume, up, config.box_margin_m)
+    search = fit_person_search(centres.to(rig.device), where, volume, up, config.box_margin_m)
+    return search, search.boxes(where)
+
+
+def _rise(joints: Tensor) -> Tensor:
+    """(T, 3) from the ankles' midpoint to the head top of (T, J, 3) joints in ``JOINT_NAMES`` order (NaN where
+    missing)."""
+    head = joints[:, JOINT_NAMES.index("head_top")]
+    return head - joints[:, [JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")]].mean(1)
 
 
 def up_axis_of(joints: Tensor) -> int:
     """The world axis that points up (0, 1 or 2), from (T, J, 3) joints in ``JOINT_NAMES`` order: the axis of the
     mean direction from the ankles to the head top (either sign: only the axis matters to the search)."""
-    head = joints[:, JOINT_NAMES.index("head_top")]
-    feet = joints[:, [JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")]].mean(1)
-    rise = (head - feet)[torch.isfinite(head - feet).all(-1)]  # (T', 3)
+    rise = _rise(joints)
+    rise = rise[torch.isfinite(rise).all(-1)]  # (T', 3)
     if rise.shape[0] == 0:
         raise ValueError("capture: no training frame has the head top and both ankles (the up axis is unknown)")
     return int(rise.mean(0).abs().argmax())
@@ -229,10 +236,10 @@ def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
 
 
 def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
-                      extents: Tensor, silhouettes: Silhouettes | None, search: PersonSearch | None,
-                      config: DetectorConfig, gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
+                      extents: Tensor, silhouettes: Silhouettes | None, config: DetectorConfig,
+                      gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
     """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none); background
-    candidates in each frame's person-relative boxes with a ``search``, else in the world ``boxes``."""
+    candidates in ``boxes``: (L, 2, 3) world boxes, or (T, L, 2, 3) each training frame's search boxes."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
     rays = ray_table(rig) if silhouettes is not None else None
     limb_out, bg_out = [], []
@@ -246,11 +253,9 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
         masks = None if silhouettes is None else silhouettes(idx, raw)  # (B, V, H, W)
-        where = None if search is None else search.boxes(search.locate(masks, rig, config.person_voxel_m,
-                                                                         config.min_views))  # (B, L, 2, 3)
-        points, valid = _background_points(raw, rig, boxes if where is None else where,
-                                           ends[start : start + step].to(rig.device), masks, config, gen,
-                                           rays)  # (B, L, S, 3), (B, L, S)
+        frame_boxes = boxes if boxes.dim() == 3 else boxes[start : start + step]  # (L or B, L, 2, 3)
+        points, valid = _background_points(raw, rig, frame_boxes, ends[start : start + step].to(rig.device), masks,
+                                           config, gen, rays)  # (B, L, S, 3), (B, L, S)
         b, _, s, _ = points.shape
         bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
                                          extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points)
