@@ -431,3 +431,123 @@ def test_camera_toml_refusals_and_unit_warning(tmp_path: Path) -> None:
         warnings.simplefilter("error")
         rig = read_calibration(path, units="mm")
     assert abs(float(rig.t[0, 2]) - 3.5) < 1e-12
+
+
+# ------------------------------------------------------------------------ Panoptic, Qualisys, EasyMocap write
+def _points_in_view(rig: CameraRig) -> np.ndarray:
+    """(N, 3) metres: points around the origin, in front of every camera of ``make_rig``."""
+    g = np.random.default_rng(3)
+    return g.uniform(-0.6, 0.6, (40, 3)) + np.array([0.0, 0.0, 0.9])
+
+
+def _assert_projects_like_cv2(rig: CameraRig, points_m: np.ndarray, own: list[tuple], unit: float) -> None:
+    """``rig`` projects ``points_m`` as ``cv2.projectPoints`` does with each camera's own file numbers
+    ``(rvec, tvec in file units, K, dist)``, points given in file units (metres / ``unit``), to 0.05 px."""
+    pixels, _, valid = rig.project(torch.tensor(points_m)[None], within_image=False)  # (1, V, N, 2)
+    assert bool(valid.all())
+    for v, (rvec, tvec, K, dist) in enumerate(own):
+        want = cv2.projectPoints(points_m / unit, rvec, tvec, K, dist)[0].reshape(-1, 2)
+        assert np.abs(pixels[0, v].numpy() - want).max() <= 0.05
+
+
+def test_panoptic_json_projects_like_opencv_and_picks_cameras(tmp_path: Path) -> None:
+    rig = make_rig(("00_03", "00_16", "50_01"))
+    cams, own = [], []
+    for v, name in enumerate(rig.names):
+        K, dist, R = rig.K[v].numpy(), rig.dist[v].numpy(), rig.R[v].numpy()
+        t_cm = rig.t[v].numpy() * 100
+        h, w = rig.sizes[v]
+        cams.append({"name": name, "type": "kinect-color" if name.startswith("50") else "hd", "resolution": [w, h],
+                     "panel": 0, "node": v, "K": K.tolist(), "distCoef": dist.tolist(), "R": R.tolist(),
+                     "t": t_cm.reshape(3, 1).tolist()})
+        own.append((cv2.Rodrigues(R)[0], t_cm, K, dist))
+    path = tmp_path / "calibration_171204_pose1.json"
+    path.write_text(json.dumps({"calibDataSource": "171204_calib", "cameras": cams}))
+    every = read_calibration(path)  # centimetres, the dome's unit, by default
+    assert every.names == rig.names and every.sizes == rig.sizes
+    _assert_projects_like_cv2(every, _points_in_view(rig), own, unit=0.01)
+    hd = calib.read_panoptic_json(path, camera_type="hd")
+    assert hd.names == ("00_03", "00_16")
+    picked = calib.read_panoptic_json(path, cameras=["50_01", "00_03"])
+    assert picked.names == ("50_01", "00_03")
+    with pytest.raises(ValueError, match=r"cameras: .* has no cameras \['00_99'\]"):
+        calib.read_panoptic_json(path, cameras=["00_99"])
+    with pytest.raises(ValueError, match="camera_type: .* no cameras of type 'vga'"):
+        calib.read_panoptic_json(path, camera_type="vga")
+    del cams[1]["distCoef"]
+    cams[1]["K"] = cams[0]["K"]
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"cameras": [cams[0], {k: v for k, v in cams[2].items() if k != "R"}]}))
+    with pytest.raises(ValueError, match="camera '50_01': missing field R"):
+        read_calibration(broken)
+    with pytest.warns(UserWarning, match="likely in a smaller unit"):  # centimetres read as metres: 
+        calib.read_panoptic_json(path, units="m")
+
+
+def _qca_camera(K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int], serial: str,
+                resolution: int, left: int, top: int) -> str:
+    """One <camera> element whose Pose2Sim conversion is the OpenCV camera (K, dist, R, t metres, size (H, W))."""
+    s = 1080 / resolution
+    rotation = np.diag([1.0, -1.0, -1.0]) @ R  # QTM's camera axes
+    position_mm = -R.T @ t * 1000
+    h, w = size
+    r = " ".join(f'r{i + 1}{j + 1}="{rotation[i, j]}"' for i in range(3) for j in range(3))
+    return (f'<camera active="1" avg-residual="0.3" serial="{serial}" model="Miqus Video" '
+            f'video_resolution="{resolution}p">'
+            f'<fov_marker left="0" top="0" right="1919" bottom="1087"/>'
+            f'<fov_video left="{left}" top="{top}" right="{w * s + left - 1}" bottom="{h * s + top - 1}"/>'
+            f'<transform x="{position_mm[0]}" y="{position_mm[1]}" z="{position_mm[2]}" {r}/>'
+            f'<intrinsic focalLengthU="{K[0, 0] * 64 * s}" focalLengthV="{K[1, 1] * 64 * s}" '
+            f'centerPointU="{(K[0, 2] * s + left) * 64}" centerPointV="{(K[1, 2] * s + top) * 64}" skew="0" '
+            f'radialDistortion1="{dist[0] * 64}" radialDistortion2="{dist[1] * 64}" radialDistortion3="0" '
+            f'tangentalDistortion1="{dist[2] * 64}" tangentalDistortion2="{dist[3] * 64}"/></camera>')
+
+
+def test_qualisys_qca_projects_like_opencv(tmp_path: Path) -> None:
+    rig = make_rig(("a", "b", "c"))
+    serials, resolutions = ("10", "9", "100"), (1080, 720, 540)
+    cams, own = [], {}
+    for v in range(3):
+        K, dist, R, t = (rig.K[v].numpy(), rig.dist[v].numpy()[:4].copy(), rig.R[v].numpy(), rig.t[v].numpy())
+        cams.append(_qca_camera(K, dist, R, t, rig.sizes[v], serials[v], resolutions[v], left=8 * v, top=4 * v))
+        own[serials[v]] = (cv2.Rodrigues(R)[0], t * 1000, K, dist)
+    marker_only = ('<camera serial="5" model="Miqus M3" avg-residual="0.2"><fov_video left="0" top="0" right="1" '
+                   'bottom="1"/></camera>')
+    path = tmp_path / "Calib.qca.txt"
+    path.write_text('<?xml version="1.0" encoding="UTF-8"?><calibration source="test" type="regular">'
+                    f'<cameras>{marker_only}{"".join(cams)}</cameras></calibration>')
+    back = read_calibration(path)
+    assert back.names == ("9", "10", "100")  # video cameras only, in natural order of their serials
+    assert back.sizes == tuple(rig.sizes[serials.index(n)] for n in back.names)
+    _assert_projects_like_cv2(back, _points_in_view(rig), [own[n] for n in back.names], unit=1e-3)
+    with pytest.raises(ValueError, match="states millimetres"):
+        read_calibration(path, units="m")
+    path.write_text(path.read_text().replace(' focalLengthV=', ' focalLengthW='))
+    with pytest.raises(ValueError, match="missing attribute focalLengthV of <intrinsic>"):
+        read_calibration(path)
+    path.write_text("<calibration><cameras>" + marker_only + "</cameras></calibration>")
+    with pytest.raises(ValueError, match="no video cameras"):
+        read_calibration(path)
+
+
+def test_easymocap_write_read_round_trip(tmp_path: Path) -> None:
+    rig = make_rig()
+    intri, extri = calib.write_easymocap(tmp_path / "calib", rig)
+    assert (intri.name, extri.name) == ("intri.yml", "extri.yml")
+    back = read_calibration(tmp_path / "calib")
+    assert_rig_equal(back, rig, atol=1e-9)  # sizes through H_/W_, R through Rot_ (exact) and R_ (Rodrigues)
+    fs = cv2.FileStorage(str(extri), cv2.FILE_STORAGE_READ)  # as EasyMocap reads it
+    assert [fs.getNode("names").at(i).string() for i in range(3)] == list(rig.names)
+    assert np.allclose(cv2.Rodrigues(fs.getNode("R_cam_2").mat())[0], rig.R[1].numpy(), atol=1e-9)
+    with pytest.raises(ValueError, match="got the file"):
+        calib.write_easymocap(intri, rig)
+
+
+def test_spread_warning_for_formats_without_units(tmp_path: Path) -> None:
+    rig = make_rig()
+    paths = write_opencv_cameras(tmp_path, rig, ".yml", scale=1000.0)  # millimetres read as metres
+    with pytest.warns(UserWarning, match="cameras are .* m apart: the file is likely in a smaller unit"):
+        read_opencv_cameras(paths, image_size=rig.sizes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_opencv_cameras(paths, units="mm", image_size=rig.sizes)

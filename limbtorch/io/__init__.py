@@ -10,8 +10,11 @@ from limbtorch.io.calibration import (
     read_limbtorch_json,
     read_middlebury_par,
     read_opencv_cameras,
+    read_panoptic_json,
+    read_qualisys_qca,
     write_calibration,
     write_camera_toml,
+    write_easymocap,
 )
 from limbtorch.io.frames import ImageFolderFrames, VideoFrames, open_frames
 from limbtorch.io.joints import read_joints, write_joints
@@ -30,7 +33,10 @@ __all__ = [
     "read_limbtorch_json",
     "read_middlebury_par",
     "read_opencv_cameras",
+    "read_panoptic_json",
+    "read_qualisys_qca",
     "write_calibration",
     "write_camera_toml",
+    "write_easymocap",
     "write_joints",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ ImageSize = Sequence[int] | Sequence[Sequence[int]] | Callable[[tuple[str, ...]]
 
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+_SPREAD_M = (0.02, 100.0)  # the largest distance between two cameras of a studio, metres: outside, warn
 _ROT_TOL = 1e-4  # ||R^T R - I|| and |det R - 1| above this: not a rotation
 
 
@@ -97,3 +99,16 @@ def _build_rig(path: PathLike, cams: list[dict[str, Any]], image_size: ImageSize
                                      sizes, names)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from err
+
+
+def warn_camera_spread(path: PathLike, rig: CameraRig, units: str) -> None:
+    """Warn when the cameras' largest distance apart (metres, after reading the file as ``units``) is implausible
+    for a capture studio (under 2 cm, though not all at one point, or over 100 m): the file is likely in another
+    unit."""
+    centers = rig.centers.double().cpu().numpy()
+    spread = float(np.max(np.linalg.norm(centers[:, None] - centers[None], axis=-1), initial=0.0))
+    if rig.num_views > 1 and spread > 0 and not _SPREAD_M[0] <= spread <= _SPREAD_M[1]:
+        hint = ("a smaller unit than that (millimetres or centimetres?)" if spread > _SPREAD_M[1]
+                else "a larger unit than that (metres read as millimetres?)")
+        warnings.warn(f"{path}: read as {units}, the cameras are {spread:.4g} m apart: the file is likely in {hint}; "
+                      "pass units= (--units on the command line)", stacklevel=2)

@@ -10,7 +10,6 @@ come in file order. A ``[metadata]`` table is ignored. The files state no unit: 
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +19,17 @@ import tomllib
 
 from limbtorch.cameras import CameraRig
 from limbtorch.io._atomic import atomic_file
-from limbtorch.io.calibration._common import ImageSize, PathLike, _build_rig, _check_camera, _matrix, _scale
+from limbtorch.io.calibration._common import (
+    ImageSize,
+    PathLike,
+    _build_rig,
+    _check_camera,
+    _matrix,
+    _scale,
+    warn_camera_spread,
+)
 
 __all__ = ["read_camera_toml", "write_camera_toml"]
-
-_SPREAD_M = (0.05, 100.0)  # the largest distance between two cameras of a studio, metres: outside, warn
-
 
 def read_camera_toml(path: PathLike, *, units: str | None = None, image_size: ImageSize = None) -> CameraRig:
     """Read an anipose/Pose2Sim camera TOML.
@@ -51,7 +55,7 @@ def read_camera_toml(path: PathLike, *, units: str | None = None, image_size: Im
         raise ValueError(f"{path}: no camera tables (expected [cam_0] ... or one table per camera)")
     cams = [_camera(path, key, table, scale) for key, table in tables]
     rig = _build_rig(path, cams, image_size)
-    _warn_spread(path, rig, units or "m")
+    warn_camera_spread(path, rig, units or "m")
     return rig
 
 
@@ -78,16 +82,6 @@ def _camera(path: Path, key: str, table: dict[str, Any], scale: float) -> dict[s
         raise ValueError(f"{path}: {where}: size: expected positive whole [width, height], got {size.tolist()}")
     _check_camera(path, name, K, dist, R)
     return {"name": name, "K": K, "dist": dist, "R": R, "t": t, "image_size": (int(size[1]), int(size[0]))}
-
-
-def _warn_spread(path: Path, rig: CameraRig, units: str) -> None:
-    """Warn when the cameras' largest distance apart is implausible for a studio in the stated unit."""
-    centers = rig.centers.double()
-    spread = float(np.max(np.linalg.norm((centers[:, None] - centers[None]).numpy(), axis=-1), initial=0.0))
-    if rig.num_views > 1 and not _SPREAD_M[0] <= spread <= _SPREAD_M[1]:
-        hint = "millimetres?" if spread > _SPREAD_M[1] else "metres read as millimetres?"
-        warnings.warn(f"{path}: read as {units}, the cameras are {spread:.4g} m apart ({hint}); pass units= to "
-                      "read_calibration", stacklevel=3)
 
 
 def write_camera_toml(path: PathLike, rig: CameraRig) -> Path:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from limbtorch.cameras import CameraRig
+from limbtorch.io._atomic import atomic_file
 from limbtorch.io.calibration._common import (
     ImageSize,
     PathLike,
@@ -14,13 +16,14 @@ from limbtorch.io.calibration._common import (
     _check_camera,
     _matrix,
     _scale,
+    warn_camera_spread,
 )
 from limbtorch.io.calibration.opencv import (
     _rotation,
     read_filestorage,
 )
 
-__all__ = ["read_easymocap"]
+__all__ = ["read_easymocap", "write_easymocap"]
 
 
 def read_easymocap(intri: PathLike, extri: PathLike | None = None, *, units: str | None = None,
@@ -60,4 +63,50 @@ def read_easymocap(intri: PathLike, extri: PathLike | None = None, *, units: str
         if f"H_{name}" in fi and f"W_{name}" in fi:
             size = int(np.ravel(fi[f"H_{name}"])[0]), int(np.ravel(fi[f"W_{name}"])[0])
         cams.append({"name": name, "K": K, "dist": dist, "R": R, "t": t, "image_size": size})
-    return _build_rig(intri, cams, image_size)
+    rig = _build_rig(intri, cams, image_size)
+    warn_camera_spread(intri, rig, units or "m")
+    return rig
+
+
+def write_easymocap(folder: PathLike, rig: CameraRig) -> tuple[Path, Path]:
+    """Write ``rig`` as EasyMocap ``intri.yml`` and ``extri.yml`` in ``folder`` (created if needed), atomically.
+
+    intri: ``names``, ``K_<cam>``, ``dist_<cam>`` (1 x 5), ``H_<cam>``, ``W_<cam>`` (image size; EasyMocap ignores
+    it, limbtorch reads it back); extri: ``names``, ``R_<cam>`` (Rodrigues 3 x 1), ``Rot_<cam>`` (3 x 3),
+    ``T_<cam>`` (3 x 1, metres). ValueError for distortion terms past k3 (EasyMocap holds five). Returns the two
+    paths.
+    """
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"folder: expected a folder to write intri.yml and extri.yml in, got the file {folder}")
+    folder.mkdir(parents=True, exist_ok=True)
+    rig = rig.to("cpu", dtype=rig.dtype)
+    for v, name in enumerate(rig.names):
+        if np.any(rig.dist[v, 5:].double().numpy() != 0):
+            raise ValueError(f"rig: camera {name!r} has distortion terms past k3; EasyMocap holds k1 k2 p1 p2 k3")
+    intri, extri = folder / "intri.yml", folder / "extri.yml"
+    with atomic_file(intri, suffix=".yml") as tmp_in, atomic_file(extri, suffix=".yml") as tmp_ex:
+        fi = cv2.FileStorage(tmp_in, cv2.FILE_STORAGE_WRITE)
+        fe = cv2.FileStorage(tmp_ex, cv2.FILE_STORAGE_WRITE)
+        for fs in (fi, fe):
+            fs.startWriteStruct("names", cv2.FileNode_SEQ)
+            for name in rig.names:
+                fs.write("", name)
+            fs.endWriteStruct()
+        for v, name in enumerate(rig.names):
+            dist = np.zeros((1, 5))
+            own = rig.dist[v, :5].double().numpy()
+            dist[0, : own.size] = own
+            fi.write(f"K_{name}", rig.K[v].double().numpy())
+            fi.write(f"dist_{name}", dist)
+            fi.write(f"H_{name}", int(rig.sizes[v][0]))
+            fi.write(f"W_{name}", int(rig.sizes[v][1]))
+            R = rig.R[v].double().numpy()
+            fe.write(f"R_{name}", cv2.Rodrigues(R)[0])
+            fe.write(f"Rot_{name}", R)
+            fe.write(f"T_{name}", rig.t[v].double().numpy().reshape(3, 1))
+        fi.release()
+        fe.release()
+    return intri, extri

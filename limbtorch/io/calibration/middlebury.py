@@ -14,6 +14,7 @@ from limbtorch.io.calibration._common import (
     _check_camera,
     _matrix,
     _scale,
+    warn_camera_spread,
 )
 
 __all__ = ["read_middlebury_par"]
@@ -48,4 +49,6 @@ def read_middlebury_par(path: PathLike, image_size: ImageSize = (480, 640), *, u
         dist = np.zeros(5)
         _check_camera(path, name, K, dist, R)
         cams.append({"name": name, "K": K, "dist": dist, "R": R, "t": t, "image_size": None})
-    return _build_rig(path, cams, image_size)
+    rig = _build_rig(path, cams, image_size)
+    warn_camera_spread(path, rig, units or "m")
+    return rig

@@ -20,6 +20,7 @@ from limbtorch.io.calibration._common import (
     _check_camera,
     _matrix,
     _scale,
+    warn_camera_spread,
 )
 
 __all__ = ["read_filestorage", "read_opencv_cameras"]
@@ -184,4 +185,6 @@ def read_opencv_cameras(paths: PathLike | Sequence[PathLike], *, units: str | No
         raise ValueError(f"names: expected {len(paths)} camera names, got {len(names)}")
     cams = [_opencv_camera(p, n, read_filestorage(p), scale) for p, n in zip(paths, names, strict=True)]
     where = paths[0] if len(paths) == 1 else f"{paths[0]} (and {len(paths) - 1} more)"
-    return _build_rig(where, cams, image_size)
+    rig = _build_rig(where, cams, image_size)
+    warn_camera_spread(where, rig, units or "m")
+    return rig

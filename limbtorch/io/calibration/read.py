@@ -20,6 +20,8 @@ from limbtorch.io.calibration.opencv import (
     read_filestorage,
     read_opencv_cameras,
 )
+from limbtorch.io.calibration.panoptic import is_panoptic_json, read_panoptic_json
+from limbtorch.io.calibration.qualisys import read_qualisys_qca
 
 __all__ = ["read_calibration"]
 
@@ -28,7 +30,9 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
                      image_size: ImageSize = None) -> CameraRig:
     """Read a calibration in any supported format, dispatching on what ``path_or_paths`` is.
 
-    - ``*.json``: limbtorch JSON (its own ``units`` field; ``units`` must agree when given).
+    - ``*.json``: limbtorch JSON (its own ``units`` field; ``units`` must agree when given), or a CMU Panoptic
+      ``calibration_<seq>.json`` (every camera; ``units`` default "cm"; ``read_panoptic_json`` picks cameras).
+    - ``*.qca.txt``: Qualisys (millimetres, as the format states; ``units`` must be None or "mm").
     - ``*.toml``: the anipose/Pose2Sim camera TOML (no unit in the file: ``units``, default metres).
     - ``*_par.txt``: Middlebury (``image_size`` default (480, 640)).
     - a folder with ``intri.yml`` + ``extri.yml``, or ``intri.yml`` itself: EasyMocap.
@@ -62,7 +66,17 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
     if not path.is_file():
         raise FileNotFoundError(f"{path}: calibration file not found")
     suffix = path.suffix.lower()
+    if path.name.lower().endswith(".qca.txt"):
+        if units not in (None, "mm"):
+            raise ValueError(f"{path}: units: a Qualisys .qca.txt states millimetres, the call says {units!r}")
+        return read_qualisys_qca(path, image_size=image_size)
     if suffix == ".json":
+        try:
+            doc = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            doc = None  # read_limbtorch_json names the problem
+        if is_panoptic_json(doc):
+            return read_panoptic_json(path, units=units, image_size=image_size)
         rig = read_limbtorch_json(path, image_size=image_size)
         if units is not None:
             _scale(units, path)
@@ -80,5 +94,5 @@ def read_calibration(path_or_paths: PathLike | Sequence[PathLike], *, units: str
         if "names" in read_filestorage(path):  # EasyMocap-style keys, intrinsics and extrinsics in one file
             return read_easymocap(path, path, units=units, image_size=image_size)
         return read_opencv_cameras([path], units=units, image_size=image_size)
-    raise ValueError(f"{path}: format: unknown calibration format (expected .json, .toml, .xml, .yml, intri.yml or "
-                     "*_par.txt)")
+    raise ValueError(f"{path}: format: unknown calibration format (expected .json, .toml, .qca.txt, .xml, .yml, "
+                     "intri.yml or *_par.txt)")
