@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import operator
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -21,7 +22,7 @@ from limbtorch.io.calibration import read_calibration, write_calibration
 from limbtorch.io.frames import ImageFolderFrames, natural_key, open_frames
 from limbtorch.io.joints import read_joints, write_joints
 
-__all__ = ["Capture", "FrameSource", "TensorFrames", "FrameIndex"]
+__all__ = ["Capture", "FrameSource", "TensorFrames", "FrameIndex", "match_videos"]
 
 FrameIndex = int | slice | Sequence[int] | range
 
@@ -145,23 +146,48 @@ class Capture:
         return cls._assemble(rig, frames, backgrounds, joints, fps)
 
     @classmethod
-    def open(cls, folder: str | Path, *, units: str | None = None) -> Capture:
+    def open(cls, folder: str | Path, *, units: str | None = None, trial: str | None = None) -> Capture:
         """Open a capture folder.
 
-        Layouts (DESIGN.md "Capture folder"): ``calibration.json`` (or ``calibration.yml/.xml``, or
+        Layouts (DESIGN.md "Capture folder"): ``calibration.json`` (or ``calibration.toml/.yml/.xml``, or
         ``intri.yml`` + ``extri.yml``); ``video/<cam>.mp4|.avi`` or ``frames/<cam>/*.png``; optional
         ``background/<cam>.mp4|.avi`` or ``background/<cam>/*.png``; optional ``joints.npz``. Cameras are
         matched by name, in calibration order. Also one folder per camera holding ``config.xml``,
         ``video.avi|.mp4`` and optionally ``background.avi|.mp4`` (the Utrecht layout; units default "mm").
 
+        Session folders of other tools (no background frames; silhouettes then come from ``masks=``):
+
+        - a Pose2Sim trial: ``videos/`` with one video (or image folder) per camera, and ``calibration/Calib*.toml``
+          in the trial folder or up to two folders above it (the session's);
+        - an anipose session: ``videos-raw/<trial>-cam<X>.mp4`` ... and ``calibration.toml`` (or
+          ``calibration/calibration.toml``); ``trial`` picks one when ``videos-raw/`` holds several.
+
+        Their videos are matched to the calibration's cameras by name: the whole name (``cam01.mp4`` for camera
+        "cam01"), or the id after "cam" (``vid1-camA.mp4`` for camera "A", ``cam1.mp4`` for "cam_01").
+
         Args:
             folder: the capture folder.
             units: translation units of an OpenCV calibration (default "m"; "mm" for the per-camera layout).
+            trial: the anipose trial to open (the video names' part before ``-cam<X>``).
         """
 
         root = Path(folder)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: capture folder not found")
+        session = _session_layout(root)
+        if session is not None:
+            calib, media_dir = session
+            joints = root / "joints.npz" if (root / "joints.npz").is_file() else None
+            cams: dict[str, object] = {}
+
+            def session_sizes(names: tuple[str, ...]) -> list[tuple[int, int]]:
+                cams["frames"] = open_frames(match_videos(names, media_dir, trial=trial))
+                return cams["frames"].sizes  # type: ignore[union-attr]
+
+            rig = read_calibration(calib, units=units, image_size=session_sizes)
+            return cls._assemble(rig, cams["frames"], None, joints, None)  # type: ignore[arg-type]
+        if trial is not None:
+            raise ValueError(f"trial: only anipose sessions (videos-raw/) have trials; {root} is not one")
         calib = _find_calibration(root)
         joints = root / "joints.npz" if (root / "joints.npz").is_file() else None
         if calib is None:
@@ -361,6 +387,79 @@ def _find_calibration(root: Path) -> Path | None:
     if (root / "intri.yml").is_file():
         return root
     return None
+
+
+def _session_layout(root: Path) -> tuple[Path, Path] | None:
+    """(calibration file, videos folder) of a Pose2Sim trial or an anipose session folder, or None."""
+    if (root / "videos-raw").is_dir():  # anipose
+        for calib in (root / "calibration.toml", root / "calibration" / "calibration.toml"):
+            if calib.is_file():
+                return calib, root / "videos-raw"
+        raise FileNotFoundError(f"{root}: an anipose session (videos-raw/) needs calibration.toml or "
+                                "calibration/calibration.toml")
+    if (root / "videos").is_dir() and _find_calibration(root) is None:  # Pose2Sim
+        for folder in (root, root.parent, root.parent.parent):
+            found = sorted((folder / "calibration").glob("Calib*.toml")) if (folder / "calibration").is_dir() else []
+            if len(found) > 1:
+                raise ValueError(f"{folder / 'calibration'}: several calibrations {[f.name for f in found]}; keep one")
+            if found:
+                return found[0], root / "videos"
+        raise FileNotFoundError(f"{root}: a Pose2Sim trial (videos/) needs calibration/Calib*.toml in it or in one "
+                                "of the two folders above it")
+    return None
+
+
+_CAMERA_ID = re.compile(r"cam(?:era)?[\s_\-]*([a-z0-9]+)$", re.IGNORECASE)
+
+
+def _camera_id(text: str) -> str:
+    """What names a camera: the id after a trailing "cam" ("A" of "vid1-camA", "1" of "cam_01"), else the text;
+    lower case, numbers without leading zeros."""
+    found = _CAMERA_ID.search(text)
+    ident = (found.group(1) if found else re.sub(r"[^a-z0-9]", "", text.lower())).lower()
+    return str(int(ident)) if ident.isdigit() else ident
+
+
+def match_videos(names: Sequence[str], folder: str | Path, *, trial: str | None = None) -> list[Path]:
+    """Each camera's video (or image folder) in ``folder``, in camera order, matched by name.
+
+    A file or folder matches camera ``n`` when its stem equals ``n`` or its camera id (the part after a trailing
+    "cam", numbers compared as numbers) equals ``n``'s. What precedes the camera part of a name is its trial
+    (anipose's ``vid1`` of ``vid1-camA.mp4``); with several trials, ``trial`` must pick one.
+
+    Raises:
+        ValueError naming the cameras and files when a camera has no video, or more than one, or the trials
+        are ambiguous.
+    """
+    folder = Path(folder)
+    media = sorted((p for p in folder.iterdir() if not p.name.startswith(".") and
+                    (p.is_dir() or p.suffix.lower() in _VIDEO_EXTS)), key=natural_key)
+    found: dict[str, list[tuple[str, Path]]] = {}
+    for name in names:
+        hits = []
+        for m in media:
+            stem = m.stem if m.is_file() else m.name
+            camera = _CAMERA_ID.search(stem)
+            if stem == name:
+                hits.append(("", m))
+            elif camera is not None and _camera_id(stem) == _camera_id(name):
+                hits.append((stem[: camera.start()].rstrip(" _-"), m))
+        found[name] = hits
+    trials = sorted({t for hits in found.values() for t, _ in hits}, key=lambda t: natural_key(Path(t)))
+    if trial is not None and trial not in trials:
+        raise ValueError(f"trial: {folder} has no trial {trial!r}; it has {trials}")
+    if trial is None and len(trials) > 1:
+        raise ValueError(f"trial: {folder} holds the trials {trials}; pass trial= (Capture.open) to pick one")
+    want = trial if trial is not None else (trials[0] if trials else "")
+    out = []
+    for name, hits in found.items():
+        mine = [m for t, m in hits if t == want]
+        if len(mine) != 1:
+            what = "no video" if not mine else f"several videos {[m.name for m in mine]}"
+            raise ValueError(f"{folder}: camera {name!r} has {what} (cameras {list(names)}; files "
+                             f"{[m.name for m in media]})")
+        out.append(mine[0])
+    return out
 
 
 def _per_camera_folders(root: Path) -> list[Path]:

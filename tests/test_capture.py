@@ -14,7 +14,9 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import limbtorch as lt
 import limbtorch.capture as capture_module
+from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.io import write_calibration
 from limbtorch.io.frames import ImageFolderFrames, VideoFrames, open_frames
@@ -498,3 +500,50 @@ def test_joints_rows_follow_frame_numbers_only_for_folders_numbered_from_zero(tm
             else:
                 with pytest.raises(ValueError, match="positions: expected 3 frames"):
                     Capture.open(work)
+
+
+# --------------------------------------------------------------------------------- other tools' session folders
+def _session_rig(names: tuple[str, ...]) -> CameraRig:
+    rig = make_rig(names)
+    return CameraRig(rig.K, rig.dist[:, :5], rig.R, rig.t, torch.tensor([[48, 64], [32, 40], [48, 64]]), names)
+
+
+def test_pose2sim_trial_opens_with_the_session_calibration(tmp_path: Path) -> None:
+    """Pose2Sim: session/calibration/Calib_scene.toml, session/P1/T1/videos/cam01.mp4 ... (cameras "cam_01" ...),
+    videos matched by camera number, not by file order."""
+    rig = _session_rig(("cam_02", "cam_01", "cam_10"))
+    (tmp_path / "calibration").mkdir()
+    lt.io.write_camera_toml(tmp_path / "calibration" / "Calib_scene.toml", rig)
+    trial = tmp_path / "P1" / "T1"
+    (trial / "videos").mkdir(parents=True)
+    for name, level, size in (("cam01", 20, (32, 40)), ("cam2", 120, (48, 64)), ("cam10", 220, (48, 64))):
+        write_video(trial / "videos" / f"{name}.avi", [level] * 3, size)
+    cap = Capture.open(trial)
+    assert cap.rig.names == rig.names and cap.rig.sizes == rig.sizes and len(cap) == 3
+    assert not cap.has_background
+    torch.testing.assert_close(grey_levels(cap.frames(0)), torch.tensor([[120.0, 20, 220]]), atol=3, rtol=0)
+    (trial / "videos" / "cam10.avi").unlink()
+    with pytest.raises(ValueError, match="camera 'cam_10' has no video"):
+        Capture.open(trial)
+
+
+def test_anipose_session_opens_one_trial(tmp_path: Path) -> None:
+    """anipose: session/calibration/calibration.toml with cameras "A", "B", "C" and videos-raw/<trial>-cam<X>."""
+    rig = _session_rig(("A", "B", "C"))
+    (tmp_path / "calibration").mkdir()
+    lt.io.write_camera_toml(tmp_path / "calibration" / "calibration.toml", rig)
+    (tmp_path / "videos-raw").mkdir()
+    sizes = dict(zip("ABC", rig.sizes, strict=True))
+    for trial, base in (("vid1", 10), ("vid2", 100)):
+        for k, cam in enumerate("CAB"):
+            write_video(tmp_path / "videos-raw" / f"{trial}-cam{cam}.avi", [base + 40 * k] * 2, sizes[cam])
+    with pytest.raises(ValueError, match=r"trials \['vid1', 'vid2'\]; pass trial="):
+        Capture.open(tmp_path)
+    cap = Capture.open(tmp_path, trial="vid2")
+    assert cap.rig.names == ("A", "B", "C") and len(cap) == 2
+    torch.testing.assert_close(grey_levels(cap.frames(1)), torch.tensor([[140.0, 180, 100]]), atol=3, rtol=0)
+    with pytest.raises(ValueError, match="no trial 'vid3'"):
+        Capture.open(tmp_path, trial="vid3")
+    (tmp_path / "calibration" / "calibration.toml").unlink()
+    with pytest.raises(FileNotFoundError, match="needs calibration.toml"):
+        Capture.open(tmp_path)
