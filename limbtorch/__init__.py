@@ -6,7 +6,7 @@ example (Bhatia, Sigal, Isard & Black 2004). ``Detector(...).propose(frames)`` r
 limb and frame.
 """
 
-from limbtorch import body, io, synthetic, tracking
+from limbtorch import body, io, runner, synthetic, tracking
 from limbtorch._version import __version__
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
@@ -29,6 +29,7 @@ __all__ = [
     "body",
     "io",
     "read_calibration",
+    "runner",
     "synthetic",
     "tracking",
     "write_calibration",

@@ -3,70 +3,31 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
-import shutil
 import sys
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
-from tqdm.auto import tqdm
-
 from limbtorch import synthetic
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector
-from limbtorch.io import atomic_file
 from limbtorch.metrics import evaluate_capture, format_table
 from limbtorch.models import DetectorConfig
+from limbtorch.runner import (
+    CHUNK_FRAMES,
+    check_same_cameras,
+    content_key,
+    output_paths,
+    parse_frames,
+    propose_captures,
+    propose_to_file,
+)
 from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
 
 __all__ = ["parse_frames", "propose_to_file", "register"]
-
-_CHUNK_FRAMES = 10  # frames per resumable chunk of `limbtorch propose`
-
-
-def parse_frames(text: str | None, numbers: Sequence[int] | int) -> list[int]:
-    """``--frames`` as positions into a capture whose frames carry ``numbers`` (``Capture.frame_numbers``, the
-    numbers in the image file names; an int n stands for 0 .. n-1). ``"a:b"`` / ``"a:b:s"`` select the frame
-    numbers in range(a, b, s), ``"i,j,k"`` those numbers, None every frame. A number inside the capture's span that
-    it lacks (an image some camera is missing) is left out, with a warning naming it; one beyond the span, a step
-    of 0 or nothing selected is a ValueError."""
-    numbers = list(range(numbers)) if isinstance(numbers, int) else [int(n) for n in numbers]
-    if text is None:
-        return list(range(len(numbers)))
-    first, last = min(numbers), max(numbers)
-    expected = f"--frames: expected 'a:b', 'a:b:s' or 'i,j,k' of frame numbers {first}-{last}"
-    try:
-        if ":" in text:
-            parts = [int(p) if p else None for p in text.split(":")]
-            a, b = (first if parts[0] is None else parts[0]), (last + 1 if parts[1] is None else parts[1])
-            step = 1 if len(parts) < 3 or parts[2] is None else parts[2]
-            if len(parts) > 3 or step <= 0 or not first <= a <= last + 1 or not first <= b <= last + 1:
-                raise ValueError
-            wanted = list(range(a, b, step))
-        else:
-            wanted = [int(p) for p in text.split(",")]
-    except ValueError as err:
-        raise ValueError(f"{expected}, got {text!r}") from err
-    beyond = [n for n in wanted if not first <= n <= last]
-    if beyond:
-        raise ValueError(f"--frames: {beyond[:5]} out of range: the capture's frames are numbered {first}-{last}")
-    position = {n: i for i, n in enumerate(numbers)}
-    lacking = [n for n in wanted if n not in position]
-    if lacking:
-        warnings.warn(f"--frames: the capture has no frame {', '.join(map(str, lacking[:10]))}"
-                      f"{' ...' if len(lacking) > 10 else ''} (an image missing in some camera); left out",
-                      stacklevel=2)
-    frames = [position[n] for n in wanted if n in position]
-    if not frames:
-        raise ValueError(f"--frames: {text!r} selects none of the capture's frames (numbered {first}-{last})")
-    return frames
 
 
 def _check_output_file(path: str) -> Path:
@@ -97,71 +58,9 @@ def _check_not_an_input(out: Path, *, files: Sequence[str] = (), folders: Sequen
             raise ValueError(f"--output: {out} lies inside {d}, which the command reads; write the result elsewhere")
 
 
-def _content_key(model: Path, capture: Path) -> str:
-    """What a resumed ``propose`` depends on: the model file's content (SHA-256) and every file of the capture
-    folder (relative path, size, modification time)."""
-    digest = hashlib.sha256()
-    with open(model, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    for path in sorted(p for p in capture.rglob("*") if p.is_file()):
-        stat = path.stat()
-        digest.update(f"{path.relative_to(capture)}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
-    return digest.hexdigest()
-
-
-def _check_same_cameras(detector: Detector, capture: Capture) -> None:
-    """The capture's cameras must be the model's: its boxes and appearance are tied to that calibration."""
-    a, b = detector.rig.to("cpu", torch.float64), capture.rig.to("cpu", torch.float64)
-    same = a.names == b.names and a.sizes == b.sizes and a.dist.shape == b.dist.shape and all(
-        torch.allclose(getattr(a, f), getattr(b, f), rtol=1e-6, atol=1e-9) for f in ("K", "dist", "R", "t"))
-    if not same:
-        raise ValueError(f"capture: its cameras differ from the model's (names {b.names} vs {a.names}, or their "
-                         "calibration); propose and evaluate on captures of the cameras the model was fitted on")
-
-
 def _open_capture(path: str) -> Capture:
 
     return Capture.open(path)
-
-
-def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    with atomic_file(path, suffix=".npz") as tmp:  # np.savez would append .npz to any other name
-        np.savez(tmp, **arrays)
-
-
-def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out: Path, *, model_id: str,
-                    progress: bool = True) -> Path:
-    """Propose on ``frames`` (positions in ``capture``) into ``out`` (.npz), resumably: finished chunks wait in
-    ``out.parts/`` until the whole file is written atomically, so an interrupted run loses nothing and never leaves
-    a partial ``out``. Chunks resume only for the same ``model_id`` (what the results depend on: ``_content_key``
-    in the CLI) and frames; others left there are removed. Its ``frames`` array holds each row's frame number
-    (``Capture.frame_numbers``).
-    """
-    out.parent.mkdir(parents=True, exist_ok=True)
-    parts = out.with_name(out.name + ".parts")
-    parts.mkdir(exist_ok=True)
-    numbers = capture.frame_numbers
-    job = hashlib.sha256(json.dumps({"model": model_id, "frames": [numbers[i] for i in frames]}).encode()
-                         ).hexdigest()[:16]
-    for stale in parts.iterdir():  # chunks of another job (other model, frames or capture files) never resume
-        if not stale.name.startswith(job):
-            stale.unlink()
-    fields = ("position", "axis", "rotation", "log_ratio", "train_index", "valid")
-    chunks = [frames[i : i + _CHUNK_FRAMES] for i in range(0, len(frames), _CHUNK_FRAMES)]
-    for c, chunk in enumerate(tqdm(chunks, desc="propose", disable=not progress, unit="chunk")):
-        part = parts / f"{job}-{c:06d}.npz"
-        if part.exists():
-            continue
-        props = detector.propose(capture.frames(chunk))
-        _save_npz_atomic(part, {f: getattr(props, f).cpu().numpy() for f in fields})
-    loaded = [np.load(parts / f"{job}-{c:06d}.npz") for c in range(len(chunks))]
-    arrays = {f: np.concatenate([p[f] for p in loaded]) for f in fields}
-    arrays["frames"] = np.asarray([numbers[i] for i in frames], dtype=np.int64)  # the files' frame numbers
-    arrays["limbs"] = np.asarray(detector.limbs)
-    _save_npz_atomic(out, arrays)
-    shutil.rmtree(parts)
-    return out
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
@@ -177,19 +76,21 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_propose(args: argparse.Namespace) -> int:
-
+    if len(args.captures) > 1 or args.ray is not None:
+        return _propose_batch(args)
+    capture = args.captures[0]
     _check_output_file(args.output)
-    _check_not_an_input(Path(args.output), files=[args.model], folders=[args.capture])
+    _check_not_an_input(Path(args.output), files=[args.model], folders=[capture])
     det = Detector.load(args.model)
-    cap = _open_capture(args.capture)
-    _check_same_cameras(det, cap)
+    cap = _open_capture(capture)
+    check_same_cameras(det, cap)
     frames = parse_frames(args.frames, cap.frame_numbers)
-    model_id = _content_key(Path(args.model), Path(args.capture))
+    model_id = content_key(Path(args.model), Path(capture))
     try:
         out = propose_to_file(det, cap, frames, Path(args.output), model_id=model_id)
     except KeyboardInterrupt:
         parts = Path(args.output).with_name(Path(args.output).name + ".parts")
-        kept = len(list(parts.glob("*.npz"))) * _CHUNK_FRAMES if parts.is_dir() else 0
+        kept = len(list(parts.glob("*.npz"))) * CHUNK_FRAMES if parts.is_dir() else 0
         print(f"limbtorch propose: interrupted; {min(kept, len(frames))} of {len(frames)} frames kept in {parts}; "
               "rerun the same command to resume", file=sys.stderr)
         return 130
@@ -197,11 +98,37 @@ def _cmd_propose(args: argparse.Namespace) -> int:
     return 0
 
 
+def _propose_batch(args: argparse.Namespace) -> int:
+    """Several captures (``-o`` a folder, one ``<capture folder name>.npz`` each), or any number on Ray."""
+    if len(args.captures) == 1:
+        outs = [Path(args.output)]
+    else:
+        folder = Path(args.output)
+        if (folder.suffix == ".npz" or folder.exists()) and not folder.is_dir():
+            raise ValueError(f"--output: with {len(args.captures)} captures -o is a folder for one "
+                             f"<capture folder name>.npz each, got the file {folder}")
+        outs = output_paths(args.captures, folder)
+    for out in outs:
+        _check_output_file(str(out))
+        _check_not_an_input(out, files=[args.model], folders=args.captures)
+    ray = True if args.ray == "" else args.ray if args.ray is not None else False
+    try:
+        summary = propose_captures(args.model, args.captures, outs, frames=args.frames, ray=ray, workers=args.workers)
+    except ImportError as err:  # --ray without Ray installed
+        print(f"limbtorch propose: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("limbtorch propose: interrupted; the captures reported ok are written, the others' finished chunks "
+              "are kept in <output>.parts/; rerun the same command to resume", file=sys.stderr)
+        return 130
+    return 1 if summary.failures else 0
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
-    _check_same_cameras(det, cap)
+    check_same_cameras(det, cap)
     _, scores = evaluate_capture(det, cap, parse_frames(args.frames, cap.frame_numbers))
     print(format_table(scores))
     return 0
@@ -254,11 +181,24 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_fit)
 
-    p = subparsers.add_parser("propose", help="write proposals for a capture (resumable)")
+    p = subparsers.add_parser(
+        "propose", help="write proposals for one or many captures (resumable; optionally on Ray)",
+        description="One capture: -o is the proposals file. Several: -o is a folder, each capture writes "
+                    "<capture folder name>.npz there; a capture that fails is reported and skipped, the exit status "
+                    "is 1 when any failed.",
+        epilog="examples:\n  limbtorch propose model.safetensors trial01 -o trial01.npz\n"
+               "  limbtorch propose model.safetensors trials/* -o proposals/\n"
+               "  limbtorch propose model.safetensors trials/* -o proposals/ --ray            (a local Ray cluster)\n"
+               "  limbtorch propose model.safetensors trials/* -o proposals/ --ray=head:6379  (an existing one)",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", help="model file")
-    p.add_argument("capture", help="capture folder")
-    p.add_argument("--output", "-o", required=True, help="proposals file (.npz)")
-    p.add_argument("--frames", help="frames, 'a:b' (default all)")
+    p.add_argument("captures", nargs="+", metavar="CAPTURE", help="capture folder(s)")
+    p.add_argument("--output", "-o", required=True, help="proposals file (.npz); a folder for several captures")
+    p.add_argument("--frames", help="frames, 'a:b' (default all), the same in every capture")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run on Ray (pip install 'limbtorch[ray]'): a new local cluster, or the cluster at ADDRESS "
+                        "(e.g. auto, head:6379, ray://head:10001); give it after the captures or as --ray=ADDRESS")
+    p.add_argument("--workers", type=int, default=None, help="Ray workers, one CPU each (default: every CPU)")
     p.set_defaults(func=_cmd_propose)
 
     p = subparsers.add_parser("evaluate", help="per-limb accuracy table on a capture with joints")

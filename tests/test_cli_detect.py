@@ -55,13 +55,12 @@ def test_propose_resumes_and_never_leaves_a_partial_file(folder, model, tmp_path
             raise KeyboardInterrupt  # interrupted during the second chunk
         return real(frames, *args, **kwargs)
 
-    monkeypatch.setattr(_cli_detect, "_CHUNK_FRAMES", 3)
     monkeypatch.setattr(det, "propose", flaky)
     cap = lt.Capture.open(folder)
     with pytest.raises(KeyboardInterrupt):
-        _cli_detect.propose_to_file(det, cap, list(range(8)), out, model_id="m", progress=False)
+        _cli_detect.propose_to_file(det, cap, list(range(8)), out, model_id="m", progress=False, chunk_frames=3)
     assert not out.exists() and len(list((tmp_path / "props.npz.parts").iterdir())) == 1
-    _cli_detect.propose_to_file(det, cap, list(range(8)), out, model_id="m", progress=False)
+    _cli_detect.propose_to_file(det, cap, list(range(8)), out, model_id="m", progress=False, chunk_frames=3)
     assert calls["n"] == 4, "the finished chunk was not proposed again"
     data = np.load(out)
     assert data["position"].shape == (8, 7, 4, 3) and data["frames"].tolist() == list(range(8))

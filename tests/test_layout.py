@@ -29,8 +29,9 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.training", "limbtorch.synthetic", "limbtorch.viz"),
     ("limbtorch.detector",),
     ("limbtorch.metrics", "limbtorch.tracking"),
-    ("limbtorch._cli_detect", "limbtorch._cli_info", "limbtorch.synthetic.cli", "limbtorch.cli",
-     "limbtorch.__main__", "limbtorch"),
+    ("limbtorch.runner",),  # batch runs, the Ray backend
+    ("limbtorch._cli_detect", "limbtorch._cli_info", "limbtorch._cli_overlay", "limbtorch.synthetic.cli",
+     "limbtorch.cli", "limbtorch.__main__", "limbtorch"),
 )
 
 
