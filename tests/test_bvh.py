@@ -138,8 +138,8 @@ def test_tiny_file_retargets_with_unit_guess(tmp_path):
     assert (left @ torso[:, 1]) > 0
     step = (j[1:, body.JOINT_NAMES.index("pelvis")] - j[:-1, body.JOINT_NAMES.index("pelvis")]).norm(dim=-1)
     torch.testing.assert_close(step, torch.full_like(step, 0.10))
-    inches = bvh_motion(path, 3, 10.0, sub, units="in")
-    assert abs(inches.scale - 2.54) < 1e-9
+    with pytest.raises(ValueError, match=r"bvh_units: .* 2.18 m read as 'in': no person's"):
+        bvh_motion(path, 3, 10.0, sub, units="in")  # a 4.4 m person had been rendered
     with pytest.raises(ValueError, match="units"):
         bvh_motion(path, 3, 10.0, sub, units="furlong")
 
@@ -250,3 +250,176 @@ def test_capture_from_bvh(figure8):
     cap = make_capture(frames=3, views=2, size=(60, 80), motion=path, background_frames=0)
     assert cap.joints.shape == (3, len(body.JOINT_NAMES), 3)
     assert cap.true_masks([0, 1, 2]).any((-1, -2)).all()  # the person is seen in every view
+
+
+# A CMU-style hierarchy: the joint names of the common BVH conversion of the CMU database and its bone lengths in
+# its unit, 1/0.45 inch (thigh 7.1, shin 7.3: 0.81 m of leg; lower back, upper back, thorax 2.06, 2.06, 2.04).
+_CMU = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation
+  JOINT LHipJoint
+  {
+    OFFSET 0 0 0
+    CHANNELS 3 Zrotation Yrotation Xrotation
+    JOINT LeftUpLeg
+    {
+      OFFSET 1.6 -1.8 0.8
+      CHANNELS 3 Zrotation Yrotation Xrotation
+      JOINT LeftLeg
+      {
+        OFFSET 0 -7.1 0
+        CHANNELS 3 Zrotation Yrotation Xrotation
+        JOINT LeftFoot
+        {
+          OFFSET 0 -7.3 0
+          CHANNELS 3 Zrotation Yrotation Xrotation
+          JOINT LeftToeBase
+          {
+            OFFSET 0 -0.4 2.1
+            CHANNELS 3 Zrotation Yrotation Xrotation
+            End Site
+            {
+              OFFSET 0 0 1.0
+            }
+          }
+        }
+      }
+    }
+  }
+{RIGHT_LEG}
+  JOINT LowerBack
+  {
+    OFFSET 0 0 0
+    CHANNELS 3 Zrotation Yrotation Xrotation
+    JOINT Spine
+    {
+      OFFSET 0 2.06 0
+      CHANNELS 3 Zrotation Yrotation Xrotation
+      JOINT Spine1
+      {
+        OFFSET 0 2.06 0
+        CHANNELS 3 Zrotation Yrotation Xrotation
+        JOINT Neck
+        {
+          OFFSET 0 2.04 0
+          CHANNELS 3 Zrotation Yrotation Xrotation
+          JOINT Neck1
+          {
+            OFFSET 0 1.75 0
+            CHANNELS 3 Zrotation Yrotation Xrotation
+            JOINT Head
+            {
+              OFFSET 0 1.76 0
+              CHANNELS 3 Zrotation Yrotation Xrotation
+              End Site
+              {
+                OFFSET 0 1.77 0
+              }
+            }
+          }
+        }
+        JOINT LeftShoulder
+        {
+          OFFSET 0 2.04 0
+          CHANNELS 3 Zrotation Yrotation Xrotation
+          JOINT LeftArm
+          {
+            OFFSET 3.2 0 0
+            CHANNELS 3 Zrotation Yrotation Xrotation
+            JOINT LeftForeArm
+            {
+              OFFSET 5.3 0 0
+              CHANNELS 3 Zrotation Yrotation Xrotation
+              JOINT LeftHand
+              {
+                OFFSET 4.6 0 0
+                CHANNELS 3 Zrotation Yrotation Xrotation
+                End Site
+                {
+                  OFFSET 1.2 0 0
+                }
+              }
+            }
+          }
+        }
+{RIGHT_ARM}
+      }
+    }
+  }
+}
+MOTION
+Frames: 4
+Frame Time: 0.0083333
+{ROWS}
+"""
+
+
+def _cmu_bvh(rename: dict[str, str] | None = None) -> str:
+    head, rest = _CMU.split("{RIGHT_LEG}")
+    left_leg = head[head.index("  JOINT LHipJoint"):]
+    body_, tail = rest.split("{RIGHT_ARM}")
+    left_arm = body_[body_.index("        JOINT LeftShoulder"):]
+    right_leg = left_leg.replace("LHipJoint", "RHipJoint").replace("Left", "Right").replace("OFFSET 1.6", "OFFSET -1.6")
+    right_arm = (left_arm.replace("Left", "Right").replace("OFFSET 3.2", "OFFSET -3.2")
+                 .replace("OFFSET 5.3", "OFFSET -5.3").replace("OFFSET 4.6", "OFFSET -4.6")
+                 .replace("OFFSET 1.2", "OFFSET -1.2"))
+    text = _CMU.replace("{RIGHT_LEG}", right_leg.rstrip("\n")).replace("{RIGHT_ARM}", right_arm.rstrip("\n"))
+    channels = text.split("MOTION")[0].count("CHANNELS 3") * 3 + 6
+    rows = [[0.0, 16.5, 2.0 * f] + [0.0] * (channels - 3) for f in range(4)]
+    text = text.replace("{ROWS}", "\n".join(" ".join(f"{v:g}" for v in r) for r in rows))
+    for old, new in (rename or {}).items():
+        text = text.replace(f"JOINT {old}\n", f"JOINT {new}\n")
+    return text
+
+
+def _height_m(joints: torch.Tensor) -> float:
+    """Head top above the floor (z = 0 on the rendered capture), metres, median over frames."""
+    return float(joints[:, body.JOINT_NAMES.index("head_top"), 2].median())
+
+
+def test_cmu_naming_and_unit_render_a_person_of_adult_height(tmp_path):
+    path = _write(tmp_path, _cmu_bvh(), "12_01.bvh")
+    cap = make_capture(frames=4, views=2, size=(60, 80), motion=path, background_frames=0)
+    assert 1.5 <= _height_m(cap.joints) <= 2.0  # the guessed unit is CMU's (inches would make a 0.7 m person)
+    explicit = make_capture(frames=4, views=2, size=(60, 80), motion=path, background_frames=0, bvh_units="cmu")
+    torch.testing.assert_close(explicit.joints, cap.joints)
+    with pytest.raises(ValueError, match="bvh_units"):
+        make_capture(frames=4, views=2, size=(60, 80), motion=path, background_frames=0, bvh_units="in")
+
+
+@pytest.mark.parametrize("style", ["mixamo", "suffix", "poser"])
+def test_other_namings_map_to_the_same_person(tmp_path, style):
+    names = ("LeftUpLeg", "LeftLeg", "LeftFoot", "LeftArm", "LeftForeArm", "LeftHand", "Hips", "Head", "Neck")
+    sides = [(n, n.replace("Left", "Right")) for n in names[:6]]
+    if style == "mixamo":
+        rename = {n: f"mixamorig:{n}" for pair in sides for n in pair} | {n: f"mixamorig:{n}" for n in names[6:]}
+    elif style == "suffix":
+        parts = ("Thigh", "Calf", "Foot", "UpperArm", "LowerArm", "Hand")
+        rename = {left: f"{p}_L" for (left, _), p in zip(sides, parts, strict=True)}
+        rename |= {right: f"{p}_R" for (_, right), p in zip(sides, parts, strict=True)}
+        rename["Hips"] = "pelvis"
+    else:
+        parts = ("Thigh", "Shin", "Foot", "Shldr", "ForeArm", "Hand")
+        rename = {left: f"l{p}" for (left, _), p in zip(sides, parts, strict=True)}
+        rename |= {right: f"r{p}" for (_, right), p in zip(sides, parts, strict=True)}
+    want = bvh_motion(_write(tmp_path, _cmu_bvh(), "cmu.bvh"), 4, 30.0, sample_subject(0)).joints
+    got = bvh_motion(_write(tmp_path, _cmu_bvh(rename), f"{style}.bvh"), 4, 30.0, sample_subject(0)).joints
+    torch.testing.assert_close(got, want)
+
+
+def test_unknown_naming_lists_the_joints_needed_and_joint_map_fixes_it(tmp_path):
+    rename = {"LeftLeg": "KneeBoneA", "RightLeg": "KneeBoneB"}
+    path = _write(tmp_path, _cmu_bvh(rename), "odd.bvh")
+    with pytest.raises(ValueError, match=r"lacks joints for \['left_knee', 'right_knee'\]\. limbtorch needs "
+                                         r"\['pelvis', 'head', 'left_hip'.*joint_map="):
+        bvh_motion(path, 4, 30.0, sample_subject(0))
+    mapped = bvh_motion(path, 4, 30.0, sample_subject(0), joint_map={"left_knee": "KneeBoneA",
+                                                                     "right_knee": "KneeBoneB"})
+    want = bvh_motion(_write(tmp_path, _cmu_bvh(), "cmu.bvh"), 4, 30.0, sample_subject(0))
+    torch.testing.assert_close(mapped.joints, want.joints)
+    with pytest.raises(ValueError, match="joint_map: 'left_knee' -> 'Knee': the BVH file has no joint 'Knee'"):
+        bvh_motion(path, 4, 30.0, sample_subject(0), joint_map={"left_knee": "Knee"})
+    with pytest.raises(ValueError, match="joint_map: unknown joint 'left_toe'"):
+        bvh_motion(path, 4, 30.0, sample_subject(0), joint_map={"left_toe": "KneeBoneA"})

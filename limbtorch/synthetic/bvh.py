@@ -15,6 +15,8 @@ References:
 from __future__ import annotations
 
 import math
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,23 +28,30 @@ from limbtorch._check import check_count, check_positive
 from limbtorch.synthetic.motion import Motion
 from limbtorch.synthetic.subject import Subject, foot_spheres, place_head
 
-__all__ = ["Bvh", "UNITS_M", "bvh_motion", "forward_kinematics", "read_bvh"]
+__all__ = ["Bvh", "NEEDED_JOINTS", "UNITS_M", "bvh_motion", "forward_kinematics", "read_bvh"]
 
-UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048, "cmu": 0.0254 / 0.45}
+"""Metres per BVH file unit. "cmu": the CMU motion capture database's unit, 1/0.45 inch (its ASF files' ``length
+0.45``; the common BVH conversions of the database keep it)."""
 _CHANNELS = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 _NOMINAL_LEG_M = 0.86  # hip -> knee -> ankle of the nominal 1.75 m adult
-# Our joint -> candidate BVH names (lower case, first found wins): CMU / Truebones / Poser / Motionbuilder styles.
-_ALIASES: dict[str, tuple[str, ...]] = {
+_LEG_RANGE_M = (0.55, 1.25)  # hip -> knee -> ankle of people from a child to a very tall adult
+# Our joint -> the BVH names' bases (lower case, separators dropped, side taken off; first found wins): CMU and
+# Motionbuilder (LeftUpLeg), Mixamo (mixamorig:LeftUpLeg), UpperArm_L / thigh_l / upper_arm.L, Poser (lThigh).
+_BASES: dict[str, tuple[str, ...]] = {
     "pelvis": ("hips", "hip", "pelvis", "root"),
-    "hip": ("{L}upleg", "{L}thigh", "{l}thigh", "{L}hip", "{l}hip", "{L}upperleg"),
-    "knee": ("{L}leg", "{L}shin", "{l}shin", "{L}knee", "{l}knee", "{L}lowerleg"),
-    "ankle": ("{L}foot", "{l}foot", "{L}ankle", "{l}ankle"),
-    "shoulder": ("{L}arm", "{L}uparm", "{L}upperarm", "{l}shldr", "{l}shoulder", "{L}shoulder"),
-    "elbow": ("{L}forearm", "{l}forearm", "{L}lowerarm", "{L}elbow", "{l}elbow"),
-    "wrist": ("{L}hand", "{l}hand", "{L}wrist", "{l}wrist"),
+    "hip": ("upleg", "thigh", "hip", "upperleg"),
+    "knee": ("leg", "shin", "knee", "lowerleg", "calf"),
+    "ankle": ("foot", "ankle"),
+    "shoulder": ("arm", "uparm", "upperarm", "shldr", "shoulder"),  # last: CMU's LeftShoulder is the clavicle
+    "elbow": ("forearm", "lowerarm", "elbow"),
+    "wrist": ("hand", "wrist"),
     "head": ("head",),
-    "neck": ("neck", "neck1", "lowerneck"),
+    "neck": ("neck", "neck1", "neck01", "lowerneck"),
 }
+_SIDED = ("hip", "knee", "ankle", "shoulder", "elbow", "wrist")
+NEEDED_JOINTS: tuple[str, ...] = ("pelvis", "head", *(f"{side}_{j}" for side in ("left", "right") for j in _SIDED))
+"""The joints a BVH file must have (``neck`` is optional: the shoulders' midpoint stands in)."""
 
 
 @dataclass(frozen=True)
@@ -229,26 +238,62 @@ def forward_kinematics(bvh: Bvh) -> tuple[Tensor, Tensor]:
     return torch.stack(pos, 1), torch.stack(rot, 1)
 
 
-def _find(bvh: Bvh, joint: str, side: str | None) -> int | None:
-    lower = {n.lower(): i for i, n in enumerate(bvh.names)}
-    for pattern in _ALIASES[joint]:
-        cand = pattern.format(L=side or "", l=(side or "")[:1])
-        if cand in lower:
-            return lower[cand]
-    return None
+def _side_and_base(name: str) -> tuple[str | None, str]:
+    """("left" | "right" | None, base) of a BVH joint name: namespace (``mixamorig:``) dropped, the side read from
+    a Left/Right prefix, an ``L_``/``_L``/``.L`` affix or a Poser-style ``lThigh``, the rest lower case without
+    separators."""
+    bare = re.split(r"[:|]", name)[-1]
+    low = bare.lower()
+    side, rest = None, low
+    for word in ("left", "right"):
+        if low.startswith(word) and len(low) > len(word):
+            side, rest = word, low[len(word):]
+        elif re.search(rf"[_.\- ]{word}$", low):
+            side, rest = word, low[: -len(word) - 1]
+    if side is None:
+        affix = re.fullmatch(r"([lr])[_.\- ](.+)", low) or re.fullmatch(r"(.+)[_.\- ]([lr])", low)
+        camel = re.fullmatch(r"([lr])([A-Z].*)", bare)
+        if affix:
+            letter, rest = (affix.group(1), affix.group(2)) if len(affix.group(1)) == 1 else (affix.group(2),
+                                                                                               affix.group(1))
+            side = "left" if letter == "l" else "right"
+        elif camel:
+            side, rest = ("left" if camel.group(1) == "l" else "right"), camel.group(2).lower()
+    return side, re.sub(r"[_.\- ]", "", rest)
 
 
-def _map_joints(bvh: Bvh) -> dict[str, int]:
-    found: dict[str, int | None] = {"pelvis": _find(bvh, "pelvis", None), "head": _find(bvh, "head", None),
-                                    "neck": _find(bvh, "neck", None)}
-    for side in ("left", "right"):
-        for joint in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist"):
-            found[f"{side}_{joint}"] = _find(bvh, joint, side)
+def _map_joints(bvh: Bvh, joint_map: Mapping[str, str] | None = None) -> dict[str, int]:
+    """Node index of each of our joints (``NEEDED_JOINTS`` and, when found, the neck): ``joint_map`` first
+    (our name -> the file's), then the naming conventions of ``_BASES``."""
+    table: dict[tuple[str | None, str], int] = {}
+    for i, name in enumerate(bvh.names):
+        if not name.endswith("_end"):
+            table.setdefault(_side_and_base(name), i)
+    found: dict[str, int | None] = {}
+    for joint in (*NEEDED_JOINTS, "neck"):
+        side, kind = (joint.split("_", 1) if "_" in joint else (None, joint))
+        found[joint] = next((table[(side, base)] for base in _BASES[kind] if (side, base) in table), None)
     if found["pelvis"] is None and bvh.parents:
         found["pelvis"] = 0
+    if joint_map is not None:
+        if not isinstance(joint_map, Mapping):
+            raise TypeError(f"joint_map: expected a dict of our joint name -> the file's, got "
+                            f"{type(joint_map).__name__}")
+        index = {n: i for i, n in enumerate(bvh.names)}
+        for ours, theirs in joint_map.items():
+            if ours not in found:
+                raise ValueError(f"joint_map: unknown joint {ours!r}; expected some of {[*NEEDED_JOINTS, 'neck']}")
+            if theirs not in index:
+                raise ValueError(f"joint_map: {ours!r} -> {theirs!r}: the BVH file has no joint {theirs!r}")
+            found[ours] = index[theirs]
     missing = [k for k, v in found.items() if v is None and k != "neck"]
     if missing:
-        raise ValueError(f"motion: the BVH hierarchy lacks joints for {missing}; it has {list(bvh.names)}")
+        raise ValueError(
+            f"motion: the BVH hierarchy lacks joints for {missing}. limbtorch needs {list(NEEDED_JOINTS)} (neck "
+            "optional), named as CMU/Motionbuilder (Hips, LeftUpLeg, LeftLeg, LeftFoot, LeftArm, LeftForeArm, "
+            "LeftHand, Head), Mixamo (mixamorig:LeftUpLeg ...), UpperArm_L / thigh_l style or Poser (lThigh ...); "
+            f"pass joint_map={{'left_knee': '<its name>', ...}} (bvh_joint_map= of make_capture). The file has "
+            f"{[n for n in bvh.names if not n.endswith('_end')]}")
     return {k: v for k, v in found.items() if v is not None}
 
 
@@ -292,8 +337,8 @@ def _axes(bvh: Bvh, idx: dict[str, int], toes: tuple[int, int]) -> Tensor:
     return torch.stack([-e_left, e_fwd, e_up])  # rows: our x (right of forward), y (forward), z (up)
 
 
-def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, units: str | None = None
-               ) -> Motion:
+def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, units: str | None = None,
+               joint_map: Mapping[str, str] | None = None) -> Motion:
     """Motion from a BVH file on limbtorch's skeleton, in metres, on our floor, at ``fps``.
 
     Args:
@@ -301,7 +346,10 @@ def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, u
         frames: frames T wanted; a shorter clip is looped with a 0.5 s cross-fade.
         fps: output frame rate, Hz (the file's frames are linearly interpolated).
         subject: head size for placing the head top and nose from the file's head joint.
-        units: units of the file (``UNITS_M`` keys); None guesses them from the leg length (~0.86 m).
+        units: units of the file (``UNITS_M`` keys, "cmu" for the CMU database's 1/0.45 inch); None guesses them
+            from the leg length (the unit that makes it nearest 0.86 m). Either way the leg must come out 0.55-1.25 m
+            (a person), else ValueError naming ``bvh_units``: never a silently wrong person.
+        joint_map: our joint name (``NEEDED_JOINTS``, "neck") -> the file's, for namings not recognised.
 
     Returns:
         ``Motion`` with joints (T, J, 3) and toe tips (T, 2, 3), float64 metres.
@@ -309,7 +357,7 @@ def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, u
     check_count(frames, "frames")
     check_positive(fps, "fps", "a positive finite frame rate")
     bvh = read_bvh(path)
-    idx = _map_joints(bvh)
+    idx = _map_joints(bvh, joint_map)
     toes = (_deepest_end(bvh, idx["left_ankle"]), _deepest_end(bvh, idx["right_ankle"]))
     rest = _rest_positions(bvh)
     leg = sum(float((rest[idx[f"left_{b}"]] - rest[idx[f"left_{a}"]]).norm())
@@ -319,6 +367,10 @@ def bvh_motion(path: str | Path, frames: int, fps: float, subject: Subject, *, u
     if units not in UNITS_M:
         raise ValueError(f"units: expected one of {sorted(UNITS_M)}, got {units!r}")
     unit = UNITS_M[units]
+    if not _LEG_RANGE_M[0] <= leg * unit <= _LEG_RANGE_M[1]:
+        raise ValueError(f"bvh_units: the file's leg (hip-knee-ankle) is {leg:.4g} file units, {leg * unit:.3g} m "
+                         f"read as {units!r}: no person's ({_LEG_RANGE_M[0]}-{_LEG_RANGE_M[1]} m). Pass bvh_units= "
+                         f"(units= of bvh_motion), one of {sorted(UNITS_M)}")
     scale = leg * unit / _NOMINAL_LEG_M
     axes = _axes(bvh, idx, toes)  # (3, 3)
     pos, rot = forward_kinematics(bvh)  # (F, N, 3), (F, N, 3, 3)

@@ -229,8 +229,8 @@ def _between_cameras(motion: Motion, rig: CameraRig) -> Motion:
 def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480, 640), seed: int = 0,
                  motion: str | Path = "circle", fps: float = 25.0, *, background_frames: int = 60,
                  noise_sigma: float = 2.0, illumination_drift: float = 0.0, radius_m: float = 1.5,
-                 speed_mps: float = 1.1, bvh_units: str | None = None, rig: CameraRig | None = None,
-                 device: torch.device | str | None = None) -> SyntheticCapture:
+                 speed_mps: float = 1.1, bvh_units: str | None = None, bvh_joint_map: dict[str, str] | None = None,
+                 rig: CameraRig | None = None, device: torch.device | str | None = None) -> SyntheticCapture:
     """The built-in capture: a textured person walking, seen by calibrated cameras, with exact ground truth.
 
     Args:
@@ -246,8 +246,10 @@ def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480
         illumination_drift: amplitude of a slow (20 s) change of the light, as a fraction (0 = steady).
         radius_m: radius of the circle walked (procedural walk).
         speed_mps: walking speed (procedural walk).
-        bvh_units: units of the BVH file's offsets (``"m"``, ``"cm"``, ``"mm"``, ``"in"``, ``"ft"``); None guesses
-            them from the leg length.
+        bvh_units: units of the BVH file's offsets (``"m"``, ``"cm"``, ``"mm"``, ``"in"``, ``"ft"``, ``"cmu"`` for
+            the CMU database's 1/0.45 inch); None guesses them from the leg length. A leg outside 0.55-1.25 m is
+            refused (ValueError naming ``bvh_units``), never rendered as a wrongly sized person.
+        bvh_joint_map: our joint name -> the BVH file's, for namings not recognised (``bvh.NEEDED_JOINTS``).
         rig: cameras to render with (inside the 12 m x 12 m room); default ``make_rig(views, size)``.
         device: where rendering runs and frames are returned (default: the CPU).
 
@@ -277,7 +279,7 @@ def make_capture(frames: int = 600, views: int = 4, size: tuple[int, int] = (480
     elif isinstance(motion, (str, Path)):
         from limbtorch.synthetic.bvh import bvh_motion
 
-        walk = bvh_motion(motion, frames, fps, subject, units=bvh_units)
+        walk = bvh_motion(motion, frames, fps, subject, units=bvh_units, joint_map=bvh_joint_map)
         reach = float(walk.joints[:, body.JOINT_NAMES.index("pelvis"), :2].norm(dim=-1).max())
         ring = max(4.6, reach + 2.6)
     else:

@@ -92,7 +92,7 @@ def _run(args: argparse.Namespace) -> int:
     motion = "circle" if args.bvh is None else args.bvh
     cap = make_capture(frames=args.frames, views=args.views, size=(args.size[0], args.size[1]), seed=args.seed,
                        motion=motion, fps=args.fps, background_frames=args.background_frames,
-                       noise_sigma=args.noise, illumination_drift=args.drift)
+                       noise_sigma=args.noise, illumination_drift=args.drift, bvh_units=args.bvh_units)
     if args.preview is not None:
         frame = len(cap) // 2 if args.preview_frame is None else args.preview_frame
         if not 0 <= frame < len(cap):
@@ -125,6 +125,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="image size")
     p.add_argument("--seed", type=int, default=0, help="chooses the person, the walk's variation, the noise")
     p.add_argument("--bvh", type=Path, default=None, help="drive the person with this BVH file")
+    p.add_argument("--bvh-units", choices=("m", "cm", "mm", "in", "ft", "cmu"), default=None,
+                   help="units of the BVH file (cmu: the CMU database's 1/0.45 inch; default: guessed from the legs)")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
     p.add_argument("--background-frames", type=int, default=60, help="frames of the empty room (default 60)")
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, 8-bit levels (default 2)")
