@@ -99,6 +99,15 @@ class Detector:
         """Limb names, in proposal order."""
         return self.config.limbs
 
+    @property
+    def limb_lengths(self) -> Tensor:
+        """(L,) each limb's median training length, proximal to distal joint, metres (with a proposal's centre
+        and axis, its end points). Models saved before lengths were kept: the crop side over ``crop_scale``, the
+        same median unless a limb's crop was widened to twice its radius."""
+        if self.models.length is not None:
+            return self.models.length
+        return self.models.extents[:, 0] / self.config.crop_scale
+
     # ------------------------------------------------------------------ detection
     def propose(self, frames: Tensor, masks: Tensor | None = None, *,
                 generator: torch.Generator | None = None) -> Proposals:

@@ -176,6 +176,8 @@ class LimbModels:
     search: the person-relative search regions (``search="person"``); None when fitted for the world boxes only.
     view_appearance, view_background: L eigen models each of single-view crops (D / V), pooled over the training
         cameras (``appearance="views"``); None in models fitted before they existed.
+    length: (L,) each limb's median training length (proximal to distal joint), metres; None in models fitted
+        before it was kept.
     ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
     bank: (derived) the appearance models stacked (the pose lookup's coefficients of all limbs at once).
     pose_bank: (derived) the pose tables stacked.
@@ -189,6 +191,7 @@ class LimbModels:
     search: PersonSearch | None = None
     view_appearance: tuple[EigenModel, ...] | None = None
     view_background: tuple[EigenModel, ...] | None = None
+    length: Tensor | None = None
     ratio: RatioBank = field(init=False, repr=False)
     view_ratio: RatioBank | None = field(init=False, repr=False)
     bank: EigenBank = field(init=False, repr=False)
@@ -209,6 +212,10 @@ class LimbModels:
             if not isinstance(self.search, PersonSearch):
                 raise TypeError(f"search: expected a PersonSearch or None, got {type(self.search).__name__}")
             check_shape(self.search.regions, f"{n_limbs} 2 3", "search.regions")
+        if self.length is not None:
+            check_shape(self.length, f"{n_limbs}", "length")
+            if not bool(((self.length > 0) & (self.length < math.inf)).all()):
+                raise ValueError("length: expected positive finite limb lengths")
         if (self.view_appearance is None) != (self.view_background is None):
             raise ValueError("view_appearance, view_background: expected both or neither")
         view_ratio = None
@@ -234,7 +241,8 @@ class LimbModels:
                           tuple(p.to(device, dtype) for p in self.poses),
                           None if self.search is None else self.search.to(device, dtype),
                           *(None if m is None else tuple(e.to(device, dtype) for e in m)
-                            for m in (self.view_appearance, self.view_background)))
+                            for m in (self.view_appearance, self.view_background)),
+                          None if self.length is None else self.length.to(device=device, dtype=dtype))
 
 
 def _as_int(value: Any, name: str) -> int:

@@ -138,8 +138,9 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
+    length = torch.nanmedian(poses.length, dim=0).values.float()  # (L,)
     return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search,
-                                  tuple(view_models), tuple(view_bg))
+                                  tuple(view_models), tuple(view_bg), length)
 
 
 _HEIGHT_M = (0.8, 2.5)  # a standing person's head-top-to-ankle extent, metres

@@ -77,6 +77,18 @@ def test_propose_and_evaluate_commands(folder, model, tmp_path, capsys):
     assert "| head |" in capsys.readouterr().out
 
 
+def test_proposals_record_lengths_and_rate_and_export_to_trc(folder, model, tmp_path):
+    out = tmp_path / "p.npz"
+    assert main(["propose", str(model), str(folder), "-o", str(out), "--frames", "20:24"]) == 0
+    data = np.load(out)
+    det = lt.Detector.load(model)
+    np.testing.assert_allclose(data["limb_length_m"], det.limb_lengths.double().numpy())
+    assert float(data["fps"]) == lt.Capture.open(folder).fps
+    assert main(["export", str(out), "-o", str(tmp_path / "p.trc")]) == 0
+    rows = (tmp_path / "p.trc").read_text().splitlines()[5:]
+    assert [int(r.split("\t")[0]) for r in rows] == [21, 22, 23, 24]  # Frame# = frame number + 1
+
+
 def test_a_deleted_image_keeps_every_frame_its_number(folder, model, tmp_path):
     # Issue 18 item 1: without joints, deleting cam2/000007.png had relabelled frames 8-19 as 7-18.
     broken = tmp_path / "capture"

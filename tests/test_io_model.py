@@ -117,3 +117,18 @@ def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, d
     assert torch.equal(old.propose(frames).log_ratio, composite.log_ratio)
     with pytest.raises(ValueError, match="appearance='views' needs single-view models"):
         old.with_config(appearance="views")
+
+
+def test_limb_lengths_round_trip_and_older_files_derive_them(detector, tmp_path):
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    lengths = lt.Detector.load(path).limb_lengths
+    assert torch.equal(lengths, detector.models.length) and bool((lengths > 0.2).all() and (lengths < 0.6).all())
+    tensors = {k: v for k, v in load_file(path).items() if k != "limbs.length"}  # written before lengths were kept
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    older = tmp_path / "older.safetensors"
+    save_file(tensors, str(older), metadata=meta)
+    old = lt.Detector.load(older)
+    assert old.models.length is None
+    torch.testing.assert_close(old.limb_lengths, lengths)  # the crop side over crop_scale: the same median

@@ -41,8 +41,8 @@ def single(folder, model, tmp_path_factory):
 
 def assert_same_file(path, expected) -> None:
     data = np.load(path)
-    assert sorted(data.files) == sorted(_FIELDS)
-    for f in _FIELDS:
+    assert sorted(data.files) == sorted(expected.files) and set(_FIELDS) <= set(data.files)
+    for f in data.files:
         np.testing.assert_array_equal(data[f], expected[f], err_msg=f)
 
 

@@ -47,6 +47,8 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
                "limbs.boxes": models.boxes.contiguous().cpu(), "limbs.extents": models.extents.contiguous().cpu()}
     if background is not None:
         tensors.update(_flatten("background", background.state_dict()))
+    if models.length is not None:
+        tensors["limbs.length"] = models.length.contiguous().cpu()
     if models.search is not None:
         tensors.update(_flatten("search", {"regions": models.search.regions, "volume": models.search.volume}))
     for i, name in enumerate(config.limbs):
@@ -123,7 +125,7 @@ def load_model(path: str | Path, device: torch.device | str | None = None
             views = tuple(tuple(EigenModel.from_state_dict(_section(tensors, f"{kind}.{n}")) for n in config.limbs)
                           for kind in ("view_appearance", "view_background"))
         models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses, search,
-                            *views)
+                            *views, tensors.get("limbs.length"))
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
     if device is not None:

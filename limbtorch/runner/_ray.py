@@ -131,7 +131,7 @@ def _drive(pool: Any, det: Detector, key: bytes, pairs: list[tuple[Path, Path]],
             report.chunk(len(job.plan.chunks[c]))
             job.left.discard(c)
             if not job.left:
-                _assemble(job.plan, det.limbs)
+                _assemble(job.plan, det)
                 end(i, job.capture, job.plan.out, job.start)
         except _FAILURES as err:
             end(i, job.capture, job.plan.out, job.start, err)
@@ -145,7 +145,7 @@ def _drive(pool: Any, det: Detector, key: bytes, pairs: list[tuple[Path, Path]],
             job = jobs[i] = _Job(capture, plan, start, todo)
             report.chunk(plan.frames - sum(len(plan.chunks[c]) for c in job.left))  # chunks kept by an earlier run
             if not job.left:
-                _assemble(plan, det.limbs)
+                _assemble(plan, det)
                 end(i, capture, out, start)
         except _FAILURES as err:
             end(i, capture, out, start, err)

@@ -102,6 +102,7 @@ class _Plan:
     job: str
     chunks: list[list[int]]
     numbers: list[list[int]]  # numbers[c][i]: the frame number of chunks[c][i]
+    fps: float | None  # the capture's frame rate, recorded in the file for exports
 
     @property
     def parts(self) -> Path:
@@ -122,7 +123,7 @@ def _plan(capture: Capture, frames: list[int], out: Path, model_id: str, chunk_f
     job = hashlib.sha256(json.dumps({"model": model_id, "frames": [numbers[i] for i in frames]}).encode()
                          ).hexdigest()[:16]
     chunks = [frames[i : i + chunk_frames] for i in range(0, len(frames), chunk_frames)]
-    plan = _Plan(out, job, chunks, [[numbers[i] for i in chunk] for chunk in chunks])
+    plan = _Plan(out, job, chunks, [[numbers[i] for i in chunk] for chunk in chunks], capture.fps)
     plan.parts.mkdir(exist_ok=True)
     for stale in plan.parts.iterdir():  # chunks of another job never resume
         if not stale.name.startswith(job):
@@ -148,12 +149,16 @@ def _open_checked(detector: Detector, capture: Path, frames: str | None) -> tupl
     return cap, parse_frames(frames, cap.frame_numbers)
 
 
-def _assemble(plan: _Plan, limbs: Sequence[str]) -> Path:
-    """Write ``plan.out`` atomically from its finished chunks, then remove them."""
+def _assemble(plan: _Plan, detector: Detector) -> Path:
+    """Write ``plan.out`` atomically from its finished chunks (with the limbs, their lengths and the capture's frame
+    rate where known, for exports), then remove them."""
     loaded = [np.load(plan.part(c)) for c in range(len(plan.chunks))]
     arrays = {f: np.concatenate([p[f] for p in loaded]) for f in _FIELDS}
     arrays["frames"] = np.asarray([n for chunk in plan.numbers for n in chunk], dtype=np.int64)  # files' numbers
-    arrays["limbs"] = np.asarray(limbs)
+    arrays["limbs"] = np.asarray(detector.limbs)
+    arrays["limb_length_m"] = detector.limb_lengths.detach().cpu().double().numpy()
+    if plan.fps is not None:
+        arrays["fps"] = np.asarray(plan.fps, dtype=np.float64)
     _save_npz_atomic(plan.out, arrays)
     shutil.rmtree(plan.parts)
     return plan.out
@@ -175,4 +180,4 @@ def propose_to_file(detector: Detector, capture: Capture, frames: list[int], out
             _save_npz_atomic(plan.part(c), _arrays(detector, capture, chunk))
         if on_chunk is not None:
             on_chunk(len(chunk))
-    return _assemble(plan, detector.limbs)
+    return _assemble(plan, detector)
