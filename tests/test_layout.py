@@ -30,8 +30,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.detector",),
     ("limbtorch.metrics", "limbtorch.tracking"),
     ("limbtorch.runner",),  # batch runs, the Ray backend
-    ("limbtorch._cli_detect", "limbtorch._cli_info", "limbtorch._cli_overlay", "limbtorch.synthetic.cli",
-     "limbtorch.cli", "limbtorch.__main__", "limbtorch"),
+    ("limbtorch._cli_detect", "limbtorch._cli_export", "limbtorch._cli_info", "limbtorch._cli_overlay",
+     "limbtorch.synthetic.cli", "limbtorch.cli", "limbtorch.__main__", "limbtorch"),
 )
 
 
