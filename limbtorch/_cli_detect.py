@@ -27,10 +27,10 @@ from limbtorch.runner import (
 )
 from limbtorch.viz import draw_proposals, eigen_figure, mosaic, write_png
 
-__all__ = ["parse_frames", "propose_to_file", "register"]
+__all__ = ["check_not_an_input", "check_output_file", "parse_frames", "propose_to_file", "register"]
 
 
-def _check_output_file(path: str) -> Path:
+def check_output_file(path: str) -> Path:
     """An output file path, checked before any work: not a folder, and its folder creatable."""
     out = Path(path)
     if out.is_dir():
@@ -45,7 +45,7 @@ def _check_output_file(path: str) -> Path:
     return out
 
 
-def _check_not_an_input(out: Path, *, files: Sequence[str] = (), folders: Sequence[str] = ()) -> None:
+def check_not_an_input(out: Path, *, files: Sequence[str] = (), folders: Sequence[str] = ()) -> None:
     """Refuse an output that is one of the command's input files or lies inside an input folder (it would replace
     what the command reads: the model, the ground truth, a frame)."""
     target = out.resolve()
@@ -65,8 +65,8 @@ def _open_capture(path: str) -> Capture:
 
 def _cmd_fit(args: argparse.Namespace) -> int:
 
-    _check_output_file(args.output)
-    _check_not_an_input(Path(args.output), folders=[args.capture])
+    check_output_file(args.output)
+    check_not_an_input(Path(args.output), folders=[args.capture])
     cap = _open_capture(args.capture)
     frames = parse_frames(args.frames, cap.frame_numbers)
     det = Detector.fit(cap, frames, DetectorConfig(seed=args.seed))
@@ -79,8 +79,8 @@ def _cmd_propose(args: argparse.Namespace) -> int:
     if len(args.captures) > 1 or args.ray is not None:
         return _propose_batch(args)
     capture = args.captures[0]
-    _check_output_file(args.output)
-    _check_not_an_input(Path(args.output), files=[args.model], folders=[capture])
+    check_output_file(args.output)
+    check_not_an_input(Path(args.output), files=[args.model], folders=[capture])
     det = Detector.load(args.model)
     cap = _open_capture(capture)
     check_same_cameras(det, cap)
@@ -109,8 +109,8 @@ def _propose_batch(args: argparse.Namespace) -> int:
                              f"<capture folder name>.npz each, got the file {folder}")
         outs = output_paths(args.captures, folder)
     for out in outs:
-        _check_output_file(str(out))
-        _check_not_an_input(out, files=[args.model], folders=args.captures)
+        check_output_file(str(out))
+        check_not_an_input(out, files=[args.model], folders=args.captures)
     ray = True if args.ray == "" else args.ray if args.ray is not None else False
     try:
         summary = propose_captures(args.model, args.captures, outs, frames=args.frames, ray=ray, workers=args.workers)

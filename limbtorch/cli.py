@@ -15,6 +15,8 @@ _COMMAND_MODULES = (
     "limbtorch._cli_info",
     "limbtorch.synthetic.cli",
     "limbtorch._cli_detect",
+    "limbtorch._cli_export",
+    "limbtorch._cli_overlay",
 )
 
 

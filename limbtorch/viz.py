@@ -6,6 +6,7 @@ over proposals are fine here (the edge of the library, not the detection path).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -13,17 +14,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_count
-from limbtorch.body import limb
+from limbtorch._check import check_count, check_shape
+from limbtorch.body import BONES, limb
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import Hull
 from limbtorch.eigen import EigenModel
+from limbtorch.io import atomic_file
 from limbtorch.proposals import Proposals
 
-__all__ = ["cylinder_outline", "draw_masks", "draw_proposals", "eigen_figure", "mosaic", "reproject_hull", "write_png"]
+__all__ = ["cylinder_outline", "draw_joints", "draw_masks", "draw_overlay", "draw_proposals", "eigen_figure", "mosaic",
+           "proposals_panel", "reproject_hull", "write_png", "write_video"]
 
 _RING = 16  # points per end circle of a drawn cylinder
 _HULL_CHUNK_POINTS = 1 << 16  # voxel corners projected at a time by reproject_hull (bounds the memory)
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_SHOWN_BLACK = (90, 90, 90)  # the head's black (the paper's colour) where it is drawn on black
 
 
 def cylinder_outline(centre: Tensor, axis: Tensor, length_m: float, radii_m: tuple[float, float]) -> Tensor:
@@ -91,6 +96,162 @@ def draw_masks(frames: Tensor, masks: Tensor, rig: CameraRig, frame: int = 0,
         cv2.drawContours(img, contours, -1, color, 1)
         out.append(img)
     return out
+
+
+def draw_joints(views: Sequence[np.ndarray], rig: CameraRig, joints: Tensor, names: Sequence[str]) -> list[np.ndarray]:
+    """Joints (J, 3) (world frame, metres, NaN = missing) projected onto V images (H_v, W_v, 3) uint8 RGB: bones of
+    ``body.BONES`` as white lines, joints as red dots. Returns new images; joints named otherwise than
+    ``body.JOINT_NAMES`` are drawn as dots only."""
+    if len(views) != rig.num_views:
+        raise ValueError(f"views: expected {rig.num_views} images (one per camera), got {len(views)}")
+    check_shape(joints, f"{len(names)} 3", "joints")
+    pixels, _, valid = rig.project(joints.to(device=rig.device, dtype=rig.dtype))  # (V, J, 2), (V, J)
+    pix, ok = np.round(pixels.cpu().numpy()).astype(np.int64), valid.cpu().numpy()
+    index = {n: i for i, n in enumerate(names)}
+    bones = [(index[a], index[b]) for a, b in BONES if a in index and b in index]
+    out = []
+    for v, image in enumerate(views):  # drawing, at the edge: loops over views and joints are fine
+        img = np.ascontiguousarray(image).copy()
+        size = max(1, round(img.shape[1] / 320))  # line width; dots of radius 1 (96 px wide) to 3 (640)
+        for a, b in bones:
+            if ok[v, a] and ok[v, b]:
+                cv2.line(img, tuple(map(int, pix[v, a])), tuple(map(int, pix[v, b])), (255, 255, 255), size,
+                         cv2.LINE_AA)
+        for j in np.flatnonzero(ok[v]):
+            cv2.circle(img, tuple(map(int, pix[v, j])), max(1, round(img.shape[1] / 200)), (255, 40, 40), -1,
+                       cv2.LINE_AA)
+        out.append(img)
+    return out
+
+
+def draw_overlay(frames: Tensor, rig: CameraRig, proposals: Proposals, frame: int = 0, *, top: int = 5,
+                 number: int | None = None, columns: int = 2) -> np.ndarray:
+    """One frame for a video (Fig. 5): every view in a mosaic with each limb's best proposal drawn as a projected
+    tapered cylinder in the limb's colour, its next ``top - 1`` as faint dots at their projected centres, the camera
+    names, and a strip below with the frame number and each limb's best log ratio.
+
+    Args:
+        frames: (B, V, 3, H, W) uint8 the proposals came from.
+        rig: the cameras.
+        proposals: (B, L, K) proposals.
+        frame: which frame b to draw; ``number``: the frame number written (default b).
+        top: proposals shown per limb (the best drawn, the others marked).
+        columns: views per mosaic row.
+
+    Returns:
+        (H', W', 3) uint8 RGB.
+    """
+    check_count(top, "top")
+    views = draw_proposals(frames, rig, proposals, frame, top=1, thickness=2)
+    k = min(top, proposals.valid.shape[-1])
+    pixels, _, ok = rig.project(proposals.position[frame, :, 1:k].reshape(-1, 3).to(rig.device, rig.dtype))
+    ok = ok & proposals.valid[frame, :, 1:k].reshape(1, -1).to(ok.device)  # (V, L*(k-1))
+    pix = np.round(pixels.cpu().numpy()).astype(np.int64)
+    colors = [limb(n).color for n in proposals.limbs for _ in range(k - 1)]
+    for v, img in enumerate(views):
+        marks = img.copy()
+        for i in np.flatnonzero(ok[v].cpu().numpy()):
+            cv2.circle(marks, tuple(map(int, pix[v, i])), max(2, img.shape[1] // 120), colors[i], -1, cv2.LINE_AA)
+        cv2.addWeighted(marks, 0.45, img, 0.55, 0, dst=img)  # faint: 45 % of the mark over the image
+        cv2.putText(img, rig.names[v], (4, 12), _FONT, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    image = mosaic(views, columns)
+    best = proposals.log_ratio[frame, :, 0].tolist()
+    valid = proposals.valid[frame, :, 0].tolist()
+    entries = [(f"frame {frame if number is None else number}", None)] + [
+        (f"{n} {s:.1f}" if ok_ else f"{n} -", limb(n).color) for n, s, ok_ in zip(proposals.limbs, best, valid,
+                                                                                    strict=True)]
+    return np.concatenate([image, _label_strip(entries, image.shape[1])])
+
+
+def _label_strip(entries: list[tuple[str, tuple[int, int, int] | None]], width: int) -> np.ndarray:
+    """A dark strip of labels, each after a swatch of its colour (None: no swatch), as many per row as fit."""
+    cell, row_h = 150, 16
+    per_row = max(1, width // cell)
+    rows = -(-len(entries) // per_row)
+    strip = np.full((rows * row_h + 4, width, 3), 32, np.uint8)
+    for i, (text, color) in enumerate(entries):
+        x, y = (i % per_row) * cell + 4, (i // per_row) * row_h + 14
+        if color is not None:
+            cv2.rectangle(strip, (x, y - 9), (x + 9, y), _SHOWN_BLACK if color == (0, 0, 0) else color, -1)
+            x += 13
+        cv2.putText(strip, text, (x, y), _FONT, 0.38, (235, 235, 235), 1, cv2.LINE_AA)
+    return strip
+
+
+def proposals_panel(proposals: Proposals, frame: int = 0, *, size_px: tuple[int, int] = (480, 480), top: int = 5,
+                    centre_m: Sequence[float] | None = None, span_m: float = 2.0) -> np.ndarray:
+    """A 3D view of one frame's proposals (matplotlib, an optional dependency): each limb's best as a segment of
+    its nominal length along its axis, in the limb's colour, the next ``top - 1`` centres as faint dots; a cube of
+    side ``span_m`` about ``centre_m`` (default the best proposals' mean), z up.
+
+    Returns:
+        (H, W, 3) uint8 RGB, (H, W) = ``size_px``.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as err:
+        raise ImportError("the 3D panel needs matplotlib: pip install matplotlib") from err
+    check_count(top, "top")
+    pos, axis = proposals.position[frame].double().cpu(), proposals.axis[frame].double().cpu()  # (L, K, 3)
+    valid = proposals.valid[frame].cpu()
+    if centre_m is None:
+        centre_m = pos[:, 0][valid[:, 0]].mean(0).tolist() if bool(valid[:, 0].any()) else [0.0, 0.0, 1.0]
+    fig = Figure(figsize=(size_px[1] / 100, size_px[0] / 100), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(projection="3d")
+    for li, name in enumerate(proposals.limbs):  # drawing: a loop over limbs
+        color = np.asarray(limb(name).color) / 255
+        if bool(valid[li, 0]):
+            ends = torch.stack([pos[li, 0] - axis[li, 0] * limb(name).length_m / 2,
+                                pos[li, 0] + axis[li, 0] * limb(name).length_m / 2]).numpy()
+            ax.plot(ends[:, 0], ends[:, 1], ends[:, 2], color=color, linewidth=3)
+        rest = pos[li, 1:top][valid[li, 1:top]].numpy()
+        ax.scatter(rest[:, 0], rest[:, 1], rest[:, 2], color=color, alpha=0.3, s=8)
+    for i, set_lim in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+        set_lim(centre_m[i] - span_m / 2, centre_m[i] + span_m / 2)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    fig.canvas.draw()
+    return np.ascontiguousarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+
+
+def write_video(path: str | Path, images: Iterable[np.ndarray], fps: float = 25.0) -> tuple[Path, int]:
+    """Write RGB uint8 images (each (H, W, 3), all of the first one's size) as an MPEG-4 video (OpenCV's
+    ``VideoWriter``, fourcc mp4v) atomically: into a temporary file beside ``path``, renamed at the end, removed
+    on any error (an interruption leaves nothing). Odd sizes are padded to even. Returns the path and the frame
+    count."""
+    path = Path(path)
+    if path.suffix.lower() not in (".mp4", ".avi", ".mov"):
+        raise ValueError(f"path: expected a .mp4 (or .avi, .mov) file name, got {path}")
+    if not math.isfinite(fps) or fps <= 0:
+        raise ValueError(f"fps: expected a positive frame rate, got {fps}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    count, writer = 0, None
+    with atomic_file(path, suffix=path.suffix) as tmp:
+        try:
+            for image in images:
+                if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.shape[2:] != (3,):
+                    raise ValueError(f"images: expected (H, W, 3) uint8 RGB arrays, got {type(image).__name__} "
+                                     f"{getattr(image, 'dtype', '')} {getattr(image, 'shape', '')}")
+                if writer is None:
+                    shape = image.shape
+                    size = (shape[1] + shape[1] % 2, shape[0] + shape[0] % 2)  # (W, H), even
+                    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
+                    if not writer.isOpened():
+                        raise ValueError(f"{path}: OpenCV cannot write an mp4v video here")
+                elif image.shape != shape:
+                    raise ValueError(f"images: every image must be {shape}, got {image.shape} at image {count}")
+                padded = np.pad(image, ((0, size[1] - shape[0]), (0, size[0] - shape[1]), (0, 0)))
+                writer.write(cv2.cvtColor(padded, cv2.COLOR_RGB2BGR))
+                count += 1
+        finally:
+            if writer is not None:
+                writer.release()
+        if count == 0:
+            raise ValueError("images: expected at least one image, got none")
+    return path, count
 
 
 def eigen_figure(models: dict[str, EigenModel], views: int, channels: int, size_px: tuple[int, int], *,
