@@ -4,6 +4,7 @@ one file per capture, failures reported and skipped, files identical to the sing
 from __future__ import annotations
 
 import builtins
+import hashlib
 import shutil
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 
 import limbtorch as lt
 from limbtorch.cli import main
-from limbtorch.runner import output_paths, propose_captures
+from limbtorch.runner import content_key, output_paths, propose_captures
 
 _FIELDS = ("position", "axis", "rotation", "log_ratio", "train_index", "valid", "frames", "limbs")
 
@@ -87,6 +88,10 @@ def test_python_function_and_resume(folder, model, single, tmp_path, monkeypatch
     assert calls["n"] == 4  # resumed: chunks 2 and 3 only
     assert not summary.failures and summary.frames == 7 and "1 captures, 1 written, 7 frames" in summary.line()
     assert_same_file(tmp_path / "out" / "x.npz", single)
+    # The single-capture command's key (the model file) and the batch's (its bytes hashed once) are one key, so
+    # either resumes the other's chunks.
+    data = model.read_bytes()
+    assert content_key(model, folder) == content_key(data, folder) == content_key(hashlib.sha256(data), folder)
 
 
 def test_bad_arguments_are_refused_before_any_work(folder, model, tmp_path, capsys):

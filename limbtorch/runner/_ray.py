@@ -85,7 +85,7 @@ class _Job:
     left: set[int] = field(default_factory=set)
 
 
-def run(det: Detector, model: bytes, key: bytes, pairs: list[tuple[Path, Path]], frames: str | None, chunk_frames: int,
+def run(det: Detector, model: bytes, key: Any, pairs: list[tuple[Path, Path]], frames: str | None, chunk_frames: int,
         report: _Reporter, *, address: str | None, workers: int | None) -> list[CaptureResult]:
     """Every (capture, output) pair on Ray, workers loading ``model`` (a model file's bytes), chunks keyed by ``key``
     (``content_key``). ``address`` None is the cluster this process is connected to, else a
@@ -108,7 +108,7 @@ def run(det: Detector, model: bytes, key: bytes, pairs: list[tuple[Path, Path]],
             ray.shutdown()
 
 
-def _drive(pool: Any, det: Detector, key: bytes, pairs: list[tuple[Path, Path]], frames: str | None,
+def _drive(pool: Any, det: Detector, key: Any, pairs: list[tuple[Path, Path]], frames: str | None,
            chunk_frames: int, report: _Reporter) -> list[CaptureResult]:
     """Plan each capture and submit its chunks, taking in whatever came back meanwhile; then take in the rest."""
     results: list[CaptureResult | None] = [None] * len(pairs)

@@ -10,6 +10,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from limbtorch._check import check_count
 from limbtorch.detector import Detector
@@ -82,7 +83,8 @@ def propose_captures(detector: Detector | str | Path, captures: Sequence[str | P
         from limbtorch.runner import _ray
 
         _ray.import_ray()  # ImportError naming the install command, before any work
-    det, model, key = _model_bytes(detector)
+    det, model, key_bytes = _model_bytes(detector)
+    key = hashlib.sha256(key_bytes)  # the model hashed once; content_key adds each capture's files
     report = _Reporter(len(captures), progress)
     try:
         if ray is False:
@@ -162,7 +164,7 @@ def _canonical_digest(data: bytes) -> bytes:
     return digest.digest()
 
 
-def _run_local(det: Detector, key: bytes, captures: list[Path], outs: list[Path], frames: str | None,
+def _run_local(det: Detector, key: Any, captures: list[Path], outs: list[Path], frames: str | None,
                chunk_frames: int, report: _Reporter) -> list[CaptureResult]:
     """Every capture in turn, in this process."""
     results = []

@@ -13,6 +13,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,12 +67,15 @@ def parse_frames(text: str | None, numbers: Sequence[int] | int) -> list[int]:
     return frames
 
 
-def content_key(model: str | Path | bytes, capture: str | Path) -> str:
-    """What a resumed run depends on: the model file's content (SHA-256; a path or the file's bytes) and every
-    file of the capture folder (relative path, size, modification time)."""
+def content_key(model: str | Path | bytes | Any, capture: str | Path) -> str:
+    """What a resumed run depends on: the model file's content (SHA-256; a path, the file's bytes, or a
+    ``hashlib.sha256()`` already fed them, so that a batch hashes a 100 MB model once) and every file of the
+    capture folder (relative path, size, modification time)."""
     digest = hashlib.sha256()
     if isinstance(model, bytes):
         digest.update(model)
+    elif hasattr(model, "copy") and hasattr(model, "update"):
+        digest = model.copy()
     else:
         with open(model, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
