@@ -154,3 +154,27 @@ def test_ray_two_workers_give_the_single_process_files(folder, model, single, tm
     assert_same_file(tmp_path / "out" / "a.npz", single)
     assert_same_file(tmp_path / "out" / "b.npz", single)
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npz", "b.npz"]  # no .parts left
+
+
+def test_ctrl_c_in_a_batch_keeps_what_was_finished(folder, model, tmp_path, capsys, monkeypatch):
+    shutil.copytree(folder, tmp_path / "a")
+    shutil.copytree(folder, tmp_path / "b")
+    real = lt.Detector.propose
+    calls = {"n": 0}
+
+    def interrupted_in_b(self, frames, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:  # 7 frames are one chunk of 10: a's, then Ctrl-C in b's
+            raise KeyboardInterrupt
+        return real(self, frames, *args, **kwargs)
+
+    monkeypatch.setattr(lt.Detector, "propose", interrupted_in_b)
+    args = ["propose", str(model), str(tmp_path / "a"), str(tmp_path / "b"), "-o", str(tmp_path / "out"),
+            "--frames", "2:9"]
+    assert main(args) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "rerun the same command to resume" in err and "Traceback" not in err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npz", "b.npz.parts"]
+    monkeypatch.setattr(lt.Detector, "propose", real)
+    assert main(args) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npz", "b.npz"]
