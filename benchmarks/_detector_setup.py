@@ -17,7 +17,7 @@ import limbtorch as lt
 __all__ = ["capture", "fitted_detector"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
-_RUN_ONLY = ("appearance", "occlusion", "top_k", "refine_top", "max_candidates")  # fields training does not read
+_RUN_ONLY = ("appearance", "occlusion", "sides", "top_k", "refine_top", "max_candidates")  # what training never reads
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:

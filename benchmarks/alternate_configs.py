@@ -26,10 +26,12 @@ def main() -> None:
     cap = capture(seed=0)
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")
     frames = cap.frames([550])
-    cases = {"defaults (person, views)": det,
-             "paper (world, composite)": det.with_config(search="world", appearance="composite"),
+    cases = {"defaults (person, views, 3 of 4 views, sides)": det,
+             "paper (world, composite, every view)": det.with_config(search="world", appearance="composite",
+                                                                      min_views=None, sides="any"),
              "person, composite": det.with_config(appearance="composite"),
-             "min_views=3": det.with_config(min_views=3)}
+             "every view": det.with_config(min_views=None),
+             "sides any": det.with_config(sides="any")}
     for _ in range(2):  # warm-up
         for d in cases.values():
             d.propose(frames)

@@ -1,7 +1,8 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
 candidates per limb; the metric reports how many) with the default person-relative search and per-view appearance,
 the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the
-same fitted models), with ``min_views=3`` (k of V) and with ``occlusion``, against a naive
+same fitted models, every view required, no left/right rule), with every view required (``min_views=None``), without
+the left/right rule (``sides="any"``) and with ``occlusion``, against a naive
 reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
 machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
@@ -84,8 +85,10 @@ def cases(quick: bool) -> list[Case | Metric]:
     cap = capture(seed=0)
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
     frames = cap.frames([550])
-    k_of_v = det.with_config(min_views=3)  # 3 of the 4 views (each candidate scored on the views that see it)
-    world, occlusion = det.with_config(search="world", appearance="composite"), det.with_config(occlusion=True)
+    every_view = det.with_config(min_views=None)  # the paper's rule: a candidate on every view's silhouette
+    sides_any = det.with_config(sides="any")  # no left/right rule
+    world = det.with_config(search="world", appearance="composite", min_views=None, sides="any")  # the paper's
+    occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
     images, points, valid = _stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
@@ -110,13 +113,15 @@ def cases(quick: bool) -> list[Case | Metric]:
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
-             {**params, "search": "world", "appearance": "composite"}, reference="propose_one_frame", items=1,
-             repeats=5),
+             {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any"},
+             reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_composite", lambda: composite.propose(frames),
              {**params, "appearance": "composite"}, reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_occlusion", lambda: occlusion.propose(frames), {**params, "occlusion": True},
              reference="propose_one_frame", items=1, repeats=5),
-        Case(_GROUP, "propose_one_frame_min_views3", lambda: k_of_v.propose(frames), {**params, "min_views": 3},
+        Case(_GROUP, "propose_one_frame_every_view", lambda: every_view.propose(frames),
+             {**params, "min_views": "all"}, reference="propose_one_frame", items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_sides_any", lambda: sides_any.propose(frames), {**params, "sides": "any"},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
              {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1),

@@ -6,12 +6,14 @@
   the pixels of both arms (upper, lower arms and hands: the renderer's part labels) removed from view 0's
   masks; ``eroded30``, holes: a random 30 % of every view's 16 x 16 pixel tiles cleared (seeded per batch);
 - the default protocol, unchanged (the masks the detector's background model gives);
-each G-silhouette case both with every view required (the paper) and with ``min_views=3`` (3 of the 4 views, each
-candidate scored on the views that see it by the eigen models' exact marginal).
+each G-silhouette case at the defaults (``min_views="auto"``: 3 of the 4 views, each candidate scored on the views
+whose image it falls in) and with every view required (``_every_view``, the paper's rule).
 
-Every case runs the default person-relative search and view-relative appearance (``g_place_composite``: the paper's
-multi-view composite appearance; ``g_place_world``: the paper's world boxes and composite, the paper's detector;
-``g_place_occlusion``: views in which a candidate is hidden behind the person's hull left out) and
+Every case runs the defaults: person-relative search, view-relative appearance and pose, left limbs kept on the
+person's left (``g_place_composite``: the paper's multi-view composite appearance; ``g_place_world``: the paper's
+world boxes and composite, every view required, no left/right rule: the paper's detector; ``g_place_occlusion``:
+views in which a candidate is hidden behind the person's hull left out; ``g_place_sides_any``: no left/right rule)
+and
 reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict and left/right-tolerant
 (``_lr``), the share of the test limb centres inside the search regions (each frame's own boxes) and the cost of
 finding the person (``locate_ms_per_frame``: the coarse hull on the detector's silhouettes, 4-frame batches, median
@@ -64,7 +66,7 @@ def _search_figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: 
     seconds = []
     for _ in range(5):
         start = time.perf_counter()
-        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.min_views)
+        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.views_needed(det.rig.num_views))
         seconds.append(time.perf_counter() - start)
     return torch.cat(inside).double().mean(0), 1e3 * statistics.median(seconds) / len(frames)
 
@@ -84,10 +86,12 @@ def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[in
     return out
 
 
-def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views") -> dict[str, float | str]:
+def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
+             min_views: int | str | None = "auto") -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
-    config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance)
+    config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance, sides=sides,
+                               min_views=min_views)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     met = sum((out[f"{k}_top25_lr"] >= (0.75 if "arm" in k else 0.9)) + (
@@ -119,7 +123,7 @@ def _degraded(how: str, cap: lt.synthetic.SyntheticCapture, det: lt.Detector
     return masks
 
 
-def _g_silhouette(how: str, quick: bool, min_views: int | None = None) -> dict[str, float | str]:
+def _g_silhouette(how: str, quick: bool, min_views: int | str | None = "auto") -> dict[str, float | str]:
     frames, train = (120, 100) if quick else (600, 500)
     cap = capture(seed=0, frames=frames)
     det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}").with_config(min_views=min_views)
@@ -128,18 +132,23 @@ def _g_silhouette(how: str, quick: bool, min_views: int | None = None) -> dict[s
 
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
-    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views"}
+    params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views", "sides": "facing",
+              "min_views": "auto"}
     place = {"train": "0-99", "test": "110-210 every 2nd"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
            Metric(_GROUP, "g_place_composite", lambda: _g_place(quick, "person", appearance="composite"),
                   {**params, **place, "appearance": "composite (the paper's)"}),
            Metric(_GROUP, "g_place_occlusion", lambda: _g_place(quick, "person", occlusion=True),
                   {**params, **place, "occlusion": True}),
-           Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite"),
-                  {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite"})]
-    for min_views in (None, 3):  # the paper (every view), then 3 of the 4
+           Metric(_GROUP, "g_place_sides_any", lambda: _g_place(quick, "person", sides="any"),
+                  {**params, **place, "sides": "any"}),
+           Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite", sides="any",
+                                                             min_views=None),
+                  {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
+                   "sides": "any", "min_views": "all"})]
+    for min_views in ("auto", None):  # the defaults (3 of the 4 views), then the paper's rule (every view)
         for how in ("clean", "arms_view0", "eroded30"):
-            name = f"g_silhouette_{how}" + ("" if min_views is None else f"_k{min_views}")
+            name = f"g_silhouette_{how}" + ("" if min_views == "auto" else "_every_view")
             out.append(Metric(_GROUP, name, lambda h=how, k=min_views: _g_silhouette(h, quick, k),
                               {**params, "train": "0-499", "test": "500-599", "masks": how,
                                "min_views": min_views or "all"}))

@@ -24,11 +24,14 @@ from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
-from limbtorch.pose import lookup_poses
+from limbtorch.pose import fuse_rotations, lookup_poses, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
+
+_SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
+_SIDE_AGREEMENT = 0.8  # ... when the views' estimates of the person's left agree this well (mean resultant length)
 
 __all__ = ["Detector"]
 
@@ -150,21 +153,58 @@ class Detector:
             masks = self.background.foreground(frames, prior_fg=cfg.fg_prior)  # type: ignore[union-attr]
         boxes, found = self._search_boxes(masks)  # (L or B, L, 2, 3), (B,)
         draws = frame_keys(frames, cfg.seed) if gen is None else gen  # per-frame streams by default
+        needed = cfg.views_needed(self.rig.num_views)
         cand = sample_candidates(masks, self.rig, boxes, cfg.n_rays, cfg.step_m, draws, rays=self.ray_table(),
-                                 max_candidates=cfg.max_candidates, min_views=cfg.min_views)  # (B, L, N)
+                                 max_candidates=cfg.max_candidates, min_views=needed)  # (B, L, N)
         if found is not None:  # a frame where nobody was found has no candidates
             cand = replace(cand, valid=cand.valid & found[:, None, None])
-        missing = cfg.min_views is not None and cfg.min_views < self.rig.num_views  # views may miss a candidate
+        # With k of V views a candidate may fall outside some image: it is scored on the images it falls in. A
+        # view whose silhouette misses it still shows it, so silhouettes choose the candidates, not the views.
+        missing = needed is not None and needed < self.rig.num_views
+        in_image = self.rig.own_pixels()[None].expand(masks.shape[0], -1, -1, -1) if missing else None
         occluders = self._occluders(masks, boxes, found) if cfg.occlusion else None
-        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=masks if missing else None,
+        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=in_image,
                      occluders=occluders, appearance=cfg.appearance)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
+        if cfg.sides == "facing" and "head" in self.limbs:
+            scores = self._on_their_side(cand.points, scores, views)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
         if cfg.refine_top > 0:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
         return self._with_pose(points, scores, views)
+
+    def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
+        """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
+        ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left. The person's left is the left axis
+        of the head's best candidate's pose, through that candidate, where the views agree on it (mean resultant
+        length of their left axes at least ``_SIDE_AGREEMENT``, from 2 views or more); a frame where they do not
+        (no head in view, a stray head candidate), and a limb with no candidate left on its side, keep their
+        scores. Models without single-view pose tables keep them all."""
+        if self.models.view_pose_bank is None:
+            return scores
+        h = self.limbs.index("head")
+        best = scores[:, h].argmax(-1)  # (B,)
+        b = torch.arange(scores.shape[0], device=scores.device)
+        centre = points[b, h, best]  # (B, 3)
+        crop = views[:, b, h, best][:, :, None, None].expand(-1, -1, len(self.limbs), 1, -1)  # (V, B, L, 1, D / V)
+        world, found, _, _ = self._view_rotations(centre[:, None, None].expand(-1, len(self.limbs), 1, -1), crop)
+        left_axes = world[:, :, h, 0, :, 1] * found[:, :, h, 0, None]  # (V, B, 3), zero where not found
+        count = found[:, :, h, 0].sum(0)  # (B,)
+        resultant = left_axes.sum(0)  # (B, 3)
+        agree = (count >= 2) & (resultant.norm(dim=-1) >= _SIDE_AGREEMENT * count) & torch.isfinite(scores[b, h, best])
+        left = torch.nn.functional.normalize(resultant, dim=-1).to(points)
+        lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
+        out = scores.clone()
+        for i, name in enumerate(self.limbs):
+            side = 1.0 if name.startswith("left_") else -1.0 if name.startswith("right_") else 0.0
+            if side == 0.0:
+                continue
+            wrong = (side * lateral[:, i] < -_SIDE_MARGIN_M) & agree[:, None]  # (B, N)
+            kept = torch.where(wrong, -torch.inf, scores[:, i])
+            out[:, i] = torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores[:, i])
+        return out
 
     def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,
@@ -185,7 +225,8 @@ class Detector:
         if self.config.search == "world":
             return self.models.boxes, None
         search = self.models.search
-        where = search.locate(masks, self.rig, self.config.person_voxel_m, self.config.min_views)  # type: ignore
+        where = search.locate(masks, self.rig, self.config.person_voxel_m,  # type: ignore[union-attr]
+                              self.config.views_needed(self.rig.num_views))
         return search.boxes(where), where.found  # type: ignore[union-attr]
 
     def _occluders(self, masks: Tensor, boxes: Tensor, found: Tensor | None) -> Hull:
@@ -198,7 +239,8 @@ class Detector:
             flat = boxes.reshape(-1, 2, 3)
         voxel = self.config.person_voxel_m / 2
         grown = flat + flat.new_tensor([-OCCLUSION_CLEARANCE_M, OCCLUSION_CLEARANCE_M])[:, None]
-        return visual_hull(masks, self.rig, lattice_box(grown, voxel), voxel, min_views=self.config.min_views)
+        return visual_hull(masks, self.rig, lattice_box(grown, voxel), voxel,
+                           min_views=self.config.views_needed(self.rig.num_views))
 
     def ray_table(self) -> RayTable:
         """Back-projected rays of every pixel of every view, built once per detector (the search reuses them)."""
@@ -208,7 +250,9 @@ class Detector:
 
     def _with_pose(self, points: Tensor, scores: Tensor, views: Tensor) -> Proposals:
         """Proposals of scored points (B, L, K, 3) and their crop vectors (V, B, L, K, D / V): the nearest
-        training pose of each point's limb."""
+        training pose of each point's limb (``appearance="views"``: from every view, ``_with_view_pose``)."""
+        if self.config.appearance == "views" and self.models.view_pose_bank is not None:
+            return self._with_view_pose(points, scores, views)
         vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
         bank = self.models.pose_bank
         m = lookup_poses(self.models.bank.coefficients(vectors), bank)  # (B, L, K)
@@ -217,6 +261,33 @@ class Detector:
         index = torch.where(valid, bank.frame[limb, m], -1)
         return Proposals(self.limbs, points + bank.offset[limb, m].to(points), bank.axis[limb, m].to(points),
                          bank.rotation[limb, m].to(points), scores, index, valid)
+
+    def _view_rotations(self, points: Tensor, views: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Each view's estimate of the limb's rotation at scored points (B, L, K, 3) from their crops (V, B, L, K,
+        D / V): the nearest training crop of any training camera gives the rotation relative to the line of sight,
+        seen along this view's ray and turned to the world. Returns the rotations (V, B, L, K, 3, 3), whether the
+        view had a finite crop (V, B, L, K) and the training frame of each view's match (V, B, L, K)."""
+        bank = self.models.view_pose_bank
+        coefficients = self.models.view_bank.coefficients(views)  # (V, B, L, K, J)  # type: ignore[union-attr]
+        m = lookup_poses(coefficients, bank)  # type: ignore[arg-type]  # (V, B, L, K)
+        limb = torch.arange(len(self.limbs), device=m.device)[:, None]  # (L, 1) against (V, B, L, K)
+        found = m >= 0
+        m = m.clamp(min=0)
+        sight = ray_frames(self.rig.centers, self.rig.R, points).movedim(-3, 0)  # (V, B, L, K, 3, 3)
+        world = sight @ bank.rotation[limb, m].to(sight)  # type: ignore[union-attr]
+        distance = (coefficients - bank.coefficients[limb, m].to(coefficients)).norm(dim=-1)  # type: ignore
+        frame = bank.frame[limb, m].masked_fill(~found, -1)  # type: ignore[union-attr]
+        return world, found, distance.masked_fill(~found, torch.inf), frame
+
+    def _with_view_pose(self, points: Tensor, scores: Tensor, views: Tensor) -> Proposals:
+        """The pose from any view (``_view_rotations``), the views' rotations averaged (chordal mean over the views
+        with a finite crop); ``train_index`` is the training frame of the view whose match is closest."""
+        world, found, distance, frame = self._view_rotations(points, views)
+        rotation = fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world)).to(points)  # (B, L, K, 3, 3)
+        frame = frame.gather(0, distance.argmin(0, keepdim=True))[0]  # (B, L, K)
+        valid = torch.isfinite(scores) & found.any(0)
+        return Proposals(self.limbs, points, rotation[..., 2].contiguous(), rotation, scores,
+                         torch.where(valid, frame, -1), valid)
 
     def score_limbs(self, frames: Tensor, positions: Tensor) -> Tensor:
         """Every limb's log likelihood ratio at its own 3D positions, in one batched call (a tracker's local

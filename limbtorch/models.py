@@ -18,10 +18,11 @@ from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.person import PersonSearch
 from limbtorch.pose import PoseBank, PoseTable
 
-__all__ = ["APPEARANCES", "RUN_TIME_FIELDS", "SEARCHES", "DetectorConfig", "LimbModels"]
+__all__ = ["APPEARANCES", "RUN_TIME_FIELDS", "SEARCHES", "SIDES", "DetectorConfig", "LimbModels"]
 
 SEARCHES = ("person", "world")  # DetectorConfig.search: person-relative regions, or the paper's world boxes
 APPEARANCES = ("views", "composite")  # DetectorConfig.appearance: per-view models summed, or the paper's composite
+SIDES = ("facing", "any")  # DetectorConfig.sides: left limbs on the person's left (by the head's facing), or anywhere
 
 
 @dataclass(frozen=True)
@@ -53,12 +54,19 @@ class DetectorConfig:
         max_candidates: silhouette-consistent candidates scored per limb and frame (a random subset when the
             search finds more; fixed so that scoring has a fixed cost).
         min_views: a candidate must be on the silhouette of at least this many views (None: all V, the paper);
-            with fewer, each candidate is scored on the views that see it alone (the exact marginal of the eigen
-            models over those views), so a view whose silhouette misses a limb does not veto it.
+            with fewer, a view whose silhouette misses a limb does not veto it, and each candidate is scored on the
+            views whose image it falls in (the exact marginal of the eigen models over those views): a view whose
+            silhouette misses it still shows it. "auto" (default): V - 1 with 4 or more cameras, every view with
+            fewer (``views_needed``); on the built-in capture, with view 0's arms removed from its silhouettes, the
+            arms' top-25 recall stays 100 % with 3 of 4 (49-61 % with every view required).
         occlusion: score each candidate without the views in which it is hidden behind the person's own body (the
             visual hull at half ``person_voxel_m`` on the line of sight: ``carving.hidden_views``), by the exact
             marginal of the eigen models over the views left (the paper's suggested self-occlusion reasoning). Off
             by default: on the built-in capture it costs accuracy (``benchmarks`` ``generalisation`` group).
+        sides: "facing" (default): a left limb's candidates that lie more than 5 cm on the person's right are not
+            proposed (and the mirror for right limbs), the person's left taken from the head's best proposal (its
+            pose's left axis, from the nearest training crops) through the head's centre; a limb left with no
+            candidate keeps them all. "any": no such rule (the paper). Only with "head" among the limbs.
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -86,8 +94,9 @@ class DetectorConfig:
     n_rays: int = 5000
     step_m: float = 0.05
     max_candidates: int = 2048
-    min_views: int | None = None
+    min_views: int | str | None = "auto"
     occlusion: bool = False
+    sides: str = "facing"
     top_k: int = 25
     refine_top: int = 5
     background_per_frame: int = 12
@@ -98,6 +107,13 @@ class DetectorConfig:
     frames_per_batch: int = 4
     chunk_points: int = 256
     seed: int = 0
+
+    def views_needed(self, num_views: int) -> int | None:
+        """``min_views`` for a rig of ``num_views`` cameras: "auto" is V - 1 when V >= 4, else None; None means
+        every view (the paper)."""
+        if self.min_views == "auto":
+            return num_views - 1 if num_views >= 4 else None
+        return self.min_views  # type: ignore[return-value]
 
     def __post_init__(self) -> None:
         if isinstance(self.limbs, str):
@@ -112,7 +128,9 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
-        if self.min_views is not None:
+        if self.min_views is not None and self.min_views != "auto":
+            if isinstance(self.min_views, str):
+                raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")
             object.__setattr__(self, "min_views", _as_int(self.min_views, "min_views"))
             if self.min_views < 1:
                 raise ValueError(f"min_views: expected at least 1 view (or None: all), got {self.min_views}")
@@ -120,6 +138,8 @@ class DetectorConfig:
             raise ValueError(f"appearance: expected one of {APPEARANCES}, got {self.appearance!r}")
         if self.search not in SEARCHES:
             raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
+        if self.sides not in SIDES:
+            raise ValueError(f"sides: expected one of {SIDES}, got {self.sides!r}")
         for name in ("grey", "occlusion"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
@@ -178,7 +198,11 @@ class LimbModels:
         cameras (``appearance="views"``); None in models fitted before they existed.
     length: (L,) each limb's median training length (proximal to distal joint), metres; None in models fitted
         before it was kept.
-    ratio: (derived) both eigen models of every limb stacked for one-matmul scoring.
+    view_poses: L pose tables of single-view crops (every training camera's crop of every training frame): the
+        view models' coefficients and the limb's rotation relative to that camera's line of sight
+        (``pose.ray_frames``), for the pose from any view; None in models fitted before they existed.
+    ratio: (derived) both eigen models of every limb stacked for one-matmul scoring (view_ratio: the single-view
+        pair; view_bank: the single-view limb models stacked, the pose lookup's coefficients in views mode).
     bank: (derived) the appearance models stacked (the pose lookup's coefficients of all limbs at once).
     pose_bank: (derived) the pose tables stacked.
     """
@@ -192,10 +216,13 @@ class LimbModels:
     view_appearance: tuple[EigenModel, ...] | None = None
     view_background: tuple[EigenModel, ...] | None = None
     length: Tensor | None = None
+    view_poses: tuple[PoseTable, ...] | None = None
     ratio: RatioBank = field(init=False, repr=False)
     view_ratio: RatioBank | None = field(init=False, repr=False)
+    view_bank: EigenBank | None = field(init=False, repr=False)
     bank: EigenBank = field(init=False, repr=False)
     pose_bank: PoseBank = field(init=False, repr=False)
+    view_pose_bank: PoseBank | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         n_limbs = len(self.appearance)
@@ -218,20 +245,25 @@ class LimbModels:
                 raise ValueError("length: expected positive finite limb lengths")
         if (self.view_appearance is None) != (self.view_background is None):
             raise ValueError("view_appearance, view_background: expected both or neither")
-        view_ratio = None
+        view_ratio, view_bank = None, None
         if self.view_appearance is not None:
             if not (len(self.view_appearance) == len(self.view_background) == n_limbs):  # type: ignore[arg-type]
                 raise ValueError(f"view_appearance, view_background: expected {n_limbs} models each")
-            view_ratio = RatioBank.pair(EigenBank.stack(self.view_appearance),
-                                        EigenBank.stack(self.view_background))  # type: ignore[arg-type]
+            view_bank = EigenBank.stack(self.view_appearance)
+            view_ratio = RatioBank.pair(view_bank, EigenBank.stack(self.view_background))  # type: ignore[arg-type]
             if self.appearance[0].mean.shape[0] % view_ratio.weights.shape[1]:
                 raise ValueError(f"view_appearance: expected models of D / V entries, D = "
                                  f"{self.appearance[0].mean.shape[0]}, got {view_ratio.weights.shape[1]}")
         object.__setattr__(self, "view_ratio", view_ratio)
+        object.__setattr__(self, "view_bank", view_bank)
         bank = EigenBank.stack(self.appearance)
         object.__setattr__(self, "ratio", RatioBank.pair(bank, EigenBank.stack(self.background)))
         object.__setattr__(self, "bank", bank)
         object.__setattr__(self, "pose_bank", PoseBank.stack(self.poses))
+        if self.view_poses is not None and (self.view_appearance is None or len(self.view_poses) != n_limbs):
+            raise ValueError(f"view_poses: expected {n_limbs} tables, with single-view models")
+        object.__setattr__(self, "view_pose_bank", None if self.view_poses is None else
+                           PoseBank.stack(self.view_poses))
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
         """A copy on ``device`` / in ``dtype``."""
@@ -242,7 +274,8 @@ class LimbModels:
                           None if self.search is None else self.search.to(device, dtype),
                           *(None if m is None else tuple(e.to(device, dtype) for e in m)
                             for m in (self.view_appearance, self.view_background)),
-                          None if self.length is None else self.length.to(device=device, dtype=dtype))
+                          None if self.length is None else self.length.to(device=device, dtype=dtype),
+                          None if self.view_poses is None else tuple(p.to(device, dtype) for p in self.view_poses))
 
 
 def _as_int(value: Any, name: str) -> int:
@@ -256,5 +289,5 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k",
-                   "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "n_rays", "step_m", "max_candidates", "min_views", "occlusion",
+                   "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")

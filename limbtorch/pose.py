@@ -2,6 +2,11 @@
 
 ``PoseTable`` holds one limb's examples; ``PoseBank`` stacks the tables of L limbs (padded) so that
 ``lookup_poses`` answers every limb's queries in one batched distance computation.
+
+Pose from any view: a single-view crop's nearest training crop (of any training camera) gives the limb's
+orientation relative to that camera's line of sight (``ray_frames``: the frame whose z axis runs along the ray to
+the limb); the same relative orientation seen along the test camera's ray, turned back to the world, is that view's
+estimate, and ``fuse_rotations`` averages the views' estimates (chordal mean).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 
-__all__ = ["PoseBank", "PoseTable", "lookup_poses", "nearest_pose"]
+__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "ray_frames"]
 
 
 @dataclass(frozen=True)
@@ -147,3 +152,42 @@ def lookup_poses(coefficients: Tensor, bank: PoseBank) -> Tensor:
     nearest = dist.masked_fill_(padding[:, None], torch.inf).argmin(-1)  # (L, Q)
     nearest = torch.where(torch.isfinite(query).all(-1), nearest, -1)
     return nearest.reshape(n_limbs, *lead, k).movedim(0, -2)
+
+
+def ray_frames(centers: Tensor, R: Tensor, points: Tensor) -> Tensor:
+    """Each view's line-of-sight frame at world points: columns (x, y, z) in world coordinates, z along the ray from
+    the camera centre to the point, x the camera's x axis made orthogonal to z, y = z x x (for a point on the
+    optical axis, the camera's own axes).
+
+    Args:
+        centers: (V, 3) camera centres, world frame, metres.
+        R: (V, 3, 3) world -> camera rotations.
+        points: (*, 3) world points, metres.
+
+    Returns:
+        (*, V, 3, 3) rotations (frame -> world).
+    """
+    check_shape(centers, "V 3", "centers")
+    ray = torch.nn.functional.normalize(points[..., None, :] - centers, dim=-1)  # (*, V, 3)
+    cam_x = R[:, 0, :].to(ray)  # (V, 3): the camera's x axis in world coordinates
+    x = torch.nn.functional.normalize(cam_x - (cam_x * ray).sum(-1, keepdim=True) * ray, dim=-1)
+    return torch.stack([x, torch.linalg.cross(ray, x), ray], -1)
+
+
+def fuse_rotations(rotations: Tensor, weights: Tensor) -> Tensor:
+    """Weighted chordal mean of rotations: the rotation nearest (Frobenius) to ``sum_v w_v R_v``.
+
+    Args:
+        rotations: (*, V, 3, 3); entries of zero weight may hold anything finite.
+        weights: (*, V) non-negative; where all are zero the result is the identity.
+
+    Returns:
+        (*, 3, 3) rotations (det +1).
+    """
+    total = (weights[..., None, None] * rotations).sum(-3)  # (*, 3, 3)
+    u, _, vh = torch.linalg.svd(total)
+    fix = torch.ones_like(total[..., 0])  # (*, 3)
+    fix[..., -1] = torch.det(u @ vh).sign().where(torch.det(u @ vh) != 0, torch.ones_like(fix[..., -1]))
+    out = u @ torch.diag_embed(fix) @ vh
+    none = weights.sum(-1) <= 0
+    return torch.where(none[..., None, None], torch.eye(3, dtype=out.dtype, device=out.device), out)

@@ -31,7 +31,7 @@ from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import EigenModel
 from limbtorch.models import DetectorConfig, LimbModels
 from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, locate_person
-from limbtorch.pose import PoseTable
+from limbtorch.pose import PoseTable, ray_frames
 from limbtorch.silhouette import BackgroundModel
 
 __all__ = ["Silhouettes", "check_joint_units", "fit_limb_boxes", "fit_limb_models", "person_volume",
@@ -117,7 +117,7 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
     limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends,
                                                  boxes if search is None else frame_boxes, extents, silhouettes,
                                                  config, gen, progress)
-    appearance, bg_models, tables, view_models, view_bg = [], [], [], [], []
+    appearance, bg_models, tables, view_models, view_bg, view_tables = [], [], [], [], [], []
     n_views = rig.num_views
     for i, name in enumerate(config.limbs):
         x, keep = limb_vectors[:, i], limb_vectors[:, i].isfinite().all(-1)
@@ -138,9 +138,24 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
         tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
                                 poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
                                 torch.tensor(frames, device=keep.device)[keep]))
+        view_tables.append(_view_pose_table(view_models[-1], x[keep], poses.centre[keep, i], poses.rotation[keep, i],
+                                            torch.tensor(frames, device=keep.device)[keep], rig))
     length = torch.nanmedian(poses.length, dim=0).values.float()  # (L,)
     return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search,
-                                  tuple(view_models), tuple(view_bg), length)
+                                  tuple(view_models), tuple(view_bg), length, tuple(view_tables))
+
+
+def _view_pose_table(view_model: EigenModel, x: Tensor, centre: Tensor, rotation: Tensor, frames: Tensor,
+                     rig: CameraRig) -> PoseTable:
+    """One limb's single-view pose table from its M training vectors x (M, D) (V views of D / V each): per
+    (example, view) the view model's coefficients and the limb's rotation relative to that view's line of sight;
+    ``frame`` the training frame, ``offset`` zero."""
+    m, v = x.shape[0], rig.num_views
+    coefficients = view_model.coefficients(x.reshape(m * v, -1))  # (M V, J)
+    sight = ray_frames(rig.centers, rig.R, centre.to(rig.dtype))  # (M, V, 3, 3) frame -> world
+    relative = (sight.transpose(-1, -2) @ rotation.to(rig.dtype)[:, None]).reshape(m * v, 3, 3).float()
+    return PoseTable(coefficients, relative[..., 2].contiguous(), relative, torch.zeros_like(relative[..., 2]),
+                     frames.repeat_interleave(v))
 
 
 _HEIGHT_M = (0.8, 2.5)  # a standing person's head-top-to-ankle extent, metres
@@ -187,7 +202,7 @@ def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Te
         idx = frames[start : start + step]
         masks = silhouettes(idx, capture.frames(idx).to(rig.device))
         located.append(locate_person(masks, rig, volume, voxel_m=config.person_voxel_m, up_axis=up,
-                                     min_views=config.min_views))
+                                     min_views=config.views_needed(rig.num_views)))
     where = PersonLocation(*(torch.cat([getattr(w, f) for w in located]) for f in PersonLocation.__dataclass_fields__))
     search = fit_person_search(centres.to(rig.device), where, volume, up, config.box_margin_m)
     return search, search.boxes(where)
@@ -274,7 +289,8 @@ def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor,
     b, n_limbs = raw.shape[0], boxes.shape[-3]
     if masks is not None:
         n_rays = max(config.n_rays // _BACKGROUND_RAY_SHARE, 1)  # a few points per frame are kept: fewer rays do
-        cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays, min_views=config.min_views)
+        cand = sample_candidates(masks, rig, boxes, n_rays, config.step_m, gen, rays=rays,
+                                 min_views=config.views_needed(rig.num_views))
         points, valid = cand.points, cand.valid  # (B, L, N, 3), (B, L, N)
     else:
         n = config.n_rays * 4

@@ -160,31 +160,57 @@ def test_bad_inputs(capture, detector):
         detector.with_background("not a model")
 
 
+def _view_rotations(models, rig, points, views):
+    """Each view's rotation estimate (V, B, L, K, 3, 3) and whether it had one, from public functions."""
+    m = lookup_poses(models.view_bank.coefficients(views), models.view_pose_bank)  # (V, B, L, K)
+    limb = torch.arange(views.shape[2])[:, None]
+    sight = lt.pose.ray_frames(rig.centers, rig.R, points).movedim(-3, 0)  # (V, B, L, K, 3, 3)
+    return sight @ models.view_pose_bank.rotation[limb, m.clamp(min=0)].to(sight), m >= 0
+
+
 def test_propose_is_the_public_stages_composed(capture, detector):
     # Detector.propose is the pipeline of public stage functions: composed by hand they give the same proposals.
     frames = capture.frames([_TRAIN, _TRAIN + 3])
     masks = capture.true_masks([_TRAIN, _TRAIN + 3])
-    cfg, models = detector.config, detector.models
+    cfg, models, rig = detector.config, detector.models, detector.rig
+    k = cfg.views_needed(rig.num_views)
+    assert k == 3  # "auto": 3 of the 4 views
     keys = limbtorch.carving.frame_keys(frames, cfg.seed)  # each frame's own stream of draws
     images = lt.crops.to_float_images(frames, grey=cfg.grey)
-    where = models.search.locate(masks, detector.rig, cfg.person_voxel_m)  # the person-relative search
+    where = models.search.locate(masks, rig, cfg.person_voxel_m, k)  # the person-relative search
     assert where.found.all()
-    cand = sample_candidates(masks, detector.rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, keys,
-                             rays=ray_table(detector.rig), max_candidates=cfg.max_candidates)
-    crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance)
-    scores, views = score_points(images, detector.rig, models, cand.points, cand.valid, return_views=True, **crops)
-    points, scores, views = select_top(cand.points, scores, views, cfg.top_k)
-    points, scores, views = refine_points(images, detector.rig, models, points, scores, views, step_m=cfg.step_m,
+    cand = sample_candidates(masks, rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, keys,
+                             rays=ray_table(rig), max_candidates=cfg.max_candidates, min_views=k)
+    in_image = rig.own_pixels()[None].expand(2, -1, -1, -1)  # scored on the views whose image a point falls in
+    crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance,
+                 masks=in_image)
+    scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
+    # sides="facing": the person's left from the head's best candidate (its views' left axes, summed), and each
+    # left (right) limb's candidates more than 5 cm on the right (left) dropped where the views agree
+    head, b = detector.limbs.index("head"), torch.arange(2)
+    best = scores[:, head].argmax(-1)
+    centre = cand.points[b, head, best]  # (B, 3)
+    world, found = _view_rotations(models, rig, centre[:, None, None].expand(-1, 7, 1, -1),
+                                   views[:, b, head, best][:, :, None, None].expand(-1, -1, 7, 1, -1))
+    resultant = (world[:, :, head, 0, :, 1] * found[:, :, head, 0, None]).sum(0)  # (B, 3)
+    assert (resultant.norm(dim=-1) >= 0.8 * found[:, :, head, 0].sum(0)).all()  # the views agree here
+    left = torch.nn.functional.normalize(resultant, dim=-1)
+    lateral = ((cand.points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N)
+    side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
+    ruled = torch.where(side[:, None] * lateral < -0.05, -torch.inf, scores)
+    assert not torch.equal(ruled, scores)  # the rule drops candidates on these frames
+    points, scores, views = select_top(cand.points, ruled, views, cfg.top_k)
+    points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
                                           count=cfg.refine_top, **crops)
-    vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
-    m = lookup_poses(models.bank.coefficients(vectors), models.pose_bank)  # (B, L, K)
-    for limb in range(len(detector.limbs)):  # each limb's own table, one limb at a time
-        want = lt.pose.nearest_pose(models.appearance[limb].coefficients(vectors[:, limb]), models.poses[limb])
-        assert torch.equal(m[:, limb], want)
+    # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
+    world, found = _view_rotations(models, rig, points, views)
+    rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
     props = detector.propose(frames, masks=masks)
     assert torch.equal(props.position, points) and torch.equal(props.log_ratio, scores) and props.valid.any()
-    table = models.poses[0]
-    assert torch.equal(props.axis[:, 0], table.axis[m[:, 0]].to(points))
+    torch.testing.assert_close(props.rotation, rotation.to(points))
+    torch.testing.assert_close(props.axis, rotation[..., 2].to(points))
+    anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
+    assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
 
 
 def test_review_findings_config_and_run_time_changes(capture, detector):
@@ -259,9 +285,10 @@ def test_min_views_lets_a_ragged_view_miss_a_limb(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 2])
     masks = capture.true_masks([_TRAIN, _TRAIN + 2])
     masks[:, 0, : masks.shape[-2] // 2] = False
-    every = detector.propose(frames, masks=masks)
+    every = detector.with_config(min_views=None).propose(frames, masks=masks)
     assert torch.equal(detector.with_config(min_views=4).propose(frames, masks=masks).log_ratio, every.log_ratio)
-    three = detector.with_config(min_views=3).propose(frames, masks=masks)
+    three = detector.propose(frames, masks=masks)  # the default, "auto": 3 of the 4
+    assert torch.equal(detector.with_config(min_views=3).propose(frames, masks=masks).log_ratio, three.log_ratio)
     head = detector.limbs.index("head")
     assert three.valid[:, head].sum() > every.valid[:, head].sum()
     assert not torch.isnan(three.log_ratio).any() and (torch.isfinite(three.log_ratio) == three.valid).all()
@@ -272,6 +299,9 @@ def test_min_views_lets_a_ragged_view_miss_a_limb(capture, detector):
     with pytest.raises(ValueError, match="min_views"):
         detector.with_config(min_views=5).propose(frames, masks=masks)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(min_views=3).to_json()).min_views == 3
+    assert lt.DetectorConfig().views_needed(4) == 3 and lt.DetectorConfig().views_needed(3) is None
+    with pytest.raises(ValueError, match="min_views: expected an int, 'auto' or None"):
+        lt.DetectorConfig(min_views="most")
 
 
 def test_an_all_black_frame_gives_no_valid_proposals(capture, detector):

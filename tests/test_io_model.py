@@ -102,8 +102,11 @@ def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, d
     assert loaded.config.appearance == "views"
     for a, b in zip(loaded.models.view_appearance, detector.models.view_appearance, strict=True):
         assert torch.equal(a.basis, b.basis) and torch.equal(a.mean, b.mean)
+    for a, b in zip(loaded.models.view_poses, detector.models.view_poses, strict=True):
+        assert torch.equal(a.rotation, b.rotation) and torch.equal(a.coefficients, b.coefficients)
     # A file written before the single-view models (format 2): no view tensors, no "appearance" in its config.
-    tensors = {k: v for k, v in load_file(path).items() if not k.startswith(("view_appearance.", "view_background."))}
+    tensors = {k: v for k, v in load_file(path).items()
+               if not k.startswith(("view_appearance.", "view_background.", "view_pose."))}
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata()
     config = json.loads(meta["config"])

@@ -1,13 +1,15 @@
-"""Nearest-neighbour pose lookup against a brute-force float64 loop."""
+"""Nearest-neighbour pose lookup against a brute-force float64 loop; line-of-sight frames and the chordal mean."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from limbtorch.pose import PoseBank, PoseTable, lookup_poses, nearest_pose
+from limbtorch.cameras import look_at
+from limbtorch.pose import PoseBank, PoseTable, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from tests import reference
 
 
@@ -105,3 +107,51 @@ def test_lookup_poses_matches_a_loop_per_limb():
     with pytest.raises(ValueError, match="tables"):
         PoseBank.stack([])
 
+
+
+# --------------------------------------------------------------------------------------- pose from any view
+def _rz(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _rig(angle: float = 0.0):
+    """Three cameras around the origin looking at it, the whole rig turned by ``angle`` about z."""
+    eye = torch.tensor([[3.0, 0.0, 1.5], [0.0, 3.0, 1.2], [-2.5, -1.0, 2.0]], dtype=torch.float64) @ _rz(angle).T
+    R, t = look_at(eye, torch.zeros_like(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    return R, -(R.transpose(1, 2) @ t[..., None])[..., 0]
+
+
+def test_ray_frames_are_the_camera_axes_on_the_optical_axis_and_turn_with_the_scene():
+    R, centers = _rig()
+    on_axis = centers + 2.0 * R[:, 2, :]  # 2 m along each camera's optical axis
+    frames = ray_frames(centers, R, on_axis)  # (V, V, 3, 3): point p seen by view v
+    for v in range(3):
+        torch.testing.assert_close(frames[v, v], R[v].T)  # the camera's own axes (columns), world coordinates
+    point = torch.tensor([[0.3, -0.2, 1.0]], dtype=torch.float64)
+    f = ray_frames(centers, R, point)[0]  # (V, 3, 3)
+    torch.testing.assert_close(f.transpose(-1, -2) @ f, torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+    assert torch.allclose(torch.linalg.det(f), torch.ones(3, dtype=torch.float64))
+    # The scene turned by 40 degrees about z: each frame turns with it, so a limb's rotation relative to the
+    # line of sight (what a view's crop shows) is unchanged, and the pose from any view turns with the person.
+    R2, centers2 = _rig(math.radians(40))
+    f2 = ray_frames(centers2, R2, point @ _rz(math.radians(40)).T)[0]
+    torch.testing.assert_close(f2, _rz(math.radians(40)) @ f)
+
+
+def test_fuse_rotations_is_the_chordal_mean():
+    g = torch.Generator().manual_seed(0)
+    base = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))[0]
+    base = base * torch.linalg.det(base).sign()
+    noisy = torch.stack([base @ torch.linalg.matrix_exp(torch.tensor(
+        [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=torch.float64)) for w in
+        0.1 * torch.randn(5, 3, generator=g, dtype=torch.float64)])  # (5, 3, 3) about 6 degrees from base
+    weights = torch.tensor([1.0, 2.0, 0.5, 1.0, 0.0], dtype=torch.float64)
+    fused = fuse_rotations(noisy, weights)
+    u, _, vt = np.linalg.svd((weights.numpy()[:, None, None] * noisy.numpy()).sum(0))  # float64 numpy reference
+    want = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    np.testing.assert_allclose(fused.numpy(), want, atol=1e-12)
+    assert float(torch.linalg.matrix_norm(fused - base)) < 0.15
+    torch.testing.assert_close(fuse_rotations(base.expand(3, 3, 3), torch.ones(3, dtype=torch.float64)), base)
+    torch.testing.assert_close(fuse_rotations(noisy, torch.zeros(5, dtype=torch.float64)),
+                               torch.eye(3, dtype=torch.float64))

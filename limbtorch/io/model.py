@@ -58,6 +58,8 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
         if models.view_appearance is not None:
             tensors.update(_flatten(f"view_appearance.{name}", models.view_appearance[i].state_dict()))
             tensors.update(_flatten(f"view_background.{name}", models.view_background[i].state_dict()))  # type: ignore
+        if models.view_poses is not None:
+            tensors.update(_flatten(f"view_pose.{name}", models.view_poses[i].state_dict()))
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "limbtorch_version": __version__,
                 "config": config.to_json(), "limbs": json.dumps(list(config.limbs)),
                 "has_background": json.dumps(background is not None)}
@@ -124,8 +126,10 @@ def load_model(path: str | Path, device: torch.device | str | None = None
         if any(k.startswith("view_appearance.") for k in tensors):
             views = tuple(tuple(EigenModel.from_state_dict(_section(tensors, f"{kind}.{n}")) for n in config.limbs)
                           for kind in ("view_appearance", "view_background"))
+        view_poses = (tuple(PoseTable.from_state_dict(_section(tensors, f"view_pose.{n}")) for n in config.limbs)
+                      if any(k.startswith("view_pose.") for k in tensors) else None)
         models = LimbModels(tensors["limbs.boxes"], tensors["limbs.extents"], appearance, bg_models, poses, search,
-                            *views, tensors.get("limbs.length"))
+                            *views, tensors.get("limbs.length"), view_poses)
     except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: incomplete or inconsistent detector file ({err})") from err
     if device is not None:
