@@ -25,9 +25,10 @@ def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) ->
     return lt.synthetic.make_capture(frames=frames, views=4, size=size, seed=seed)
 
 
-def fitted_detector(cap: lt.Capture, train: range, config: lt.DetectorConfig, key: str) -> lt.Detector:
-    """A detector fitted on ``train`` frames of ``cap``, loaded from the cache when fitted before (with ``config``'s
-    run-time settings)."""
+def fitted_detector(cap: lt.Capture | list[lt.Capture], train: range | list[range], config: lt.DetectorConfig,
+                    key: str) -> lt.Detector:
+    """A detector fitted on ``train`` frames of ``cap`` (or of each of several captures, pooled), loaded from the
+    cache when fitted before (with ``config``'s run-time settings)."""
     fitting = json.dumps({k: v for k, v in asdict(config).items() if k not in _RUN_ONLY})
     digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}".encode()).hexdigest()[:12]
     path = _CACHE / f"detector-{digest}.safetensors"

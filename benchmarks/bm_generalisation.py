@@ -6,6 +6,10 @@
   the pixels of both arms (upper, lower arms and hands: the renderer's part labels) removed from view 0's
   masks; ``eroded30``, holes: a random 30 % of every view's 16 x 16 pixel tiles cleared (seeded per batch);
 - the default protocol, unchanged (the masks the detector's background model gives);
+- G-rig: the default protocol's model (4 cameras) proposing on the same subject and walk seen by 6 other cameras
+  (another ring radius, height and azimuth; ``runner.detector_for``: the view-relative models moved to them with a
+  silhouette model fitted on their own background frames), with issue 15's targets;
+- G-subjects: subjects 0, 1 and 2 (frames 0-499 each) pooled in one fit, proposing on subject 3 (500-599);
 each G-silhouette case at the defaults (``min_views="auto"``: 3 of the 4 views, each candidate scored on the views
 whose image it falls in) and with every view required (``_every_view``, the paper's rule).
 
@@ -24,6 +28,7 @@ and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall within 5 po
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -130,6 +135,45 @@ def _g_silhouette(how: str, quick: bool, min_views: int | str | None = "auto") -
     return _figures(det, cap, list(range(train, frames)), _degraded(how, cap, det))
 
 
+def _other_rig() -> lt.CameraRig:
+    """G-rig's cameras: 6 (not 4) on a 4.2 m ring (not 4.6 m) at 1.6 m (not 2.3 m), the ring turned by 25 degrees."""
+    rig = lt.synthetic.make_rig(6, (480, 640), radius_m=4.2, height_m=1.6)
+    c, s = math.cos(math.radians(25)), math.sin(math.radians(25))
+    turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=rig.dtype)
+    return lt.CameraRig(rig.K, rig.dist, rig.R @ turn.T, rig.t, rig.image_size, rig.names)  # centres turned
+
+
+def _g_rig(quick: bool) -> dict[str, float | str]:
+    frames, train = (120, 100) if quick else (600, 500)
+    det = fitted_detector(capture(seed=0, frames=frames), range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    other = lt.synthetic.make_capture(frames=frames, seed=0, rig=_other_rig())  # the same subject and walk
+    moved = lt.runner.detector_for(det, other)  # with_rig + a silhouette model of the new cameras
+    out = _figures(moved, other, list(range(train, frames)), None)
+    out["targets_met"] = _issue15_targets(out, det.limbs)
+    return out
+
+
+def _g_subjects(quick: bool) -> dict[str, float | str]:
+    frames, train = (120, 100) if quick else (600, 500)
+    subjects = [capture(seed=s, frames=frames) for s in (0, 1, 2)]
+    det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(), f"seeds0-2-{frames}")  # pooled
+    test = capture(seed=3, frames=frames)  # another subject, the same cameras and room
+    out = _figures(lt.runner.detector_for(det, test), test, list(range(train, frames)), None)
+    out["targets_met"] = _issue15_targets(out, det.limbs)
+    return out
+
+
+def _issue15_targets(out: dict[str, float | str], limbs: tuple[str, ...]) -> str:
+    """Issue 15's targets met: tolerant top-25 >= 90 % head and calves, >= 75 % arms; tolerant best median <= 50 mm
+    head and calves, <= 80 mm arms; strict top-25 within 10 points of tolerant."""
+    met = 0
+    for k in (n.replace("left_", "L_").replace("right_", "R_") for n in limbs):
+        arm = "arm" in k
+        met += (out[f"{k}_top25_lr"] >= (0.75 if arm else 0.9)) + (out[f"{k}_best_mm_lr"] <= (80 if arm else 50)) + (
+            out[f"{k}_top25"] >= out[f"{k}_top25_lr"] - 0.1)
+    return f"{met}/{3 * len(limbs)}"
+
+
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
     params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views", "sides": "facing",
@@ -146,6 +190,11 @@ def cases(quick: bool) -> list[Metric]:
                                                              min_views=None),
                   {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
                    "sides": "any", "min_views": "all"})]
+    out.append(Metric(_GROUP, "g_rig", lambda: _g_rig(quick),
+                      {**params, "train": "0-499 on the 4 cameras", "test": "500-599 on 6 other cameras (4.2 m ring, "
+                       "1.6 m high, turned 25 deg)"}))
+    out.append(Metric(_GROUP, "g_subjects", lambda: _g_subjects(quick),
+                      {**params, "train": "subjects 0, 1, 2, frames 0-499 each, pooled", "test": "subject 3, 500-599"}))
     for min_views in ("auto", None):  # the defaults (3 of the 4 views), then the paper's rule (every view)
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views == "auto" else "_every_view")

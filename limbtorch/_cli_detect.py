@@ -18,8 +18,8 @@ from limbtorch.metrics import evaluate_capture, format_table
 from limbtorch.models import DetectorConfig
 from limbtorch.runner import (
     CHUNK_FRAMES,
-    check_same_cameras,
     content_key,
+    detector_for,
     output_paths,
     parse_frames,
     propose_captures,
@@ -66,10 +66,13 @@ def _open_capture(path: str) -> Capture:
 def _cmd_fit(args: argparse.Namespace) -> int:
 
     check_output_file(args.output)
-    check_not_an_input(Path(args.output), folders=[args.capture])
-    cap = _open_capture(args.capture)
-    frames = parse_frames(args.frames, cap.frame_numbers)
-    det = Detector.fit(cap, frames, DetectorConfig(seed=args.seed))
+    check_not_an_input(Path(args.output), folders=args.captures)
+    caps = [_open_capture(c) for c in args.captures]
+    frames = [parse_frames(args.frames, cap.frame_numbers) for cap in caps]
+    if len(caps) == 1:
+        det = Detector.fit(caps[0], frames[0], DetectorConfig(seed=args.seed))
+    else:  # several subjects or sessions pooled; the model runs on the first capture's cameras
+        det = Detector.fit(caps, frames, DetectorConfig(seed=args.seed))
     det.save(args.output)
     print(f"wrote {args.output}: {det}")
     return 0
@@ -83,7 +86,7 @@ def _cmd_propose(args: argparse.Namespace) -> int:
     check_not_an_input(Path(args.output), files=[args.model], folders=[capture])
     det = Detector.load(args.model)
     cap = _open_capture(capture)
-    check_same_cameras(det, cap)
+    det = detector_for(det, cap)
     frames = parse_frames(args.frames, cap.frame_numbers)
     model_id = content_key(Path(args.model), Path(capture))
     try:
@@ -128,7 +131,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     det = Detector.load(args.model)
     cap = _open_capture(args.capture)
-    check_same_cameras(det, cap)
+    det = detector_for(det, cap)
     _, scores = evaluate_capture(det, cap, parse_frames(args.frames, cap.frame_numbers))
     print(format_table(scores))
     return 0
@@ -174,10 +177,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="subject and search seed")
     p.set_defaults(func=_cmd_demo)
 
-    p = subparsers.add_parser("fit", help="fit a detector on a capture folder with joints")
-    p.add_argument("capture", help="capture folder")
+    p = subparsers.add_parser("fit", help="fit a detector on capture folders with joints (several are pooled)")
+    p.add_argument("captures", nargs="+", metavar="CAPTURE",
+                   help="capture folder(s): several pool their subjects and sessions (the same camera count)")
     p.add_argument("--output", "-o", required=True, help="model file (.safetensors)")
-    p.add_argument("--frames", help="training frames, 'a:b' (default all)")
+    p.add_argument("--frames", help="training frames of each capture, 'a:b' (default all)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_fit)
 

@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 from limbtorch._cli_detect import check_not_an_input, check_output_file
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector
-from limbtorch.runner import CHUNK_FRAMES, check_same_cameras, parse_frames
+from limbtorch.runner import CHUNK_FRAMES, detector_for, parse_frames
 from limbtorch.viz import draw_overlay, proposals_panel, write_video
 
 __all__ = ["overlay_images", "register"]
@@ -53,7 +53,7 @@ def handler(args: argparse.Namespace) -> int:
         _check_matplotlib()
     det = Detector.load(args.model)
     cap = Capture.open(args.capture)
-    check_same_cameras(det, cap)
+    det = detector_for(det, cap)
     frames = parse_frames(args.frames, cap.frame_numbers)
     fps = args.fps or cap.fps or 25.0
     images = overlay_images(det, cap, frames, top=args.top, panel=args.panel)

@@ -57,6 +57,10 @@ class Detector:
         if config.search == "person" and models.search is None:
             raise ValueError("config: search='person' needs person-relative regions, and these models were fitted "
                              "for the world boxes only; use search='world' or fit with search='person'")
+        if config.appearance == "composite" and models.training_views() not in (None, rig.num_views):
+            raise ValueError(f"config: appearance='composite' scores the training cameras' crops in their order "
+                             f"({models.training_views()} views), and this rig has {rig.num_views}; use "
+                             "appearance='views' on other cameras")
         self.config = config
         self.rig = rig
         self.background = background
@@ -65,23 +69,28 @@ class Detector:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def fit(cls, capture: Capture, frames: range | list[int] | None = None, config: DetectorConfig | None = None, *,
-            progress: bool = True, masks: Tensor | Silhouettes | None = None) -> Detector:
-        """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints.
+    def fit(cls, capture: Capture | list[Capture], frames: range | list[int] | list | None = None,
+            config: DetectorConfig | None = None, *, progress: bool = True,
+            masks: Tensor | Silhouettes | None = None) -> Detector:
+        """Learn boxes, eigen models, pose tables and the silhouette model from a capture with 3D joints, or from
+        several (``[capture_a, capture_b]``, ``frames=[frames_a, frames_b]`` or None: other subjects, sessions or
+        rigs of the same camera count, pooled; the detector runs on the first one's cameras, ``with_rig`` moves it).
 
         ``masks``: silhouettes of the training frames from elsewhere (``training.fit_limb_models``), a
         (T, V, H, W) bool tensor (row t for the t-th training frame) or a callable (frame indices, frames) ->
         masks. See ``limbtorch.training`` (``fit_limb_models``) for the steps.
         """
-        if not isinstance(capture, Capture):
-            raise TypeError(f"capture: expected a Capture (Capture.open(folder)), got {type(capture).__name__}")
+        first = capture[0] if isinstance(capture, (list, tuple)) and capture else capture
+        if not isinstance(first, Capture):
+            raise TypeError(f"capture: expected a Capture (Capture.open(folder)) or a list of them, got "
+                            f"{type(capture).__name__}")
         if config is not None and not isinstance(config, DetectorConfig):
             raise TypeError(f"config: expected a DetectorConfig (DetectorConfig(**values)), got "
                             f"{type(config).__name__}")
 
         config = config or DetectorConfig()
         background, models = fit_limb_models(capture, frames, config, progress=progress, masks=masks)
-        return cls(config, capture.rig, background, models)
+        return cls(config, first.rig, background, models)
 
     def with_background(self, background: BackgroundModel) -> Detector:
         """The same detector with another silhouette model (same cameras, new scene)."""
@@ -91,6 +100,28 @@ class Detector:
             raise ValueError(f"background: expected {self.rig.num_views} views of {self.rig.max_image_size}, got "
                              f"{background.num_views} of {background.image_size}")
         return Detector(self.config, self.rig, background.to(self.rig.device), self.models)
+
+    def with_rig(self, rig: CameraRig, background: BackgroundModel | None = None) -> Detector:
+        """The same limb models on other cameras (count, positions, lenses, image sizes), in the same world frame
+        and units: the view-relative models (``appearance="views"``: single-view crops, poses relative to the line
+        of sight, regions relative to the person) are tied to no camera. ``background``: the new cameras' silhouette
+        model (``BackgroundModel.fit`` on their empty-scene frames); without one, ``propose`` needs ``masks=``.
+
+        ValueError for ``appearance="composite"`` (the paper's composite concatenates the training cameras' crops in
+        their order; it cannot score other cameras) and for models without single-view models or pose tables
+        (fitted by an older limbtorch)."""
+        if not isinstance(rig, CameraRig):
+            raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+        if background is not None and not isinstance(background, BackgroundModel):
+            raise TypeError(f"background: expected a BackgroundModel or None, got {type(background).__name__}")
+        if self.config.appearance != "views":
+            raise ValueError("rig: appearance='composite' is tied to the training cameras and their order (the "
+                             "paper's multi-view composite); only appearance='views' proposes on other cameras")
+        if self.models.view_pose_bank is None:
+            raise ValueError("rig: these models have no single-view pose tables (fitted by an older limbtorch); fit "
+                             "again to propose on other cameras")
+        rig = rig.to(self.rig.device, self.rig.dtype)
+        return Detector(self.config, rig, None if background is None else background.to(rig.device), self.models)
 
     def to(self, device: torch.device | str | None = None) -> Detector:
         """The detector on another device (float32 models, float64 cameras stay as they are)."""

@@ -265,6 +265,13 @@ class LimbModels:
         object.__setattr__(self, "view_pose_bank", None if self.view_poses is None else
                            PoseBank.stack(self.view_poses))
 
+    def training_views(self) -> int | None:
+        """V of the training rig: the composite's D over the single-view models' (None without single-view
+        models)."""
+        if self.view_ratio is None:
+            return None
+        return self.appearance[0].mean.shape[0] // self.view_ratio.weights.shape[1]
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> LimbModels:
         """A copy on ``device`` / in ``dtype``."""
         return LimbModels(self.boxes.to(device=device, dtype=dtype), self.extents.to(device=device, dtype=dtype),

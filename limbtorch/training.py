@@ -16,14 +16,15 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
 from limbtorch._check import check_non_negative, check_shape, check_tensor
-from limbtorch.body import JOINT_NAMES, limb, limb_endpoints, limb_poses
+from limbtorch.body import JOINT_NAMES, LimbPoses, limb, limb_endpoints, limb_poses
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture, frame_indices
 from limbtorch.carving import RayTable, pick_valid, ray_table, sample_candidates
@@ -34,7 +35,7 @@ from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, lo
 from limbtorch.pose import PoseTable, ray_frames
 from limbtorch.silhouette import BackgroundModel
 
-__all__ = ["Silhouettes", "check_joint_units", "fit_limb_boxes", "fit_limb_models", "person_volume",
+__all__ = ["Silhouettes", "check_joint_units", "fit_background", "fit_limb_boxes", "fit_limb_models", "person_volume",
            "segment_distance", "up_axis_of"]
 
 _BACKGROUND_RAY_SHARE = 10  # background candidates come from n_rays / this rays per frame (S of them are kept)
@@ -66,57 +67,78 @@ def segment_distance(points: Tensor, ends: Tensor) -> Tensor:
 Silhouettes = Callable[[list[int], Tensor], Tensor]  # (frame indices, frames (B, V, 3, H, W)) -> (B, V, H, W)
 
 
-def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: DetectorConfig, *,
-                    progress: bool = True, masks: Tensor | Silhouettes | None = None
+def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[int] | Sequence | None,
+                    config: DetectorConfig, *, progress: bool = True, masks: Tensor | Silhouettes | None = None
                     ) -> tuple[BackgroundModel | None, LimbModels]:
     """Fit the silhouette model and every limb's models on ``frames`` of ``capture`` (all frames when None).
 
+    Several captures (other subjects, sessions, rigs of the same camera count) pool their training examples: one
+    eigen model pair per limb over all of them, one pose table, one person-relative search; each capture's own
+    silhouette model gives its silhouettes. The silhouette model returned is the first capture's (the detector
+    runs on its cameras; ``Detector.with_rig`` moves it).
+
     Args:
+        capture: a capture with joints, or a list of them.
+        frames: the training frames (all when None); with several captures, None or one entry per capture (None,
+            a range or a list of frame indices).
         masks: silhouettes of the training frames from elsewhere (a segmenter), so that the background models
             see the carving search's candidates as detection will: a (T, V, H, W) bool tensor, row t for
             ``frames[t]``, or a callable (frame indices, frames (B, V, 3, H, W) uint8) -> (B, V, H, W) bool (with
             ``search="person"`` it is called twice per batch of frames: to locate the person, then for the crops).
             Default: the capture's background model's silhouettes; without either, background crops come from
-            random points of the limb boxes.
+            random points of the limb boxes. One capture only.
 
     Returns:
         the background model (None when the capture has no background frames) and the ``LimbModels`` of
-        ``config.limbs`` (what ``Detector(config, capture.rig, background, models)`` runs).
+        ``config.limbs`` (what ``Detector(config, capture.rig, background, models)`` runs). A pose table's
+        ``frame`` is the training frame's index in the captures' frames one after another (capture 0's, then
+        capture 1's ...).
     """
-    if capture.joints is None:
-        raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
-    frames = list(range(len(capture))) if frames is None else frame_indices(frames, len(capture), "frames")
-    if len(frames) < 2:
-        raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
-    rig = capture.rig
-    given = _given_masks(masks, frames, rig)
-    order = [capture.joint_names.index(n) if n in capture.joint_names else -1 for n in JOINT_NAMES]
-    if min(order) < 0:
-        missing = [n for n, i in zip(JOINT_NAMES, order, strict=True) if i < 0]
-        raise ValueError(f"capture: joints lack {missing}")
-    joints = capture.joints[frames][:, order].to(rig.dtype)  # (T, J, 3)
-    check_joint_units(joints, rig)
-    poses = limb_poses(joints, config.limbs)
-    ends = limb_endpoints(joints, config.limbs)  # (T, L, 2, 3)
-    boxes = fit_limb_boxes(poses.centre, config.box_margin_m).to(rig.device)
-    extents = _crop_extents(poses.length, config)
-    background = None
-    if capture.has_background:
-        frames_bg = capture.background(max_frames=config.background_fit_frames).to(rig.device)
-        background = BackgroundModel.fit(frames_bg, components=min(config.background_components, len(frames_bg)),
-                                         dtype=torch.float32)  # float32 EM: half the time, ample for [0, 1]
+    captures = [capture] if isinstance(capture, Capture) else list(capture)
+    if not captures or not all(isinstance(c, Capture) for c in captures):
+        raise TypeError("capture: expected a Capture or a non-empty list of them")
+    if len(captures) > 1 and masks is not None:
+        raise ValueError("masks: given for one capture only; with several captures each uses its own background")
+    if frames is None:
+        per_frames = [None] * len(captures)
+    elif isinstance(capture, Capture):
+        per_frames = [frames]
+    else:
+        if isinstance(frames, range) or len(frames) != len(captures):
+            raise ValueError(f"frames: with a list of {len(captures)} captures, expected None or one entry per "
+                             "capture")
+        per_frames = list(frames)
+    views = {c.rig.num_views for c in captures}
+    if len(views) > 1:
+        raise ValueError(f"capture: the captures have {sorted(views)} cameras; pooled training needs one count (the "
+                         "composite appearance concatenates V views)")
+    rig = captures[0].rig
+    parts = [_Part.of(c, f, config) for c, f in zip(captures, per_frames, strict=True)]
+    centres = torch.cat([p.poses.centre.to(rig.device) for p in parts])
+    lengths = torch.cat([p.poses.length.to(rig.device) for p in parts])
+    boxes = fit_limb_boxes(centres, config.box_margin_m).to(rig.device)
+    extents = _crop_extents(lengths, config)
+    backgrounds = [fit_background(c, config) for c in captures]
     gen = torch.Generator(device=rig.device).manual_seed(config.seed)
-    silhouettes = given if given is not None else _model_masks(background, config)
-    search, frame_boxes = None, None
+    silhouettes = []
+    for i, (part, bg) in enumerate(zip(parts, backgrounds, strict=True)):
+        given = _given_masks(masks, part.frames, part.capture.rig) if i == 0 else None
+        silhouettes.append(given if given is not None else _model_masks(bg, config))
+    search, frame_boxes = None, [boxes] * len(parts)
     if config.search == "person":
-        if silhouettes is None:
+        if any(s is None for s in silhouettes):
             raise ValueError("capture: search='person' locates the person from the training frames' silhouettes, "
                              "and this capture has no background frames; pass masks= (a segmenter's silhouettes) or "
                              "fit with DetectorConfig(search='world')")
-        search, frame_boxes = _fit_search(capture, frames, joints, poses.centre, silhouettes, config, progress)
-    limb_vectors, bg_vectors = _training_vectors(capture, frames, poses.centre, ends,
-                                                 boxes if search is None else frame_boxes, extents, silhouettes,
-                                                 config, gen, progress)
+        search, frame_boxes = _fit_search(parts, silhouettes, config, progress)
+    vectors = [_training_vectors(p.capture, p.frames, p.poses.centre, p.ends, fb, extents, sil, config, gen,
+                                 progress) for p, fb, sil in zip(parts, frame_boxes, silhouettes, strict=True)]
+    limb_vectors = torch.cat([v[0] for v in vectors])  # (T, L, D) over the captures
+    bg_vectors = torch.cat([v[1] for v in vectors])
+    offsets = torch.tensor([0] + [len(p.capture) for p in parts[:-1]]).cumsum(0).tolist()
+    frame_index = torch.cat([torch.tensor(p.frames) + o for p, o in zip(parts, offsets, strict=True)]).to(rig.device)
+    axis = torch.cat([p.poses.axis for p in parts])
+    rotation = torch.cat([p.poses.rotation for p in parts])
     appearance, bg_models, tables, view_models, view_bg, view_tables = [], [], [], [], [], []
     n_views = rig.num_views
     for i, name in enumerate(config.limbs):
@@ -135,14 +157,47 @@ def fit_limb_models(capture: Capture, frames: range | list[int] | None, config: 
                                           explained_variance=config.explained_variance))
         view_bg.append(EigenModel.fit(bg.reshape(-1, x.shape[-1] // n_views),
                                       explained_variance=config.explained_variance))
-        tables.append(PoseTable(model.coefficients(x[keep]), poses.axis[keep, i].float(),
-                                poses.rotation[keep, i].float(), torch.zeros_like(poses.axis[keep, i]).float(),
-                                torch.tensor(frames, device=keep.device)[keep]))
-        view_tables.append(_view_pose_table(view_models[-1], x[keep], poses.centre[keep, i], poses.rotation[keep, i],
-                                            torch.tensor(frames, device=keep.device)[keep], rig))
-    length = torch.nanmedian(poses.length, dim=0).values.float()  # (L,)
-    return background, LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search,
-                                  tuple(view_models), tuple(view_bg), length, tuple(view_tables))
+        tables.append(PoseTable(model.coefficients(x[keep]), axis[keep, i].float(), rotation[keep, i].float(),
+                                torch.zeros_like(axis[keep, i]).float(), frame_index[keep]))
+        pieces, start = [], 0
+        for p in parts:  # each capture's crops seen along its own cameras' lines of sight
+            own = keep[start : start + len(p.frames)]
+            pieces.append(_view_pose_table(view_models[-1], x[start : start + len(p.frames)][own],
+                                           p.poses.centre[own, i], p.poses.rotation[own, i],
+                                           frame_index[start : start + len(p.frames)][own], p.capture.rig))
+            start += len(p.frames)
+        view_tables.append(PoseTable(*(torch.cat([getattr(t, f) for t in pieces]) for f in
+                                       ("coefficients", "axis", "rotation", "offset", "frame"))))
+    length = torch.nanmedian(lengths, dim=0).values.float()  # (L,)
+    return backgrounds[0], LimbModels(boxes, extents, tuple(appearance), tuple(bg_models), tuple(tables), search,
+                                      tuple(view_models), tuple(view_bg), length, tuple(view_tables))
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One capture's training frames: their joints (T, J, 3) in ``JOINT_NAMES`` order, poses and limb ends."""
+
+    capture: Capture
+    frames: list[int]
+    joints: Tensor
+    poses: LimbPoses
+    ends: Tensor
+
+    @classmethod
+    def of(cls, capture: Capture, frames: range | list[int] | None, config: DetectorConfig) -> _Part:
+        if capture.joints is None:
+            raise ValueError("capture: fitting needs 3D joints (capture.joints is None)")
+        frames = list(range(len(capture))) if frames is None else frame_indices(frames, len(capture), "frames")
+        if len(frames) < 2:
+            raise ValueError(f"frames: expected at least 2 training frames, got {len(frames)}")
+        rig = capture.rig
+        order = [capture.joint_names.index(n) if n in capture.joint_names else -1 for n in JOINT_NAMES]
+        if min(order) < 0:
+            missing = [n for n, i in zip(JOINT_NAMES, order, strict=True) if i < 0]
+            raise ValueError(f"capture: joints lack {missing}")
+        joints = capture.joints[frames][:, order].to(rig.dtype)  # (T, J, 3)
+        check_joint_units(joints, rig)
+        return cls(capture, frames, joints, limb_poses(joints, config.limbs), limb_endpoints(joints, config.limbs))
 
 
 def _view_pose_table(view_model: EigenModel, x: Tensor, centre: Tensor, rotation: Tensor, frames: Tensor,
@@ -188,24 +243,38 @@ def check_joint_units(joints: Tensor, rig: CameraRig) -> None:
                              "capture with units='mm' or 'cm')")
 
 
-def _fit_search(capture: Capture, frames: list[int], joints: Tensor, centres: Tensor, silhouettes: Silhouettes,
-                config: DetectorConfig, progress: bool) -> tuple[PersonSearch, Tensor]:
-    """The person-relative search: the person located in every training frame (a first pass over the frames'
-    silhouettes), each limb's region the span of its centres' offsets from them; and the (T, L, 2, 3) search boxes
-    of the training frames (where the background candidates are drawn)."""
-    rig = capture.rig
-    up = up_axis_of(joints)
-    volume = person_volume(rig, joints, up)
+def _fit_search(parts: list[_Part], silhouettes: list[Silhouettes], config: DetectorConfig, progress: bool
+                ) -> tuple[PersonSearch, list[Tensor]]:
+    """The person-relative search: the person located in every training frame of every capture (a first pass over
+    the frames' silhouettes), each limb's region the span of its centres' offsets from them; and each capture's
+    (T, L, 2, 3) search boxes of its training frames (where the background candidates are drawn). The search
+    volume is the first capture's, grown to hold the others'."""
+    ups = {up_axis_of(p.joints) for p in parts}
+    if len(ups) > 1:
+        raise ValueError(f"capture: the captures' joints point up along different axes {sorted(ups)}")
+    up = ups.pop()
+    device = parts[0].capture.rig.device
+    volumes = torch.stack([person_volume(p.capture.rig, p.joints, up).to(device) for p in parts])  # (C, 2, 3)
+    volume = torch.stack([volumes[:, 0].amin(0), volumes[:, 1].amax(0)])
     located = []
     step = config.frames_per_batch
-    for start in tqdm(range(0, len(frames), step), desc="fit: person", disable=not progress, unit="batch"):
-        idx = frames[start : start + step]
-        masks = silhouettes(idx, capture.frames(idx).to(rig.device))
-        located.append(locate_person(masks, rig, volume, voxel_m=config.person_voxel_m, up_axis=up,
-                                     min_views=config.views_needed(rig.num_views)))
+    for part, sil in zip(parts, silhouettes, strict=True):
+        rig = part.capture.rig
+        for start in tqdm(range(0, len(part.frames), step), desc="fit: person", disable=not progress, unit="batch"):
+            idx = part.frames[start : start + step]
+            masks = sil(idx, part.capture.frames(idx).to(rig.device))
+            located.append(locate_person(masks, rig, volume, voxel_m=config.person_voxel_m, up_axis=up,
+                                         min_views=config.views_needed(rig.num_views)))
     where = PersonLocation(*(torch.cat([getattr(w, f) for w in located]) for f in PersonLocation.__dataclass_fields__))
-    search = fit_person_search(centres.to(rig.device), where, volume, up, config.box_margin_m)
-    return search, search.boxes(where)
+    centres = torch.cat([p.poses.centre.to(device) for p in parts])
+    search = fit_person_search(centres, where, volume, up, config.box_margin_m)
+    boxes, start = [], 0
+    for part in parts:
+        n = len(part.frames)
+        boxes.append(search.boxes(PersonLocation(*(getattr(where, f)[start : start + n]
+                                                   for f in PersonLocation.__dataclass_fields__))))
+        start += n
+    return search, boxes
 
 
 def _rise(joints: Tensor) -> Tensor:
@@ -241,6 +310,17 @@ def person_volume(rig: CameraRig, joints: Tensor, up_axis: int) -> Tensor:
     below, above = (_VOLUME_FLOOR_M, _VOLUME_HEAD_M) if rise >= 0 else (_VOLUME_HEAD_M, _VOLUME_FLOOR_M)
     box_lo[up_axis], box_hi[up_axis] = lo[up_axis] - below, hi[up_axis] + above
     return torch.stack([box_lo, box_hi])
+
+
+def fit_background(capture: Capture, config: DetectorConfig) -> BackgroundModel | None:
+    """The silhouette model of a capture's cameras, as ``fit`` makes it: per-pixel mixtures of
+    ``config.background_components`` Gaussians by float32 EM (half the time of float64, ample for [0, 1]) on
+    ``config.background_fit_frames`` of its background frames, evenly spread; None without background frames."""
+    if not capture.has_background:
+        return None
+    frames_bg = capture.background(max_frames=config.background_fit_frames).to(capture.rig.device)
+    return BackgroundModel.fit(frames_bg, components=min(config.background_components, len(frames_bg)),
+                               dtype=torch.float32)
 
 
 def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:

@@ -43,6 +43,28 @@ def test_fit_command_writes_a_model(folder, tmp_path):
     assert lt.Detector.load(out).limbs == lt.body.PAPER_LIMB_NAMES
 
 
+def test_propose_on_other_cameras_moves_a_view_relative_model(model, tmp_path, capsys):
+    # Issue 15 item 3: a capture of 3 other cameras (other ring, sizes): the default (view-relative) model proposes
+    # there, with a silhouette model fitted on that capture's background frames; a composite model refuses.
+    other = tmp_path / "three"
+    lt.synthetic.make_capture(frames=6, views=3, size=(64, 80), seed=2, background_frames=6, radius_m=1.2).save(other)
+    out = tmp_path / "p.npz"
+    assert main(["propose", str(model), str(other), "-o", str(out)]) == 0
+    data = np.load(out)
+    assert data["valid"].shape[:2] == (6, 7) and data["valid"][:, 0].any()
+    composite = tmp_path / "composite.safetensors"
+    lt.Detector.load(model).with_config(appearance="composite").save(composite)
+    assert main(["propose", str(composite), str(other), "-o", str(tmp_path / "c.npz")]) == 1
+    assert "appearance='composite'" in capsys.readouterr().err and not (tmp_path / "c.npz").exists()
+
+
+def test_fit_command_pools_several_captures(folder, tmp_path):
+    out = tmp_path / "m.safetensors"
+    assert main(["fit", str(folder), str(folder), "-o", str(out), "--frames", "0:4"]) == 0
+    frames = lt.Detector.load(out).models.poses[0].frame.tolist()
+    assert sorted(frames) == [0, 1, 2, 3, 24, 25, 26, 27]  # the second folder's frames after the first's 24
+
+
 def test_propose_resumes_and_never_leaves_a_partial_file(folder, model, tmp_path, monkeypatch):
     out = tmp_path / "props.npz"
     det = lt.Detector.load(model)

@@ -330,3 +330,31 @@ def test_a_frames_proposals_do_not_depend_on_its_batch(capture, detector):
     other = detector.with_config(frames_per_batch=3).propose(frames)
     assert torch.equal(other.position, whole.position)
     assert not torch.equal(detector.with_config(seed=1).propose(frames).position, whole.position)
+
+
+def test_view_relative_scores_do_not_depend_on_camera_order_and_the_composites_do(capture, detector):
+    # Issue 15: the rig's cameras permuted (frames, silhouettes and calibration alike): the view-relative model
+    # scores every candidate as before (its log ratios are sums over the views), the composite's change.
+    order = [2, 0, 3, 1]
+    frames, masks = capture.frames([_TRAIN]), capture.true_masks([_TRAIN])
+    boxes, _ = detector.search_boxes(frames, masks)
+    cand = sample_candidates(masks, detector.rig, boxes, 600, 0.05, 0, rays=detector.ray_table(), max_candidates=256)
+    images = lt.crops.to_float_images(frames)
+    permuted_rig = detector.rig.select(order)
+    size = dict(crop_size_px=detector.config.crop_size_px)
+    views = score_points(images, detector.rig, detector.models, cand.points, cand.valid, appearance="views", **size)
+    again = score_points(images[:, order], permuted_rig, detector.models, cand.points, cand.valid, appearance="views",
+                         **size)
+    assert torch.isfinite(views).any()
+    torch.testing.assert_close(again, views, rtol=1e-5, atol=1e-3)  # sums in another order: rounding only
+    composite = score_points(images, detector.rig, detector.models, cand.points, cand.valid, **size)
+    shuffled = score_points(images[:, order], permuted_rig, detector.models, cand.points, cand.valid, **size)
+    ok = torch.isfinite(composite)
+    assert (shuffled[ok] - composite[ok]).abs().median() > 10  # the composite's camera order is part of its model
+    # the whole detector moved to the permuted rig proposes there (its random draws follow the views' order, so
+    # its candidates are others): the head within 5 cm
+    moved = detector.with_rig(permuted_rig, detector.background.select(order))
+    a, b = detector.propose(frames, masks=masks), moved.propose(frames[:, order], masks=masks[:, order])
+    assert b.valid[:, 0, 0].all() and float((b.position[:, 0, 0] - a.position[:, 0, 0]).norm()) < 0.05
+    with pytest.raises(ValueError, match="appearance='composite' is tied to the training cameras"):
+        detector.with_config(appearance="composite").with_rig(permuted_rig)

@@ -104,3 +104,25 @@ def test_fit_takes_silhouettes_from_elsewhere(capture, detector):
                         masks=lambda index, frames: capture.true_masks(index).float())
     with pytest.raises(TypeError, match="masks"):
         fit_limb_models(bare, range(12), config, progress=False, masks="segmenter")
+
+
+def test_several_training_captures_pool_their_examples():
+    # Issue 15 item 4: Detector.fit([capture_a, capture_b]) pools the subjects' examples into one model per limb;
+    # a list of one capture is that capture's detector.
+    config = lt.DetectorConfig(n_rays=300, max_candidates=64, top_k=4, crop_size_px=(6, 6), background_per_frame=4,
+                               background_fit_frames=6)
+    a = lt.synthetic.make_capture(frames=12, views=4, size=(72, 96), seed=0, background_frames=6)
+    b = lt.synthetic.make_capture(frames=12, views=4, size=(72, 96), seed=1, background_frames=6)
+    one = lt.Detector.fit(a, range(8), config, progress=False)
+    listed = lt.Detector.fit([a], [range(8)], config, progress=False)
+    assert torch.equal(one.models.poses[0].coefficients, listed.models.poses[0].coefficients)
+    both = lt.Detector.fit([a, b], [range(8), [0, 2, 4, 6]], config, progress=False)
+    frames = both.models.poses[0].frame.tolist()  # capture b's frames after capture a's 12
+    assert sorted(frames) == list(range(8)) + [12, 14, 16, 18]
+    assert both.models.view_poses[0].coefficients.shape[0] == 4 * 12  # every view of every example
+    assert both.rig.names == a.rig.names and both.propose(b.frames([9])).valid.any()
+    with pytest.raises(ValueError, match="one entry per capture"):
+        lt.Detector.fit([a, b], range(8), config, progress=False)
+    three = lt.synthetic.make_capture(frames=12, views=3, size=(72, 96), seed=1, background_frames=6)
+    with pytest.raises(ValueError, match=r"\[3, 4\] cameras"):
+        lt.Detector.fit([a, three], None, config, progress=False)

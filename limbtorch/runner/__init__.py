@@ -4,7 +4,7 @@ optional Ray backend that shards their frames over workers (``pip install "limbt
 
 from limbtorch.runner.batch import output_paths, propose_captures
 from limbtorch.runner.results import CaptureResult, RunSummary
-from limbtorch.runner.single import CHUNK_FRAMES, check_same_cameras, content_key, parse_frames, propose_to_file
+from limbtorch.runner.single import CHUNK_FRAMES, content_key, detector_for, parse_frames, propose_to_file
 
-__all__ = ["CHUNK_FRAMES", "CaptureResult", "RunSummary", "check_same_cameras", "content_key", "output_paths",
+__all__ = ["CHUNK_FRAMES", "CaptureResult", "RunSummary", "content_key", "detector_for", "output_paths",
            "parse_frames", "propose_captures", "propose_to_file"]

@@ -24,7 +24,16 @@ from limbtorch._check import check_count
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector
 from limbtorch.runner.results import _FAILURES, CaptureResult, _failure, _Reporter
-from limbtorch.runner.single import _arrays, _assemble, _open_checked, _Plan, _plan, _save_npz_atomic, content_key
+from limbtorch.runner.single import (
+    _arrays,
+    _assemble,
+    _open_checked,
+    _Plan,
+    _plan,
+    _save_npz_atomic,
+    content_key,
+    detector_for,
+)
 
 __all__ = ["run"]
 
@@ -50,25 +59,26 @@ class _Worker:
             path = Path(tmp) / "model.safetensors"
             path.write_bytes(model)
             self.detector = Detector.load(path)
-        self.captures: OrderedDict[str, Capture] = OrderedDict()
+        self.captures: OrderedDict[str, tuple[Capture, Detector]] = OrderedDict()
 
     def propose(self, key: tuple[int, int], capture: str, numbers: list[int]
                 ) -> tuple[tuple[int, int], dict[str, np.ndarray] | None, str | None]:
         """``(key, arrays, None)``, or ``(key, None, error)`` when the capture cannot be read here."""
         try:
-            cap = self._open(capture)
+            cap, detector = self._open(capture)
             position = {n: i for i, n in enumerate(cap.frame_numbers)}
             lacking = [n for n in numbers if n not in position]
             if lacking:
                 raise ValueError(f"{capture}: a worker finds no frame {lacking[:5]}; every node must see the same "
                                  "capture files")
-            return key, _arrays(self.detector, cap, [position[n] for n in numbers]), None
+            return key, _arrays(detector, cap, [position[n] for n in numbers]), None
         except _FAILURES as err:
             return key, None, _failure(err)
 
-    def _open(self, capture: str) -> Capture:
+    def _open(self, capture: str) -> tuple[Capture, Detector]:
         if capture not in self.captures:
-            self.captures[capture] = Capture.open(capture)
+            cap = Capture.open(capture)
+            self.captures[capture] = cap, detector_for(self.detector, cap)
             while len(self.captures) > _OPEN_CAPTURES:
                 self.captures.popitem(last=False)
         self.captures.move_to_end(capture)
@@ -139,7 +149,7 @@ def _drive(pool: Any, det: Detector, key: Any, pairs: list[tuple[Path, Path]], f
     for i, (capture, out) in enumerate(pairs):
         start = time.perf_counter()
         try:
-            cap, positions = _open_checked(det, capture, frames)
+            cap, positions, _ = _open_checked(det, capture, frames)  # the workers make their own for its cameras
             plan = _plan(cap, positions, out, content_key(key, capture), chunk_frames)
             todo = {c for c in range(len(plan.chunks)) if not plan.part(c).exists()}
             job = jobs[i] = _Job(capture, plan, start, todo)

@@ -171,8 +171,8 @@ def _run_local(det: Detector, key: Any, captures: list[Path], outs: list[Path], 
     for capture, out in zip(captures, outs, strict=True):
         t0 = time.perf_counter()
         try:
-            cap, positions = _open_checked(det, capture, frames)
-            propose_to_file(det, cap, positions, out, model_id=content_key(key, capture), progress=False,
+            cap, positions, for_capture = _open_checked(det, capture, frames)
+            propose_to_file(for_capture, cap, positions, out, model_id=content_key(key, capture), progress=False,
                             chunk_frames=chunk_frames, on_chunk=report.chunk)
         except _FAILURES as err:
             results.append(report.done(CaptureResult(capture, out, 0, time.perf_counter() - t0, _failure(err))))

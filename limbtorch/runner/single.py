@@ -19,11 +19,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.detector import Detector
 from limbtorch.io import atomic_file
+from limbtorch.training import fit_background
 
-__all__ = ["CHUNK_FRAMES", "check_same_cameras", "content_key", "parse_frames", "propose_to_file"]
+__all__ = ["CHUNK_FRAMES", "content_key", "detector_for", "parse_frames", "propose_to_file", "same_cameras"]
 
 CHUNK_FRAMES = 10  # frames per resumable chunk (and per Ray task): what an interruption can lose
 _FIELDS = ("position", "axis", "rotation", "log_ratio", "train_index", "valid")
@@ -87,15 +89,29 @@ def content_key(model: str | Path | bytes | Any, capture: str | Path) -> str:
     return digest.hexdigest()
 
 
-def check_same_cameras(detector: Detector, capture: Capture) -> None:
-    """ValueError unless the capture's cameras are the model's: its boxes and appearance are tied to that
-    calibration."""
-    a, b = detector.rig.to("cpu", torch.float64), capture.rig.to("cpu", torch.float64)
-    same = a.names == b.names and a.sizes == b.sizes and a.dist.shape == b.dist.shape and all(
+def same_cameras(a: CameraRig, b: CameraRig) -> bool:
+    """Whether two rigs are the same cameras: names, sizes and calibration (to 1e-6 relative)."""
+    a, b = a.to("cpu", torch.float64), b.to("cpu", torch.float64)
+    return a.names == b.names and a.sizes == b.sizes and a.dist.shape == b.dist.shape and all(
         torch.allclose(getattr(a, f), getattr(b, f), rtol=1e-6, atol=1e-9) for f in ("K", "dist", "R", "t"))
-    if not same:
-        raise ValueError(f"capture: its cameras differ from the model's (names {b.names} vs {a.names}, or their "
-                         "calibration); propose and evaluate on captures of the cameras the model was fitted on")
+
+
+def detector_for(detector: Detector, capture: Capture) -> Detector:
+    """The detector to run on ``capture``: itself on the cameras it was fitted on; on other cameras its
+    view-relative models moved to them (``Detector.with_rig``) with a silhouette model fitted on the capture's own
+    background frames (``training.fit_background``, as ``fit`` makes it). ValueError naming why when it cannot: a
+    composite model (tied to the training cameras), or other cameras without background frames."""
+    if same_cameras(detector.rig, capture.rig):
+        return detector
+    if detector.config.appearance != "views":
+        raise ValueError(f"capture: its cameras differ from the model's (names {capture.rig.names} vs "
+                         f"{detector.rig.names}, or their calibration), and this model's appearance='composite' "
+                         "(the paper's, tied to the training cameras and their order); fit with appearance='views' "
+                         "to propose on other cameras")
+    if not capture.has_background:
+        raise ValueError("capture: its cameras differ from the model's, and it has no background frames to fit "
+                         "their silhouette model on (the model's is per camera pixel)")
+    return detector.with_rig(capture.rig, fit_background(capture, detector.config))
 
 
 @dataclass(frozen=True)
@@ -145,12 +161,13 @@ def _arrays(detector: Detector, capture: Capture, chunk: list[int]) -> dict[str,
     return {f: getattr(props, f).cpu().numpy() for f in _FIELDS}
 
 
-def _open_checked(detector: Detector, capture: Path, frames: str | None) -> tuple[Capture, list[int]]:
-    """Open a capture folder, check its cameras against the model's and select ``frames`` (``--frames`` text):
-    the capture and the frames' positions in it."""
+def _open_checked(detector: Detector, capture: Path, frames: str | None
+                  ) -> tuple[Capture, list[int], Detector]:
+    """Open a capture folder and select ``frames`` (``--frames`` text): the capture, the frames' positions in it
+    and the detector for its cameras (``detector_for``)."""
     cap = Capture.open(capture)
-    check_same_cameras(detector, cap)
-    return cap, parse_frames(frames, cap.frame_numbers)
+    positions = parse_frames(frames, cap.frame_numbers)
+    return cap, positions, detector_for(detector, cap)
 
 
 def _assemble(plan: _Plan, detector: Detector) -> Path:

@@ -297,6 +297,11 @@ class BackgroundModel:
         eligible = torch.empty_like(heavy, dtype=torch.bool).scatter_(-1, order, heavy.cumsum(-1) - heavy < 0.9)
         return (eligible & (den > 0) & (a >= tau) & (a <= 1) & (dist < _SHADOW_TB * a.square())).any(-1)
 
+    def select(self, views: list[int] | Tensor) -> BackgroundModel:
+        """The mixtures of the given views, in the given order (as ``CameraRig.select``)."""
+        idx = torch.as_tensor(views, dtype=torch.int64, device=self.means.device)
+        return BackgroundModel(self.means[idx], self.variances[idx], self.weights[idx], self.var_floor)
+
     # ------------------------------------------------------------------ state
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> BackgroundModel:
         """A copy on ``device`` with parameters cast to ``dtype`` (either may be None: unchanged)."""
