@@ -539,6 +539,10 @@ def test_easymocap_write_read_round_trip(tmp_path: Path) -> None:
     fs = cv2.FileStorage(str(extri), cv2.FILE_STORAGE_READ)  # as EasyMocap reads it
     assert [fs.getNode("names").at(i).string() for i in range(3)] == list(rig.names)
     assert np.allclose(cv2.Rodrigues(fs.getNode("R_cam_2").mat())[0], rig.R[1].numpy(), atol=1e-9)
+    fi = cv2.FileStorage(str(intri), cv2.FILE_STORAGE_READ)
+    own = [(fs.getNode(f"R_{n}").mat(), fs.getNode(f"T_{n}").mat(), fi.getNode(f"K_{n}").mat(),
+            fi.getNode(f"dist_{n}").mat()) for n in rig.names]  # the files' own numbers
+    _assert_projects_like_cv2(back, _points_in_view(rig), own, unit=1.0)
     with pytest.raises(ValueError, match="got the file"):
         calib.write_easymocap(intri, rig)
 
