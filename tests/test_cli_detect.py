@@ -170,7 +170,12 @@ def test_review_findings_clear_errors_before_any_work(folder, model, tmp_path, c
                                     background=cap.background()[:, order], joints=cap.joints,
                                     joint_names=cap.joint_names)
     other.save(tmp_path / "permuted")
-    assert main(["evaluate", str(model), str(tmp_path / "permuted"), "--frames", "20:24"]) == 1
+    # other cameras (here the same ones permuted): a view-relative model moves to them, a composite one refuses
+    assert main(["evaluate", str(model), str(tmp_path / "permuted"), "--frames", "20:24"]) == 0
+    capsys.readouterr()
+    composite = tmp_path / "composite.safetensors"
+    lt.Detector.load(model).with_config(appearance="composite").save(composite)
+    assert main(["evaluate", str(composite), str(tmp_path / "permuted"), "--frames", "20:24"]) == 1
     assert "cameras differ" in capsys.readouterr().err
     (tmp_path / "exists").mkdir()
     assert main(["synth", str(tmp_path / "exists")]) == 1
