@@ -99,10 +99,7 @@ def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str 
                                min_views=min_views)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
-    met = sum((out[f"{k}_top25_lr"] >= (0.75 if "arm" in k else 0.9)) + (
-        out[f"{k}_best_mm_lr"] <= (100 if "arm" in k else 60))
-        for k in (n.replace("left_", "L_").replace("right_", "R_") for n in det.limbs))
-    out["targets_met"] = f"{met}/{2 * len(det.limbs)}"
+    out["targets_met"] = _targets_met(out, det.limbs, median_mm=(100, 60))  # issue 14's
     return out
 
 
@@ -149,7 +146,7 @@ def _g_rig(quick: bool) -> dict[str, float | str]:
     other = lt.synthetic.make_capture(frames=frames, seed=0, rig=_other_rig())  # the same subject and walk
     moved = lt.runner.detector_for(det, other)  # with_rig + a silhouette model of the new cameras
     out = _figures(moved, other, list(range(train, frames)), None)
-    out["targets_met"] = _issue15_targets(out, det.limbs)
+    out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
     return out
 
 
@@ -159,19 +156,22 @@ def _g_subjects(quick: bool) -> dict[str, float | str]:
     det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(), f"seeds0-2-{frames}")  # pooled
     test = capture(seed=3, frames=frames)  # another subject, the same cameras and room
     out = _figures(lt.runner.detector_for(det, test), test, list(range(train, frames)), None)
-    out["targets_met"] = _issue15_targets(out, det.limbs)
+    out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
     return out
 
 
-def _issue15_targets(out: dict[str, float | str], limbs: tuple[str, ...]) -> str:
-    """Issue 15's targets met: tolerant top-25 >= 90 % head and calves, >= 75 % arms; tolerant best median <= 50 mm
-    head and calves, <= 80 mm arms; strict top-25 within 10 points of tolerant."""
+def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm: tuple[float, float],
+                 strict_within: float | None = None) -> str:
+    """How many of the issues' per-limb targets ``out`` meets: tolerant top-25 >= 75 % each arm, >= 90 % head and
+    calves; tolerant best median <= ``median_mm`` (arms, the others); with ``strict_within``, strict top-25 within
+    that share of tolerant."""
     met = 0
     for k in (n.replace("left_", "L_").replace("right_", "R_") for n in limbs):
         arm = "arm" in k
-        met += (out[f"{k}_top25_lr"] >= (0.75 if arm else 0.9)) + (out[f"{k}_best_mm_lr"] <= (80 if arm else 50)) + (
-            out[f"{k}_top25"] >= out[f"{k}_top25_lr"] - 0.1)
-    return f"{met}/{3 * len(limbs)}"
+        met += (out[f"{k}_top25_lr"] >= (0.75 if arm else 0.9)) + (out[f"{k}_best_mm_lr"] <= median_mm[0 if arm else 1])
+        if strict_within is not None:
+            met += out[f"{k}_top25"] >= out[f"{k}_top25_lr"] - strict_within
+    return f"{met}/{(2 if strict_within is None else 3) * len(limbs)}"
 
 
 def cases(quick: bool) -> list[Metric]:

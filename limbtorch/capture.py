@@ -434,17 +434,18 @@ def match_videos(names: Sequence[str], folder: str | Path, *, trial: str | None 
     folder = Path(folder)
     media = sorted((p for p in folder.iterdir() if not p.name.startswith(".") and
                     (p.is_dir() or p.suffix.lower() in _VIDEO_EXTS)), key=natural_key)
+    labels = []  # (stem, camera id or None, trial) of each file or folder
+    for m in media:
+        stem = m.stem if m.is_file() else m.name
+        camera = _CAMERA_ID.search(stem)
+        labels.append((stem, None if camera is None else _camera_id(stem),
+                       "" if camera is None else stem[: camera.start()].rstrip(" _-")))
     found: dict[str, list[tuple[str, Path]]] = {}
     for name in names:
-        hits = []
-        for m in media:
-            stem = m.stem if m.is_file() else m.name
-            camera = _CAMERA_ID.search(stem)
-            if stem == name:
-                hits.append(("", m))
-            elif camera is not None and _camera_id(stem) == _camera_id(name):
-                hits.append((stem[: camera.start()].rstrip(" _-"), m))
-        found[name] = hits
+        ident = _camera_id(name)
+        found[name] = [("", m) if stem == name else (trial_of, m)
+                       for m, (stem, camera, trial_of) in zip(media, labels, strict=True)
+                       if stem == name or (camera is not None and camera == ident)]
     trials = sorted({t for hits in found.values() for t, _ in hits}, key=lambda t: natural_key(Path(t)))
     if trial is not None and trial not in trials:
         raise ValueError(f"trial: {folder} has no trial {trial!r}; it has {trials}")

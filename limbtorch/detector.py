@@ -24,7 +24,7 @@ from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
-from limbtorch.pose import fuse_rotations, lookup_poses, ray_frames
+from limbtorch.pose import fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
@@ -219,23 +219,22 @@ class Detector:
         best = scores[:, h].argmax(-1)  # (B,)
         b = torch.arange(scores.shape[0], device=scores.device)
         centre = points[b, h, best]  # (B, 3)
-        crop = views[:, b, h, best][:, :, None, None].expand(-1, -1, len(self.limbs), 1, -1)  # (V, B, L, 1, D / V)
-        world, found, _, _ = self._view_rotations(centre[:, None, None].expand(-1, len(self.limbs), 1, -1), crop)
-        left_axes = world[:, :, h, 0, :, 1] * found[:, :, h, 0, None]  # (V, B, 3), zero where not found
-        count = found[:, :, h, 0].sum(0)  # (B,)
-        resultant = left_axes.sum(0)  # (B, 3)
+        # each view's estimate of the head's rotation (the single-view lookup of _view_rotations, for one limb)
+        crops = views[:, b, h, best]  # (V, B, D / V)
+        m = nearest_pose(self.models.view_appearance[h].coefficients(crops), self.models.view_poses[h])  # (V, B)
+        found = m >= 0
+        sight = ray_frames(self.rig.centers, self.rig.R, centre).movedim(-3, 0)  # (V, B, 3, 3)
+        left_axes = (sight @ self.models.view_poses[h].rotation[m.clamp(min=0)].to(sight))[..., 1]  # (V, B, 3)
+        resultant = (left_axes * found[..., None]).sum(0)  # (B, 3)
+        count = found.sum(0)  # (B,)
         agree = (count >= 2) & (resultant.norm(dim=-1) >= _SIDE_AGREEMENT * count) & torch.isfinite(scores[b, h, best])
         left = torch.nn.functional.normalize(resultant, dim=-1).to(points)
         lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
-        out = scores.clone()
-        for i, name in enumerate(self.limbs):
-            side = 1.0 if name.startswith("left_") else -1.0 if name.startswith("right_") else 0.0
-            if side == 0.0:
-                continue
-            wrong = (side * lateral[:, i] < -_SIDE_MARGIN_M) & agree[:, None]  # (B, N)
-            kept = torch.where(wrong, -torch.inf, scores[:, i])
-            out[:, i] = torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores[:, i])
-        return out
+        side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
+                                   for n in self.limbs])[:, None]  # (L, 1)
+        wrong = (side * lateral < -_SIDE_MARGIN_M) & agree[:, None, None]  # (B, L, N); never for the middle limbs
+        kept = torch.where(wrong, -torch.inf, scores)
+        return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
 
     def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,

@@ -64,3 +64,21 @@ def detector(capture: lt.synthetic.SyntheticCapture) -> lt.Detector:
     config = lt.DetectorConfig(n_rays=600, max_candidates=256, top_k=8, crop_size_px=(8, 8), background_per_frame=6)
     return lt.Detector.fit(capture, range(SMALL_TRAIN), config, progress=False)
 
+
+
+@pytest.fixture(scope="session")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The command-line tests' capture folder: 24 frames, 4 views of 72x96, 6 background frames (tests that change
+    it work on a copy)."""
+    cap = lt.synthetic.make_capture(frames=24, views=4, size=(72, 96), seed=2, background_frames=6)
+    return cap.save(tmp_path_factory.mktemp("cli") / "capture")
+
+
+@pytest.fixture(scope="session")
+def model(folder: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A model file fitted on frames 0-19 of ``folder`` (small search and crops)."""
+    config = lt.DetectorConfig(n_rays=300, max_candidates=64, top_k=4, crop_size_px=(6, 6), background_per_frame=4,
+                               background_fit_frames=6)
+    path = tmp_path_factory.mktemp("model") / "model.safetensors"
+    lt.Detector.fit(lt.Capture.open(folder), range(20), config, progress=False).save(path)
+    return path

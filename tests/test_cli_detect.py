@@ -19,24 +19,6 @@ from limbtorch import _cli_detect
 from limbtorch.cli import main
 
 
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    cap = lt.synthetic.make_capture(frames=24, views=4, size=(72, 96), seed=2, background_frames=6)
-    path = tmp_path_factory.mktemp("cli") / "capture"
-    cap.save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def model(folder, tmp_path_factory):
-    cap = lt.Capture.open(folder)
-    config = lt.DetectorConfig(n_rays=300, max_candidates=64, top_k=4, crop_size_px=(6, 6), background_per_frame=4,
-                               background_fit_frames=6)
-    path = tmp_path_factory.mktemp("model") / "model.safetensors"
-    lt.Detector.fit(cap, range(20), config, progress=False).save(path)
-    return path
-
-
 def test_fit_command_writes_a_model(folder, tmp_path):
     out = tmp_path / "m.safetensors"
     assert main(["fit", str(folder), "-o", str(out), "--frames", "0:6"]) == 0

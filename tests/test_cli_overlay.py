@@ -14,22 +14,7 @@ import limbtorch as lt
 from limbtorch.cli import main
 from limbtorch.viz import draw_overlay, write_video
 
-_H, _W = 72, 96  # the capture's image size
-
-
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    cap = lt.synthetic.make_capture(frames=24, views=4, size=(_H, _W), seed=2, background_frames=6)
-    return cap.save(tmp_path_factory.mktemp("overlay") / "capture")
-
-
-@pytest.fixture(scope="module")
-def model(folder, tmp_path_factory):
-    config = lt.DetectorConfig(n_rays=300, max_candidates=64, top_k=4, crop_size_px=(6, 6), background_per_frame=4,
-                               background_fit_frames=6)
-    path = tmp_path_factory.mktemp("model") / "model.safetensors"
-    lt.Detector.fit(lt.Capture.open(folder), range(20), config, progress=False).save(path)
-    return path
+_H, _W = 72, 96  # the image size of the folder fixture (conftest)
 
 
 def read_video(path) -> list[np.ndarray]:

@@ -18,21 +18,6 @@ _FIELDS = ("position", "axis", "rotation", "log_ratio", "train_index", "valid", 
 
 
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    cap = lt.synthetic.make_capture(frames=24, views=4, size=(72, 96), seed=2, background_frames=6)
-    return cap.save(tmp_path_factory.mktemp("runner") / "capture")
-
-
-@pytest.fixture(scope="module")
-def model(folder, tmp_path_factory):
-    config = lt.DetectorConfig(n_rays=300, max_candidates=64, top_k=4, crop_size_px=(6, 6), background_per_frame=4,
-                               background_fit_frames=6)
-    path = tmp_path_factory.mktemp("model") / "model.safetensors"
-    lt.Detector.fit(lt.Capture.open(folder), range(20), config, progress=False).save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def single(folder, model, tmp_path_factory):
     """Frames 2-8 of the capture through today's single-capture command."""
     out = tmp_path_factory.mktemp("single") / "p.npz"
