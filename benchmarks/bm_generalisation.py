@@ -10,6 +10,11 @@
   (another ring radius, height and azimuth; ``runner.detector_for``: the view-relative models moved to them with a
   silhouette model fitted on their own background frames), with issue 15's targets;
 - G-subjects: subjects 0, 1 and 2 (frames 0-499 each) pooled in one fit, proposing on subject 3 (500-599);
+- G-motion: the default protocol's model proposing on the same subject and cameras driven by real motion capture
+  (``walk_figure8.bvh``: a figure-eight walk), on the frames whose whole person lies inside every view (the true
+  silhouette touches no image border), with the peer beside it in the same run: MediaPipe Pose per view plus
+  triangulation (``benchmarks.peer_mediapipe``; ``peer_*`` figures, skipped with the reason when mediapipe is
+  absent) and its milliseconds per 4-view frame;
 each G-silhouette case at the defaults (``min_views="auto"``: 3 of the 4 views, each candidate scored on the views
 whose image it falls in) and with every view required (``_every_view``, the paper's rule).
 
@@ -32,10 +37,12 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
 import limbtorch as lt
+from benchmarks import peer_mediapipe
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Metric
 from limbtorch.body import JOINT_NAMES, LIMB_NAMES, limb_poses
@@ -46,6 +53,8 @@ __all__ = ["cases"]
 _GROUP = "generalisation"
 _BATCH = 4  # frames per search-box call (the detector's frames_per_batch)
 _TILE_PX = 16  # the eroded30 case clears tiles of this side
+_FIGURE8 = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "walk_figure8.bvh"
+_FIGURE8_FRAMES = 220  # the file's 8.9 s at 25 fps
 _ARMS = tuple(LIMB_NAMES.index(n) for n in ("left_upper_arm", "right_upper_arm", "left_lower_arm",
                                             "right_lower_arm"))  # true_limbs labels (hands count as lower arms)
 
@@ -160,6 +169,45 @@ def _g_subjects(quick: bool) -> dict[str, float | str]:
     return out
 
 
+def _motion_test_frames(cap: lt.synthetic.SyntheticCapture) -> list[int]:
+    """The frames whose whole person lies inside every view: the true silhouette touches no image border."""
+    inside = []
+    for start in range(0, len(cap), 50):
+        m = cap.true_masks(range(start, min(start + 50, len(cap))))  # (B, V, H, W)
+        border = m[..., 0, :].any(-1) | m[..., -1, :].any(-1) | m[..., :, 0].any(-1) | m[..., :, -1].any(-1)
+        inside += (m.flatten(2).any(-1) & ~border).all(-1).tolist()
+    return [i for i, ok in enumerate(inside) if ok]
+
+
+def _g_motion(quick: bool) -> dict[str, float | str]:
+    if not _FIGURE8.exists():
+        return {"skipped": f"development data not found at {_FIGURE8} (../shared/data beside the repository)"}
+    frames, train = (120, 100) if quick else (600, 500)
+    det = fitted_detector(capture(seed=0, frames=frames), range(train), lt.DetectorConfig(), f"seed0-{frames}")
+    walk = lt.synthetic.make_capture(frames=_FIGURE8_FRAMES, seed=0, motion=_FIGURE8, rig=det.rig)
+    test = _motion_test_frames(walk)[: 12 if quick else None]
+    out = _figures(lt.runner.detector_for(det, walk), walk, test, None)
+    out["frames"] = len(test)
+    out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
+    why_not = peer_mediapipe.available()
+    if why_not is not None:
+        out["peer"] = f"skipped: {why_not}"
+        return out
+    pixels, visibility, ms = peer_mediapipe.mediapipe_keypoints(walk.frames(test))
+    peer = peer_mediapipe.peer_scores(walk.rig, pixels, visibility, walk.joints[test].double(), det.limbs)
+    out["peer_ms_per_frame"] = round(ms, 1)
+    below = 0
+    for limb, f in peer.as_dict().items():
+        short = limb.replace("left_", "L_").replace("right_", "R_")
+        out[f"peer_{short}_within100"] = round(f["recall"], 3)
+        out[f"peer_{short}_within100_lr"] = round(f["recall_tolerant"], 3)
+        out[f"peer_{short}_mm"] = round(f["best_error_mm"], 1)
+        out[f"peer_{short}_mm_lr"] = round(f["best_error_mm_tolerant"], 1)
+        below += out[f"{short}_best_mm"] < f["best_error_mm"]
+    out["below_peer"] = f"{below}/{len(det.limbs)}"  # limbs whose strict best median is below the peer's
+    return out
+
+
 def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm: tuple[float, float],
                  strict_within: float | None = None) -> str:
     """How many of the issues' per-limb targets ``out`` meets: tolerant top-25 >= 75 % each arm, >= 90 % head and
@@ -195,6 +243,10 @@ def cases(quick: bool) -> list[Metric]:
                        "1.6 m high, turned 25 deg)"}))
     out.append(Metric(_GROUP, "g_subjects", lambda: _g_subjects(quick),
                       {**params, "train": "subjects 0, 1, 2, frames 0-499 each, pooled", "test": "subject 3, 500-599"}))
+    out.append(Metric(_GROUP, "g_motion", lambda: _g_motion(quick),
+                          {**params, "train": "0-499 (circle walk)", "test": "walk_figure8.bvh, frames with the "
+                           "whole person in every view", "peer": "MediaPipe Pose 0.10.14 (complexity 1, video mode) "
+                           "per view + DLT over views with visibility >= 0.5"}))
     for min_views in ("auto", None):  # the defaults (3 of the 4 views), then the paper's rule (every view)
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views == "auto" else "_every_view")

@@ -24,14 +24,15 @@ from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
-from limbtorch.pose import fuse_rotations, lookup_poses, nearest_pose, ray_frames
+from limbtorch.pose import consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
 _SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
-_SIDE_AGREEMENT = 0.8  # ... when the views' estimates of the person's left agree this well (mean resultant length)
+_SIDE_CONSENSUS_DEG = 60.0  # ... by the views whose estimates of the person's left lie this close to one another
+_SIDE_AGREEMENT = 0.8  # ... and agree this well (mean resultant length)
 
 __all__ = ["Detector"]
 
@@ -209,10 +210,12 @@ class Detector:
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
         """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
         ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left. The person's left is the left axis
-        of the head's best candidate's pose, through that candidate, where the views agree on it (mean resultant
-        length of their left axes at least ``_SIDE_AGREEMENT``, from 2 views or more); a frame where they do not
-        (no head in view, a stray head candidate), and a limb with no candidate left on its side, keep their
-        scores. Models without single-view pose tables keep them all."""
+        of the head's best candidate's pose, through that candidate, as the views' majority sees it: each view's
+        estimate of that axis gathers the views within ``_SIDE_CONSENSUS_DEG`` of it; the largest such group, when
+        it holds 2 views or more and more than half of the views with an estimate, and its axes agree (mean
+        resultant length at least ``_SIDE_AGREEMENT``), gives the axis as its mean. A frame without such a majority
+        (no head in view, a stray head candidate, views split) and a limb with no candidate left on its side keep
+        their scores. Models without single-view pose tables keep them all."""
         if self.models.view_pose_bank is None:
             return scores
         h = self.limbs.index("head")
@@ -222,13 +225,12 @@ class Detector:
         # each view's estimate of the head's rotation (the single-view lookup of _view_rotations, for one limb)
         crops = views[:, b, h, best]  # (V, B, D / V)
         m = nearest_pose(self.models.view_appearance[h].coefficients(crops), self.models.view_poses[h])  # (V, B)
-        found = m >= 0
-        sight = ray_frames(self.rig.centers, self.rig.R, centre).movedim(-3, 0)  # (V, B, 3, 3)
-        left_axes = (sight @ self.models.view_poses[h].rotation[m.clamp(min=0)].to(sight))[..., 1]  # (V, B, 3)
-        resultant = (left_axes * found[..., None]).sum(0)  # (B, 3)
-        count = found.sum(0)  # (B,)
-        agree = (count >= 2) & (resultant.norm(dim=-1) >= _SIDE_AGREEMENT * count) & torch.isfinite(scores[b, h, best])
-        left = torch.nn.functional.normalize(resultant, dim=-1).to(points)
+        found = (m >= 0).T  # (B, V)
+        sight = ray_frames(self.rig.centers, self.rig.R, centre)  # (B, V, 3, 3)
+        left_axes = (sight @ self.models.view_poses[h].rotation[m.T.clamp(min=0)].to(sight))[..., 1]  # (B, V, 3)
+        left, agree = consensus_axis(left_axes, found, math.cos(math.radians(_SIDE_CONSENSUS_DEG)), _SIDE_AGREEMENT)
+        agree &= torch.isfinite(scores[b, h, best])
+        left = left.to(points)
         lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
         side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
                                    for n in self.limbs])[:, None]  # (L, 1)

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 
-__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "ray_frames"]
+__all__ = ["PoseBank", "PoseTable", "consensus_axis", "fuse_rotations", "lookup_poses", "nearest_pose", "ray_frames"]
 
 
 @dataclass(frozen=True)
@@ -191,3 +191,28 @@ def fuse_rotations(rotations: Tensor, weights: Tensor) -> Tensor:
     out = u @ torch.diag_embed(fix) @ vh
     none = weights.sum(-1) <= 0
     return torch.where(none[..., None, None], torch.eye(3, dtype=out.dtype, device=out.device), out)
+
+
+def consensus_axis(axes: Tensor, found: Tensor, min_cos: float, min_agreement: float) -> tuple[Tensor, Tensor]:
+    """The direction most of the views see: each view's unit axis gathers the views whose axes lie within
+    ``arccos(min_cos)`` of it; the largest such group (the first on ties) gives the mean direction, accepted when it
+    holds 2 views or more and more than half of those with an estimate, and its axes agree (mean resultant length
+    at least ``min_agreement``).
+
+    Args:
+        axes: (B, V, 3) unit vectors, one per view.
+        found: (B, V) bool, which views have an estimate.
+        min_cos: cosine of the largest angle between two axes of a group.
+        min_agreement: the group's least mean resultant length, in [0, 1].
+
+    Returns:
+        axis: (B, 3) unit mean of the group (arbitrary where not accepted).
+        accepted: (B,) bool.
+    """
+    close = (axes @ axes.transpose(-1, -2) >= min_cos) & found[:, :, None] & found[:, None, :]  # (B, V, V)
+    members = close.gather(1, close.sum(-1).argmax(-1)[:, None, None].expand(-1, 1, close.shape[-1]))[:, 0]
+    size = members.sum(-1)  # (B,)
+    resultant = (axes * members[..., None]).sum(1)  # (B, 3)
+    accepted = (size >= 2) & (2 * size > found.sum(-1)) & (resultant.norm(dim=-1) >= min_agreement * size)
+    return torch.nn.functional.normalize(resultant, dim=-1), accepted
+

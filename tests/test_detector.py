@@ -185,16 +185,17 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance,
                  masks=in_image)
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
-    # sides="facing": the person's left from the head's best candidate (its views' left axes, summed), and each
-    # left (right) limb's candidates more than 5 cm on the right (left) dropped where the views agree
+    # sides="facing": the person's left from the head's best candidate (the majority of its views' left axes,
+    # lt.pose.consensus_axis), and each left (right) limb's candidates more than 5 cm on the right (left) dropped
+    # where a majority agrees
     head, b = detector.limbs.index("head"), torch.arange(2)
     best = scores[:, head].argmax(-1)
     centre = cand.points[b, head, best]  # (B, 3)
     world, found = _view_rotations(models, rig, centre[:, None, None].expand(-1, 7, 1, -1),
                                    views[:, b, head, best][:, :, None, None].expand(-1, -1, 7, 1, -1))
-    resultant = (world[:, :, head, 0, :, 1] * found[:, :, head, 0, None]).sum(0)  # (B, 3)
-    assert (resultant.norm(dim=-1) >= 0.8 * found[:, :, head, 0].sum(0)).all()  # the views agree here
-    left = torch.nn.functional.normalize(resultant, dim=-1)
+    left, agree = lt.pose.consensus_axis(world[:, :, head, 0, :, 1].transpose(0, 1), found[:, :, head, 0].T,
+                                         math.cos(math.radians(60)), 0.8)
+    assert agree.all()  # a majority of the views agrees here
     lateral = ((cand.points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N)
     side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
     ruled = torch.where(side[:, None] * lateral < -0.05, -torch.inf, scores)

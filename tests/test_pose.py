@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from limbtorch.cameras import look_at
-from limbtorch.pose import PoseBank, PoseTable, fuse_rotations, lookup_poses, nearest_pose, ray_frames
+from limbtorch.pose import PoseBank, PoseTable, consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from tests import reference
 
 
@@ -155,3 +155,36 @@ def test_fuse_rotations_is_the_chordal_mean():
     torch.testing.assert_close(fuse_rotations(base.expand(3, 3, 3), torch.ones(3, dtype=torch.float64)), base)
     torch.testing.assert_close(fuse_rotations(noisy, torch.zeros(5, dtype=torch.float64)),
                                torch.eye(3, dtype=torch.float64))
+
+
+def _consensus_loop(axes: np.ndarray, found: np.ndarray, min_cos: float, min_agreement: float):
+    """Naive float64 reference of consensus_axis for one frame: (3,) axis or None."""
+    groups = [[w for w in range(len(axes)) if found[v] and found[w] and axes[v] @ axes[w] >= min_cos]
+              for v in range(len(axes))]
+    group = max(groups, key=len)  # the first largest
+    total = axes[group].sum(0) if group else np.zeros(3)
+    if len(group) >= 2 and 2 * len(group) > found.sum() and np.linalg.norm(total) >= min_agreement * len(group):
+        return total / np.linalg.norm(total)
+    return None
+
+
+def test_consensus_axis_is_the_majority_and_matches_a_loop():
+    left = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    tilt = torch.nn.functional.normalize(torch.tensor([0.2, 1.0, 0.1], dtype=torch.float64), dim=0)
+    cases = torch.stack([torch.stack([left, tilt, left, -left]),  # one view of four flipped: the other three
+                         torch.stack([left, left, -left, -tilt]),  # two against two: no majority
+                         torch.stack([left, -left, left, left])])  # view 1 flipped but without an estimate
+    found = torch.tensor([[True] * 4, [True] * 4, [True, False, True, False]])
+    axis, accepted = consensus_axis(cases, found, 0.5, 0.8)
+    assert accepted.tolist() == [True, False, True]
+    torch.testing.assert_close(axis[0], torch.nn.functional.normalize(2 * left + tilt, dim=0))
+    torch.testing.assert_close(axis[2], left)
+    g = torch.Generator().manual_seed(1)  # random frames against the naive loop
+    axes = torch.nn.functional.normalize(torch.randn(200, 5, 3, generator=g, dtype=torch.float64), dim=-1)
+    found = torch.rand(200, 5, generator=g) < 0.8
+    axis, accepted = consensus_axis(axes, found, 0.3, 0.7)
+    for b in range(200):
+        want = _consensus_loop(axes[b].numpy(), found[b].numpy(), 0.3, 0.7)
+        assert bool(accepted[b]) == (want is not None)
+        if want is not None:
+            np.testing.assert_allclose(axis[b].numpy(), want, atol=1e-12)
