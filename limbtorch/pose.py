@@ -20,6 +20,8 @@ from limbtorch._check import check_shape
 
 __all__ = ["PoseBank", "PoseTable", "consensus_axis", "fuse_rotations", "lookup_poses", "nearest_pose", "ray_frames"]
 
+_SHORTLIST = 8  # nearest-example lookups: rows shortlisted by the matmul distance, then compared exactly
+
 
 @dataclass(frozen=True)
 class PoseTable:
@@ -73,10 +75,7 @@ class PoseTable:
 
 
 def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
-    """Index of the nearest training example (Euclidean, in coefficient space).
-
-    Exact distances (``compute_mode="donot_use_mm_for_euclid_dist"``): the matmul form of ``torch.cdist`` loses
-    precision for close points (pytorch issue #42479).
+    """Index of the nearest training example (Euclidean, in coefficient space; ``_nearest_rows``).
 
     Args:
         coefficients: (*, J) query coefficients.
@@ -89,9 +88,33 @@ def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
     check_shape(coefficients, f"* {table.coefficients.shape[1]}", "coefficients")
     lead = coefficients.shape[:-1]
     query = coefficients.reshape(1, -1, coefficients.shape[-1]).to(table.coefficients.dtype)  # (1, Q, J)
-    dist = torch.cdist(query, table.coefficients[None], compute_mode="donot_use_mm_for_euclid_dist")  # (1, Q, M)
-    nearest = dist[0].argmin(-1)  # (Q,)
+    nearest = _nearest_rows(query, table.coefficients[None])[0]  # (Q,)
     return torch.where(torch.isfinite(query[0]).all(-1), nearest, -1).reshape(lead)
+
+
+def _nearest_rows(query: Tensor, rows: Tensor, padding: Tensor | None = None) -> Tensor:
+    """(L, Q) index of each query's nearest row (the first of equally near ones), by exact distances.
+
+    The matmul form of the squared distance, ||r||^2 - 2 q.r, shortlists the ``_SHORTLIST`` nearest rows; their
+    distances are then computed from the differences, which the matmul form would get wrong for close points
+    (pytorch issue #42479), and the nearest of those is taken, the lowest index first on ties.
+
+    Args:
+        query: (L, Q, J) queries (a non-finite one gives an arbitrary index).
+        rows: (L, M, J) rows.
+        padding: (L, M) bool, rows never to pick; None for none.
+    """
+    n_limbs, n_rows = rows.shape[:2]
+    norms = rows.square().sum(-1)  # (L, M)
+    if padding is not None:
+        norms = norms.masked_fill(padding, torch.inf)
+    approx = torch.baddbmm(norms[:, None, :], query, rows.transpose(1, 2), alpha=-2)  # (L, Q, M)
+    short = approx.topk(min(_SHORTLIST, n_rows), -1, largest=False).indices.sort(-1).values  # (L, Q, S)
+    picked = rows[torch.arange(n_limbs, device=rows.device)[:, None, None], short]  # (L, Q, S, J)
+    exact = (picked - query[:, :, None]).square().sum(-1)  # (L, Q, S)
+    if padding is not None:  # shortlisted padding (a limb of fewer rows than the shortlist)
+        exact = exact.masked_fill(padding.gather(1, short.flatten(1)).view_as(short), torch.inf)
+    return short.gather(-1, exact.argmin(-1, keepdim=True))[..., 0]
 
 
 @dataclass(frozen=True)
@@ -147,9 +170,8 @@ def lookup_poses(coefficients: Tensor, bank: PoseBank) -> Tensor:
     check_shape(coefficients, f"* {n_limbs} K {j}", "coefficients")
     lead, k = coefficients.shape[:-3], coefficients.shape[-2]
     query = coefficients.to(bank.coefficients.dtype).movedim(-3, 0).reshape(n_limbs, -1, j)  # (L, Q, J)
-    dist = torch.cdist(query, bank.coefficients, compute_mode="donot_use_mm_for_euclid_dist")  # (L, Q, M)
-    padding = torch.arange(dist.shape[-1], device=dist.device) >= bank.count[:, None]  # (L, M)
-    nearest = dist.masked_fill_(padding[:, None], torch.inf).argmin(-1)  # (L, Q)
+    padding = torch.arange(bank.coefficients.shape[1], device=query.device) >= bank.count[:, None]  # (L, M)
+    nearest = _nearest_rows(query, bank.coefficients, padding)  # (L, Q)
     nearest = torch.where(torch.isfinite(query).all(-1), nearest, -1)
     return nearest.reshape(n_limbs, *lead, k).movedim(0, -2)
 
