@@ -12,8 +12,12 @@ machine's ceiling that two stages reach, both as ``propose`` runs them (view by 
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
 
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector
@@ -60,6 +64,22 @@ def _counts(det, frames) -> dict[str, float | str]:
     out = {f"scored_{n}": int(c) for n, c in zip(det.limbs, per_limb, strict=True)}
     out.update(min_scored_per_limb=int(per_limb.min()), naive_vs_batched_max_rel_diff=float(agree))
     return out
+
+
+def _model_file(det) -> dict[str, float | str]:
+    """The saved model's size, MB, and what it holds: the per-pixel silhouette model and the limb models (eigen
+    pairs of both appearances, pose tables, the person search)."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "model.safetensors"
+        det.save(path)
+        sizes: dict[str, int] = {}
+        with safe_open(path, framework="pt") as f:
+            for key in f.keys():  # noqa: SIM118 (safe_open has keys(), not iteration)
+                part = "silhouette_model" if key.startswith("background.") else "limb_models"
+                tensor = f.get_tensor(key)
+                sizes[part] = sizes.get(part, 0) + tensor.numel() * tensor.element_size()
+        return {"file_mb": round(path.stat().st_size / 1e6, 2), **{f"{k}_mb": round(v / 1e6, 2) for k, v in
+                                                                    sizes.items()}}
 
 
 def _local_grid(batch: int, crops: int, size: tuple[int, int]) -> torch.Tensor:
@@ -111,6 +131,7 @@ def cases(quick: bool) -> list[Case | Metric]:
               "crop_px": [h, w], "D": d}
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
+        Metric(_GROUP, "model_file", lambda: _model_file(det), {**params, "training_frames": 500}),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
              {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any"},
