@@ -7,7 +7,8 @@ reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
 machine's ceiling that two stages reach, both as ``propose`` runs them (view by view): crop sampling
 (``crop_views``) against a bare ``grid_sample`` of the same size, and eigen scoring
-(``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size.
+(``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size, for the default
+per-view appearance (the V views of the L limbs one batch of single-view crops) and the paper's composite.
 """
 
 from __future__ import annotations
@@ -94,10 +95,10 @@ def _local_grid(batch: int, crops: int, size: tuple[int, int]) -> torch.Tensor:
     return (centre + spacing * lattice).reshape(batch, crops * h, w, 2)
 
 
-def _flops_scoring(det, n: int) -> float:
-    """Multiply-adds x 2 of the scoring matmul: (L, N, D) x (L, D, M1 + M2 + 2)."""
-    weights = det.models.ratio.weights
-    return 2.0 * len(det.limbs) * n * weights.shape[1] * weights.shape[2]
+def _flops_scoring(bank, batch: int, n: int) -> float:
+    """Multiply-adds x 2 of a scoring matmul: (batch, N, D) x (batch, D, M1 + M2 + 2), batch = L for the
+    composite bank, V x L for the per-view one (bank.weights: (L, D, M1 + M2 + 2))."""
+    return 2.0 * batch * n * bank.weights.shape[1] * bank.weights.shape[2]
 
 
 def cases(quick: bool) -> list[Case | Metric]:
@@ -124,6 +125,11 @@ def cases(quick: bool) -> list[Case | Metric]:
     m = det.models.ratio.weights.shape[2]
     bare_a = torch.randn(n_limbs, n, d)
     bare_b = torch.randn(n_limbs, d, m)
+    per_view = blocks.flatten(0, 1)[None]  # (1, V * B, L, N, D / V): the default appearance scores views as a batch
+    view_bank = det.models.view_ratio
+    bare_view_a = torch.randn(views * n_limbs, n, d // views)
+    bare_view_b = torch.randn(views * n_limbs, d // views, view_bank.weights.shape[2])
+    flops, view_flops = _flops_scoring(det.models.ratio, n_limbs, n), _flops_scoring(view_bank, views * n_limbs, n)
     limit = 64 if quick else None
     naive_items = n_limbs * (limit or n)
     samples = b * views * n_limbs * n * h * w
@@ -151,9 +157,13 @@ def cases(quick: bool) -> list[Case | Metric]:
         Case(_GROUP, "crop_stage", lambda: crop_views(images, det.rig, flat, extents, (h, w),
                                                       chunk_points=det.config.chunk_points),
              {"samples": samples}, reference="bare_grid_sample", items=samples, repeats=5),
-        Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_a, bare_b), {"flops": _flops_scoring(det, n)},
-             items=int(_flops_scoring(det, n)), repeats=5),
-        Case(_GROUP, "scoring_stage", lambda: det.models.ratio.log_ratio_views(blocks),
-             {"flops": _flops_scoring(det, n)}, reference="bare_matmul", items=int(_flops_scoring(det, n)),
+        Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_view_a, bare_view_b), {"flops": view_flops},
+             items=int(view_flops), repeats=5),
+        Case(_GROUP, "scoring_stage", lambda: view_bank.log_ratio_views(per_view),
+             {"flops": view_flops, "appearance": "views"}, reference="bare_matmul", items=int(view_flops), repeats=5),
+        Case(_GROUP, "bare_matmul_composite", lambda: torch.bmm(bare_a, bare_b), {"flops": flops},
+             items=int(flops), repeats=5),
+        Case(_GROUP, "scoring_stage_composite", lambda: det.models.ratio.log_ratio_views(blocks),
+             {"flops": flops, "appearance": "composite"}, reference="bare_matmul_composite", items=int(flops),
              repeats=5),
     ]

@@ -303,6 +303,13 @@ class RatioBank:
         return cls(weights, offsets, torch.cat([limb.inv_eigenvalues, background.inv_eigenvalues], -1),
                    torch.stack([limb.rho, background.rho], -1), limb.const - background.const, limb.basis.shape[2])
 
+    def _reductions(self) -> Tensor:
+        """(L, M1 + M2, 4) columns that sum y^2 / lambda (limb, background), then y^2 (limb, background)."""
+        inv = self.inv_eigenvalues  # (L, M1 + M2)
+        limb = torch.arange(inv.shape[1], device=inv.device) < self.m1
+        which = torch.stack([limb, ~limb], -1).to(inv.dtype)  # (M1 + M2, 2)
+        return torch.cat([inv[..., None] * which, which.expand(inv.shape[0], -1, -1)], -1)
+
     def log_ratio(self, x: Tensor) -> Tensor:
         """(*, L, N) log P(x | limb l) - log P(x | background l) of (*, L, N, D) vectors."""
         check_shape(x, f"* {self.weights.shape[0]} N {self.weights.shape[1]}", "x")
@@ -319,21 +326,18 @@ class RatioBank:
         lead, n = views.shape[1:-3], views.shape[-2]
         batch = math.prod(lead) * n_limbs
         weights = self.weights.reshape(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
-        proj = views.new_empty(*lead, n_limbs, n, m)
-        proj.copy_(self.offsets[:, None, :].expand_as(proj))
-        proj = proj.view(batch, n, m)  # (*L, N, M + 2)
-        norm2 = views.new_zeros(batch, n)  # (out of place below: autograd keeps every term)
-        for i in range(p):  # accumulate block by block inside the matmul
+        offsets = self.offsets[:, None, :].expand(*lead, -1, 1, -1).reshape(batch, 1, m)  # broadcast over N
+        proj = torch.baddbmm(offsets, views[0].reshape(batch, n, -1), weights[:, 0])  # (*L, N, M + 2)
+        norm2 = torch.linalg.vecdot(views[0].reshape(batch, n, -1), views[0].reshape(batch, n, -1))  # (*L, N)
+        for i in range(1, p):  # accumulate block by block inside the matmul (norm2 out of place: autograd)
             block = views[i].reshape(batch, n, -1)
             proj.baddbmm_(block, weights[:, i])
-            norm2 = norm2 + block.square().sum(-1)
+            norm2 = norm2 + torch.linalg.vecdot(block, block)
         proj, norm2 = proj.reshape(*lead, n_limbs, n, m), norm2.reshape(*lead, n_limbs, n)
         y2 = proj[..., :-2].square()  # (*, L, N, M1 + M2)
         centred2 = norm2[..., None] - 2 * proj[..., -2:]  # (*, L, N, 2) ||x - mu||^2 of both models
-        m1 = self.m1
-        difs = torch.stack([(y2[..., :m1] * self.inv_eigenvalues[:, None, :m1]).sum(-1),
-                            (y2[..., m1:] * self.inv_eigenvalues[:, None, m1:]).sum(-1)], -1)  # (*, L, N, 2)
-        in_space = torch.stack([y2[..., :m1].sum(-1), y2[..., m1:].sum(-1)], -1)
-        dffs = (centred2 - in_space).clamp_min(0)
-        logp = -0.5 * (difs + dffs / self.rho[:, None, :])  # (*, L, N, 2)
+        # both models' sums of y^2 / lambda and of y^2 in one product with (L, M1 + M2, 4) columns
+        sums = torch.matmul(y2, self._reductions().to(y2.dtype))  # (*, L, N, 4)
+        dffs = (centred2 - sums[..., 2:]).clamp_min(0)
+        logp = -0.5 * (sums[..., :2] + dffs / self.rho[:, None, :])  # (*, L, N, 2)
         return logp[..., 0] - logp[..., 1] + self.const[:, None]
