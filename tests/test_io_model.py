@@ -116,7 +116,9 @@ def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, d
     old = lt.Detector.load(older)
     assert old.config.appearance == "composite" and old.models.view_ratio is None
     frames = capture.frames([_TRAIN + 1])
-    composite = detector.with_config(appearance="composite").propose(frames)
+    # the older file has no single-view pose tables, so its left/right rule has no head pose to go by: the same
+    # detector without the rule (sides="any") is what it must match
+    composite = detector.with_config(appearance="composite", sides="any").propose(frames)
     assert torch.equal(old.propose(frames).log_ratio, composite.log_ratio)
     with pytest.raises(ValueError, match="appearance='views' needs single-view models"):
         old.with_config(appearance="views")
