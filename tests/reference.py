@@ -6,6 +6,7 @@ Run them at tiny sizes only; the batched library functions must agree with them.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import torch
 import torch.nn.functional as F
@@ -13,8 +14,9 @@ from torch import Tensor
 
 from limbtorch.cameras import CameraRig
 
-__all__ = ["carve_rays_loop", "crop_one", "em_pixel", "foreground_pixel", "nearest_pose_loop", "pixel_lookup",
-           "ray_box_faces", "refine_loop", "score_candidates_loop", "segment_distance_one", "visual_hull_loop"]
+__all__ = ["carve_rays_loop", "crop_one", "em_pixel", "fit_pixel", "foreground_pixel", "gaussian_or_split",
+           "nearest_pose_loop", "pixel_lookup", "ray_box_faces", "refine_loop", "score_candidates_loop",
+           "segment_distance_one", "visual_hull_loop"]
 
 
 # ---------------------------------------------------------------------- silhouettes
@@ -85,6 +87,68 @@ def em_pixel(samples: Tensor, components: int, iters: int, tol: float, var_floor
     means, var, weights = params
     return (torch.tensor(means, dtype=torch.float64), torch.tensor(var, dtype=torch.float64),
             torch.tensor(weights, dtype=torch.float64))
+
+
+def gaussian_or_split(samples: Tensor, components: int, var_floor: float, margin: float
+                      ) -> tuple[list[float], list[float], bool]:
+    """``BackgroundModel.fit``'s first pass for one pixel, frame by frame: its Gaussian and whether the brightness split
+    is the more likely start.
+
+    Frame t goes to group k = #{j in 1..G-1 : b_t > z_j s}, with b_t = u . (x_t - mean) along the main axis u (three
+    power iterations on the C x C covariance from the column of the most variable channel), s = sqrt(mean_t b_t^2)
+    and z_j = Phi^-1(j / G); the groups' shares and means with their pooled within-group variance (floored) make a
+    mixture (empty groups left out), compared with the Gaussian by mean log-likelihood per frame.
+
+    Args:
+        samples: (T, C) float64 values in [0, 1].
+
+    Returns:
+        mean (C,), floored variance (C,), and True where the split beats the Gaussian by more than ``margin`` nats.
+    """
+    x = samples.tolist()
+    n_frames, n_ch = len(x), len(x[0])
+    mean = [sum(row[c] for row in x) / n_frames for c in range(n_ch)]
+    raw = [sum((row[c] - mean[c]) ** 2 for row in x) / n_frames for c in range(n_ch)]
+    var = [max(r, var_floor) for r in raw]
+    ll_one = sum(-0.5 * (math.log(2 * math.pi * var[c]) + raw[c] / var[c]) for c in range(n_ch))
+    if components == 1:
+        return mean, var, False
+    cov = [[sum((row[c] - mean[c]) * (row[e] - mean[e]) for row in x) / n_frames for e in range(n_ch)]
+           for c in range(n_ch)]
+    axis = cov[max(range(n_ch), key=lambda c: (raw[c], -c))]  # the column of the most variable channel (first of ties)
+    for _ in range(3):  # power iterations towards the first principal axis
+        axis = [sum(cov[c][e] * axis[e] for e in range(n_ch)) for c in range(n_ch)]
+        norm = max(math.sqrt(sum(u * u for u in axis)), 1e-30)
+        axis = [u / norm for u in axis]
+    b = [sum(axis[c] * (row[c] - mean[c]) for c in range(n_ch)) for row in x]
+    spread = math.sqrt(sum(bt * bt for bt in b) / n_frames)
+    z = [NormalDist().inv_cdf(j / components) for j in range(1, components)]
+    group = [sum(bt > zj * spread for zj in z) for bt in b]
+    group_mean = {}  # group -> mean (C,), for the groups with frames
+    for g in sorted(set(group)):
+        rows = [row for row, k in zip(x, group, strict=True) if k == g]
+        group_mean[g] = [sum(row[c] for row in rows) / len(rows) for c in range(n_ch)]
+    pooled = [max(sum((row[c] - group_mean[k][c]) ** 2 for row, k in zip(x, group, strict=True)) / n_frames, var_floor)
+              for c in range(n_ch)]  # the within-group variance, pooled over the groups
+    parts = [(group.count(g) / n_frames, mu) for g, mu in group_mean.items()]
+    ll_split = sum(_logsumexp([math.log(w) + _log_normal(row, mu, pooled) for w, mu in parts]) for row in x) / n_frames
+    return mean, var, ll_split > ll_one + margin
+
+
+def fit_pixel(samples: Tensor, components: int, iters: int, tol: float, var_floor: float
+              ) -> tuple[Tensor, Tensor, Tensor]:
+    """``BackgroundModel.fit`` for one pixel: ``em_pixel`` where ``gaussian_or_split`` (margin ``tol``) says the split
+    is the more likely start, else the pixel's Gaussian as G equal components with weights 1 / G.
+
+    Returns:
+        means (G, C), variances (G, C), weights (G,), float64.
+    """
+    mean, var, split = gaussian_or_split(samples, components, var_floor, tol)
+    if split:
+        return em_pixel(samples, components, iters, tol, var_floor)
+    return (torch.tensor([mean] * components, dtype=torch.float64),
+            torch.tensor([var] * components, dtype=torch.float64),
+            torch.full((components,), 1.0 / components, dtype=torch.float64))
 
 
 def foreground_pixel(x: Tensor, means: Tensor, var: Tensor, weights: Tensor, prior_fg: float) -> bool:

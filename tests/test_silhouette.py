@@ -39,24 +39,37 @@ def test_fit_shapes_and_dtypes() -> None:
 
 
 def test_fit_matches_per_pixel_loop_reference() -> None:
-    bg = make_background(frames=15, views=2, size=(3, 4), seed=1)
+    bg = make_background(frames=30, views=2, size=(3, 4), seed=1, noise=2.0)  # 14 of 24 pixels get EM
     model = BackgroundModel.fit(bg, iters=30, tol=1e-4)
-    x = bg.double() / 255  # (T, V, 3, H, W)
-    for v, i, j in [(0, 0, 0), (0, 2, 3), (1, 1, 2), (1, 0, 1), (1, 2, 0)]:
-        means, var, weights = reference.em_pixel(x[:, v, :, i, j], 3, 30, 1e-4, model.var_floor)
+    x = bg.double() * (1 / 255)  # (T, V, 3, H, W) as fit scales them, so that frames of equal brightness tie alike
+    kinds = set()
+    for v, i, j in [(v, i, j) for v in range(2) for i in range(3) for j in range(4)]:  # every pixel
+        means, var, weights = reference.fit_pixel(x[:, v, :, i, j], 3, 30, 1e-4, model.var_floor)
+        kinds.add(bool((weights == 1 / 3).all()))
         assert_close(model.means[v, :, :, i, j], means, atol=1e-5, rtol=0)
         assert_close(model.variances[v, :, :, i, j], var, atol=1e-6, rtol=1e-4)
         assert_close(model.weights[v, :, i, j], weights, atol=1e-5, rtol=0)
+    assert kinds == {True, False}  # both kinds of pixel: one Gaussian, and EM from the quantiles
+
+
+def _em_pixel_of(bg: torch.Tensor, tol: float) -> tuple[int, int, int]:
+    """(v, i, j) of the first pixel that gets EM (its brightness split beats one Gaussian), by the reference."""
+    x = bg.double() / 255
+    for v, i, j in [(v, i, j) for v in range(bg.shape[1]) for i in range(bg.shape[3]) for j in range(bg.shape[4])]:
+        if reference.gaussian_or_split(x[:, v, :, i, j], 3, (2 / 255) ** 2, tol)[2]:
+            return v, i, j
+    raise AssertionError("no pixel gets EM")
 
 
 @pytest.mark.parametrize("iters", [0, 1, 2])
 def test_fit_iteration_cap_matches_reference(iters: int) -> None:
     bg = make_background(frames=9, views=1, size=(2, 3), seed=4)
     model = BackgroundModel.fit(bg, iters=iters, tol=0.0)
+    v, i, j = _em_pixel_of(bg, 0.0)
     x = bg.double() / 255
-    means, var, weights = reference.em_pixel(x[:, 0, :, 1, 2], 3, iters, 0.0, model.var_floor)
-    assert_close(model.means[0, :, :, 1, 2], means, atol=1e-5, rtol=0)
-    assert_close(model.weights[0, :, 1, 2], weights, atol=1e-5, rtol=0)
+    means, var, weights = reference.em_pixel(x[:, v, :, i, j], 3, iters, 0.0, model.var_floor)
+    assert_close(model.means[v, :, :, i, j], means, atol=1e-5, rtol=0)
+    assert_close(model.weights[v, :, i, j], weights, atol=1e-5, rtol=0)
 
 
 def test_fit_does_not_depend_on_chunking_or_pixel_order() -> None:
@@ -68,6 +81,50 @@ def test_fit_does_not_depend_on_chunking_or_pixel_order() -> None:
     for name in ("means", "variances", "weights"):
         assert_close(getattr(a, name), getattr(b, name), atol=1e-6, rtol=1e-5)
         assert_close(getattr(a, name)[..., perm], getattr(c, name), atol=1e-6, rtol=1e-5)
+
+
+def _em_everywhere(bg: torch.Tensor) -> BackgroundModel:
+    """EM from the quantiles at every pixel, the naive reference in float64 (what fit did before it kept one
+    Gaussian where the split is no more likely)."""
+    x = bg.double() * (1 / 255)  # as fit scales them, so that frames of equal brightness tie alike
+    n_views, height, width = bg.shape[1], bg.shape[3], bg.shape[4]
+    fits = [reference.em_pixel(x[:, v, :, i, j], 3, 100, 1e-3, (2 / 255) ** 2)
+            for v in range(n_views) for i in range(height) for j in range(width)]
+    means, var, weights = (torch.stack([f[k] for f in fits]) for k in range(3))  # (V*H*W, G, ...)
+    return BackgroundModel(means.view(n_views, height, width, 3, -1).permute(0, 3, 4, 1, 2),
+                           var.view(n_views, height, width, 3, -1).permute(0, 3, 4, 1, 2),
+                           weights.view(n_views, height, width, 3).permute(0, 3, 1, 2))
+
+
+@pytest.mark.parametrize(("source", "train_mean", "train_min"), [("capture", -0.04, -0.3), ("flicker", -0.08, -0.5)])
+def test_fit_log_likelihood_close_to_em_everywhere(source: str, train_mean: float, train_min: float) -> None:
+    # 60 frames of the empty scene: fit on 40, the other 20 held out. "capture": the built-in room (sensor noise 2
+    # levels); "flicker": make_background's random colours, noise 4, a quarter of the pixels flickering between two
+    # colours (a split by brightness alone, blind to two hues of one brightness, gave a training mean of -0.13).
+    if source == "capture":
+        from limbtorch.synthetic import make_capture
+
+        bg = make_capture(frames=1, views=2, size=(12, 16), seed=0, background_frames=60).background()
+    else:
+        bg = make_background(frames=60, views=2, size=(6, 8), seed=5)
+    ours = BackgroundModel.fit(bg[:40], dtype=torch.float32)
+    assert ((ours.weights == 1 / 3).all(1)).any()  # some pixels are one Gaussian
+    ours, ref = ours.to(dtype=torch.float64), _em_everywhere(bg[:40])
+    train = ours.log_likelihood(bg[:40]).mean(0) - ref.log_likelihood(bg[:40]).mean(0)  # (V, H, W) nats per frame
+    held = ours.log_likelihood(bg[40:]).mean(0) - ref.log_likelihood(bg[40:]).mean(0)
+    # Measured: on the training frames EM's extra components fit the noise (capture: mean -0.024, worst pixel -0.16;
+    # flicker: -0.053 and -0.36; the bounds leave about 1.5x that); on the held-out frames one Gaussian is the
+    # better fit on average (+0.014 and +0.043; single pixels vary either way, as EM's own fits of noise do).
+    assert train.mean() >= train_mean and train.min() >= train_min, (train.mean(), train.min())
+    assert held.mean() >= 0, held.mean()
+
+
+def test_fit_on_the_frames_device(device: torch.device) -> None:
+    bg = make_background(frames=30, size=(5, 7), seed=3, noise=2.0)
+    here, there = BackgroundModel.fit(bg), BackgroundModel.fit(bg.to(device))
+    assert there.means.device.type == device.type
+    for name in ("means", "variances", "weights"):
+        assert_close(getattr(there, name).cpu(), getattr(here, name), atol=1e-5, rtol=1e-4)
 
 
 def test_fit_recovers_a_bimodal_pixel() -> None:

@@ -19,13 +19,14 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from limbtorch._check import as_generator, check_positive, check_shape, check_tensor, check_unit_range
-from limbtorch.silhouette._mixture import _LOG_2PI, _VAR_FLOOR, _check_fit_args, _fit_pixels
+from limbtorch.silhouette._mixture import _LOG_2PI, _VAR_FLOOR, _check_fit_args, _fit_grid
 from limbtorch.silhouette.cleanup import _check_cleanup, clean_masks
 
 __all__ = ["BackgroundModel"]
@@ -76,21 +77,29 @@ class BackgroundModel:
             raise ValueError("variances: expected positive finite values")
         if not bool(((self.weights >= 0) & (self.weights < math.inf)).all()):
             raise ValueError("weights: expected non-negative finite values")
-        # Precomputed for foreground(): per-component log constants log w - 1/2 sum_c log(2 pi var), and the
-        # dominant component of each pixel as (x - mu) s = x s - mu s with s = sqrt(1 / (2 var)).
-        const = self.weights.clamp_min(1e-30).log() - 0.5 * (self.variances.log() + _LOG_2PI).sum(2)  # (V, G, H, W)
-        dom = self.weights.argmax(1, keepdim=True)  # (V, 1, H, W)
+
+    @cached_property
+    def _const(self) -> Tensor:
+        """(V, G, H, W) log w - 1/2 sum_c log(2 pi var). This and the caches below are made on first use (inference),
+        so that fitting and loading do not pay for them."""
+        return self.weights.clamp_min(1e-30).log() - 0.5 * (self.variances.log() + _LOG_2PI).sum(2)
+
+    @cached_property
+    def _dominant(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Each pixel's dominant component for foreground()'s first test, (x - mu) s = x s - mu s, s = (2 var)^-1/2:
+        its log constant (V, H, W), s and s / 255 (V, C, H, W), -mu s (V, C, H, W)."""
+        dom = self.weights.max(1, keepdim=True).indices  # (V, 1, H, W) the first heaviest (argmax: 20x slower here)
         pick = dom[:, :, None].expand(-1, -1, self.channels, -1, -1)
         dom_s = (0.5 / self.variances.gather(1, pick)[:, 0]).sqrt()  # (V, C, H, W)
-        object.__setattr__(self, "_const", const)
-        object.__setattr__(self, "_dom_const", const.gather(1, dom)[:, 0])  # (V, H, W)
-        object.__setattr__(self, "_dom_s", dom_s)
-        object.__setattr__(self, "_dom_s_u8", dom_s / 255.0)
-        object.__setattr__(self, "_dom_ms", -(self.means.gather(1, pick)[:, 0] * dom_s))  # (V, C, H, W)
+        return self._const.gather(1, dom)[:, 0], dom_s, dom_s / 255.0, -(self.means.gather(1, pick)[:, 0] * dom_s)
+
+    @cached_property
+    def _table(self) -> Tensor:
+        """(V*H*W, 2GC + 2G) every pixel's parameters in one row, for foreground()'s gathers."""
         v, g, c, h, w = self.means.shape
         rows = torch.cat([self.means.reshape(v, g * c, h * w), (0.5 / self.variances).reshape(v, g * c, h * w),
-                          const.reshape(v, g, h * w), self.weights.reshape(v, g, h * w)], 1)  # (V, 2GC + 2G, H*W)
-        object.__setattr__(self, "_table", rows.permute(0, 2, 1).reshape(v * h * w, -1).contiguous())
+                          self._const.reshape(v, g, h * w), self.weights.reshape(v, g, h * w)], 1)  # (V, 2GC + 2G, H*W)
+        return rows.permute(0, 2, 1).reshape(v * h * w, -1).contiguous()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -121,9 +130,16 @@ class BackgroundModel:
             dtype: torch.dtype = torch.float64) -> BackgroundModel:
         """Fit a G-component mixture to every pixel of every view by EM, all pixels at once.
 
+        A first pass over the frames gives every pixel one Gaussian (its mean and floored variance) and a split of
+        its frames into G groups along its main axis of colour variation (about equal groups for one Gaussian, the
+        modes apart for several).
+        Pixels where the split's mixture is more likely than the Gaussian (by more than ``tol`` nats per frame, one
+        E-step) are fitted by EM from ``init``; the others, in an empty scene nearly all, are their Gaussian as G
+        equal components with weights 1 / G, a fixed point of EM (which would return it unchanged).
+
         EM runs in ``dtype`` on chunks of ``chunk_pixels`` pixels (the frames stay in their own dtype, so 200
-        frames of 4 x 640 x 480 uint8 need 0.7 GiB plus ~0.5 GiB of working memory). Each pixel has its own
-        stopping rule (mean log-likelihood per frame improved by less than ``tol``), so the result does not
+        frames of 4 x 640 x 480 uint8 need 0.7 GiB plus working memory for the pixels EM fits). Each pixel has its
+        own stopping rule (mean log-likelihood per frame improved by less than ``tol``), so the result does not
         depend on the chunking or on the order of the pixels.
 
         Args:
@@ -131,41 +147,34 @@ class BackgroundModel:
                 C in {1, 3}.
             components: G, mixture components per pixel (the paper's 3); at most T.
             iters: maximum number of EM iterations.
-            tol: stop a pixel when its mean log-likelihood per frame improves by less than this (nats).
+            tol: stop a pixel when its mean log-likelihood per frame improves by less than this (nats); also the
+                margin by which the split must beat one Gaussian for the pixel to get EM.
             var_floor: lower bound of every variance (values in [0, 1]).
             chunk_pixels: pixels per EM chunk (memory only; the result does not depend on it).
-            init: "quantiles" (deterministic: frames sorted by brightness, split into G equal groups) or
-                "random" (G distinct random frames per pixel as means, drawn with ``generator``).
+            init: EM's start for the pixels it fits: "quantiles" (deterministic: frames sorted by brightness, split
+                into G equal groups) or "random" (G distinct random frames per pixel as means, drawn with
+                ``generator``).
             generator: random source for ``init="random"``: a ``torch.Generator``, an int seed (for a CPU one),
                 or None (a CPU generator seeded 0).
-            dtype: EM arithmetic (float64 by default; float32 is about twice as fast and adequate for
-                values in [0, 1] with the default variance floor).
+            dtype: arithmetic of the first pass and of EM (float64 by default; float32 is about twice as fast and
+                adequate for values in [0, 1] with the default variance floor).
 
         Returns:
             The fitted model, float32 for uint8 frames, else the frames' dtype, on the frames' device.
         """
         x_all = _as_frames(frames, "frames", None)  # (T, V, C, H, W)
-        n_frames, n_views, n_ch, height, width = x_all.shape
+        n_frames, n_views, _, height, width = x_all.shape
         _check_fit_args(n_frames, components, iters, tol, var_floor, chunk_pixels, init)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
         check_unit_range(x_all, "frames")
         out_dtype = torch.float32 if x_all.dtype == torch.uint8 else x_all.dtype
-        pixels = x_all.permute(1, 3, 4, 2, 0).reshape(-1, n_ch, n_frames)  # (P, C, T), P = V*H*W
-        start_idx = None
+        keys = None
         if init == "random":
             gen = as_generator(0 if generator is None else generator)
-            keys = torch.rand(pixels.shape[0], n_frames, generator=gen, device=gen.device)  # (P, T)
-            start_idx = keys.argsort(dim=1)[:, :components].to(x_all.device)  # (P, G) distinct frames
-        means, variances, weights = _fit_pixels(pixels, components, iters, tol, var_floor, start_idx, dtype,
-                                                chunk_pixels)  # (P, G, C), (P, G, C), (P, G)
-
-        def grid(x: Tensor) -> Tensor:  # (P, G, ...) -> (V, G, ..., H, W)
-            x = x.reshape(n_views, height, width, *x.shape[1:]).to(out_dtype)
-            return x.permute(0, 3, 4, 1, 2) if x.dim() == 5 else x.permute(0, 3, 1, 2)
-
-        return cls(grid(means).contiguous(), grid(variances).contiguous(), grid(weights).contiguous(),
-                   float(var_floor))
+            keys = torch.rand(n_views * height * width, n_frames, generator=gen, device=gen.device)  # (V*H*W, T)
+        means, variances, weights = _fit_grid(x_all, components, iters, tol, var_floor, chunk_pixels, keys, dtype)
+        return cls(means.to(out_dtype), variances.to(out_dtype), weights.to(out_dtype), float(var_floor))
 
     # ------------------------------------------------------------------ inference
     def log_likelihood(self, frames: Tensor) -> Tensor:
@@ -251,9 +260,10 @@ class BackgroundModel:
         if x.device.type == "cpu" and _COMPACT_ON_CPU:
             # A pixel whose dominant component alone exceeds tau is background; only the others (the foreground
             # and the ambiguous, typically a few percent) get the full mixture. Same decisions.
-            scale = self._dom_s_u8 if x.dtype == torch.uint8 else self._dom_s
-            d = torch.addcmul(self._dom_ms, x.to(scale.dtype), scale)  # (b, V, C, H, W) = (x - mu) s
-            sel = (d.square_().sum(2) >= self._dom_const - log_tau).flatten().nonzero()[:, 0]  # (M,) a host sync
+            dom_const, dom_s, dom_s_u8, dom_ms = self._dominant
+            scale = dom_s_u8 if x.dtype == torch.uint8 else dom_s
+            d = torch.addcmul(dom_ms, x.to(scale.dtype), scale)  # (b, V, C, H, W) = (x - mu) s
+            sel = (d.square_().sum(2) >= dom_const - log_tau).flatten().nonzero()[:, 0]  # (M,) a host sync
         else:  # accelerators: every pixel, no sync
             sel = torch.arange(b * self.num_views * h * w, device=x.device)
         out = torch.zeros(b, self.num_views, h, w, dtype=torch.bool, device=x.device)
