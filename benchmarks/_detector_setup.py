@@ -12,9 +12,13 @@ import json
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import limbtorch as lt
+import torch
 
-__all__ = ["capture", "fitted_detector"]
+import limbtorch as lt
+from limbtorch.carving import sample_candidates
+from limbtorch.crops import to_float_images
+
+__all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
 _RUN_ONLY = ("appearance", "occlusion", "sides", "top_k", "refine_top", "max_candidates")  # what training never reads
@@ -40,3 +44,15 @@ def fitted_detector(cap: lt.Capture | list[lt.Capture], train: range | list[rang
     _CACHE.mkdir(exist_ok=True)
     det.save(path)
     return det
+
+
+def stage_inputs(det: lt.Detector, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Silhouettes, the carving search and the candidate subset of (B, V, 3, H, W) frames, as ``propose`` makes them:
+    float images, candidates (B, L, N, 3) and their valid mask (B, L, N)."""
+    cfg = det.config
+    masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
+    boxes, _ = det.search_boxes(frames, masks)
+    cand = sample_candidates(masks, det.rig, boxes, cfg.n_rays, cfg.step_m,
+                             torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
+                             max_candidates=cfg.max_candidates)
+    return to_float_images(frames, grey=cfg.grey), cand.points, cand.valid

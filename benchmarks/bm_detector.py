@@ -21,10 +21,9 @@ import torch.nn.functional as F
 from safetensors import safe_open
 
 import limbtorch as lt
-from benchmarks._detector_setup import capture, fitted_detector
+from benchmarks._detector_setup import capture, fitted_detector, stage_inputs
 from benchmarks.harness import Case, Metric
-from limbtorch.carving import sample_candidates
-from limbtorch.crops import crop_views, to_float_images
+from limbtorch.crops import crop_views
 from limbtorch.scoring import score_points
 from tests.reference import score_candidates_loop
 
@@ -33,20 +32,9 @@ __all__ = ["cases"]
 _GROUP = "detector"
 
 
-def _stage_inputs(det, frames):
-    """Silhouettes, the carving search and the candidate subset of one frame, as ``propose`` makes them."""
-    cfg = det.config
-    masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
-    boxes, _ = det.search_boxes(frames, masks)
-    cand = sample_candidates(masks, det.rig, boxes, cfg.n_rays, cfg.step_m,
-                             torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
-                             max_candidates=cfg.max_candidates)
-    return to_float_images(frames, grey=cfg.grey), cand.points, cand.valid
-
-
 def _naive_propose(det, frames, limit: int | None):
     """The reference: the same stages, but the candidates scored one at a time (first ``limit`` per limb)."""
-    images, points, valid = _stage_inputs(det, frames)
+    images, points, valid = stage_inputs(det, frames)
     if limit is not None:
         points, valid = points[:, :, :limit], valid[:, :, :limit]
     scores = score_candidates_loop(det, images, points, valid)  # (1, L, N)
@@ -54,7 +42,7 @@ def _naive_propose(det, frames, limit: int | None):
 
 
 def _counts(det, frames) -> dict[str, float | str]:
-    images, points, valid = _stage_inputs(det, frames)
+    images, points, valid = stage_inputs(det, frames)
     per_limb = valid.sum(-1)[0]
     batched = score_points(images, det.rig, det.models, points, valid, crop_size_px=det.config.crop_size_px,
                            chunk_points=det.config.chunk_points, appearance=det.config.appearance)
@@ -111,7 +99,7 @@ def cases(quick: bool) -> list[Case | Metric]:
     world = det.with_config(search="world", appearance="composite", min_views=None, sides="any")  # the paper's
     occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
-    images, points, valid = _stage_inputs(det, frames)
+    images, points, valid = stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
     extents = det.models.extents.repeat_interleave(n, 0)
     flat = points.reshape(b, n_limbs * n, 3)
