@@ -1,15 +1,17 @@
-"""Silhouettes, CPU: ``BackgroundModel`` (per-pixel 3-Gaussian mixtures fitted by EM) against OpenCV's
-``createBackgroundSubtractorMOG2`` trained on the same background frames, on the built-in capture (4 views at
-640 x 480, seed 0). Fit: 100 background frames, each method measured once (a long job). Foreground: one frame of
-4 views; MOG2 is applied view by view with learningRate=0 (classification only) and with its default learning
-rate. Accuracy: IoU of each method's mask with the exact person masks on 10 frames spread through the capture,
-per view (median over frames), and the share of each limb's true pixels detected; MOG2's shadow label (127)
-counted as background (OpenCV's convention) and, separately, as foreground.
+"""Silhouettes, CPU: ``BackgroundModel`` (per-pixel 3-Gaussian mixtures, fitted by EM where one Gaussian is not
+enough; ``one_gaussian_share``: the pixels where it is) against OpenCV's ``createBackgroundSubtractorMOG2`` trained
+on the same background frames, on the built-in capture (4 views at 640 x 480, seed 0). Fit: 100 background frames;
+float32 and MOG2 alternated, the best of two runs each. Foreground: one frame of 4 views; MOG2 is applied view by
+view with learningRate=0 (classification only) and with its default learning rate. Accuracy: IoU of each method's
+mask with the exact person masks on 10 frames spread through the capture, per view (median over frames), and the
+share of each limb's true pixels detected; MOG2's shadow label (127) counted as background (OpenCV's convention)
+and, separately, as foreground.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -55,14 +57,19 @@ def cases(quick: bool) -> list[Case | Metric]:
     params = {"views": v, "size": [h, w], "components": 3}
 
     def fit_metric() -> dict[str, float | str]:
-        out: dict[str, float | str] = {"frames": t}
-        for name, kwargs in (("ours_float64_s", {}), ("ours_float32_s", {"dtype": torch.float32})):
+        def timed(fn: Callable[[], object]) -> float:
             start = time.perf_counter()
-            BackgroundModel.fit(background, **kwargs)
-            out[name] = time.perf_counter() - start
-        start = time.perf_counter()
-        _mog2(_hwc(background))
-        out["mog2_learn_s"] = time.perf_counter() - start
+            fn()
+            return time.perf_counter() - start
+
+        out: dict[str, float | str] = {"frames": t, "ours_float64_s": timed(lambda: BackgroundModel.fit(background))}
+        ours, mog2 = [], []
+        for _ in range(2):  # alternated, best of two: the shared machine's load shifts within the minute
+            mog2.append(timed(lambda: _mog2(_hwc(background))))
+            ours.append(timed(lambda: BackgroundModel.fit(background, dtype=torch.float32)))
+        out.update(ours_float32_s=min(ours), mog2_learn_s=min(mog2), float32_over_mog2=min(ours) / min(mog2))
+        fitted = BackgroundModel.fit(background, dtype=torch.float32)
+        out["one_gaussian_share"] = float((fitted.weights == 1 / fitted.components).all(1).double().mean())
         return out
 
     def accuracy_metric() -> dict[str, float | str]:
@@ -86,7 +93,8 @@ def cases(quick: bool) -> list[Case | Metric]:
         return out
 
     return [
-        Metric(_GROUP, "fit", fit_metric, {**params, "background_frames": t, "measured": "once each"}),
+        Metric(_GROUP, "fit", fit_metric, {**params, "background_frames": t,
+                                           "measured": "float64 once; float32 and MOG2 alternated, best of 2"}),
         Case(_GROUP, "mog2_apply_no_learning", lambda: [s.apply(im, learningRate=0) for s, im in
                                                         zip(subs, image, strict=True)], params, items=v * h * w),
         Case(_GROUP, "mog2_apply_learning", lambda: [s.apply(im) for s, im in zip(subs, image, strict=True)],
