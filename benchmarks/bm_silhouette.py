@@ -1,7 +1,8 @@
 """Silhouettes, CPU: ``BackgroundModel`` (per-pixel 3-Gaussian mixtures, fitted by EM where one Gaussian is not
 enough; ``one_gaussian_share``: the pixels where it is) against OpenCV's ``createBackgroundSubtractorMOG2`` trained
 on the same background frames, on the built-in capture (4 views at 640 x 480, seed 0). Fit: 100 background frames;
-float32 and MOG2 alternated, the best of two runs each. Foreground: one frame of 4 views; MOG2 is applied view by
+float32 and MOG2 alternated, the best of two runs each (MOG2's learning only: the frames' conversion to OpenCV's
+layout is timed apart). Foreground: one frame of 4 views; MOG2 is applied view by
 view with learningRate=0 (classification only) and with its default learning rate. Accuracy: IoU of each method's
 mask with the exact person masks on 10 frames spread through the capture, per view (median over frames), and the
 share of each limb's true pixels detected; MOG2's shadow label (127) counted as background (OpenCV's convention)
@@ -63,9 +64,11 @@ def cases(quick: bool) -> list[Case | Metric]:
             return time.perf_counter() - start
 
         out: dict[str, float | str] = {"frames": t, "ours_float64_s": timed(lambda: BackgroundModel.fit(background))}
+        out["mog2_convert_s"] = timed(lambda: _hwc(background))  # the frames as OpenCV takes them: not counted below
+        hwc = _hwc(background)
         ours, mog2 = [], []
         for _ in range(2):  # alternated, best of two: the shared machine's load shifts within the minute
-            mog2.append(timed(lambda: _mog2(_hwc(background))))
+            mog2.append(timed(lambda: _mog2(hwc)))
             ours.append(timed(lambda: BackgroundModel.fit(background, dtype=torch.float32)))
         out.update(ours_float32_s=min(ours), mog2_learn_s=min(mog2), float32_over_mog2=min(ours) / min(mog2))
         fitted = BackgroundModel.fit(background, dtype=torch.float32)
