@@ -46,7 +46,7 @@ from benchmarks import peer_mediapipe
 from benchmarks._detector_setup import capture, fitted_detector
 from benchmarks.harness import Metric
 from limbtorch.body import JOINT_NAMES, LIMB_NAMES, limb_poses
-from limbtorch.metrics import evaluate_capture
+from limbtorch.metrics import LimbScores, evaluate_capture
 
 __all__ = ["cases"]
 
@@ -90,13 +90,27 @@ def _figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: list[in
     _, scores = evaluate_capture(det, cap, test, progress=False, masks=masks)
     inside, locate_ms = _search_figures(det, cap, test, masks)
     out: dict[str, float | str] = {"locate_ms_per_frame": round(locate_ms, 2)}
-    for (limb, f), share in zip(scores.as_dict().items(), inside.tolist(), strict=True):
-        short = limb.replace("left_", "L_").replace("right_", "R_")
-        out[f"{short}_top25"] = round(f["recall"], 3)
-        out[f"{short}_top25_lr"] = round(f["recall_tolerant"], 3)
-        out[f"{short}_best_mm"] = round(f["best_error_mm"], 1)
-        out[f"{short}_best_mm_lr"] = round(f["best_error_mm_tolerant"], 1)
-        out[f"{short}_in_region"] = round(share, 3)
+    out.update(_per_limb(scores, "", "top25", "best_mm"))
+    for limb, share in zip(scores.limbs, inside.tolist(), strict=True):
+        out[f"{_short(limb)}_in_region"] = round(share, 3)
+    return out
+
+
+def _short(limb: str) -> str:
+    """The results' limb label: left_upper_arm -> L_upper_arm."""
+    return limb.replace("left_", "L_").replace("right_", "R_")
+
+
+def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str, float]:
+    """Each limb's recall and best-proposal median, strict and left/right-tolerant (``_lr``), as the entries
+    ``{prefix}{limb}_{recall}``, ``{prefix}{limb}_{mm}`` and their ``_lr`` twins."""
+    out = {}
+    for limb, f in scores.as_dict().items():
+        key = f"{prefix}{_short(limb)}"
+        out[f"{key}_{recall}"] = round(f["recall"], 3)
+        out[f"{key}_{recall}_lr"] = round(f["recall_tolerant"], 3)
+        out[f"{key}_{mm}"] = round(f["best_error_mm"], 1)
+        out[f"{key}_{mm}_lr"] = round(f["best_error_mm_tolerant"], 1)
     return out
 
 
@@ -196,14 +210,9 @@ def _g_motion(quick: bool) -> dict[str, float | str]:
     pixels, visibility, ms = peer_mediapipe.mediapipe_keypoints(walk.frames(test))
     peer = peer_mediapipe.peer_scores(walk.rig, pixels, visibility, walk.joints[test].double(), det.limbs)
     out["peer_ms_per_frame"] = round(ms, 1)
-    below = 0
-    for limb, f in peer.as_dict().items():
-        short = limb.replace("left_", "L_").replace("right_", "R_")
-        out[f"peer_{short}_within100"] = round(f["recall"], 3)
-        out[f"peer_{short}_within100_lr"] = round(f["recall_tolerant"], 3)
-        out[f"peer_{short}_mm"] = round(f["best_error_mm"], 1)
-        out[f"peer_{short}_mm_lr"] = round(f["best_error_mm_tolerant"], 1)
-        below += out[f"{short}_best_mm"] < f["best_error_mm"]
+    out.update(_per_limb(peer, "peer_", "within100", "mm"))
+    peer_mm = peer.as_dict()
+    below = sum(out[f"{_short(n)}_best_mm"] < peer_mm[n]["best_error_mm"] for n in det.limbs)
     out["below_peer"] = f"{below}/{len(det.limbs)}"  # limbs whose strict best median is below the peer's
     return out
 
@@ -214,7 +223,7 @@ def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm:
     calves; tolerant best median <= ``median_mm`` (arms, the others); with ``strict_within``, strict top-25 within
     that share of tolerant."""
     met = 0
-    for k in (n.replace("left_", "L_").replace("right_", "R_") for n in limbs):
+    for k in map(_short, limbs):
         arm = "arm" in k
         met += (out[f"{k}_top25_lr"] >= (0.75 if arm else 0.9)) + (out[f"{k}_best_mm_lr"] <= median_mm[0 if arm else 1])
         if strict_within is not None:
