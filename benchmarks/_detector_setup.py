@@ -46,13 +46,16 @@ def fitted_detector(cap: lt.Capture | list[lt.Capture], train: range | list[rang
     return det
 
 
-def stage_inputs(det: lt.Detector, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def stage_inputs(det: lt.Detector, frames: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Silhouettes, the carving search and the candidate subset of (B, V, 3, H, W) frames, as ``propose`` makes them:
-    float images, candidates (B, L, N, 3) and their valid mask (B, L, N)."""
+    float images, candidates (B, L, N, 3), their valid mask (B, L, N) and the silhouettes the crops hold (B, V, H, W)
+    (None without ``config.silhouette_channel``)."""
     cfg = det.config
     masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
     boxes, _ = det.search_boxes(frames, masks)
     cand = sample_candidates(masks, det.rig, boxes, cfg.n_rays, cfg.step_m,
                              torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
                              max_candidates=cfg.max_candidates)
-    return to_float_images(frames, grey=cfg.grey), cand.points, cand.valid
+    return (to_float_images(frames, grey=cfg.grey), cand.points, cand.valid,
+            masks if cfg.silhouette_channel else None)

@@ -1,7 +1,8 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
 candidates per limb; the metric reports how many) with the default person-relative search and per-view appearance,
-the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the
-same fitted models, every view required, no left/right rule), with every view required (``min_views=None``), without
+the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector:
+crops of the image alone, fitted on the same frames, every view required, no left/right rule; the others are the
+default model, whose crops also hold the silhouette's), with every view required (``min_views=None``), without
 the left/right rule (``sides="any"``) and with ``occlusion``, against a naive
 reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
@@ -23,7 +24,7 @@ from safetensors import safe_open
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector, stage_inputs
 from benchmarks.harness import Case, Metric
-from limbtorch.crops import crop_views
+from limbtorch.crops import crop_views, with_silhouettes
 from limbtorch.scoring import score_points
 from tests.reference import score_candidates_loop
 
@@ -34,20 +35,21 @@ _GROUP = "detector"
 
 def _naive_propose(det, frames, limit: int | None):
     """The reference: the same stages, but the candidates scored one at a time (first ``limit`` per limb)."""
-    images, points, valid = stage_inputs(det, frames)
+    images, points, valid, silhouettes = stage_inputs(det, frames)
     if limit is not None:
         points, valid = points[:, :, :limit], valid[:, :, :limit]
-    scores = score_candidates_loop(det, images, points, valid)  # (1, L, N)
+    scores = score_candidates_loop(det, images, points, valid, masks=silhouettes)  # (1, L, N)
     return scores.topk(min(det.config.top_k, scores.shape[-1]), dim=-1)
 
 
 def _counts(det, frames) -> dict[str, float | str]:
-    images, points, valid = stage_inputs(det, frames)
+    images, points, valid, silhouettes = stage_inputs(det, frames)
     per_limb = valid.sum(-1)[0]
     batched = score_points(images, det.rig, det.models, points, valid, crop_size_px=det.config.crop_size_px,
-                           chunk_points=det.config.chunk_points, appearance=det.config.appearance)
+                           chunk_points=det.config.chunk_points, appearance=det.config.appearance,
+                           silhouettes=silhouettes)
     subset = slice(0, 64)
-    looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset])
+    looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset], masks=silhouettes)
     ok = torch.isfinite(looped)
     agree = (batched[:, :, subset][ok] - looped[ok]).abs().max() / looped[ok].abs().max().clamp_min(1)
     out = {f"scored_{n}": int(c) for n, c in zip(det.limbs, per_limb, strict=True)}
@@ -96,19 +98,22 @@ def cases(quick: bool) -> list[Case | Metric]:
     frames = cap.frames([550])
     every_view = det.with_config(min_views=None)  # the paper's rule: a candidate on every view's silhouette
     sides_any = det.with_config(sides="any")  # no left/right rule
-    world = det.with_config(search="world", appearance="composite", min_views=None, sides="any")  # the paper's
+    world = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=False), "seed0-600").with_config(
+        search="world", appearance="composite", min_views=None, sides="any")  # the paper's: crops of the image alone
     occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
-    images, points, valid = stage_inputs(det, frames)
+    images, points, valid, silhouettes = stage_inputs(det, frames)
     b, n_limbs, n, _ = points.shape
     extents = det.models.extents.repeat_interleave(n, 0)
     flat = points.reshape(b, n_limbs * n, 3)
     h, w = det.config.crop_size_px
     views = det.rig.num_views
-    crop_views_of_points, _ = crop_views(images, det.rig, flat, extents, (h, w), chunk_points=det.config.chunk_points)
+    crop_views_of_points, _ = crop_views(images, det.rig, flat, extents, (h, w), chunk_points=det.config.chunk_points,
+                                         silhouettes=silhouettes)
     blocks = crop_views_of_points.reshape(views, b, n_limbs, n, -1)  # (V, B, L, N, D / V), as propose scores
     d = views * blocks.shape[-1]
-    bare_input = images.reshape(b * views, *images.shape[2:])
+    stacked = with_silhouettes(images, silhouettes)  # the image's channels and the silhouette's, as crops sample
+    bare_input = stacked.reshape(b * views, *stacked.shape[2:])
     bare_grid = _local_grid(b * views, n_limbs * n, (h, w))
     m = det.models.ratio.weights.shape[2]
     bare_a = torch.randn(n_limbs, n, d)
@@ -128,7 +133,8 @@ def cases(quick: bool) -> list[Case | Metric]:
         Metric(_GROUP, "model_file", lambda: _model_file(det), {**params, "training_frames": 500}),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
-             {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any"},
+             {**params, "D": world.models.appearance[0].dim, "search": "world", "appearance": "composite",
+              "min_views": "all", "sides": "any", "silhouette_channel": False},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_composite", lambda: composite.propose(frames),
              {**params, "appearance": "composite"}, reference="propose_one_frame", items=1, repeats=5),
@@ -143,7 +149,7 @@ def cases(quick: bool) -> list[Case | Metric]:
         Case(_GROUP, "bare_grid_sample", lambda: F.grid_sample(bare_input, bare_grid, align_corners=False),
              {"samples": samples}, items=samples, repeats=5),
         Case(_GROUP, "crop_stage", lambda: crop_views(images, det.rig, flat, extents, (h, w),
-                                                      chunk_points=det.config.chunk_points),
+                                                      chunk_points=det.config.chunk_points, silhouettes=silhouettes),
              {"samples": samples}, reference="bare_grid_sample", items=samples, repeats=5),
         Case(_GROUP, "bare_matmul", lambda: torch.bmm(bare_view_a, bare_view_b), {"flops": view_flops},
              items=int(view_flops), repeats=5),

@@ -87,7 +87,7 @@ def make_evidence(det: lt.Detector, model: tracking.BodyModel, frames: torch.Ten
         cover = tracking.silhouette_coverage(masks, rig32, ends, samples=6).reshape(b, r, p, s)
         log_phi = silhouette_weight * (cover - 1)  # (B, R, P, S): 0 inside every silhouette
         pos = centre.index_select(2, det_parts).permute(0, 2, 1, 3, 4).reshape(b, len(det_parts), r * s, 3)
-        ratio = tracking.score_limbs(det, frames, pos).reshape(b, -1, r, s).permute(0, 2, 1, 3)  # (B, R, L, S)
+        ratio = tracking.score_limbs(det, frames, pos, masks).reshape(b, -1, r, s).permute(0, 2, 1, 3)  # (B, R, L, S)
         return log_phi.index_add(2, det_parts, ratio / temperature)
 
     return evidence

@@ -3,6 +3,9 @@
 Each crop covers a fixed metric extent (height_m x width_m) around the point's projection, at the point's
 depth, resampled to h x w, so the appearance model does not depend on the distance to the camera. Each view's
 crop is min-max normalised to [0, 1] on its own and the V crops are concatenated (Bhatia et al. 2004, Sec. 3).
+With ``silhouettes``, each view's crop also holds the crop of that view's silhouette (0 background, 1 foreground,
+bilinear, not normalised) as one more channel after the image's: the shape around the limb, which does not depend
+on clothing or lighting.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from torch import Tensor
 from limbtorch._check import check_floating, check_same_device, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 
-__all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images"]
+__all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images", "with_silhouettes"]
 
 _GREY_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma, as cv2.cvtColor(RGB2GRAY)
 _FLAT_EPS = 1e-6  # a crop whose range is below this is flat: it normalises to zeros
@@ -28,7 +31,8 @@ _ACCELERATOR_CHUNK = 1 << 14  # least points per grid_sample call off the CPU (t
 class Crops:
     """Normalised multi-view crops.
 
-    values: (B, N, V, C, h, w) each view's crop min-max normalised to [0, 1].
+    values: (B, N, V, C, h, w) each view's crop min-max normalised to [0, 1] (with silhouettes, the last channel is
+        the silhouette's crop, as sampled).
     valid: (B, N, V) bool, the point projects inside that view (in front of it and within its image).
     """
 
@@ -61,7 +65,7 @@ def to_float_images(frames: Tensor, *, grey: bool = True) -> Tensor:
 
 
 def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-                  size_px: tuple[int, int]) -> Crops:
+                  size_px: tuple[int, int], *, silhouettes: Tensor | None = None) -> Crops:
     """Sample an h x w crop of every view around the projection of every point.
 
     Args:
@@ -71,22 +75,26 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
         extent_m: (height_m, width_m) of the crop at the point's depth, or an (N, 2) tensor of one extent per
             point (so the crops of several limbs come from one call).
         size_px: (h, w) samples per crop.
+        silhouettes: optional (B, V, H, W) bool: each crop gets the silhouette's crop as a last channel.
 
     Returns:
-        ``Crops`` with values (B, N, V, C, h, w) and valid (B, N, V).
+        ``Crops`` with values (B, N, V, C, h, w) (C + 1 channels with silhouettes) and valid (B, N, V).
 
     References:
         Bhatia, Sigal, Isard, Black. 3D Human Limb Detection using Space Carving and Multi-view Eigen Models.
         CVPR Workshops 2004, Sec. 3 (multi-view composite images).
     """
     extent, (h, w) = _check(images, rig, points, extent_m, size_px)
-    b, v, c = images.shape[:3]
-    values, valid = _sample(images, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]))
+    stacked = with_silhouettes(images, silhouettes)
+    b, v, c = stacked.shape[:3]
+    values, valid = _sample(stacked, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]),
+                            images.shape[2])
     return Crops(values.permute(1, 2, 0, 3).reshape(b, points.shape[1], v, c, h, w), valid.permute(0, 2, 1))
 
 
 def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-                 size_px: tuple[int, int], *, chunk_points: int = 256) -> tuple[Tensor, Tensor]:
+                 size_px: tuple[int, int], *, chunk_points: int = 256, silhouettes: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor]:
     """Multi-view vectors of many points (``extract_crops(...).vectors()``), sampled in chunks of points.
 
     Args:
@@ -97,27 +105,46 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
         size_px: (h, w) samples per crop.
         chunk_points: points per sampling call on the CPU (its sample grid, B * chunk * V * h * w * 2 floats,
             should stay in cache); accelerators take at least 16,384 at a time.
+        silhouettes: optional (B, V, H, W) bool: each view's crop also holds its silhouette's (``extract_crops``).
 
     Returns:
-        vectors: (B, N, D) with D = V * C * h * w; all_valid: (B, N) bool, inside every view.
+        vectors: (B, N, D) with D = V * C * h * w (V * (C + 1) * h * w with silhouettes); all_valid: (B, N) bool,
+        inside every view.
     """
-    views, valid = crop_views(images, rig, points, extent_m, size_px, chunk_points=chunk_points)
+    views, valid = crop_views(images, rig, points, extent_m, size_px, chunk_points=chunk_points,
+                              silhouettes=silhouettes)
     return views.permute(1, 2, 0, 3).flatten(2), valid
 
 
 def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-               size_px: tuple[int, int], *, chunk_points: int = 256) -> tuple[Tensor, Tensor]:
+               size_px: tuple[int, int], *, chunk_points: int = 256, silhouettes: Tensor | None = None
+               ) -> tuple[Tensor, Tensor]:
     """``crop_vectors`` stored view by view, the layout the eigen scorer reads without a transpose.
 
     Returns:
-        views: (V, B, N, C * h * w): ``views[:, b, n].flatten()`` is the vector of point n;
-        all_valid: (B, N) bool, inside every view.
+        views: (V, B, N, C * h * w) ((C + 1) * h * w with silhouettes): ``views[:, b, n].flatten()`` is the vector
+        of point n; all_valid: (B, N) bool, inside every view.
     """
     extent, size = _check(images, rig, points, extent_m, size_px)
     if not isinstance(chunk_points, int) or chunk_points < 1:
         raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
-    views, valid = _sample(images, rig, points.to(rig.dtype), extent, size, chunk_points)
+    views, valid = _sample(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
+                           chunk_points, images.shape[2])
     return views, valid.all(1)
+
+
+def with_silhouettes(images: Tensor, silhouettes: Tensor | None) -> Tensor:
+    """Images (B, V, C, H, W) with the silhouettes (B, V, H, W) bool as one more channel (1.0 foreground), or the
+    images themselves without silhouettes."""
+    if silhouettes is None:
+        return images
+    check_tensor(silhouettes, "silhouettes")
+    b, v, _, h, w = images.shape
+    check_shape(silhouettes, f"{b} {v} {h} {w}", "silhouettes")
+    if silhouettes.dtype != torch.bool:
+        raise TypeError(f"silhouettes: expected dtype torch.bool, got {silhouettes.dtype}")
+    check_same_device(images, silhouettes, "images", "silhouettes")
+    return torch.cat([images, silhouettes[:, :, None].to(images.dtype)], 2)
 
 
 def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
@@ -149,8 +176,10 @@ def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float
 
 
 def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
-            chunk: int) -> tuple[Tensor, Tensor]:
-    """Normalised crops (V, B, N, C * h * w) and validity (B, V, N); ``chunk`` points per grid_sample call."""
+            chunk: int, normalised: int) -> tuple[Tensor, Tensor]:
+    """Crops (V, B, N, C * h * w) and validity (B, V, N); ``chunk`` points per grid_sample call. Each crop's first
+    ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette) kept as
+    sampled."""
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
@@ -181,10 +210,13 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
         sampled = F.grid_sample(flat_images, grid, mode="bilinear",
                                 padding_mode="border", align_corners=False)  # (B*V, C, n*h, w)
         crops = sampled.reshape(b, v, c, e - s, h * w).transpose(2, 3).reshape(b, v, e - s, -1)  # (B, V, n, C*h*w)
-        lo = crops.amin(-1, keepdim=True)
-        span = crops.amax(-1, keepdim=True) - lo
+        image = crops[..., : normalised * h * w] if normalised < c else crops
+        lo = image.amin(-1, keepdim=True)
+        span = image.amax(-1, keepdim=True) - lo
         scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
-        out[:, :, s:e] = ((crops - lo) * scale).transpose(0, 1)  # a flat crop normalises to zeros
+        if normalised < c:
+            out[:, :, s:e, normalised * h * w :] = crops[..., normalised * h * w :].transpose(0, 1)
+        out[:, :, s:e, : normalised * h * w] = ((image - lo) * scale).transpose(0, 1)  # a flat crop: zeros
     return out, valid
 
 

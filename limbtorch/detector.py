@@ -58,9 +58,17 @@ class Detector:
         if config.search == "person" and models.search is None:
             raise ValueError("config: search='person' needs person-relative regions, and these models were fitted "
                              "for the world boxes only; use search='world' or fit with search='person'")
-        if config.appearance == "composite" and models.training_views() not in (None, rig.num_views):
+        per_view = config.crop_size_px[0] * config.crop_size_px[1] * ((1 if config.grey else 3)
+                                                                       + config.silhouette_channel)
+        views = models.training_views()
+        if models.appearance[0].dim != (views or rig.num_views) * per_view:
+            raise ValueError(f"config: its crops ({config.crop_size_px} samples, grey={config.grey}, "
+                             f"silhouette_channel={config.silhouette_channel}) give {per_view} values per view, and "
+                             f"the models were fitted on {models.appearance[0].dim // (views or rig.num_views)}; "
+                             "the config must be the one they were fitted with")
+        if config.appearance == "composite" and views not in (None, rig.num_views):
             raise ValueError(f"config: appearance='composite' scores the training cameras' crops in their order "
-                             f"({models.training_views()} views), and this rig has {rig.num_views}; use "
+                             f"({views} views), and this rig has {rig.num_views}; use "
                              "appearance='views' on other cameras")
         self.config = config
         self.rig = rig
@@ -196,7 +204,8 @@ class Detector:
         in_image = self.rig.own_pixels()[None].expand(masks.shape[0], -1, -1, -1) if missing else None
         occluders = self._occluders(masks, boxes, found) if cfg.occlusion else None
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=in_image,
-                     occluders=occluders, appearance=cfg.appearance)
+                     occluders=occluders, appearance=cfg.appearance,
+                     silhouettes=masks if cfg.silhouette_channel else None)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         if cfg.sides == "facing" and "head" in self.limbs:
@@ -321,18 +330,20 @@ class Detector:
         return Proposals(self.limbs, points, rotation[..., 2].contiguous(), rotation, scores,
                          torch.where(valid, frame, -1), valid)
 
-    def score_limbs(self, frames: Tensor, positions: Tensor) -> Tensor:
+    def score_limbs(self, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
         """Every limb's log likelihood ratio at its own 3D positions, in one batched call (a tracker's local
         evidence; ``score`` is the one-limb form).
 
         Args:
             frames: (B, V, 3, H, W) uint8 (or (V, 3, H, W)); float in [0, 1] also accepted.
             positions: (B, L, N, 3) limb centres, world frame, metres, L = ``len(self.limbs)`` in their order.
+            masks: optional (B, V, H, W) bool silhouettes of the frames, for ``config.silhouette_channel`` (default:
+                the background model's, as ``propose`` makes them); the other detectors do not read them.
 
         Returns:
             (B, L, N) log ratio (float32), -inf where a position falls outside some view.
         """
-        frames, _ = self._check_inputs(frames, None, need_background=False)
+        frames, masks = self._check_inputs(frames, masks, need_background=self.config.silhouette_channel)
         check_tensor(positions, "positions")
         check_shape(positions, f"{frames.shape[0]} {len(self.limbs)} N 3", "positions")
         if positions.numel() == 0:
@@ -340,20 +351,21 @@ class Detector:
         images = to_float_images(frames, grey=self.config.grey)
         return score_points(images, self.rig, self.models, positions.to(device=self.rig.device, dtype=self.rig.dtype),
                             crop_size_px=self.config.crop_size_px, chunk_points=self.config.chunk_points,
-                            appearance=self.config.appearance)
+                            appearance=self.config.appearance, silhouettes=self._silhouettes(frames, masks))
 
-    def score(self, frames: Tensor, limb_name: str, positions: Tensor) -> Tensor:
+    def score(self, frames: Tensor, limb_name: str, positions: Tensor, masks: Tensor | None = None) -> Tensor:
         """Log likelihood ratio of limb hypotheses at arbitrary 3D positions (the tracker's local evidence).
 
         Args:
             frames: (B, V, 3, H, W) uint8 (or (V, 3, H, W)).
             limb_name: one of ``self.limbs``.
             positions: (B, N, 3) limb centres, world frame, metres.
+            masks: optional silhouettes, as in ``score_limbs``.
 
         Returns:
             (B, N) log ratio, -inf where a position falls outside some view.
         """
-        frames, _ = self._check_inputs(frames, None, need_background=False)
+        frames, masks = self._check_inputs(frames, masks, need_background=self.config.silhouette_channel)
         if limb_name not in self.limbs:
             raise ValueError(f"limb_name: unknown limb {limb_name!r}; expected one of {self.limbs}")
         check_shape(positions, f"{frames.shape[0]} N 3", "positions")
@@ -363,7 +375,8 @@ class Detector:
         images = to_float_images(frames, grey=self.config.grey)
         pts = positions.to(self.rig.dtype)
         vectors, inside = crop_vectors(images, self.rig, pts, tuple(self.models.extents[i].tolist()),
-                                       self.config.crop_size_px, chunk_points=self.config.chunk_points)
+                                       self.config.crop_size_px, chunk_points=self.config.chunk_points,
+                                       silhouettes=self._silhouettes(frames, masks))
         if self.config.appearance == "views":  # each view's crop by the single-view pair, summed over the views
             per_view = vectors.unflatten(-1, (self.rig.num_views, -1))  # (B, N, V, D / V)
             ratio = log_likelihood_ratio(per_view, self.models.view_appearance[i],  # type: ignore[index]
@@ -371,6 +384,15 @@ class Detector:
         else:
             ratio = log_likelihood_ratio(vectors, self.models.appearance[i], self.models.background[i])  # (B, N)
         return torch.where(inside, ratio, ratio.new_tensor(-math.inf))
+
+    def _silhouettes(self, frames: Tensor, masks: Tensor | None) -> Tensor | None:
+        """The silhouettes the crops hold (``config.silhouette_channel``; else None): ``masks``, or the background
+        model's of ``frames``."""
+        if not self.config.silhouette_channel:
+            return None
+        if masks is not None:
+            return masks
+        return self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
 
     def _check_inputs(self, frames: Tensor, masks: Tensor | None, *, need_background: bool = True
                       ) -> tuple[Tensor, Tensor | None]:

@@ -36,6 +36,11 @@ class DetectorConfig:
             median errors 0.5-4 mm smaller (subject 0: 6-13 mm instead of 7-16 mm).
         crop_scale: each limb's square crop side is this times its median training length (min 2x radius).
         grey: crops from luma (True) or RGB (False).
+        silhouette_channel: each view's crop also holds the crop of that view's silhouette (``crops.extract_crops``):
+            the person's shape around the limb, which no clothing, skin or lighting changes. Fitting then needs
+            silhouettes of the training frames (a background model or ``masks=``), and scoring those of the scored
+            frames. On the built-in capture (``benchmarks`` ``generalisation`` group) it is what lets models fitted
+            on three subjects find the limbs of a fourth.
         appearance: how a candidate's crops are scored. "views" (default): one eigen model pair per limb over
             single-view crops pooled from every training camera, the views' log ratios summed (a model tied to no
             camera index, so a limb seen from another side than in training still scores); "composite": the
@@ -86,6 +91,7 @@ class DetectorConfig:
     crop_size_px: tuple[int, int] = (8, 8)
     crop_scale: float = 1.2
     grey: bool = True
+    silhouette_channel: bool = True
     appearance: str = "views"
     explained_variance: float = 0.8
     search: str = "person"
@@ -140,7 +146,7 @@ class DetectorConfig:
             raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
         if self.sides not in SIDES:
             raise ValueError(f"sides: expected one of {SIDES}, got {self.sides!r}")
-        for name in ("grey", "occlusion"):
+        for name in ("grey", "silhouette_channel", "occlusion"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if isinstance(self.crop_size_px, str):

@@ -43,8 +43,8 @@ class ScoringModels(Protocol):
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
                  *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False,
-                 masks: Tensor | None = None, occluders: Hull | None = None, appearance: str = "composite"
-                 ) -> Tensor | tuple[Tensor, Tensor]:
+                 masks: Tensor | None = None, occluders: Hull | None = None, appearance: str = "composite",
+                 silhouettes: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
 
     Args:
@@ -67,17 +67,20 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
         appearance: "composite" (the paper's multi-view vector, missing views by the exact marginal) or "views"
             (each view's crop scored by the limb's single-view pair, ``models.view_ratio``, and the log ratios of the
             views that count summed: independent views, so a missing view simply drops out).
+        silhouettes: (B, V, H, W) bool, for models fitted with the silhouette channel
+            (``DetectorConfig.silhouette_channel``): each view's crop also holds its silhouette's
+            (``crops.extract_crops``).
 
     Returns:
         (B, L, N) log ratio, -inf where not valid, outside some view (without masks) or on no silhouette (with
-        masks); with ``return_views`` also the crops (V, B, L, N, C * h * w), view by view.
+        masks); with ``return_views`` also the crops (V, B, L, N, D / V), view by view.
     """
     _check_scoring(images, rig, models, points, valid, masks)
     if occluders is not None and not isinstance(occluders, Hull):
         raise TypeError(f"occluders: expected a Hull (carving.visual_hull) or None, got {type(occluders).__name__}")
     _check_appearance(appearance, models)
     scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks,
-                           occluders, appearance)
+                           occluders, appearance, silhouettes)
     return (scores, views) if return_views else scores
 
 
@@ -114,13 +117,15 @@ def _check_appearance(appearance: object, models: ScoringModels) -> None:
 
 def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
            crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None,
-           occluders: Hull | None = None, appearance: str = "composite") -> tuple[Tensor, Tensor]:
+           occluders: Hull | None = None, appearance: str = "composite", silhouettes: Tensor | None = None
+           ) -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
     views, inside = crop_views(images, rig, points.reshape(b, n_limbs * n, 3), extents, crop_size_px,
-                               chunk_points=chunk_points)
+                               chunk_points=chunk_points, silhouettes=silhouettes)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
+    _check_crop_size(views.shape[-1], views.shape[0], models, appearance, silhouettes is not None)
     observed = None  # (B, L, N, V) the views that count; None: every view
     ok = inside.reshape(b, n_limbs, n)
     if masks is not None or occluders is not None:
@@ -147,6 +152,24 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
     if valid is not None:
         ok = ok & valid
     return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), views
+
+
+def _check_crop_size(per_view: int, n_views: int, models: ScoringModels, appearance: str, with_silhouettes: bool
+                     ) -> None:
+    """ValueError unless each of the ``n_views`` views' crops has the size the models were fitted on (``per_view``
+    values)."""
+    bank = models.view_ratio if appearance == "views" else models.ratio
+    fitted = bank.weights.shape[1] // (1 if appearance == "views" else n_views)  # type: ignore[union-attr]
+    if fitted == per_view:
+        return
+    if fitted == 2 * per_view and not with_silhouettes:
+        raise ValueError("silhouettes: these models were fitted with the crops' silhouette channel "
+                         "(DetectorConfig.silhouette_channel); pass silhouettes=, (B, V, H, W) bool")
+    if 2 * fitted == per_view and with_silhouettes:
+        raise ValueError("silhouettes: these models were fitted without the crops' silhouette channel; pass "
+                         "silhouettes=None")
+    raise ValueError(f"crop_size_px: each view's crop holds {per_view} values, and the models were fitted on "
+                     f"{fitted}; use the crop size (and grey, silhouette_channel) they were fitted with")
 
 
 def _with_missing_views(ratio: Tensor, views: Tensor, partial: Tensor, models: ScoringModels) -> Tensor:
@@ -189,7 +212,7 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
                   chunk_points: int = 256, masks: Tensor | None = None, occluders: Hull | None = None,
-                  appearance: str = "composite") -> tuple[Tensor, Tensor, Tensor]:
+                  appearance: str = "composite", silhouettes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
     Args:
@@ -197,7 +220,8 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
         points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
         count: how many of the best points to refine (at most K).
-        masks, occluders, appearance: as in ``score_points`` (the grid points scored on the views that see them).
+        masks, occluders, appearance, silhouettes: as in ``score_points`` (the grid points scored on the views that
+            see them).
 
     Returns:
         points (B, L, K, 3), scores (B, L, K) and views (V, B, L, K, D / V), sorted by score; a point whose score
@@ -218,7 +242,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
     _check_appearance(appearance, models)
     grid_scores, grid_views = _score(images, rig, models, grid, alive.reshape(b, n_limbs, -1), crop_size_px,
-                                     chunk_points, masks, occluders, appearance)
+                                     chunk_points, masks, occluders, appearance, silhouettes)
     best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
     pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])

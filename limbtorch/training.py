@@ -4,7 +4,8 @@
    for the person-relative search, the person located in every training frame from its silhouettes
    (``limbtorch.person``) and each limb's region relative to them.
 2. Limb crops at the true limb centres of every training frame (frames where a limb's joints are missing are
-   skipped for that limb), one multi-view vector each.
+   skipped for that limb), one multi-view vector each (with ``config.silhouette_channel``, each view's crop also
+   holds the silhouette's crop: the same silhouettes as step 3).
 3. Background crops: silhouette-consistent candidates of the same carving search (so the background model sees
    what detection will show it), kept where they lie clear of the limb's surface; the silhouettes are the
    capture's background model's, or given (``masks=``: a segmenter's); without any, random box points clear of
@@ -124,12 +125,16 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
     for i, (part, bg) in enumerate(zip(parts, backgrounds, strict=True)):
         given = _given_masks(masks, part.frames, part.capture.rig) if i == 0 else None
         silhouettes.append(given if given is not None else _model_masks(bg, config))
+    needs = [why for why, on in (("search='person' locates the person from them", config.search == "person"),
+                                 ("silhouette_channel=True crops them", config.silhouette_channel)) if on]
+    if needs and any(s is None for s in silhouettes):
+        off = ", ".join(f for f, on in (("search='world'", config.search == "person"),
+                                         ("silhouette_channel=False", config.silhouette_channel)) if on)
+        raise ValueError(f"capture: this capture has no background frames, and the training frames' silhouettes are "
+                         f"needed ({'; '.join(needs)}); pass masks= (a segmenter's silhouettes) or fit with "
+                         f"DetectorConfig({off})")
     search, frame_boxes = None, [boxes] * len(parts)
     if config.search == "person":
-        if any(s is None for s in silhouettes):
-            raise ValueError("capture: search='person' locates the person from the training frames' silhouettes, "
-                             "and this capture has no background frames; pass masks= (a segmenter's silhouettes) or "
-                             "fit with DetectorConfig(search='world')")
         search, frame_boxes = _fit_search(parts, silhouettes, config, progress)
     vectors = [_training_vectors(p.capture, p.frames, p.poses.centre, p.ends, fb, extents, sil, config, gen,
                                  progress) for p, fb, sil in zip(parts, frame_boxes, silhouettes, strict=True)]
@@ -344,17 +349,20 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         idx = frames[start : start + step]
         raw = capture.frames(idx).to(rig.device)  # (B, V, 3, H, W)
         images = to_float_images(raw, grey=config.grey)
+        masks = None if silhouettes is None else silhouettes(idx, raw)  # (B, V, H, W)
+        shape = masks if config.silhouette_channel else None  # the crops' silhouette channel
         c = centres[start : start + step].to(rig.device)  # (B, L, 3)
         ok = torch.isfinite(c).all(-1)  # (B, L)
-        vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size)  # (B, L, D)
+        vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size,
+                                   silhouettes=shape)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
-        masks = None if silhouettes is None else silhouettes(idx, raw)  # (B, V, H, W)
         frame_boxes = boxes if boxes.dim() == 3 else boxes[start : start + step]  # (L or B, L, 2, 3)
         points, valid = _background_points(raw, rig, frame_boxes, ends[start : start + step].to(rig.device), masks,
                                            config, gen, rays)  # (B, L, S, 3), (B, L, S)
         b, _, s, _ = points.shape
         bg_vec, bg_inside = crop_vectors(images, rig, points.reshape(b, -1, 3).to(rig.dtype),
-                                         extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points)
+                                         extents.repeat_interleave(s, 0), size, chunk_points=config.chunk_points,
+                                         silhouettes=shape)
         keep = (valid.reshape(b, -1) & bg_inside)[..., None]
         bg_out.append(bg_vec.masked_fill(~keep, math.nan).reshape(b, n_limbs, s, -1))
     return torch.cat(limb_out), torch.cat(bg_out)

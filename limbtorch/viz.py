@@ -255,8 +255,11 @@ def write_video(path: str | Path, images: Iterable[np.ndarray], fps: float = 25.
 
 
 def eigen_figure(models: dict[str, EigenModel], views: int, channels: int, size_px: tuple[int, int], *,
-                 components: int = 3, scale: int = 4) -> np.ndarray:
+                 components: int = 3, scale: int = 4, silhouette: bool = False) -> np.ndarray:
     """Fig. 1: per limb (rows), the mean image and the first eigen images, each a strip of the V views.
+
+    ``channels``: the image's (1 grey, 3 RGB); ``silhouette``: the crops also hold a silhouette channel
+    (``DetectorConfig.silhouette_channel``), drawn in grey under the image's strip.
 
     Returns:
         (H, W, 3) uint8 RGB.
@@ -267,10 +270,11 @@ def eigen_figure(models: dict[str, EigenModel], views: int, channels: int, size_
         tiles = [model.mean] + [model.basis[:, i] for i in range(min(components, model.num_components))]
         strips = []
         for tile in tiles:
-            x = tile.detach().cpu().float().reshape(views, channels, h, w)
-            x = (x - x.min()) / (x.max() - x.min()).clamp_min(1e-12)
-            strip = _rgb(torch.cat(list(x), dim=-1))  # (h, V*w, 3)
-            strip = cv2.resize(strip, (strip.shape[1] * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+            x = tile.detach().cpu().float().reshape(views, channels + silhouette, h, w)
+            parts = [x[:, :channels]] + ([x[:, channels:]] if silhouette else [])
+            strip = np.concatenate([_rgb(torch.cat(list(_unit(part)), dim=-1)) for part in parts])  # (h*, V*w, 3)
+            strip = cv2.resize(strip, (strip.shape[1] * scale, strip.shape[0] * scale),
+                               interpolation=cv2.INTER_NEAREST)
             strips.append(np.pad(strip, ((4, 4), (4, 4), (0, 0)), constant_values=255))
         row = np.concatenate(strips, axis=1)
         label = np.full((row.shape[0], 150, 3), 255, np.uint8)
@@ -279,6 +283,11 @@ def eigen_figure(models: dict[str, EigenModel], views: int, channels: int, size_
         rows.append(np.concatenate([label, row], axis=1))
     width = max(r.shape[1] for r in rows)
     return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows])
+
+
+def _unit(x: Tensor) -> Tensor:
+    """x scaled to [0, 1] by its own minimum and maximum."""
+    return (x - x.min()) / (x.max() - x.min()).clamp_min(1e-12)
 
 
 def _rgb(x: Tensor) -> np.ndarray:

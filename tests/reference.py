@@ -269,8 +269,9 @@ def visual_hull_loop(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float,
 
 # ---------------------------------------------------------------------- scoring, refinement, pose, training
 def crop_one(image: Tensor, rig, view: int, point: Tensor, extent_m: tuple[float, float],
-             size_px: tuple[int, int]) -> tuple[Tensor, bool]:
-    """One view's crop (C, h, w) of one point, min-max normalised, and whether the point is inside that view."""
+             size_px: tuple[int, int], mask: Tensor | None = None) -> tuple[Tensor, bool]:
+    """One view's crop (C, h, w) of one point, min-max normalised, and whether the point is inside that view; with
+    the view's (H, W) bool ``mask``, its crop as sampled (not normalised) as one more channel (C + 1, h, w)."""
     pixels, depth, valid = rig.project(point[None].to(rig.dtype))  # (V, 1, 2), (V, 1), (V, 1)
     u, v = (float(c) for c in pixels[view, 0])
     z = float(depth[view, 0])
@@ -287,11 +288,15 @@ def crop_one(image: Tensor, rig, view: int, point: Tensor, extent_m: tuple[float
     crop = F.grid_sample(image[None], grid, mode="bilinear", padding_mode="border", align_corners=False)[0]
     lo, hi = float(crop.min()), float(crop.max())
     crop = (crop - lo) / (hi - lo) if hi - lo > 1e-6 else torch.zeros_like(crop)
+    if mask is not None:
+        shape = F.grid_sample(mask[None, None].to(image.dtype), grid, mode="bilinear", padding_mode="border",
+                              align_corners=False)[0]
+        crop = torch.cat([crop, shape])
     return crop, bool(valid[view, 0])
 
 
-def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor, appearance: str | None = None
-                          ) -> Tensor:
+def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor, appearance: str | None = None,
+                          masks: Tensor | None = None) -> Tensor:
     """(B, L, N) log ratios of candidates, each cropped and scored alone (-inf where not valid).
 
     Args:
@@ -300,6 +305,8 @@ def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor, ap
         points: (B, L, N, 3) candidates; valid: (B, L, N).
         appearance: "composite" (the V crops as one vector) or "views" (each crop by the single-view pair,
             summed); default the detector's.
+        masks: (B, V, H, W) bool silhouettes, for a detector whose crops hold them
+            (``config.silhouette_channel``).
     """
     appearance = det.config.appearance if appearance is None else appearance
     b, n_limbs, n, _ = points.shape
@@ -314,7 +321,7 @@ def score_candidates_loop(det, images: Tensor, points: Tensor, valid: Tensor, ap
                 crops, inside = [], True
                 for vi in range(det.rig.num_views):
                     crop, ok = crop_one(images[bi, vi], det.rig, vi, points[bi, li, ni], extent,
-                                        det.config.crop_size_px)
+                                        det.config.crop_size_px, None if masks is None else masks[bi, vi])
                     crops.append(crop.flatten())
                     inside = inside and ok
                 if inside and appearance == "views":

@@ -33,6 +33,13 @@ def _bilinear_border(img: np.ndarray, u: float, v: float) -> np.ndarray:
 
 def _reference_crop(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size) -> np.ndarray:
     """One view's crop of one point, normalised to [0, 1], by loops (the house's naive reference)."""
+    out = _reference_samples(img, rig, view, point, extent, size)
+    lo, hi = out.min(), out.max()
+    return (out - lo) / (hi - lo) if hi - lo > 1e-6 else np.zeros_like(out)
+
+
+def _reference_samples(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size) -> np.ndarray:
+    """One view's (C, h, w) samples around one point, as sampled (cv2.projectPoints, bilinear loops)."""
     R, t = rig.R[view].numpy(), rig.t[view].numpy()
     rvec, _ = cv2.Rodrigues(R)
     px, _ = cv2.projectPoints(point[None], rvec, t, rig.K[view].numpy(), rig.dist[view].numpy())
@@ -46,8 +53,7 @@ def _reference_crop(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarra
             du = ((j + 0.5) / w - 0.5) * extent[1] * fx / depth
             dv = ((i + 0.5) / h - 0.5) * extent[0] * fy / depth
             out[:, i, j] = _bilinear_border(img, u + du, v + dv)
-    lo, hi = out.min(), out.max()
-    return (out - lo) / (hi - lo) if hi - lo > 1e-6 else np.zeros_like(out)
+    return out
 
 
 def test_batched_crops_match_per_point_loop():
@@ -63,6 +69,32 @@ def test_batched_crops_match_per_point_loop():
             for v in range(3):
                 ref = _reference_crop(images[b, v].numpy(), rig, v, points[b, n].numpy(), extent, size)
                 np.testing.assert_allclose(crops.values[b, n, v].numpy(), ref, atol=1e-6)
+
+
+def test_silhouette_channel_is_the_masks_crop_after_the_images_normalised_crop():
+    g = torch.Generator().manual_seed(4)
+    rig = _rig()
+    images = torch.rand(2, 3, 3, 60, 80, generator=g, dtype=torch.float64)
+    masks = torch.rand(2, 3, 60, 80, generator=g) > 0.5
+    points = (torch.rand(2, 4, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    extent, size = (0.3, 0.2), (6, 5)
+    crops = extract_crops(images, rig, points, extent, size, silhouettes=masks)
+    assert crops.values.shape == (2, 4, 3, 4, 6, 5)
+    plain = extract_crops(images, rig, points, extent, size).values
+    torch.testing.assert_close(crops.values[:, :, :, :3], plain)  # the image's channels normalised as before
+    for b in range(2):
+        for n in range(4):
+            for v in range(3):
+                ref = _reference_samples(masks[b, v, None].double().numpy(), rig, v, points[b, n].numpy(), extent,
+                                         size)  # the mask as sampled, not normalised
+                np.testing.assert_allclose(crops.values[b, n, v, 3:].numpy(), ref, atol=1e-6)
+    assert crops.values[:, :, :, 3].min() >= 0 and crops.values[:, :, :, 3].max() <= 1
+    vectors, _ = crop_vectors(images, rig, points, extent, size, chunk_points=3, silhouettes=masks)
+    torch.testing.assert_close(vectors, crops.vectors())  # chunked, view-major: the same layout
+    with pytest.raises(TypeError, match="silhouettes"):
+        extract_crops(images, rig, points, extent, size, silhouettes=masks.float())
+    with pytest.raises(ValueError, match="silhouettes"):
+        extract_crops(images, rig, points, extent, size, silhouettes=masks[:, :2])
 
 
 def test_crop_pixel_size_follows_depth():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -122,6 +123,27 @@ def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, d
     assert torch.equal(old.propose(frames).log_ratio, composite.log_ratio)
     with pytest.raises(ValueError, match="appearance='views' needs single-view models"):
         old.with_config(appearance="views")
+
+
+def test_files_before_the_silhouette_channel_read_without_it(capture, detector, tmp_path):
+    plain = lt.Detector.fit(capture, range(_TRAIN), replace(detector.config, silhouette_channel=False),
+                            progress=False)
+    path = tmp_path / "plain.safetensors"
+    plain.save(path)
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    config = json.loads(meta["config"])
+    del config["silhouette_channel"]  # a format-3 file: crops of the images alone
+    older = tmp_path / "older.safetensors"
+    save_file(load_file(path), str(older), metadata={**meta, "config": json.dumps(config), "format_version": "3"})
+    old = lt.Detector.load(older)
+    assert not old.config.silhouette_channel and lt.Detector.load(path).config == plain.config
+    frames = capture.frames([_TRAIN + 1])
+    assert torch.equal(old.propose(frames).log_ratio, plain.propose(frames).log_ratio)
+    # the silhouette channel doubles each view's crop: models and config that disagree are refused, not misread
+    with pytest.raises(ValueError, match="silhouette_channel=True"):
+        lt.Detector(replace(plain.config, silhouette_channel=True), plain.rig, plain.background, plain.models)
+    assert detector.models.view_appearance[0].dim == 2 * plain.models.view_appearance[0].dim
 
 
 def test_limb_lengths_round_trip_and_older_files_derive_them(detector, tmp_path):

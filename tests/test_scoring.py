@@ -31,8 +31,8 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
     points, valid = pick_valid(cand.points, cand.valid, 5, g)
     for appearance in ("composite", "views"):
         batched = score_points(images, detector.rig, detector.models, points, valid,
-                               crop_size_px=detector.config.crop_size_px, appearance=appearance)
-        looped = reference.score_candidates_loop(detector, images, points, valid, appearance)
+                               crop_size_px=detector.config.crop_size_px, appearance=appearance, silhouettes=masks)
+        looped = reference.score_candidates_loop(detector, images, points, valid, appearance, masks)
         assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
         ok = torch.isfinite(looped)
         torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
@@ -40,20 +40,26 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
 
 def test_score_points_views_and_validity(capture, detector):
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 6)
     size = detector.config.crop_size_px
-    scores, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
+    scores, views = score_points(images, detector.rig, detector.models, points, valid, **crop,
                                  return_views=True)
-    assert scores.shape == valid.shape and views.shape == (4, *valid.shape, size[0] * size[1])
+    assert scores.shape == valid.shape and views.shape == (4, *valid.shape, 2 * size[0] * size[1])  # grey, silhouette
     assert (scores[~valid] == -math.inf).all() and torch.isfinite(scores[valid]).all()
-    everywhere = score_points(images, detector.rig, detector.models, points, crop_size_px=size)
+    everywhere = score_points(images, detector.rig, detector.models, points, **crop)
     assert torch.equal(everywhere[valid], scores[valid])  # valid only masks
+    with pytest.raises(ValueError, match="silhouettes: these models were fitted with"):
+        score_points(images, detector.rig, detector.models, points, crop_size_px=size)
+    with pytest.raises(ValueError, match="crop_size_px"):
+        score_points(images, detector.rig, detector.models, points, crop_size_px=(4, 4), silhouettes=sil)
     with pytest.raises(ValueError, match="points"):
-        score_points(images, detector.rig, detector.models, points[:, :3], crop_size_px=size)
+        score_points(images, detector.rig, detector.models, points[:, :3], **crop)
     with pytest.raises(ValueError, match="valid"):
-        score_points(images, detector.rig, detector.models, points, valid[..., :2], crop_size_px=size)
+        score_points(images, detector.rig, detector.models, points, valid[..., :2], **crop)
     with pytest.raises(TypeError, match="points"):
-        score_points(images, detector.rig, detector.models, points.numpy(), crop_size_px=size)
+        score_points(images, detector.rig, detector.models, points.numpy(), **crop)
 
 
 def test_select_top_sorts_and_keeps_the_views():
@@ -74,15 +80,17 @@ def test_select_top_sorts_and_keeps_the_views():
 
 def test_refine_points_matches_a_brute_force_search(capture, detector):
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 6, seed=3)
     size, step = detector.config.crop_size_px, 0.06
-    scores, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
+    scores, views = score_points(images, detector.rig, detector.models, points, valid, **crop,
                                  return_views=True)
     points, scores, views = select_top(points, scores, views, 6)
     got_p, got_s, _ = refine_points(images, detector.rig, detector.models, points, scores, views, step_m=step,
-                                    count=2, crop_size_px=size)
+                                    count=2, **crop)
     want_p, want_s = reference.refine_loop(lambda p: score_points(images, detector.rig, detector.models, p,
-                                                                  crop_size_px=size),
+                                                                  **crop),
                                            points, scores, step, 2)
     assert torch.equal(got_s, want_s) and torch.equal(got_p[torch.isfinite(got_s)], want_p[torch.isfinite(want_s)])
     assert (got_s[..., :-1] >= got_s[..., 1:]).all()
@@ -91,31 +99,33 @@ def test_refine_points_matches_a_brute_force_search(capture, detector):
 def test_scoring_refuses_bad_input(capture, detector):
     # Found in review: these had failed deep inside (AttributeError, reshape and topk errors) or been accepted.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 4)
     size = detector.config.crop_size_px
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
     rig, models = detector.rig, detector.models
     with pytest.raises(ValueError, match="images"):
-        score_points(images[0], rig, models, points, crop_size_px=size)
+        score_points(images[0], rig, models, points, **crop)
     with pytest.raises(ValueError, match="images"):
-        score_points(images * 255, rig, models, points, crop_size_px=size)
+        score_points(images * 255, rig, models, points, **crop)
     with pytest.raises(TypeError, match="rig"):
-        score_points(images, "rig", models, points, crop_size_px=size)
+        score_points(images, "rig", models, points, **crop)
     with pytest.raises(TypeError, match="models"):
-        score_points(images, rig, None, points, crop_size_px=size)
+        score_points(images, rig, None, points, **crop)
     with pytest.raises(TypeError, match="valid"):
-        score_points(images, rig, models, points, valid.float(), crop_size_px=size)
+        score_points(images, rig, models, points, valid.float(), **crop)
     with pytest.raises(ValueError, match="masks"):
-        score_points(images, rig, models, points, crop_size_px=size, masks=torch.ones(1, 4, 9, 9, dtype=torch.bool))
-    scores, views = score_points(images, rig, models, points, valid, crop_size_px=size, return_views=True)
+        score_points(images, rig, models, points, **crop, masks=torch.ones(1, 4, 9, 9, dtype=torch.bool))
+    scores, views = score_points(images, rig, models, points, valid, **crop, return_views=True)
     with pytest.raises(ValueError, match="k"):
         select_top(points, scores, views, 0)
     with pytest.raises(ValueError, match="points"):
         select_top(points[:, :, :2], scores, views, 2)
     with pytest.raises(ValueError, match="count"):
-        refine_points(images, rig, models, points, scores, views, step_m=0.05, count=-2, crop_size_px=size)
+        refine_points(images, rig, models, points, scores, views, step_m=0.05, count=-2, **crop)
     with pytest.raises(ValueError, match="step_m"):
-        refine_points(images, rig, models, points, scores, views, step_m=math.nan, count=2, crop_size_px=size)
-    same = refine_points(images, rig, models, points, scores, views, step_m=0.05, count=0, crop_size_px=size)
+        refine_points(images, rig, models, points, scores, views, step_m=math.nan, count=2, **crop)
+    same = refine_points(images, rig, models, points, scores, views, step_m=0.05, count=0, **crop)
     assert same[1] is scores  # nothing to refine
 
 
@@ -123,13 +133,15 @@ def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, d
     # A view whose silhouette misses a point is missing data: that point's score is the marginal log ratio over
     # the views that see it; points every view sees keep the all-views score.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 6, seed=2)
     masks = capture.true_masks([_TRAIN])
     masks[:, 1, : masks.shape[-2] // 2] = False  # view 1 loses its top half (the head and arms)
     size = detector.config.crop_size_px
-    plain, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
+    plain, views = score_points(images, detector.rig, detector.models, points, valid, **crop,
                                 return_views=True)
-    marginal = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size, masks=masks)
+    marginal = score_points(images, detector.rig, detector.models, points, valid, **crop, masks=masks)
     seen = lt.carving.foreground_views(masks, detector.rig, points)  # (B, L, N, V)
     full, partial = valid & seen.all(-1), valid & seen.any(-1) & ~seen.all(-1)
     assert partial.any() and full.any()
@@ -146,14 +158,16 @@ def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, d
 def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture, detector):
     # A view in which a point is hidden behind the person's hull is missing data: the marginal over the others.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 12, seed=4)
     masks = capture.true_masks([_TRAIN])
     box = torch.tensor([[-3.0, -3.0, -0.2], [3.0, 3.0, 2.2]], dtype=detector.rig.dtype)
     hull = lt.carving.visual_hull(masks, detector.rig, box, 0.05)
     size = detector.config.crop_size_px
-    plain, views = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size,
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
+    plain, views = score_points(images, detector.rig, detector.models, points, valid, **crop,
                                 return_views=True)
-    occluded = score_points(images, detector.rig, detector.models, points, valid, crop_size_px=size, occluders=hull)
+    occluded = score_points(images, detector.rig, detector.models, points, valid, **crop, occluders=hull)
     hidden = lt.carving.hidden_views(hull, detector.rig, points, clearance_m=OCCLUSION_CLEARANCE_M)  # (B, L, N, V)
     seen = torch.where(hidden.all(-1, keepdim=True), torch.ones_like(hidden), ~hidden)
     full, partial = valid & seen.all(-1), valid & ~seen.all(-1)
@@ -166,19 +180,21 @@ def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture
                 - detector.models.background[limb].marginal_log_likelihood(x, obs))
         torch.testing.assert_close(occluded[b, limb, n].double(), want[0].double(), rtol=1e-5, atol=1e-3)
     with pytest.raises(TypeError, match="occluders"):
-        score_points(images, detector.rig, detector.models, points, crop_size_px=size, occluders=masks)
+        score_points(images, detector.rig, detector.models, points, **crop, occluders=masks)
 
 
 def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
     # appearance="views": each view's crop scored by the limb's single-view pair, the views that count summed.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
     points, valid = _candidates(capture, detector, 6, seed=3)
     masks = capture.true_masks([_TRAIN])
     masks[:, 2, : masks.shape[-2] // 2] = False  # view 2 loses its top half: some points are seen by 3 views
     size, models = detector.config.crop_size_px, detector.models
-    every, views = score_points(images, detector.rig, models, points, valid, crop_size_px=size, return_views=True,
+    crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
+    every, views = score_points(images, detector.rig, models, points, valid, **crop, return_views=True,
                                 appearance="views")
-    seen = score_points(images, detector.rig, models, points, valid, crop_size_px=size, masks=masks,
+    seen = score_points(images, detector.rig, models, points, valid, **crop, masks=masks,
                         appearance="views")
     observed = lt.carving.foreground_views(masks, detector.rig, points)  # (B, L, N, V)
     assert (valid & observed.any(-1) & ~observed.all(-1)).any()
@@ -191,4 +207,4 @@ def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
             want = sum(r for r, o in zip(per_view, observed[b, limb, n].tolist(), strict=True) if o)
             assert math.isclose(float(seen[b, limb, n]), want, rel_tol=1e-4, abs_tol=1e-2)
     with pytest.raises(ValueError, match="appearance"):
-        score_points(images, detector.rig, models, points, crop_size_px=size, appearance="camera")
+        score_points(images, detector.rig, models, points, **crop, appearance="camera")

@@ -86,11 +86,15 @@ def test_fit_takes_silhouettes_from_elsewhere(capture, detector):
         return capture.true_masks(index)
 
     callable_fit = fit_limb_models(bare, range(12), config, progress=False, masks=segmenter)
-    random_fit = fit_limb_models(bare, range(12), replace(config, search="world"), progress=False)
+    world = replace(config, search="world", silhouette_channel=False)  # without silhouettes: random box points
+    random_fit = fit_limb_models(bare, range(12), world, progress=False)
+    carved_fit = fit_limb_models(bare, range(12), world, progress=False, masks=capture.true_masks(list(range(12))))
     batches = [list(range(i, min(i + config.frames_per_batch, 12))) for i in range(0, 12, config.frames_per_batch)]
     assert tensor_fit[0] is None and calls == batches + batches  # locating the person, then the crops
-    for a, b, c in zip(tensor_fit[1].background, callable_fit[1].background, random_fit[1].background, strict=True):
-        assert torch.equal(a.mean, b.mean) and not torch.equal(a.mean, c.mean)
+    for a, b in zip(tensor_fit[1].background, callable_fit[1].background, strict=True):
+        assert torch.equal(a.mean, b.mean)
+    for a, c in zip(carved_fit[1].background, random_fit[1].background, strict=True):
+        assert a.mean.shape == c.mean.shape and not torch.equal(a.mean, c.mean)
     det = lt.Detector.fit(bare, range(12), config, progress=False, masks=capture.true_masks(list(range(12))))
     assert det.propose(capture.frames([3]), masks=capture.true_masks([3])).valid.any()
     with pytest.raises(ValueError, match="masks"):

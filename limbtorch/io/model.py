@@ -27,7 +27,8 @@ from limbtorch.silhouette import BackgroundModel
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
-FORMAT_VERSION = 3  # 3: single-view models (view_appearance.<limb>, view_background.<limb>; older files read as
+FORMAT_VERSION = 4  # 4: the crops' silhouette channel (config.silhouette_channel; older files read as False); 3:
+# single-view models (view_appearance.<limb>, view_background.<limb>; older files read as
 # appearance="composite"); 2: the person-relative search (search.*; format 1 reads as search="world")
 
 
@@ -113,6 +114,8 @@ def load_model(path: str | Path, device: torch.device | str | None = None
             config = replace(config, search="world")
         if "appearance" not in json.loads(meta["config"]):  # formats 1-2: the paper's composite only
             config = replace(config, appearance="composite")
+        if "silhouette_channel" not in json.loads(meta["config"]):  # formats 1-3: crops of the images alone
+            config = replace(config, silhouette_channel=False)
         rig = CameraRig.from_state_dict(_section(tensors, "rig"))
         background = (BackgroundModel.from_state_dict(_section(tensors, "background"))
                       if json.loads(meta.get("has_background", "false")) else None)

@@ -41,7 +41,7 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
     return fg.to(segments.dtype).reshape(b, rig.num_views, n, samples).mean((1, 3))  # (B, N)
 
 
-def score_limbs(detector: Detector, frames: Tensor, positions: Tensor) -> Tensor:
+def score_limbs(detector: Detector, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
     """Every limb's log likelihood ratio at its own 3D positions (``Detector.score_limbs``), with a large negative
     finite value (-1e6) instead of -inf where a position falls outside some view, so that messages stay finite.
 
@@ -49,9 +49,11 @@ def score_limbs(detector: Detector, frames: Tensor, positions: Tensor) -> Tensor
         detector: a fitted ``limbtorch.Detector``.
         frames: (B, V, 3, H, W) uint8 frames (or float images in [0, 1]).
         positions: (B, L, N, 3) limb centres, world frame, metres, L = len(detector.limbs).
+        masks: optional (B, V, H, W) bool silhouettes of the frames (``Detector.score_limbs``: read by detectors
+            whose crops hold a silhouette channel; default the detector's background model's).
 
     Returns:
         (B, L, N) log ratio, in the dtype of ``positions``.
     """
-    ratio = detector.score_limbs(frames, positions)
+    ratio = detector.score_limbs(frames, positions, masks)
     return torch.where(torch.isfinite(ratio), ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
