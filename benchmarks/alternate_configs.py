@@ -25,11 +25,12 @@ def main() -> None:
     torch.set_num_threads(2)
     cap = capture(seed=0)
     det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")
-    paper = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=False), "seed0-600").with_config(
-        search="world", appearance="composite", min_views=None, sides="any")
+    channel = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=True), "seed0-600")
     frames = cap.frames([550])
     cases = {"defaults (person, views, 3 of 4 views, sides)": det,
-             "paper (world, composite, every view, crops of the image alone)": paper,
+             "paper (world, composite, every view)": det.with_config(search="world", appearance="composite",
+                                                                      min_views=None, sides="any"),
+             "silhouette channel": channel,
              "person, composite": det.with_config(appearance="composite"),
              "every view": det.with_config(min_views=None),
              "sides any": det.with_config(sides="any")}

@@ -1,8 +1,8 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored
 candidates per limb; the metric reports how many) with the default person-relative search and per-view appearance,
-the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector:
-crops of the image alone, fitted on the same frames, every view required, no left/right rule; the others are the
-default model, whose crops also hold the silhouette's), with every view required (``min_views=None``), without
+the same with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the
+same fitted models, every view required, no left/right rule), with crops that also hold the silhouette's
+(``silhouette_channel=True``, fitted on the same frames), with every view required (``min_views=None``), without
 the left/right rule (``sides="any"``) and with ``occlusion``, against a naive
 reference that scores the same candidates
 one at a time in a Python loop (crop each view, normalise, eigen log-likelihoods); and the share of the
@@ -98,8 +98,8 @@ def cases(quick: bool) -> list[Case | Metric]:
     frames = cap.frames([550])
     every_view = det.with_config(min_views=None)  # the paper's rule: a candidate on every view's silhouette
     sides_any = det.with_config(sides="any")  # no left/right rule
-    world = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=False), "seed0-600").with_config(
-        search="world", appearance="composite", min_views=None, sides="any")  # the paper's: crops of the image alone
+    world = det.with_config(search="world", appearance="composite", min_views=None, sides="any")  # the paper's
+    channel = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=True), "seed0-600")
     occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
     images, points, valid, silhouettes = stage_inputs(det, frames)
@@ -133,8 +133,10 @@ def cases(quick: bool) -> list[Case | Metric]:
         Metric(_GROUP, "model_file", lambda: _model_file(det), {**params, "training_frames": 500}),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
-             {**params, "D": world.models.appearance[0].dim, "search": "world", "appearance": "composite",
-              "min_views": "all", "sides": "any", "silhouette_channel": False},
+             {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any"},
+             reference="propose_one_frame", items=1, repeats=5),
+        Case(_GROUP, "propose_one_frame_silhouette_channel", lambda: channel.propose(frames),
+             {**params, "D": channel.models.appearance[0].dim, "silhouette_channel": True},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_composite", lambda: composite.propose(frames),
              {**params, "appearance": "composite"}, reference="propose_one_frame", items=1, repeats=5),

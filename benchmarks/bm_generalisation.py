@@ -18,12 +18,12 @@
 each G-silhouette case at the defaults (``min_views="auto"``: 3 of the 4 views, each candidate scored on the views
 whose image it falls in) and with every view required (``_every_view``, the paper's rule).
 
-Every case runs the defaults: person-relative search, view-relative appearance and pose, crops that hold the
-silhouette's channel, left limbs kept on the person's left (``g_place_composite``: the paper's multi-view composite
-appearance; ``g_place_world``: the paper's world boxes and composite of crops of the image alone, every view
-required, no left/right rule: the paper's detector; ``g_place_occlusion``: views in which a candidate is hidden
-behind the person's hull left out; ``g_place_sides_any``: no left/right rule; ``_image_only``: crops of the image
-alone, without the silhouette channel) and reports, per limb, top-25 recall within 100 mm and the best
+Every case runs the defaults: person-relative search, view-relative appearance and pose, crops of the image alone,
+left limbs kept on the person's left (``g_place_composite``: the paper's multi-view composite
+appearance; ``g_place_world``: the paper's world boxes and composite, every view required, no left/right rule: the
+paper's detector; ``g_place_occlusion``: views in which a candidate is hidden behind the person's hull left out;
+``g_place_sides_any``: no left/right rule; ``_silhouette_channel``: crops that also hold the silhouette's, a channel
+after the image's) and reports, per limb, top-25 recall within 100 mm and the best
 proposal's median error, strict and left/right-tolerant (``_lr``), the share of the test limb centres inside the
 search regions (each frame's own boxes) and the cost of finding the person (``locate_ms_per_frame``: the coarse hull
 on the detector's silhouettes, 4-frame batches, median of 5 runs; 0 for the world boxes). Targets (issue): G-place
@@ -115,11 +115,11 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
 
 
 def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
-             min_views: int | str | None = "auto", silhouette_channel: bool = True) -> dict[str, float | str]:
+             min_views: int | str | None = "auto") -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
     config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance, sides=sides,
-                               min_views=min_views, silhouette_channel=silhouette_channel)
+                               min_views=min_views)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(100, 60))  # issue 14's
@@ -148,10 +148,12 @@ def _degraded(how: str, cap: lt.synthetic.SyntheticCapture, det: lt.Detector
     return masks
 
 
-def _g_silhouette(how: str, quick: bool, min_views: int | str | None = "auto") -> dict[str, float | str]:
+def _g_silhouette(how: str, quick: bool, min_views: int | str | None = "auto", silhouette_channel: bool = False
+                  ) -> dict[str, float | str]:
     frames, train = (120, 100) if quick else (600, 500)
     cap = capture(seed=0, frames=frames)
-    det = fitted_detector(cap, range(train), lt.DetectorConfig(), f"seed0-{frames}").with_config(min_views=min_views)
+    det = fitted_detector(cap, range(train), lt.DetectorConfig(silhouette_channel=silhouette_channel),
+                          f"seed0-{frames}").with_config(min_views=min_views)
     return _figures(det, cap, list(range(train, frames)), _degraded(how, cap, det))
 
 
@@ -173,7 +175,7 @@ def _g_rig(quick: bool) -> dict[str, float | str]:
     return out
 
 
-def _g_subjects(quick: bool, silhouette_channel: bool = True) -> dict[str, float | str]:
+def _g_subjects(quick: bool, silhouette_channel: bool = False) -> dict[str, float | str]:
     frames, train = (120, 100) if quick else (600, 500)
     subjects = [capture(seed=s, frames=frames) for s in (0, 1, 2)]
     det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(silhouette_channel=silhouette_channel),
@@ -194,7 +196,7 @@ def _motion_test_frames(cap: lt.synthetic.SyntheticCapture) -> list[int]:
     return [i for i, ok in enumerate(inside) if ok]
 
 
-def _g_motion(quick: bool, silhouette_channel: bool = True, peer: bool = True) -> dict[str, float | str]:
+def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True) -> dict[str, float | str]:
     if not _FIGURE8.exists():
         return {"skipped": f"development data not found at {_FIGURE8} (../shared/data beside the repository)"}
     frames, train = (120, 100) if quick else (600, 500)
@@ -248,26 +250,31 @@ def cases(quick: bool) -> list[Metric]:
            Metric(_GROUP, "g_place_sides_any", lambda: _g_place(quick, "person", sides="any"),
                   {**params, **place, "sides": "any"}),
            Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite", sides="any",
-                                                             min_views=None, silhouette_channel=False),
+                                                             min_views=None),
                   {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
-                   "sides": "any", "min_views": "all", "silhouette_channel": False})]
+                   "sides": "any", "min_views": "all"})]
     out.append(Metric(_GROUP, "g_rig", lambda: _g_rig(quick),
                       {**params, "train": "0-499 on the 4 cameras", "test": "500-599 on 6 other cameras (4.2 m ring, "
                        "1.6 m high, turned 25 deg)"}))
     subjects = {"train": "subjects 0, 1, 2, frames 0-499 each, pooled", "test": "subject 3, 500-599"}
     out.append(Metric(_GROUP, "g_subjects", lambda: _g_subjects(quick), {**params, **subjects}))
-    out.append(Metric(_GROUP, "g_subjects_image_only", lambda: _g_subjects(quick, silhouette_channel=False),
-                      {**params, **subjects, "silhouette_channel": False}))
+    out.append(Metric(_GROUP, "g_subjects_silhouette_channel", lambda: _g_subjects(quick, silhouette_channel=True),
+                      {**params, **subjects, "silhouette_channel": True}))
     motion = {"train": "0-499 (circle walk)", "test": "walk_figure8.bvh, frames with the whole person in every view"}
     out.append(Metric(_GROUP, "g_motion", lambda: _g_motion(quick),
                       {**params, **motion, "peer": "MediaPipe Pose 0.10.14 (complexity 1, video mode) per view + DLT "
                        "over views with visibility >= 0.5"}))
-    out.append(Metric(_GROUP, "g_motion_image_only", lambda: _g_motion(quick, silhouette_channel=False, peer=False),
-                      {**params, **motion, "silhouette_channel": False}))
+    out.append(Metric(_GROUP, "g_motion_silhouette_channel", lambda: _g_motion(quick, silhouette_channel=True,
+                                                                                peer=False),
+                      {**params, **motion, "silhouette_channel": True}))
     for min_views in ("auto", None):  # the defaults (3 of the 4 views), then the paper's rule (every view)
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views == "auto" else "_every_view")
             out.append(Metric(_GROUP, name, lambda h=how, k=min_views: _g_silhouette(h, quick, k),
                               {**params, "train": "0-499", "test": "500-599", "masks": how,
                                "min_views": min_views or "all"}))
+    for how in ("clean", "arms_view0", "eroded30"):  # what ragged silhouettes cost crops that hold them
+        out.append(Metric(_GROUP, f"g_silhouette_{how}_silhouette_channel",
+                          lambda h=how: _g_silhouette(h, quick, silhouette_channel=True),
+                          {**params, "train": "0-499", "test": "500-599", "masks": how, "silhouette_channel": True}))
     return out

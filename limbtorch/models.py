@@ -39,8 +39,10 @@ class DetectorConfig:
         silhouette_channel: each view's crop also holds the crop of that view's silhouette (``crops.extract_crops``):
             the person's shape around the limb, which no clothing, skin or lighting changes. Fitting then needs
             silhouettes of the training frames (a background model or ``masks=``), and scoring those of the scored
-            frames. On the built-in capture (``benchmarks`` ``generalisation`` group) it is what lets models fitted
-            on three subjects find the limbs of a fourth.
+            frames. Off by default: on the built-in capture (``benchmarks`` ``generalisation`` group) it lets models
+            fitted on three subjects find the limbs of a fourth (G-subjects 21 of 21 targets, 17 without), but the
+            scores then trust the silhouettes, and ragged ones (G-silhouette: holes, or a view's arms missing) cost
+            the arms 7-38 points of top-25 recall where crops of the image alone lose none.
         appearance: how a candidate's crops are scored. "views" (default): one eigen model pair per limb over
             single-view crops pooled from every training camera, the views' log ratios summed (a model tied to no
             camera index, so a limb seen from another side than in training still scores); "composite": the
@@ -91,7 +93,7 @@ class DetectorConfig:
     crop_size_px: tuple[int, int] = (8, 8)
     crop_scale: float = 1.2
     grey: bool = True
-    silhouette_channel: bool = True
+    silhouette_channel: bool = False
     appearance: str = "views"
     explained_variance: float = 0.8
     search: str = "person"

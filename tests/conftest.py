@@ -3,6 +3,7 @@ small fitted detector (fitted once per session: the detector, scoring and model-
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -62,6 +63,13 @@ def capture() -> lt.synthetic.SyntheticCapture:
 def detector(capture: lt.synthetic.SyntheticCapture) -> lt.Detector:
     """A detector fitted on frames 0-29 of ``capture`` (small search and crops)."""
     config = lt.DetectorConfig(n_rays=600, max_candidates=256, top_k=8, crop_size_px=(8, 8), background_per_frame=6)
+    return lt.Detector.fit(capture, range(SMALL_TRAIN), config, progress=False)
+
+
+@pytest.fixture(scope="session")
+def silhouette_detector(capture: lt.synthetic.SyntheticCapture, detector: lt.Detector) -> lt.Detector:
+    """``detector``'s config with the crops' silhouette channel, fitted the same way."""
+    config = replace(detector.config, silhouette_channel=True)
     return lt.Detector.fit(capture, range(SMALL_TRAIN), config, progress=False)
 
 

@@ -126,9 +126,9 @@ def test_without_background_needs_masks(capture, detector):
     with pytest.raises(ValueError, match="search='world'"):  # nothing to locate the person with in training
         lt.Detector.fit(bare, range(12), detector.config, progress=False)
     with pytest.raises(ValueError, match="silhouette_channel=False"):  # nor the crops' silhouette channel
-        lt.Detector.fit(bare, range(12), replace(detector.config, search="world"), progress=False)
-    det = lt.Detector.fit(bare, range(12), replace(detector.config, search="world", silhouette_channel=False),
-                          progress=False)
+        lt.Detector.fit(bare, range(12), replace(detector.config, search="world", silhouette_channel=True),
+                        progress=False)
+    det = lt.Detector.fit(bare, range(12), replace(detector.config, search="world"), progress=False)
     assert det.background is None and det.models.search is None
     with pytest.raises(ValueError, match="masks"):
         det.propose(capture.frames([3]))
@@ -189,7 +189,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
                              rays=ray_table(rig), max_candidates=cfg.max_candidates, min_views=k)
     in_image = rig.own_pixels()[None].expand(2, -1, -1, -1)  # scored on the views whose image a point falls in
     crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance,
-                 masks=in_image, silhouettes=masks)  # the crops' silhouette channel: the frames' own silhouettes
+                 masks=in_image, silhouettes=masks if cfg.silhouette_channel else None)  # the crops' channel
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
     # sides="facing": the person's left from the head's best candidate (the majority of its views' left axes,
     # lt.pose.consensus_axis), and each left (right) limb's candidates more than 5 cm on the right (left) dropped
@@ -283,16 +283,30 @@ def test_score_limbs_scores_every_limb_at_once(capture, detector):
         detector.score_limbs(frames, pos[:, :3])
     with pytest.raises(TypeError, match="positions"):
         detector.score_limbs(frames, pos.numpy())
+
+
+
+def test_score_limbs_with_the_silhouette_channel_takes_the_frames_silhouettes(capture, silhouette_detector):
     # the crops' silhouette channel: by default the background model's silhouettes, as propose makes them
+    detector = silhouette_detector
+    frames = capture.frames([_TRAIN, _TRAIN + 1])
+    centre = lt.body.limb_poses(capture.joints[[_TRAIN, _TRAIN + 1]].double(), detector.limbs).centre  # (B, L, 3)
+    pos = centre[:, :, None] + torch.linspace(-0.05, 0.05, 5, dtype=torch.float64)[:, None]  # (B, L, 5, 3)
+    got = detector.score_limbs(frames, pos)
     masks = detector.background.foreground(frames, prior_fg=detector.config.fg_prior)
-    assert torch.equal(detector.score_limbs(frames, pos, masks), got)
+    assert torch.equal(detector.score_limbs(frames, pos, masks), got) and torch.isfinite(got).all()
     assert not torch.equal(detector.score_limbs(frames, pos, torch.zeros_like(masks)), got)  # the channel is read
+    for i, name in enumerate(detector.limbs):  # the one-limb form agrees
+        torch.testing.assert_close(got[:, i], detector.score(frames, name, pos[:, i]), rtol=1e-4, atol=1e-2)
     bare = lt.Detector(detector.config, detector.rig, None, detector.models)  # no background model
     assert torch.equal(bare.score_limbs(frames, pos, masks), got)
     with pytest.raises(ValueError, match="masks"):
         bare.score_limbs(frames, pos)
     with pytest.raises(ValueError, match="masks"):
         bare.score(frames, "head", pos[:, 0])
+    # propose crops the silhouettes it carves with: given masks, the channel holds them
+    props = detector.propose(frames, masks=capture.true_masks([_TRAIN, _TRAIN + 1]))
+    assert props.valid[:, :, 0].all()
 
 
 
@@ -358,9 +372,10 @@ def test_view_relative_scores_do_not_depend_on_camera_order_and_the_composites_d
     cand = sample_candidates(masks, detector.rig, boxes, 600, 0.05, 0, rays=detector.ray_table(), max_candidates=256)
     images = lt.crops.to_float_images(frames)
     permuted_rig = detector.rig.select(order)
-    size = dict(crop_size_px=detector.config.crop_size_px, silhouettes=masks)
+    channel = detector.config.silhouette_channel
+    size = dict(crop_size_px=detector.config.crop_size_px, silhouettes=masks if channel else None)
     views = score_points(images, detector.rig, detector.models, cand.points, cand.valid, appearance="views", **size)
-    permuted = dict(size, silhouettes=masks[:, order])
+    permuted = dict(size, silhouettes=masks[:, order] if channel else None)
     again = score_points(images[:, order], permuted_rig, detector.models, cand.points, cand.valid, appearance="views",
                          **permuted)
     assert torch.isfinite(views).any()

@@ -125,9 +125,8 @@ def test_view_models_round_trip_and_older_files_read_as_the_composite(capture, d
         old.with_config(appearance="views")
 
 
-def test_files_before_the_silhouette_channel_read_without_it(capture, detector, tmp_path):
-    plain = lt.Detector.fit(capture, range(_TRAIN), replace(detector.config, silhouette_channel=False),
-                            progress=False)
+def test_files_before_the_silhouette_channel_read_without_it(capture, detector, silhouette_detector, tmp_path):
+    plain = detector
     path = tmp_path / "plain.safetensors"
     plain.save(path)
     with safe_open(str(path), framework="pt") as f:
@@ -143,7 +142,12 @@ def test_files_before_the_silhouette_channel_read_without_it(capture, detector, 
     # the silhouette channel doubles each view's crop: models and config that disagree are refused, not misread
     with pytest.raises(ValueError, match="silhouette_channel=True"):
         lt.Detector(replace(plain.config, silhouette_channel=True), plain.rig, plain.background, plain.models)
-    assert detector.models.view_appearance[0].dim == 2 * plain.models.view_appearance[0].dim
+    assert silhouette_detector.models.view_appearance[0].dim == 2 * plain.models.view_appearance[0].dim
+    path = tmp_path / "channel.safetensors"
+    silhouette_detector.save(path)
+    loaded = lt.Detector.load(path)
+    assert loaded.config.silhouette_channel and torch.equal(loaded.propose(frames).log_ratio,
+                                                            silhouette_detector.propose(frames).log_ratio)
 
 
 def test_limb_lengths_round_trip_and_older_files_derive_them(detector, tmp_path):

@@ -22,7 +22,9 @@ def _candidates(capture, detector, n: int, seed: int = 0):
     return pick_valid(cand.points, cand.valid, n, g)  # (1, L, n, 3), (1, L, n)
 
 
-def test_batched_scores_equal_candidate_loop(capture, detector):
+@pytest.mark.parametrize("fitted", ["detector", "silhouette_detector"])
+def test_batched_scores_equal_candidate_loop(capture, fitted, request):
+    detector = request.getfixturevalue(fitted)  # crops of the image alone, and with the silhouette channel
     frames = capture.frames([_TRAIN])
     images = lt.crops.to_float_images(frames)
     g = torch.Generator().manual_seed(0)
@@ -30,9 +32,10 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
     cand = lt.carving.sample_candidates(masks, detector.rig, detector.models.boxes, 200, 0.05, g)
     points, valid = pick_valid(cand.points, cand.valid, 5, g)
     for appearance in ("composite", "views"):
+        sil = masks if detector.config.silhouette_channel else None
         batched = score_points(images, detector.rig, detector.models, points, valid,
-                               crop_size_px=detector.config.crop_size_px, appearance=appearance, silhouettes=masks)
-        looped = reference.score_candidates_loop(detector, images, points, valid, appearance, masks)
+                               crop_size_px=detector.config.crop_size_px, appearance=appearance, silhouettes=sil)
+        looped = reference.score_candidates_loop(detector, images, points, valid, appearance, sil)
         assert torch.equal(torch.isfinite(batched), torch.isfinite(looped)) and torch.isfinite(looped).any()
         ok = torch.isfinite(looped)
         torch.testing.assert_close(batched[ok].float(), looped[ok], rtol=1e-4, atol=0.5)
@@ -40,26 +43,39 @@ def test_batched_scores_equal_candidate_loop(capture, detector):
 
 def test_score_points_views_and_validity(capture, detector):
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 6)
     size = detector.config.crop_size_px
     crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
     scores, views = score_points(images, detector.rig, detector.models, points, valid, **crop,
                                  return_views=True)
-    assert scores.shape == valid.shape and views.shape == (4, *valid.shape, 2 * size[0] * size[1])  # grey, silhouette
+    assert scores.shape == valid.shape and views.shape == (4, *valid.shape, size[0] * size[1])
     assert (scores[~valid] == -math.inf).all() and torch.isfinite(scores[valid]).all()
     everywhere = score_points(images, detector.rig, detector.models, points, **crop)
     assert torch.equal(everywhere[valid], scores[valid])  # valid only masks
-    with pytest.raises(ValueError, match="silhouettes: these models were fitted with"):
-        score_points(images, detector.rig, detector.models, points, crop_size_px=size)
-    with pytest.raises(ValueError, match="crop_size_px"):
-        score_points(images, detector.rig, detector.models, points, crop_size_px=(4, 4), silhouettes=sil)
     with pytest.raises(ValueError, match="points"):
         score_points(images, detector.rig, detector.models, points[:, :3], **crop)
     with pytest.raises(ValueError, match="valid"):
         score_points(images, detector.rig, detector.models, points, valid[..., :2], **crop)
     with pytest.raises(TypeError, match="points"):
         score_points(images, detector.rig, detector.models, points.numpy(), **crop)
+    with pytest.raises(ValueError, match="crop_size_px"):
+        score_points(images, detector.rig, detector.models, points, crop_size_px=(4, 4))
+
+
+def test_the_silhouette_channel_needs_the_silhouettes(capture, detector, silhouette_detector):
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN])
+    points, valid = _candidates(capture, detector, 6)
+    size = silhouette_detector.config.crop_size_px
+    models = silhouette_detector.models
+    scores, views = score_points(images, detector.rig, models, points, valid, crop_size_px=size, silhouettes=sil,
+                                 return_views=True)
+    assert views.shape == (4, *valid.shape, 2 * size[0] * size[1]) and torch.isfinite(scores[valid]).all()
+    with pytest.raises(ValueError, match="silhouettes: these models were fitted with"):
+        score_points(images, detector.rig, models, points, crop_size_px=size)
+    with pytest.raises(ValueError, match="silhouettes: these models were fitted without"):
+        score_points(images, detector.rig, detector.models, points, crop_size_px=size, silhouettes=sil)
 
 
 def test_select_top_sorts_and_keeps_the_views():
@@ -80,7 +96,7 @@ def test_select_top_sorts_and_keeps_the_views():
 
 def test_refine_points_matches_a_brute_force_search(capture, detector):
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 6, seed=3)
     size, step = detector.config.crop_size_px, 0.06
     crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
@@ -99,7 +115,7 @@ def test_refine_points_matches_a_brute_force_search(capture, detector):
 def test_scoring_refuses_bad_input(capture, detector):
     # Found in review: these had failed deep inside (AttributeError, reshape and topk errors) or been accepted.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 4)
     size = detector.config.crop_size_px
     crop = dict(crop_size_px=size, silhouettes=sil)  # the crops' size and silhouette channel
@@ -133,7 +149,7 @@ def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, d
     # A view whose silhouette misses a point is missing data: that point's score is the marginal log ratio over
     # the views that see it; points every view sees keep the all-views score.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 6, seed=2)
     masks = capture.true_masks([_TRAIN])
     masks[:, 1, : masks.shape[-2] // 2] = False  # view 1 loses its top half (the head and arms)
@@ -158,7 +174,7 @@ def test_score_points_with_masks_scores_missing_views_by_the_marginal(capture, d
 def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture, detector):
     # A view in which a point is hidden behind the person's hull is missing data: the marginal over the others.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 12, seed=4)
     masks = capture.true_masks([_TRAIN])
     box = torch.tensor([[-3.0, -3.0, -0.2], [3.0, 3.0, 2.2]], dtype=detector.rig.dtype)
@@ -186,7 +202,7 @@ def test_score_points_with_occluders_scores_hidden_views_by_the_marginal(capture
 def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
     # appearance="views": each view's crop scored by the limb's single-view pair, the views that count summed.
     images = lt.crops.to_float_images(capture.frames([_TRAIN]))
-    sil = capture.true_masks([_TRAIN])  # the crops' silhouette channel
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
     points, valid = _candidates(capture, detector, 6, seed=3)
     masks = capture.true_masks([_TRAIN])
     masks[:, 2, : masks.shape[-2] // 2] = False  # view 2 loses its top half: some points are seen by 3 views

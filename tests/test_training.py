@@ -86,7 +86,7 @@ def test_fit_takes_silhouettes_from_elsewhere(capture, detector):
         return capture.true_masks(index)
 
     callable_fit = fit_limb_models(bare, range(12), config, progress=False, masks=segmenter)
-    world = replace(config, search="world", silhouette_channel=False)  # without silhouettes: random box points
+    world = replace(config, search="world")  # without silhouettes: random box points
     random_fit = fit_limb_models(bare, range(12), world, progress=False)
     carved_fit = fit_limb_models(bare, range(12), world, progress=False, masks=capture.true_masks(list(range(12))))
     batches = [list(range(i, min(i + config.frames_per_batch, 12))) for i in range(0, 12, config.frames_per_batch)]

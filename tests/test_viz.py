@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from limbtorch.viz import mosaic, write_png
+from limbtorch.viz import eigen_figure, mosaic, write_png
 
 
 def test_mosaic_pads_and_tiles() -> None:
@@ -31,3 +31,14 @@ def test_write_png_round_trip_and_refusals(tmp_path) -> None:
         with pytest.raises(ValueError):
             write_png(bad_path, bad_image)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.png", "sub"]
+
+
+def test_eigen_figure_draws_the_silhouette_channel_under_the_image(detector, silhouette_detector):
+    size, views = detector.config.crop_size_px, detector.rig.num_views
+    plain = eigen_figure({"head": detector.models.appearance[0]}, views, 1, size, scale=4)
+    both = eigen_figure({"head": silhouette_detector.models.appearance[0]}, views, 1, size, scale=4,
+                        silhouette=True)
+    assert plain.shape[0] == size[0] * 4 + 8 and both.shape[0] == 2 * size[0] * 4 + 8  # one strip, then two
+    assert both.dtype == np.uint8 and both.shape[2] == 3
+    with pytest.raises(RuntimeError):  # the channel's values do not fit a one-channel layout
+        eigen_figure({"head": silhouette_detector.models.appearance[0]}, views, 1, size)
