@@ -20,6 +20,8 @@ from limbtorch._check import check_count, check_floating, check_shape, check_ten
 __all__ = ["EigenBank", "EigenModel", "RatioBank", "log_likelihood_ratio"]
 
 _RHO_FLOOR = 1e-12  # keeps rho positive when the data span the whole space (D - M residual variance zero)
+_CPU_SCORE_VALUES = 1 << 22  # RatioBank on the CPU: projections (rows x M) per pass; more leave the cache (12 views
+# of 7 x 2,048 candidates in one pass took 86 ms, in passes of at most this many 53 ms)
 
 
 @dataclass(frozen=True)
@@ -325,6 +327,9 @@ class RatioBank:
             raise ValueError(f"views: expected blocks of D / P = {d} / {p} entries, got {views.shape[-1]}")
         lead, n = views.shape[1:-3], views.shape[-2]
         batch = math.prod(lead) * n_limbs
+        if views.device.type == "cpu" and lead and lead[0] > 1 and batch * n * m > _CPU_SCORE_VALUES:
+            step = max(1, lead[0] * _CPU_SCORE_VALUES // (batch * n * m))  # passes over the first lead dimension
+            return torch.cat([self.log_ratio_views(views[:, i : i + step]) for i in range(0, lead[0], step)])
         weights = self.weights.reshape(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
         offsets = self.offsets[:, None, :].expand(*lead, -1, 1, -1).reshape(batch, 1, m)  # broadcast over N
         proj = torch.baddbmm(offsets, views[0].reshape(batch, n, -1), weights[:, 0])  # (*L, N, M + 2)

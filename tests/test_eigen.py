@@ -157,6 +157,19 @@ def test_ratio_bank_views_blocks_and_gradients():
     assert torch.autograd.gradcheck(lambda v: bank.log_ratio(v), (xg,))
 
 
+def test_ratio_bank_passes_over_the_lead_dimension_give_the_same_values(monkeypatch):
+    # On the CPU a large batch is scored in passes over its first lead dimension (the cache): bit for bit the same.
+    import limbtorch.eigen as eigen
+
+    limbs = [EigenModel.fit(_data(seed=s), explained_variance=v) for s, v in ((0, 0.5), (1, 0.8))]
+    bgs = [EigenModel.fit(_data(seed=s) * 2 - 1, explained_variance=v) for s, v in ((3, 0.9), (4, 0.6))]
+    bank = RatioBank.pair(EigenBank.stack(limbs), EigenBank.stack(bgs))
+    x = torch.stack([torch.stack([_data(n=9, seed=30 + 2 * j + i) for i in range(2)]) for j in range(5)])[None]
+    whole = bank.log_ratio_views(x)  # (1, 5, L=2, N=9, D): lead (5,), one pass at the default bound
+    monkeypatch.setattr(eigen, "_CPU_SCORE_VALUES", 2 * 9 * bank.weights.shape[2])  # one lead entry per pass
+    assert torch.equal(bank.log_ratio_views(x), whole) and whole.shape == (5, 2, 9)
+
+
 def test_review_findings_model_values_and_fit_arguments():
     import math
 
