@@ -160,9 +160,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         views = draw_proposals(frame, cap.rig, props[i], top=3)
         write_png(out / f"proposals_frame{test[i]:04d}.png", mosaic(views))
     size = det.config.crop_size_px
-    channels = 1 if det.config.grey else 3
-    fig = eigen_figure(dict(zip(det.limbs, det.models.appearance, strict=True)), cap.rig.num_views, channels, size,
-                       silhouette=det.config.silhouette_channel)
+    fig = eigen_figure(dict(zip(det.limbs, det.models.appearance, strict=True)), cap.rig.num_views,
+                       det.config.image_channels, size, silhouette=det.config.silhouette_channel)
     write_png(out / "eigen_images.png", fig)
     det.save(out / "model.safetensors")
     (out / "scores.json").write_text(json.dumps(scores.as_dict(), indent=2))

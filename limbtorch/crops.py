@@ -210,13 +210,14 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
         sampled = F.grid_sample(flat_images, grid, mode="bilinear",
                                 padding_mode="border", align_corners=False)  # (B*V, C, n*h, w)
         crops = sampled.reshape(b, v, c, e - s, h * w).transpose(2, 3).reshape(b, v, e - s, -1)  # (B, V, n, C*h*w)
-        image = crops[..., : normalised * h * w] if normalised < c else crops
+        split = normalised * h * w  # the image's channels end here; a silhouette's follow, as sampled
+        image = crops[..., :split]
         lo = image.amin(-1, keepdim=True)
         span = image.amax(-1, keepdim=True) - lo
         scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
-        if normalised < c:
-            out[:, :, s:e, normalised * h * w :] = crops[..., normalised * h * w :].transpose(0, 1)
-        out[:, :, s:e, : normalised * h * w] = ((image - lo) * scale).transpose(0, 1)  # a flat crop: zeros
+        if normalised < c:  # the silhouette's channel
+            out[:, :, s:e, split:] = crops[..., split:].transpose(0, 1)
+        out[:, :, s:e, :split] = ((image - lo) * scale).transpose(0, 1)  # a flat crop normalises to zeros
     return out, valid
 
 

@@ -58,7 +58,7 @@ class Detector:
         if config.search == "person" and models.search is None:
             raise ValueError("config: search='person' needs person-relative regions, and these models were fitted "
                              "for the world boxes only; use search='world' or fit with search='person'")
-        per_view = config.crop_size_px[0] * config.crop_size_px[1] * ((1 if config.grey else 3)
+        per_view = config.crop_size_px[0] * config.crop_size_px[1] * (config.image_channels
                                                                        + config.silhouette_channel)
         views = models.training_views()
         if models.appearance[0].dim != (views or rig.num_views) * per_view:
@@ -189,8 +189,7 @@ class Detector:
     def _propose_batch(self, frames: Tensor, masks: Tensor | None, gen: torch.Generator | None) -> Proposals:
         cfg = self.config
         images = to_float_images(frames, grey=cfg.grey)  # (B, V, C, H, W)
-        if masks is None:
-            masks = self.background.foreground(frames, prior_fg=cfg.fg_prior)  # type: ignore[union-attr]
+        masks = self._foreground(frames, masks)
         boxes, found = self._search_boxes(masks)  # (L or B, L, 2, 3), (B,)
         draws = frame_keys(frames, cfg.seed) if gen is None else gen  # per-frame streams by default
         needed = cfg.views_needed(self.rig.num_views)
@@ -252,8 +251,7 @@ class Detector:
         and (B,) bool, whether a person was found (``config.search="person"``: each limb's region about the person
         located in that frame; "world": the fitted boxes in every frame, found True). Arguments as ``propose``."""
         frames, masks = self._check_inputs(frames, masks)
-        if masks is None:
-            masks = self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
+        masks = self._foreground(frames, masks)
         boxes, found = self._search_boxes(masks)
         if found is None:
             return boxes.expand(masks.shape[0], -1, -1, -1), torch.ones(masks.shape[0], dtype=torch.bool,
@@ -385,14 +383,15 @@ class Detector:
             ratio = log_likelihood_ratio(vectors, self.models.appearance[i], self.models.background[i])  # (B, N)
         return torch.where(inside, ratio, ratio.new_tensor(-math.inf))
 
-    def _silhouettes(self, frames: Tensor, masks: Tensor | None) -> Tensor | None:
-        """The silhouettes the crops hold (``config.silhouette_channel``; else None): ``masks``, or the background
-        model's of ``frames``."""
-        if not self.config.silhouette_channel:
-            return None
+    def _foreground(self, frames: Tensor, masks: Tensor | None) -> Tensor:
+        """The silhouettes of (B, V, 3, H, W) frames: ``masks`` when given, else the background model's."""
         if masks is not None:
             return masks
         return self.background.foreground(frames, prior_fg=self.config.fg_prior)  # type: ignore[union-attr]
+
+    def _silhouettes(self, frames: Tensor, masks: Tensor | None) -> Tensor | None:
+        """The silhouettes the crops hold (``config.silhouette_channel``; else None)."""
+        return self._foreground(frames, masks) if self.config.silhouette_channel else None
 
     def _check_inputs(self, frames: Tensor, masks: Tensor | None, *, need_background: bool = True
                       ) -> tuple[Tensor, Tensor | None]:

@@ -116,6 +116,11 @@ class DetectorConfig:
     chunk_points: int = 256
     seed: int = 0
 
+    @property
+    def image_channels(self) -> int:
+        """Channels of the image in each crop: 1 (grey) or 3 (RGB); the silhouette channel comes after them."""
+        return 1 if self.grey else 3
+
     def views_needed(self, num_views: int) -> int | None:
         """``min_views`` for a rig of ``num_views`` cameras: "auto" is V - 1 when V >= 4, else None; None means
         every view (the paper)."""

@@ -122,10 +122,12 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
+    channels = images.shape[2] + (silhouettes is not None)
+    _check_crop_size(channels * crop_size_px[0] * crop_size_px[1], rig.num_views, models, appearance,
+                     silhouettes is not None)  # before the crops are made
     views, inside = crop_views(images, rig, points.reshape(b, n_limbs * n, 3), extents, crop_size_px,
                                chunk_points=chunk_points, silhouettes=silhouettes)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
-    _check_crop_size(views.shape[-1], views.shape[0], models, appearance, silhouettes is not None)
     observed = None  # (B, L, N, V) the views that count; None: every view
     ok = inside.reshape(b, n_limbs, n)
     if masks is not None or occluders is not None:
