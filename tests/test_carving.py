@@ -276,6 +276,34 @@ def test_chunking_and_the_compact_search_give_the_same_candidates(monkeypatch: p
         assert torch.equal(torch.unique(got, dim=0), torch.unique(want, dim=0))
 
 
+def test_a_step_budget_walks_a_prefix_of_each_limbs_rays() -> None:
+    # With a budget each frame's limb walks its rays in the order drawn until they reach it: its candidates are
+    # the unbudgeted search's candidates of a prefix of its rays, and fewer of them.
+    from limbtorch.carving._common import _Draws
+    from limbtorch.carving.rays import _ray_search
+
+    masks, rig, boxes = make_scene(frames=2)
+    boxes = boxes.expand(2, -1, -1, -1)
+    n_rays, n_steps = 200, 31
+
+    def search(budget: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        draws = _Draws(torch.Generator().manual_seed(3), 2)
+        index, points = _ray_search(masks, rig, boxes, n_rays, 0.05, n_steps, draws, ray_table(rig),
+                                    step_budget=budget)
+        order = index.argsort()
+        return index[order], points[order]
+
+    full, full_points = search(None)
+    part, part_points = search(40)
+    assert 0 < part.numel() < full.numel()
+    kept = torch.isin(full, part)
+    assert torch.equal(full[kept], part) and torch.equal(full_points[kept], part_points)  # the same steps
+    group, ray = full // (n_rays * n_steps), full // n_steps % n_rays
+    for g in group.unique():  # per frame and limb: the rays walked come before the rays left out
+        walked, left = ray[(group == g) & kept], ray[(group == g) & ~kept]
+        assert walked.numel() and (left.numel() == 0 or walked.max() < left.min())
+
+
 def test_sample_candidates_table_equals_direct_rays() -> None:
     masks, rig, boxes = make_scene(frames=2)
     a = sample_candidates(masks, rig, boxes, 50, 0.05, torch.Generator().manual_seed(0))

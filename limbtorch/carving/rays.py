@@ -20,7 +20,8 @@ from limbtorch.carving.table import RayTable
 
 
 def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                draws: _Draws, table: RayTable | None, min_views: int | None = None) -> tuple[Tensor, Tensor]:
+                draws: _Draws, table: RayTable | None, min_views: int | None = None, step_budget: int | None = None
+                ) -> tuple[Tensor, Tensor]:
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
@@ -32,9 +33,13 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     source view (``_groups``), tested by ``_walk_group``. With ``min_views`` < V a step is kept where it is
     foreground in at least that many views (its own view counts: a point on a foreground pixel's ray projects
     onto it), and segments are cut to the part inside at least that many views' silhouette boxes.
+    With ``step_budget`` each frame's limb walks its rays in the order drawn until their steps reach the budget
+    (the first ray that reaches it still walks whole): a uniform random subset of its rays, so a limb with
+    long segments inside the silhouettes (the arms' wide regions) tests no more steps than it needs.
 
     Args:
         boxes: (B, L, 2, 3) every frame's limb boxes (``sample_candidates`` expands shared ones).
+        step_budget: the steps a frame's limb tests at most (give or take its last ray); None: every ray walks.
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -64,7 +69,10 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
                                          min_views - 1 if k_of_v else None)
         lo, hi = torch.maximum(lo, cull_lo.view_as(lo)), torch.minimum(hi, cull_hi.view_as(hi))
     mid, first, count = _step_range(t_near, t_far, lo, hi, depth, step_m, n_steps)
-    count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long().flatten()  # (B*L*R,) steps per ray
+    count = torch.where(ok & hit & (depth > 0), count.clamp_min(0), 0).long()  # (B, L, R) steps per ray
+    if step_budget is not None:  # the rays drawn before this one already walk the budget: it stays put
+        count = torch.where(count.cumsum(-1) - count < step_budget, count, 0)
+    count = count.flatten()  # (B*L*R,)
     # Per ray, as rows (one gather per chunk): mid, first k, step count, direction.
     per_ray = torch.cat([torch.stack([mid, first, count.view_as(mid).to(mid.dtype)]),
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)

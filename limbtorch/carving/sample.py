@@ -26,6 +26,7 @@ from limbtorch.carving.table import RayTable
 __all__ = ["Candidates", "foreground_views", "pick_compact", "pick_valid", "sample_candidates"]
 
 _MAX_PADDED_BYTES = 2 ** 31  # the padded (B, L, R * S) layout is refused beyond this, before it is allocated
+_STEPS_PER_CANDIDATE = 10  # with max_candidates k, a frame's limb walks its rays until they test 10 k steps
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,9 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     the dense hull (``visual_hull`` at ``voxel_m``, default ``step_m``) that lie in the limb's box, uniformly without
     replacement (all of them, padded, when fewer). Both give N = n_rays * S, or with ``max_candidates`` a
     uniform random subset of at most that many valid candidates per frame and limb, N = ``max_candidates``
-    (the detector's fixed scoring cost; the ray sampler then never forms the padded layout).
+    (the detector's fixed scoring cost; the ray sampler then never forms the padded layout, and each frame's limb
+    walks its rays, in the order drawn, only until they have tested 10 ``max_candidates`` steps: a limb whose
+    rays run long inside the silhouettes needs fewer of them to find that many candidates).
 
     Args:
         masks: (B, V, H, W) bool silhouettes, (H, W) = ``rig.max_image_size``; pixels outside a camera's own
@@ -135,7 +138,8 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
                          f"{rays.rig.device}; build it with ray_table(rig)")
     if max_candidates is None:
         return _ray_candidates(masks, rig, boxes, n_rays, step_m, max_steps, draws, rays, need)
-    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, draws, rays, need)
+    index, found = _ray_search(masks, rig, boxes, n_rays, step_m, max_steps, draws, rays, need,
+                               step_budget=_STEPS_PER_CANDIDATE * max_candidates)
     b, per_frame = dims["B"], n_limbs * n_rays * max_steps
     group = torch.div(index, n_rays * max_steps, rounding_mode="floor")  # frame * L + limb of each candidate
     frame = torch.div(index, per_frame, rounding_mode="floor")
