@@ -21,7 +21,8 @@ from limbtorch.crops import to_float_images
 __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
-_RUN_ONLY = ("appearance", "occlusion", "sides", "top_k", "refine_top", "max_candidates")  # what training never reads
+_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "top_k", "refine_top",
+             "max_candidates")  # what training never reads
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:

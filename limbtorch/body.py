@@ -37,7 +37,9 @@ __all__ = [
     "limb",
     "limb_endpoints",
     "limb_poses",
+    "mirror_limb",
     "standing_joints",
+    "twin_pairs",
 ]
 
 JOINT_NAMES: tuple[str, ...] = (
@@ -148,6 +150,21 @@ def limb(name: str) -> Limb:
     if name not in _BY_NAME:
         raise ValueError(f"limb: unknown limb {name!r}; expected one of {LIMB_NAMES}")
     return _BY_NAME[name]
+
+
+def mirror_limb(name: str) -> str:
+    """The left/right counterpart of a limb name (itself for head, torso)."""
+    if name.startswith("left_"):
+        return "right_" + name[len("left_"):]
+    if name.startswith("right_"):
+        return "left_" + name[len("right_"):]
+    return name
+
+
+def twin_pairs(limbs: Sequence[str]) -> list[tuple[int, int]]:
+    """(left, right) indices into ``limbs`` of each left limb whose right twin is there too."""
+    return [(i, limbs.index(mirror_limb(name))) for i, name in enumerate(limbs)
+            if name.startswith("left_") and mirror_limb(name) in limbs]
 
 
 def joint_index(name: str, joint_names: Sequence[str] = JOINT_NAMES) -> int:

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
+from limbtorch.body import twin_pairs
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.carving import Hull, RayTable, frame_keys, lattice_box, ray_table, sample_candidates, visual_hull
@@ -26,7 +27,7 @@ from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.pose import consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from limbtorch.proposals import Proposals
-from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
+from limbtorch.scoring import OCCLUSION_CLEARANCE_M, apart_twins, refine_points, score_points, select_top
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
@@ -213,6 +214,10 @@ class Detector:
         if cfg.refine_top > 0:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
+        twins = twin_pairs(self.limbs)
+        if cfg.apart_m is not None and twins:
+            scores = apart_twins(points, scores, twins, cfg.apart_m)
+            points, scores, views = select_top(points, scores, views, scores.shape[-1])  # sorted again
         return self._with_pose(points, scores, views)
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
@@ -423,9 +428,9 @@ class Detector:
         return cls(*load_model(path, device=device))
 
     def with_config(self, **changes: Any) -> Detector:
-        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, n_rays,
-        step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points,
-        seed); the others are fixed by fitting (ValueError)."""
+        """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
+        apart_m, n_rays, step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch,
+        chunk_points, seed); the others are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

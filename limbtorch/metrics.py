@@ -15,22 +15,13 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from limbtorch._check import check_count, check_shape
-from limbtorch.body import JOINT_NAMES, limb_poses
+from limbtorch.body import JOINT_NAMES, limb_poses, mirror_limb
 from limbtorch.capture import Capture, frame_indices
 from limbtorch.detector import Detector
 from limbtorch.proposals import Proposals
 from limbtorch.training import Silhouettes
 
 __all__ = ["LimbScores", "axis_error_deg", "evaluate_capture", "format_table", "mirror_limb", "score_proposals"]
-
-
-def mirror_limb(name: str) -> str:
-    """The left/right counterpart of a limb name (itself for head, torso)."""
-    if name.startswith("left_"):
-        return "right_" + name[len("left_"):]
-    if name.startswith("right_"):
-        return "left_" + name[len("right_"):]
-    return name
 
 
 def axis_error_deg(pred: Tensor, true: Tensor) -> Tensor:

@@ -74,6 +74,12 @@ class DetectorConfig:
             proposed (and the mirror for right limbs), the person's left taken from the head's best proposal (its
             pose's left axis, from the nearest training crops) through the head's centre; a limb left with no
             candidate keeps them all. "any": no such rule (the paper). Only with "head" among the limbs.
+        apart_m: a left limb and its right twin (the calves, the upper arms, the lower arms) are not proposed in one
+            place: the twins' proposals are re-scored by a joint model of the pair in which the two lie at least
+            this far apart, metres (``scoring.apart_twins``: each proposal's log ratio less what the pair loses by
+            taking it; the best pair keeps its log ratios). None: off (the paper). On the built-in capture's
+            figure-eight walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on
+            one leg in 50 of 110 frames, and the right calf's strict best median was 167 mm; 0.1 m apart it is 35 mm.
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -105,6 +111,7 @@ class DetectorConfig:
     min_views: int | str | None = "auto"
     occlusion: bool = False
     sides: str = "facing"
+    apart_m: float | None = 0.1
     top_k: int = 25
     refine_top: int = 5
     background_per_frame: int = 12
@@ -141,6 +148,9 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if self.apart_m is not None and (isinstance(self.apart_m, bool) or not isinstance(self.apart_m, (int, float))
+                                         or not 0 < self.apart_m < math.inf):
+            raise ValueError(f"apart_m: expected a positive finite distance in metres or None, got {self.apart_m!r}")
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):
                 raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")
@@ -309,5 +319,5 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "n_rays", "step_m", "max_candidates", "min_views", "occlusion",
-                   "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "n_rays", "step_m", "max_candidates", "min_views",
+                   "occlusion", "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")

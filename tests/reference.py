@@ -406,3 +406,22 @@ def hidden_views_loop(occupied: Tensor, origin: Tensor, voxel_m: float, centers:
                         out[f, i, v] = True
                         break
     return out
+
+
+def apart_twins_loop(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], radius_m: float) -> Tensor:
+    """``scoring.apart_twins`` with loops: for each frame and twin pair (a, b), proposal k of a is scored
+    s_a[k] - (max_j s_b[j] - room(k)), room(k) the largest of b's scores at least radius_m from a_k and of b's
+    lowest finite score (and the mirror for b); unchanged where the twin has no finite score."""
+    out = scores.clone()
+    for bi in range(scores.shape[0]):
+        for a, b in pairs:
+            for me, twin in ((a, b), (b, a)):
+                other = [float(s) for s in scores[bi, twin]]
+                if not any(math.isfinite(s) for s in other):
+                    continue
+                low = min(s for s in other if math.isfinite(s))
+                for k in range(scores.shape[2]):
+                    room = max([low] + [t for j, t in enumerate(other)
+                                        if float((points[bi, me, k] - points[bi, twin, j]).norm()) >= radius_m])
+                    out[bi, me, k] = float(scores[bi, me, k]) - (max(other) - room)
+    return out

@@ -14,7 +14,7 @@ import limbtorch.crops
 import limbtorch.pose
 from limbtorch.carving import ray_table, sample_candidates
 from limbtorch.pose import lookup_poses
-from limbtorch.scoring import refine_points, score_points, select_top
+from limbtorch.scoring import apart_twins, refine_points, score_points, select_top
 from tests.conftest import SMALL_FRAMES as _FRAMES
 from tests.conftest import SMALL_TRAIN as _TRAIN
 
@@ -209,6 +209,10 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     points, scores, views = select_top(cand.points, ruled, views, cfg.top_k)
     points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
                                           count=cfg.refine_top, **crops)
+    # twins kept apart (apart_m): the calves, upper and lower arms re-scored by their pair's joint model, sorted again
+    twins = lt.body.twin_pairs(detector.limbs)
+    assert len(twins) == 3
+    points, scores, views = select_top(points, apart_twins(points, scores, twins, cfg.apart_m), views, cfg.top_k)
     # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
     world, found = _view_rotations(models, rig, points, views)
     rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
@@ -218,6 +222,31 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     torch.testing.assert_close(props.axis, rotation[..., 2].to(points))
     anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
     assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
+
+
+def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
+    frames = capture.frames([_TRAIN, _TRAIN + 3])
+    together = detector.with_config(apart_m=None).propose(frames)
+    apart = detector.propose(frames)
+    head = detector.limbs.index("head")
+    assert torch.equal(apart.position[:, head], together.position[:, head])  # not a twin
+    assert torch.equal(apart.log_ratio[:, head], together.log_ratio[:, head])
+    for pair in lt.body.twin_pairs(detector.limbs):
+        for limb, twin in (pair, pair[::-1]):
+            for b in range(2):  # the same proposals, each no higher than its log ratio, sorted by the new score
+                was = together.position[b, limb].tolist()
+                assert sorted(apart.position[b, limb].tolist()) == sorted(was)
+                raw_of = {tuple(p): s for p, s in zip(was, together.log_ratio[b, limb].tolist(), strict=True)}
+                raw = torch.tensor([raw_of[tuple(p)] for p in apart.position[b, limb].tolist()]).to(apart.log_ratio)
+                assert (apart.log_ratio[b, limb] <= raw).all() and (apart.log_ratio[b, limb].diff() <= 0).all()
+                # a proposal whose twin's best lies apart from it keeps its log ratio
+                clear = (apart.position[b, limb] - together.position[b, twin, 0]).norm(dim=-1) >= 0.1
+                assert torch.equal(apart.log_ratio[b, limb][clear], raw[clear])
+    with pytest.raises(ValueError, match="apart_m"):
+        lt.DetectorConfig(apart_m=0.0)
+    with pytest.raises(ValueError, match="apart_m"):
+        lt.DetectorConfig(apart_m=True)
+    assert lt.DetectorConfig.from_json(lt.DetectorConfig(apart_m=None).to_json()).apart_m is None
 
 
 def test_review_findings_config_and_run_time_changes(capture, detector):

@@ -10,9 +10,10 @@ import torch
 
 import limbtorch as lt
 from limbtorch.carving import pick_valid, sample_candidates
-from limbtorch.scoring import OCCLUSION_CLEARANCE_M, refine_points, score_points, select_top
+from limbtorch.scoring import OCCLUSION_CLEARANCE_M, apart_twins, refine_points, score_points, select_top
 from tests import reference
 from tests.conftest import SMALL_TRAIN as _TRAIN
+from tests.conftest import assert_close
 
 
 def _candidates(capture, detector, n: int, seed: int = 0):
@@ -224,3 +225,42 @@ def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
             assert math.isclose(float(seen[b, limb, n]), want, rel_tol=1e-4, abs_tol=1e-2)
     with pytest.raises(ValueError, match="appearance"):
         score_points(images, detector.rig, models, points, **crop, appearance="camera")
+
+
+def test_apart_twins_matches_the_loop_reference() -> None:
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(3, 4, 6, 3, generator=g, dtype=torch.float64) * 0.4  # twins often within 0.1 m
+    scores = torch.randn(3, 4, 6, generator=g, dtype=torch.float64) * 10
+    scores[0, 1, 4:] = -math.inf  # invalid proposals
+    scores[1, 2] = -math.inf  # a twin with none valid: its pair stays as it is
+    pairs = [(1, 2), (0, 3)]
+    got = apart_twins(points, scores, pairs, 0.1)
+    want = reference.apart_twins_loop(points, scores, pairs, 0.1)
+    assert torch.equal(torch.isinf(got), torch.isinf(want)) and not got.isnan().any()
+    assert_close(got[torch.isfinite(got)], want[torch.isfinite(want)], atol=1e-12, rtol=0)
+    assert torch.equal(got[1, 1], scores[1, 1]) and torch.equal(got[1, 2], scores[1, 2])
+    finite = torch.isfinite(scores)
+    assert (got[finite] <= scores[finite]).all()  # never raised
+
+
+def test_apart_twins_moves_the_weaker_twin_off_the_stronger_ones_place() -> None:
+    # Both calves' best proposals on one leg (A): the left calf's at A or far off, the right calf's at A or on the
+    # other leg (B). Each is re-scored by what its twin loses to make room; the best pair (left A, right B) comes
+    # first; the head, not a twin, keeps its scores.
+    points = torch.tensor([[[[0.0, 0.0, 0.3], [0.5, 0.0, 0.3]],  # head
+                            [[0.0, 0.0, 0.3], [0.9, 0.0, 0.3]],  # left calf: A, far off
+                            [[0.02, 0.0, 0.3], [0.25, 0.0, 0.3]]]], dtype=torch.float64)  # right calf: A, B
+    scores = torch.tensor([[[5.0, 1.0], [10.0, -20.0], [9.0, 6.0]]], dtype=torch.float64)
+    got = apart_twins(points, scores, [(1, 2)], 0.1)
+    assert torch.equal(got[0, 0], scores[0, 0])
+    assert got[0, 1].tolist() == [10.0 - (9.0 - 6.0), -20.0]  # left at A: the right calf goes to B (loses 3)
+    assert got[0, 2].tolist() == [9.0 - (10.0 - -20.0), 6.0]  # right at A: the left one goes far off (loses 30)
+    assert got[0, 1].argmax() == 0 and got[0, 2].argmax() == 1  # the best pair first
+
+
+def test_apart_twins_errors() -> None:
+    points, scores = torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 3)
+    with pytest.raises(ValueError, match="radius_m"):
+        apart_twins(points, scores, [(0, 1)], 0.0)
+    with pytest.raises(ValueError, match="points"):
+        apart_twins(points[:, :, :2], scores, [(0, 1)], 0.1)
