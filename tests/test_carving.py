@@ -784,11 +784,11 @@ def test_pick_compact_takes_a_uniform_subset_per_group():
     assert ((kept[[0, 2, 3, 5, 6]] / 2000 - 0.8).abs() < 0.03).all()
 
 
-@pytest.mark.parametrize("min_views", [1, 2, 3])
-def test_k_of_v_ray_sampler_matches_loop_reference(min_views: int) -> None:
+@pytest.mark.parametrize(("views", "min_views"), [(3, 1), (3, 2), (3, 3), (5, 2), (5, 4)])
+def test_k_of_v_ray_sampler_matches_loop_reference(views: int, min_views: int) -> None:
     # k of V: a step is kept where at least min_views views (its own included) see foreground; view 2's
     # silhouette is cut in half, so fewer views keep more candidates, and every count is the loop's.
-    masks, rig, boxes = make_scene(frames=2, views=3, size=(30, 40))
+    masks, rig, boxes = make_scene(frames=2, views=views, size=(30, 40))
     masks[:, 2, :, :20] = False
     n_rays, step, n_steps = 8, 0.1, 11
     cand = sample_candidates(masks, rig, boxes, n_rays, step, torch.Generator().manual_seed(5), max_steps=n_steps,
@@ -798,7 +798,7 @@ def test_k_of_v_ray_sampler_matches_loop_reference(min_views: int) -> None:
     assert torch.equal(cand.valid, valid) and valid.any()
     assert_close(cand.points[valid], points[valid], atol=1e-9, rtol=0)
     every = sample_candidates(masks, rig, boxes, n_rays, step, torch.Generator().manual_seed(5), max_steps=n_steps)
-    assert (cand.valid | ~every.valid).all() and (min_views == 3) == torch.equal(cand.valid, every.valid)
+    assert (cand.valid | ~every.valid).all() and (min_views == views) == torch.equal(cand.valid, every.valid)
 
 
 @pytest.mark.parametrize("min_views", [1, 2])
