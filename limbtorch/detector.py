@@ -27,7 +27,14 @@ from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.pose import consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from limbtorch.proposals import Proposals
-from limbtorch.scoring import OCCLUSION_CLEARANCE_M, apart_twins, refine_points, score_points, select_top
+from limbtorch.scoring import (
+    OCCLUSION_CLEARANCE_M,
+    apart_twins,
+    refine_points,
+    score_points,
+    select_top,
+    sort_by_score,
+)
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
@@ -216,8 +223,7 @@ class Detector:
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
         twins = twin_pairs(self.limbs)
         if cfg.apart_m is not None and twins:
-            scores = apart_twins(points, scores, twins, cfg.apart_m)
-            points, scores, views = select_top(points, scores, views, scores.shape[-1])  # sorted again
+            points, scores, views = sort_by_score(points, apart_twins(points, scores, twins, cfg.apart_m), views)
         return self._with_pose(points, scores, views)
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:

@@ -76,10 +76,11 @@ class DetectorConfig:
             candidate keeps them all. "any": no such rule (the paper). Only with "head" among the limbs.
         apart_m: a left limb and its right twin (the calves, the upper arms, the lower arms) are not proposed in one
             place: the twins' proposals are re-scored by a joint model of the pair in which the two lie at least
-            this far apart, metres (``scoring.apart_twins``: each proposal's log ratio less what the pair loses by
-            taking it; the best pair keeps its log ratios). None: off (the paper). On the built-in capture's
-            figure-eight walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on
-            one leg in 50 of 110 frames, and the right calf's strict best median was 167 mm; 0.1 m apart it is 35 mm.
+            this far apart, metres (``scoring.apart_twins``: each proposal's log ratio less what its twin loses by
+            making room for it), and sorted again. None: off (the paper). On the built-in capture's figure-eight
+            walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on one leg in
+            50 of 110 frames; with the rule the right calf's strict best median is 26 mm instead of 176 mm, the left
+            calf's 59 mm instead of 43 mm (README).
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).

@@ -23,7 +23,8 @@ from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import crop_views
 from limbtorch.eigen import EigenModel, RatioBank
 
-__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "refine_points", "score_points", "select_top"]
+__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "refine_points", "score_points", "select_top",
+           "sort_by_score"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -261,36 +262,47 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
 
     For each pair (a, b) the two limbs' proposals form a joint model: the score of a pair of proposals is the sum
     of their log ratios, pairs closer than ``radius_m`` ruled out; a proposal may also go with the twin's
-    lowest-scoring proposal (the twin then lies elsewhere, not among its K). Proposal k of limb a is re-scored
-    by its max-marginal on a's scale: its log ratio less what the twin loses by making room for it,
-    ``scores[a, k] - (max_j scores[b, j] - max_{j apart from a_k} scores[b, j])``, and the mirror for b. A
-    proposal whose twin's best lies apart from it keeps its log ratio; each limb's best re-scored proposal is its
-    member of the best pair. Limbs outside ``pairs``, a limb whose twin has no finite score, and -inf scores are
-    left as they are.
+    lowest-scoring proposal (the twin then lies elsewhere, no better than its K-th). Proposal k of limb a is
+    re-scored by its max-marginal on a's scale, the best joint score it is part of less the twin's best log ratio:
+    ``scores[a, k] - (max_j scores[b, j] - max(max_{j apart from a_k} scores[b, j], min_j scores[b, j]))``, and the
+    mirror for b. Scores never rise; a proposal whose twin's best lies apart from it keeps its log ratio; where the
+    best pair is two of the K proposals, each limb's best re-scored proposal is its member of that pair. The rule
+    cannot part twins whose proposals all lie within ``radius_m`` of each other (the lowest then wins), nor a twin
+    with a single finite proposal (its lowest is its best). Limbs outside ``pairs``, a limb whose twin has no
+    finite score, and -inf scores are left as they are.
 
     Args:
         points: (B, L, K, 3) proposals' points, world frame, metres; scores: (B, L, K) their log ratios (-inf:
             not valid).
-        pairs: (a, b) limb indices of the twins.
+        pairs: (a, b) indices of two different limbs, for each twin pair.
         radius_m: the least distance between two twins' points, metres (> 0).
 
     Returns:
-        (B, L, K) scores, not sorted.
+        (B, L, K) scores, not sorted (``sort_by_score``).
     """
     check_positive(radius_m, "radius_m", "a positive distance in metres")
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
+    for a, b in pairs:
+        if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]):
+            raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), got {(a, b)}")
     out = scores.clone()
-    inf = scores.new_tensor(math.inf)
     for a, b in pairs:
         apart = (points[:, a, :, None] - points[:, b, None, :]).norm(dim=-1) >= radius_m  # (B, K, K)
         for me, twin, room in ((a, b, apart), (b, a, apart.transpose(1, 2))):
             own, other = scores[:, me], scores[:, twin]  # (B, K) each
-            lowest = torch.where(torch.isfinite(other), other, inf).amin(-1, keepdim=True)  # (B, 1)
-            beside = torch.where(room, other[:, None, :], -inf).amax(-1)  # (B, K) the twin's best apart from each
+            lowest = torch.where(torch.isfinite(other), other, math.inf).amin(-1, keepdim=True)  # (B, 1)
+            beside = torch.where(room, other[:, None, :], -math.inf).amax(-1)  # (B, K) the twin's best apart
             loss = other.amax(-1, keepdim=True) - torch.maximum(beside, lowest)  # >= 0 where the twin has any
             out[:, me] = torch.where(torch.isfinite(lowest), own - loss, own)
     return out
+
+
+def sort_by_score(points: Tensor, scores: Tensor, views: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Points (B, L, K, 3), scores (B, L, K) and crop vectors (V, B, L, K, D / V) sorted by score, descending;
+    equal scores keep their order."""
+    order = scores.argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
+    return _take(points, order), torch.gather(scores, 2, order), _take_views(views, order)
 
 
 def _take(points: Tensor, idx: Tensor) -> Tensor:

@@ -302,6 +302,10 @@ def test_a_step_budget_walks_a_prefix_of_each_limbs_rays() -> None:
     for g in group.unique():  # per frame and limb: the rays walked come before the rays left out
         walked, left = ray[(group == g) & kept], ray[(group == g) & ~kept]
         assert walked.numel() and (left.numel() == 0 or walked.max() < left.min())
+    # the detector's budget (10 steps per candidate kept) still fills max_candidates here
+    cand = sample_candidates(masks, rig, boxes, n_rays, 0.05, torch.Generator().manual_seed(3), rays=ray_table(rig),
+                             max_candidates=20)
+    assert cand.valid.all()
 
 
 def test_sample_candidates_table_equals_direct_rays() -> None:

@@ -212,7 +212,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     # twins kept apart (apart_m): the calves, upper and lower arms re-scored by their pair's joint model, sorted again
     twins = lt.body.twin_pairs(detector.limbs)
     assert len(twins) == 3
-    points, scores, views = select_top(points, apart_twins(points, scores, twins, cfg.apart_m), views, cfg.top_k)
+    points, scores, views = lt.scoring.sort_by_score(points, apart_twins(points, scores, twins, cfg.apart_m), views)
     # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
     world, found = _view_rotations(models, rig, points, views)
     rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
@@ -231,6 +231,8 @@ def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector)
     head = detector.limbs.index("head")
     assert torch.equal(apart.position[:, head], together.position[:, head])  # not a twin
     assert torch.equal(apart.log_ratio[:, head], together.log_ratio[:, head])
+    assert (apart.log_ratio != together.log_ratio).any()  # these frames' twins are re-scored
+    cleared = 0
     for pair in lt.body.twin_pairs(detector.limbs):
         for limb, twin in (pair, pair[::-1]):
             for b in range(2):  # the same proposals, each no higher than its log ratio, sorted by the new score
@@ -242,6 +244,8 @@ def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector)
                 # a proposal whose twin's best lies apart from it keeps its log ratio
                 clear = (apart.position[b, limb] - together.position[b, twin, 0]).norm(dim=-1) >= 0.1
                 assert torch.equal(apart.log_ratio[b, limb][clear], raw[clear])
+                cleared += int(clear.sum())
+    assert cleared > 0
     with pytest.raises(ValueError, match="apart_m"):
         lt.DetectorConfig(apart_m=0.0)
     with pytest.raises(ValueError, match="apart_m"):

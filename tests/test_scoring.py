@@ -227,17 +227,23 @@ def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
         score_points(images, detector.rig, models, points, **crop, appearance="camera")
 
 
-def test_apart_twins_matches_the_loop_reference() -> None:
+def test_apart_twins_matches_the_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
     g = torch.Generator().manual_seed(0)
     points = torch.rand(3, 4, 6, 3, generator=g, dtype=torch.float64) * 0.4  # twins often within 0.1 m
     scores = torch.randn(3, 4, 6, generator=g, dtype=torch.float64) * 10
     scores[0, 1, 4:] = -math.inf  # invalid proposals
     scores[1, 2] = -math.inf  # a twin with none valid: its pair stays as it is
     pairs = [(1, 2), (0, 3)]
+    points, scores = points.to(device, dtype), scores.to(device, dtype)
     got = apart_twins(points, scores, pairs, 0.1)
-    want = reference.apart_twins_loop(points, scores, pairs, 0.1)
+    assert got.dtype == dtype and got.device == scores.device
+    want = reference.apart_twins_loop(points.cpu().double(), scores.cpu().double(), pairs, 0.1)
+    got = got.cpu()
     assert torch.equal(torch.isinf(got), torch.isinf(want)) and not got.isnan().any()
-    assert_close(got[torch.isfinite(got)], want[torch.isfinite(want)], atol=1e-12, rtol=0)
+    assert not torch.equal(got, scores.cpu())  # something was re-scored
+    assert_close(got[torch.isfinite(got)], want[torch.isfinite(want)].to(dtype),
+                 atol=1e-12 if dtype == torch.float64 else 1e-4, rtol=0)
+    scores, points = scores.cpu(), points.cpu()
     assert torch.equal(got[1, 1], scores[1, 1]) and torch.equal(got[1, 2], scores[1, 2])
     finite = torch.isfinite(scores)
     assert (got[finite] <= scores[finite]).all()  # never raised
@@ -258,9 +264,24 @@ def test_apart_twins_moves_the_weaker_twin_off_the_stronger_ones_place() -> None
     assert got[0, 1].argmax() == 0 and got[0, 2].argmax() == 1  # the best pair first
 
 
+def test_apart_twins_cannot_part_twins_with_nowhere_else_to_go() -> None:
+    # Every proposal of both calves in one place: the lowest-scoring fallback wins and both keep their places; a
+    # twin with a single valid proposal (its lowest is its best) changes nothing.
+    points = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
+    scores = torch.tensor([[[10.0, 0.0], [9.0, 0.0]]], dtype=torch.float64)
+    got = apart_twins(points, scores, [(0, 1)], 0.1)
+    assert got.tolist() == [[[10.0 - 9.0, 0.0 - 9.0], [9.0 - 10.0, 0.0 - 10.0]]] and (got.argmax(-1) == 0).all()
+    single = scores.clone()
+    single[0, 1, 1] = -math.inf
+    assert torch.equal(apart_twins(points, single, [(0, 1)], 0.1)[0, 0], scores[0, 0])
+
+
 def test_apart_twins_errors() -> None:
     points, scores = torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 3)
     with pytest.raises(ValueError, match="radius_m"):
         apart_twins(points, scores, [(0, 1)], 0.0)
     with pytest.raises(ValueError, match="points"):
         apart_twins(points[:, :, :2], scores, [(0, 1)], 0.1)
+    for pairs in ([(0, 0)], [(0, 2)]):
+        with pytest.raises(ValueError, match="pairs"):
+            apart_twins(points, scores, pairs, 0.1)
