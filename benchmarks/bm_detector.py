@@ -8,7 +8,9 @@ reference that scores the same candidates one at a time in a Python loop (crop e
 log-likelihoods); and the share of the machine's ceiling that two stages reach, both as ``propose`` runs them (view
 by view): crop sampling (``crop_views``) against a bare ``grid_sample`` of the same size, and eigen scoring
 (``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size, for the default
-per-view appearance (the V views of the L limbs one batch of single-view crops) and the paper's composite.
+per-view appearance (the V views of the L limbs one batch of single-view crops) and the paper's composite; and the
+host round trips of one ``propose`` (``host_round_trips``: one frame; ``_batch``: 8 frames, 4 per batch), each a
+synchronisation on an accelerator.
 """
 
 from __future__ import annotations
@@ -72,6 +74,45 @@ def _model_file(det) -> dict[str, float | str]:
                                                                     sizes.items()}}
 
 
+_TO_HOST = ("item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__")  # tensor -> Python
+
+
+def _host_round_trips(detector: lt.Detector, frames: torch.Tensor) -> dict[str, float | str]:
+    """What one ``propose`` call reads back to the host: calls of the tensor methods that hand Python a value
+    (``_TO_HOST``: ``.item()``, ``.tolist()``, ``.cpu()``, ``bool(t)``, ``int(t)``, ...) and of ``nonzero`` (its
+    shape depends on the data), each a synchronisation on an accelerator; counted on this device by wrapping the
+    methods for the call, after one call that builds what the detector caches (its ray table); a conversion made
+    inside another one counts once)."""
+    detector.propose(frames)
+    counts = dict.fromkeys((*_TO_HOST, "nonzero"), 0)
+    originals = {name: getattr(torch.Tensor, name) for name in counts}
+    inside = [False]
+
+    def counting(name: str, method):
+        def wrapper(self, *args, **kwargs):
+            if inside[0]:
+                return method(self, *args, **kwargs)
+            inside[0] = True
+            try:
+                counts[name] += 1
+                return method(self, *args, **kwargs)
+            finally:
+                inside[0] = False
+        return wrapper
+
+    function = torch.nonzero
+    try:
+        for name, method in originals.items():
+            setattr(torch.Tensor, name, counting(name, method))
+        torch.nonzero = counting("nonzero", function)
+        detector.propose(frames)
+    finally:
+        for name, method in originals.items():
+            setattr(torch.Tensor, name, method)
+        torch.nonzero = function
+    return {"total": sum(counts.values()), **{k.strip("_"): v for k, v in counts.items()}}
+
+
 def _local_grid(batch: int, crops: int, size: tuple[int, int]) -> torch.Tensor:
     """A grid_sample grid (batch, crops * h, w, 2) of h x w lattices around random centres, 1-3 px apart at
     640 x 480: the access pattern of the crops (a uniform random grid would measure cache misses instead)."""
@@ -131,6 +172,9 @@ def cases(quick: bool) -> list[Case | Metric]:
     return [
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Metric(_GROUP, "model_file", lambda: _model_file(det), {**params, "training_frames": 500}),
+        Metric(_GROUP, "host_round_trips", lambda: _host_round_trips(det, frames), params),
+        Metric(_GROUP, "host_round_trips_batch", lambda: _host_round_trips(det, cap.frames(list(range(550, 558)))),
+               {**params, "frames": 8, "frames_per_batch": det.config.frames_per_batch}),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
              {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any",
