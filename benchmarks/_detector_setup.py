@@ -1,8 +1,8 @@
 """Shared inputs of the detector benchmarks: the built-in capture and a detector fitted on it, cached on disk.
 
 Fitting on 500 frames at 640x480 takes minutes, so a fitted model is kept in ``benchmarks/.cache/`` (git-ignored)
-under a name that holds every setting it depends on (the config less ``_RUN_ONLY``, the settings fitting never
-reads); delete the folder to refit.
+under a name that holds every setting it depends on (the config less ``_RUN_ONLY``, the settings the fit does not
+depend on); delete the folder to refit.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
 _RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "top_k", "refine_top",
-             "max_candidates")  # what training never reads
+             "max_candidates", "chunk_points")  # what training never reads, or reads without changing the result
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:

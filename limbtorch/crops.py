@@ -93,7 +93,7 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
 
 
 def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-                 size_px: tuple[int, int], *, chunk_points: int = 256, silhouettes: Tensor | None = None
+                 size_px: tuple[int, int], *, chunk_points: int = 1024, silhouettes: Tensor | None = None
                  ) -> tuple[Tensor, Tensor]:
     """Multi-view vectors of many points (``extract_crops(...).vectors()``), sampled in chunks of points.
 
@@ -103,8 +103,9 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
         points: (B, N, 3) world frame, metres.
         extent_m: (height_m, width_m) crop extent, or (N, 2) one per point.
         size_px: (h, w) samples per crop.
-        chunk_points: points per sampling call on the CPU (its sample grid, B * chunk * V * h * w * 2 floats,
-            should stay in cache); accelerators take at least 16,384 at a time.
+        chunk_points: points per sampling call on the CPU (its sample grid is B * chunk * V * h * w * 2 floats:
+            2 MB for one frame of 4 views and 8x8 crops at 1,024, which sampled the detector's 14,336 points in
+            23 ms against 28 ms at 256 on this project's 2-core machine); accelerators take at least 16,384.
         silhouettes: optional (B, V, H, W) bool: each view's crop also holds its silhouette's (``extract_crops``).
 
     Returns:
@@ -117,7 +118,7 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
 
 
 def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-               size_px: tuple[int, int], *, chunk_points: int = 256, silhouettes: Tensor | None = None
+               size_px: tuple[int, int], *, chunk_points: int = 1024, silhouettes: Tensor | None = None
                ) -> tuple[Tensor, Tensor]:
     """``crop_vectors`` stored view by view, the layout the eigen scorer reads without a transpose.
 

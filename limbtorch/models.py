@@ -91,8 +91,8 @@ class DetectorConfig:
         fg_prior: prior probability of foreground for the silhouettes (0.5: P(fg) >= P(bg), the paper's rule).
         frames_per_batch: frames processed together (memory: their images, and frames x limbs x
             max_candidates crops).
-        chunk_points: points per crop-sampling call on the CPU (its sample grid should stay in cache; results
-            do not depend on it up to rounding).
+        chunk_points: points per crop-sampling call on the CPU (``crops.crop_vectors``; the crops, and so the
+            models and proposals, do not depend on it).
         seed: seed of the generator used by ``fit`` and, by default, by ``propose``.
     """
 
@@ -121,7 +121,7 @@ class DetectorConfig:
     background_fit_frames: int = 30
     fg_prior: float = 0.5
     frames_per_batch: int = 4
-    chunk_points: int = 256
+    chunk_points: int = 1024
     seed: int = 0
 
     @property

@@ -43,7 +43,7 @@ class ScoringModels(Protocol):
 
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
-                 *, crop_size_px: tuple[int, int], chunk_points: int = 256, return_views: bool = False,
+                 *, crop_size_px: tuple[int, int], chunk_points: int = 1024, return_views: bool = False,
                  masks: Tensor | None = None, occluders: Hull | None = None, appearance: str = "composite",
                  silhouettes: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
@@ -214,7 +214,7 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
 
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
-                  chunk_points: int = 256, masks: Tensor | None = None, occluders: Hull | None = None,
+                  chunk_points: int = 1024, masks: Tensor | None = None, occluders: Hull | None = None,
                   appearance: str = "composite", silhouettes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
