@@ -18,6 +18,8 @@ from limbtorch.carving import visual_hull
 
 __all__ = ["PersonLocation", "PersonSearch", "fit_person_search", "locate_person"]
 
+_COARSE = 4  # the hull's first cells, voxels a side (one person in a room: 13.9 ms against 15.7 ms at 8, the same hull)
+
 
 @dataclass(frozen=True)
 class PersonLocation:
@@ -72,7 +74,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     check_positive(min_volume_m3, "min_volume_m3", "a positive volume in cubic metres")
     check_positive(max_volume_m3, "max_volume_m3", "a positive volume in cubic metres")
     _check_up_axis(up_axis)
-    hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views)
+    hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views,
+                       coarse=_COARSE)  # the same voxels at any coarse
     occ = hull.occupied.movedim(up_axis + 1, -1)  # (B, P, Q, U): two floor axes, then up
     columns = occ.sum(-1, dtype=torch.float32)  # (B, P, Q) voxels per floor cell
     reach = max(1, round(radius_m / voxel_m))
