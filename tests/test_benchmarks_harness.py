@@ -96,3 +96,29 @@ def test_main_rejects_non_positive_threads(capsys: pytest.CaptureFixture[str]) -
         harness.main(["--threads", "0"])
     assert info.value.code == 2
     assert "--threads" in capsys.readouterr().err
+
+
+def test_host_round_trips_counts_and_puts_the_tensor_methods_back(capture, detector) -> None:
+    # The detector group's count wraps torch.Tensor's methods for one propose call; they must be the originals
+    # afterwards, also when the call fails.
+    import torch
+
+    from benchmarks.bm_detector import _TO_HOST, _host_round_trips
+
+    originals = {name: getattr(torch.Tensor, name) for name in (*_TO_HOST, "nonzero")}
+    counts = _host_round_trips(detector, capture.frames([30]))
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total") and counts["nonzero"] > 0
+
+    class FailsWhenCounted:  # the warm-up call works, the counted one raises inside the wrapped methods
+        calls = 0
+
+        def propose(self, frames):
+            self.calls += 1
+            if self.calls == 2:
+                bool(frames.any())
+                raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        _host_round_trips(FailsWhenCounted(), capture.frames([30]))
+    assert {name: getattr(torch.Tensor, name) for name in originals} == originals
+    assert torch.nonzero.__name__ == "nonzero"
