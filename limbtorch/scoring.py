@@ -251,9 +251,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])
     points = torch.cat([_take(grid, pick), points[:, :, r:]], 2)
     views = torch.cat([_take_views(grid_views, pick), views[:, :, :, r:]], 3)
-    scores = torch.cat([best, scores[:, :, r:]], 2)
-    order = scores.argsort(dim=-1, descending=True)  # (B, L, K)
-    return _take(points, order), torch.gather(scores, 2, order), _take_views(views, order)
+    return sort_by_score(points, torch.cat([best, scores[:, :, r:]], 2), views)
 
 
 def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], radius_m: float) -> Tensor:
