@@ -118,20 +118,21 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
 
 
 def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
-               size_px: tuple[int, int], *, chunk_points: int = 1024, silhouettes: Tensor | None = None
-               ) -> tuple[Tensor, Tensor]:
+               size_px: tuple[int, int], *, chunk_points: int = 1024, silhouettes: Tensor | None = None,
+               each_view: bool = False) -> tuple[Tensor, Tensor]:
     """``crop_vectors`` stored view by view, the layout the eigen scorer reads without a transpose.
 
     Returns:
         views: (V, B, N, C * h * w) ((C + 1) * h * w with silhouettes): ``views[:, b, n].flatten()`` is the vector
-        of point n; all_valid: (B, N) bool, inside every view.
+        of point n; all_valid: (B, N) bool, inside every view; with ``each_view`` instead (B, V, N), whether the
+        crop's centre lies in front of view v and inside its own image (``CameraRig.project``).
     """
     extent, size = _check(images, rig, points, extent_m, size_px)
     if not isinstance(chunk_points, int) or chunk_points < 1:
         raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
     views, valid = _sample(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
                            chunk_points, images.shape[2])
-    return views, valid.all(1)
+    return views, valid if each_view else valid.all(1)
 
 
 def with_silhouettes(images: Tensor, silhouettes: Tensor | None) -> Tensor:

@@ -208,9 +208,8 @@ class Detector:
         # With k of V views a candidate may fall outside some image: it is scored on the images it falls in. A
         # view whose silhouette misses it still shows it, so silhouettes choose the candidates, not the views.
         missing = needed is not None and needed < self.rig.num_views
-        in_image = self.rig.own_pixels()[None].expand(masks.shape[0], -1, -1, -1) if missing else None
         occluders = self._occluders(masks, boxes, found) if cfg.occlusion else None
-        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, masks=in_image,
+        crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, in_image=missing,
                      occluders=occluders, appearance=cfg.appearance,
                      silhouettes=masks if cfg.silhouette_channel else None)
         scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,

@@ -44,8 +44,8 @@ class ScoringModels(Protocol):
 
 def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None = None,
                  *, crop_size_px: tuple[int, int], chunk_points: int = 1024, return_views: bool = False,
-                 masks: Tensor | None = None, occluders: Hull | None = None, appearance: str = "composite",
-                 silhouettes: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
+                 masks: Tensor | None = None, in_image: bool = False, occluders: Hull | None = None,
+                 appearance: str = "composite", silhouettes: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor]:
     """Every limb's log likelihood ratio at its own 3D points.
 
     Args:
@@ -61,6 +61,10 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
             their silhouette (``carving.foreground_views``) alone, by the exact marginal of both eigen models'
             Gaussians over those views (``EigenModel.marginal_log_likelihood``); views it misses are missing
             data, not evidence. Without masks every view counts (the paper).
+        in_image: without masks, score each point on the views whose own image it falls in (the crop's centre,
+            ``CameraRig.project``), the others missing data: a k-of-V search's candidates, seen by some views
+            only. The same as masks of every camera's own pixels (``CameraRig.own_pixels``), without projecting
+            twice. False: a point outside some view scores -inf.
         occluders: optional (B, X, Y, Z) hull of the person (``carving.visual_hull``): the views in which a point
             is hidden behind it (``carving.hidden_views``, beyond ``OCCLUSION_CLEARANCE_M``) are missing data too
             (the paper's suggested self-occlusion reasoning); a point hidden in every view it is seen in is scored
@@ -73,21 +77,23 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
             (``crops.extract_crops``).
 
     Returns:
-        (B, L, N) log ratio, -inf where not valid, outside some view (without masks) or on no silhouette (with
-        masks); with ``return_views`` also the crops (V, B, L, N, D / V), view by view.
+        (B, L, N) log ratio, -inf where not valid, outside some view (without masks or ``in_image``), outside
+        every view (``in_image``) or on no silhouette (with masks); with ``return_views`` also the crops
+        (V, B, L, N, D / V), view by view.
     """
-    _check_scoring(images, rig, models, points, valid, masks)
+    _check_scoring(images, rig, models, points, valid, masks, in_image)
     if occluders is not None and not isinstance(occluders, Hull):
         raise TypeError(f"occluders: expected a Hull (carving.visual_hull) or None, got {type(occluders).__name__}")
     _check_appearance(appearance, models)
     scores, views = _score(images, rig, models, points.to(rig.dtype), valid, crop_size_px, chunk_points, masks,
-                           occluders, appearance, silhouettes)
+                           occluders, appearance, silhouettes, in_image)
     return (scores, views) if return_views else scores
 
 
 def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
-                   masks: Tensor | None) -> None:
+                   masks: Tensor | None, in_image: object = False) -> None:
     """The checks of ``score_points``."""
+    _check_in_image(in_image, masks)
     if not isinstance(rig, CameraRig):
         raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
     for name in ("ratio", "extents", "appearance", "background"):
@@ -108,6 +114,14 @@ def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points
                 raise TypeError(f"{name}: expected dtype torch.bool, got {mask.dtype}")
 
 
+def _check_in_image(in_image: object, masks: Tensor | None) -> None:
+    if not isinstance(in_image, bool):
+        raise TypeError(f"in_image: expected a bool, got {type(in_image).__name__}")
+    if in_image and masks is not None:
+        raise ValueError("in_image: expected False with masks (the views that see a point on their silhouette "
+                         "already lie in their own image); pass one of the two")
+
+
 def _check_appearance(appearance: object, models: ScoringModels) -> None:
     if appearance not in ("composite", "views"):
         raise ValueError(f"appearance: expected 'composite' or 'views', got {appearance!r}")
@@ -118,8 +132,8 @@ def _check_appearance(appearance: object, models: ScoringModels) -> None:
 
 def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, valid: Tensor | None,
            crop_size_px: tuple[int, int], chunk_points: int, masks: Tensor | None = None,
-           occluders: Hull | None = None, appearance: str = "composite", silhouettes: Tensor | None = None
-           ) -> tuple[Tensor, Tensor]:
+           occluders: Hull | None = None, appearance: str = "composite", silhouettes: Tensor | None = None,
+           in_image: bool = False) -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks: scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
@@ -127,16 +141,19 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
     _check_crop_size(channels * crop_size_px[0] * crop_size_px[1], rig.num_views, models, appearance,
                      silhouettes is not None)  # before the crops are made
     views, inside = crop_views(images, rig, points.reshape(b, n_limbs * n, 3), extents, crop_size_px,
-                               chunk_points=chunk_points, silhouettes=silhouettes)
+                               chunk_points=chunk_points, silhouettes=silhouettes, each_view=True)
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
+    inside = inside.reshape(b, -1, n_limbs, n).permute(0, 2, 3, 1)  # (B, L, N, V)
     observed = None  # (B, L, N, V) the views that count; None: every view
-    ok = inside.reshape(b, n_limbs, n)
-    if masks is not None or occluders is not None:
-        if masks is None:  # every view counts where the point is inside every image
-            observed = ok[..., None].expand(-1, -1, -1, rig.num_views)
-        else:
+    ok = inside.all(-1)
+    if masks is not None or occluders is not None or in_image:
+        if masks is not None:
             observed = foreground_views(masks, rig, points)  # (B, L, N, V)
             ok = observed.any(-1)
+        elif in_image:
+            observed, ok = inside, inside.any(-1)
+        else:  # every view counts where the point is inside every image
+            observed = ok[..., None].expand(-1, -1, -1, rig.num_views)
         if occluders is not None:
             seen = observed & ~hidden_views(occluders, rig, points, clearance_m=OCCLUSION_CLEARANCE_M)
             observed = torch.where(seen.any(-1, keepdim=True), seen, observed)  # hidden everywhere: all the same
@@ -214,8 +231,9 @@ def select_top(points: Tensor, scores: Tensor, views: Tensor, k: int) -> tuple[T
 
 def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor, scores: Tensor,
                   views: Tensor, *, step_m: float, count: int, crop_size_px: tuple[int, int],
-                  chunk_points: int = 1024, masks: Tensor | None = None, occluders: Hull | None = None,
-                  appearance: str = "composite", silhouettes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                  chunk_points: int = 1024, masks: Tensor | None = None, in_image: bool = False,
+                  occluders: Hull | None = None, appearance: str = "composite", silhouettes: Tensor | None = None
+                  ) -> tuple[Tensor, Tensor, Tensor]:
     """Best of a 3x3x3 grid of offsets (``step_m`` / 3 apart) around each of the first ``count`` points.
 
     Args:
@@ -223,8 +241,8 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
         points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
         count: how many of the best points to refine (at most K).
-        masks, occluders, appearance, silhouettes: as in ``score_points`` (the grid points scored on the views that
-            see them).
+        masks, in_image, occluders, appearance, silhouettes: as in ``score_points`` (the grid points scored on the
+            views that see them).
 
     Returns:
         points (B, L, K, 3), scores (B, L, K) and views (V, B, L, K, D / V), sorted by score; a point whose score
@@ -232,6 +250,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     """
     check_count(count, "count", minimum=0)
     check_positive(step_m, "step_m", "a positive length in metres")
+    _check_in_image(in_image, masks)
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
     check_shape(views, "_ B L K _", "views", dims)
@@ -245,7 +264,7 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     alive = torch.isfinite(scores[:, :, :r])[..., None].expand(-1, -1, -1, offsets.shape[0])  # (B, L, R, 27)
     _check_appearance(appearance, models)
     grid_scores, grid_views = _score(images, rig, models, grid, alive.reshape(b, n_limbs, -1), crop_size_px,
-                                     chunk_points, masks, occluders, appearance, silhouettes)
+                                     chunk_points, masks, occluders, appearance, silhouettes, in_image)
     best, arg = grid_scores.reshape(b, n_limbs, r, -1).max(-1)  # (B, L, R)
     pick = arg + torch.arange(r, device=arg.device) * offsets.shape[0]  # (B, L, R) into the R*27 grid points
     best = torch.where(torch.isfinite(scores[:, :, :r]), best, scores[:, :, :r])

@@ -227,6 +227,39 @@ def test_view_appearance_sums_each_views_single_view_ratio(capture, detector):
         score_points(images, detector.rig, models, points, **crop, appearance="camera")
 
 
+@pytest.mark.parametrize("appearance", ["views", "composite"])
+def test_in_image_scores_as_masks_of_every_cameras_own_pixels(capture, detector, appearance):
+    # in_image=True (the k-of-V detector's rule) scores each point on the views whose image it falls in, as masks
+    # of each camera's own pixels do, from the crops' own projection; points outside some view are in the test.
+    images = lt.crops.to_float_images(capture.frames([_TRAIN]))
+    sil = capture.true_masks([_TRAIN]) if detector.config.silhouette_channel else None  # the crops' channel
+    points, valid = _candidates(capture, detector, 8, seed=5)
+    shift = torch.linspace(0.0, 4.0, points.shape[2], dtype=points.dtype)  # up to 4 m sideways: out of some views
+    points = points + torch.stack([shift, shift / 2, torch.zeros_like(shift)], -1)
+    points[:, :, -1, 2] += 50.0  # overhead: in no view
+    own = detector.rig.own_pixels()[None]  # (1, V, H, W)
+    inside = lt.carving.foreground_views(own, detector.rig, points)  # (B, L, N, V)
+    assert (valid & inside.any(-1) & ~inside.all(-1)).any() and (valid & ~inside.any(-1)).any()
+    crop = dict(crop_size_px=detector.config.crop_size_px, silhouettes=sil, appearance=appearance)
+    by_masks = score_points(images, detector.rig, detector.models, points, valid, **crop, masks=own)
+    by_crops = score_points(images, detector.rig, detector.models, points, valid, **crop, in_image=True)
+    assert torch.equal(by_crops, by_masks)
+    assert torch.isfinite(by_crops[valid & inside.any(-1)]).any()
+    scores, views = score_points(images, detector.rig, detector.models, points, valid, **crop, in_image=True,
+                                 return_views=True)
+    refine = dict(step_m=0.05, count=3, **crop)
+    for x, y in zip(refine_points(images, detector.rig, detector.models, points, scores, views, **refine, masks=own),
+                    refine_points(images, detector.rig, detector.models, points, scores, views, **refine,
+                                  in_image=True), strict=True):
+        assert torch.equal(x, y)
+    with pytest.raises(ValueError, match="in_image"):
+        score_points(images, detector.rig, detector.models, points, **crop, masks=own, in_image=True)
+    with pytest.raises(TypeError, match="in_image"):
+        score_points(images, detector.rig, detector.models, points, **crop, in_image=1)
+    with pytest.raises(ValueError, match="in_image"):
+        refine_points(images, detector.rig, detector.models, points, scores, views, **refine, masks=own, in_image=True)
+
+
 def test_apart_twins_matches_the_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
     g = torch.Generator().manual_seed(0)
     points = torch.rand(3, 4, 6, 3, generator=g, dtype=torch.float64) * 0.4  # twins often within 0.1 m
