@@ -306,11 +306,11 @@ class RatioBank:
                    torch.stack([limb.rho, background.rho], -1), limb.const - background.const, limb.basis.shape[2])
 
     def _reductions(self) -> Tensor:
-        """(L, M1 + M2, 4) columns that sum y^2 / lambda (limb, background), then y^2 (limb, background)."""
+        """(L, 4, M1 + M2) rows that sum y^2 / lambda (limb, background), then y^2 (limb, background)."""
         inv = self.inv_eigenvalues  # (L, M1 + M2)
         limb = torch.arange(inv.shape[1], device=inv.device) < self.m1
-        which = torch.stack([limb, ~limb], -1).to(inv.dtype)  # (M1 + M2, 2)
-        return torch.cat([inv[..., None] * which, which.expand(inv.shape[0], -1, -1)], -1)
+        which = torch.stack([limb, ~limb]).to(inv.dtype)  # (2, M1 + M2)
+        return torch.cat([inv[:, None] * which, which.expand(inv.shape[0], -1, -1)], 1)
 
     def log_ratio(self, x: Tensor) -> Tensor:
         """(*, L, N) log P(x | limb l) - log P(x | background l) of (*, L, N, D) vectors."""
@@ -319,7 +319,8 @@ class RatioBank:
 
     def log_ratio_views(self, views: Tensor) -> Tensor:
         """``log_ratio`` of vectors stored in P blocks (the views of ``crops.crop_views``), (P, *, L, N, D / P):
-        block p holds entries [p D / P, (p + 1) D / P) of every vector. One matmul per block, no transpose."""
+        block p holds entries [p D / P, (p + 1) D / P) of every vector. One matmul per block (the block read
+        transposed, no copy)."""
         n_limbs, d, m = self.weights.shape
         check_shape(views, f"P * {n_limbs} N _", "views")
         p = views.shape[0]
@@ -330,19 +331,25 @@ class RatioBank:
         if views.device.type == "cpu" and lead and lead[0] > 1 and batch * n * m > _CPU_SCORE_VALUES:
             step = max(1, lead[0] * _CPU_SCORE_VALUES // (batch * n * m))  # passes over the first lead dimension
             return torch.cat([self.log_ratio_views(views[:, i : i + step]) for i in range(0, lead[0], step)])
-        weights = self.weights.reshape(n_limbs, p, d // p, m).expand(*lead, -1, -1, -1, -1).reshape(batch, p, d // p, m)
-        offsets = self.offsets[:, None, :].expand(*lead, -1, 1, -1).reshape(batch, 1, m)  # broadcast over N
-        proj = torch.baddbmm(offsets, views[0].reshape(batch, n, -1), weights[:, 0])  # (*L, N, M + 2)
-        norm2 = torch.linalg.vecdot(views[0].reshape(batch, n, -1), views[0].reshape(batch, n, -1))  # (*L, N)
+        # Points along the last axis, (batch, M + 2, N): the projections' rows and every reduction over them run
+        # on contiguous rows of N, and the reductions' matmul has N columns (with the points as rows it had 4: slow).
+        # The same memory layout for every batch and pass (BLAS picks its kernel by the operands' strides too, and
+        # kernels round differently): a batch's values do not depend on what else it is scored with.
+        weights = self.weights.transpose(1, 2).reshape(n_limbs, m, p, d // p)  # (L, M + 2, P, D / P)
+        weights = weights.expand(*lead, -1, -1, -1, -1).reshape(batch, m, p, d // p).contiguous()
+        offsets = self.offsets[..., None].expand(*lead, -1, -1, 1).reshape(batch, m, 1)  # broadcast over N
+        block = views[0].reshape(batch, n, -1)
+        proj = torch.baddbmm(offsets, weights[:, :, 0], block.transpose(1, 2))  # (batch, M + 2, N)
+        norm2 = torch.linalg.vector_norm(block, dim=-1).square()  # (batch, N); one pass, no x * x temporary
         for i in range(1, p):  # accumulate block by block inside the matmul (norm2 out of place: autograd)
             block = views[i].reshape(batch, n, -1)
-            proj.baddbmm_(block, weights[:, i])
-            norm2 = norm2 + torch.linalg.vecdot(block, block)
-        proj, norm2 = proj.reshape(*lead, n_limbs, n, m), norm2.reshape(*lead, n_limbs, n)
-        y2 = proj[..., :-2].square()  # (*, L, N, M1 + M2)
-        centred2 = norm2[..., None] - 2 * proj[..., -2:]  # (*, L, N, 2) ||x - mu||^2 of both models
-        # both models' sums of y^2 / lambda and of y^2 in one product with (L, M1 + M2, 4) columns
-        sums = torch.matmul(y2, self._reductions().to(y2.dtype))  # (*, L, N, 4)
-        dffs = (centred2 - sums[..., 2:]).clamp_min(0)
-        logp = -0.5 * (sums[..., :2] + dffs / self.rho[:, None, :])  # (*, L, N, 2)
-        return logp[..., 0] - logp[..., 1] + self.const[:, None]
+            proj.baddbmm_(weights[:, :, i], block.transpose(1, 2))
+            norm2 = norm2 + torch.linalg.vector_norm(block, dim=-1).square()
+        y2 = proj[:, :-2].square()  # (batch, M1 + M2, N)
+        # both models' sums of y^2 / lambda and of y^2 in one product with (L, 4, M1 + M2) rows
+        reductions = self._reductions().to(y2.dtype).expand(*lead, -1, -1, -1).reshape(batch, 4, m - 2)
+        sums = torch.bmm(reductions, y2).reshape(*lead, n_limbs, 4, n)  # (*, L, 4, N)
+        centred2 = norm2.reshape(*lead, n_limbs, 1, n) - 2 * proj[:, -2:].reshape(*lead, n_limbs, 2, n)  # ||x - mu||^2
+        dffs = (centred2 - sums[..., 2:, :]).clamp_min(0)
+        logp = -0.5 * (sums[..., :2, :] + dffs / self.rho[..., None])  # (*, L, 2, N)
+        return logp[..., 0, :] - logp[..., 1, :] + self.const[:, None]
