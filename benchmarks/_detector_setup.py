@@ -17,11 +17,12 @@ import torch
 import limbtorch as lt
 from limbtorch.carving import sample_candidates
 from limbtorch.crops import to_float_images
+from limbtorch.io.model import FORMAT_VERSION
 
 __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
-_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "top_k", "refine_top",
+_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "off_axis", "top_k", "refine_top",
              "max_candidates", "chunk_points")  # what training never reads, or reads without changing the result
 
 
@@ -35,7 +36,8 @@ def fitted_detector(cap: lt.Capture | list[lt.Capture], train: range | list[rang
     """A detector fitted on ``train`` frames of ``cap`` (or of each of several captures, pooled), loaded from the
     cache when fitted before (with ``config``'s run-time settings)."""
     fitting = json.dumps({k: v for k, v in asdict(config).items() if k not in _RUN_ONLY})
-    digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}".encode()).hexdigest()[:12]
+    digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}|{FORMAT_VERSION}".encode()
+                            ).hexdigest()[:12]  # a new model format: fitted again
     path = _CACHE / f"detector-{digest}.safetensors"
     if path.exists():
         det = lt.Detector.load(path)

@@ -25,6 +25,7 @@ from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
+from limbtorch.person import PersonLocation
 from limbtorch.pose import consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
@@ -198,7 +199,8 @@ class Detector:
         cfg = self.config
         images = to_float_images(frames, grey=cfg.grey)  # (B, V, C, H, W)
         masks = self._foreground(frames, masks)
-        boxes, found = self._search_boxes(masks)  # (L or B, L, 2, 3), (B,)
+        boxes, where = self._search_boxes(masks)  # (L or B, L, 2, 3), the person in each frame (person search)
+        found = None if where is None else where.found  # (B,)
         draws = frame_keys(frames, cfg.seed) if gen is None else gen  # per-frame streams by default
         needed = cfg.views_needed(self.rig.num_views)
         cand = sample_candidates(masks, self.rig, boxes, cfg.n_rays, cfg.step_m, draws, rays=self.ray_table(),
@@ -216,6 +218,8 @@ class Detector:
                                      **crops)  # (B, L, N), (V, B, L, N, D / V)
         if cfg.sides == "facing" and "head" in self.limbs:
             scores = self._on_their_side(cand.points, scores, views)
+        if cfg.off_axis and where is not None:
+            scores = self._off_axis(cand.points, scores, where)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
         if cfg.refine_top > 0:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
@@ -256,27 +260,33 @@ class Detector:
         kept = torch.where(wrong, -torch.inf, scores)
         return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
 
+    def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:
+        """``config.off_axis``: scores (B, L, N) with -inf for a limb's candidates nearer the person's vertical axis
+        than its learned clearance (``PersonSearch.off_axis``); a limb with no candidate left keeps its scores."""
+        kept = torch.where(self.models.search.off_axis(points, where), scores, -torch.inf)  # type: ignore[union-attr]
+        return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
+
     def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,
         and (B,) bool, whether a person was found (``config.search="person"``: each limb's region about the person
         located in that frame; "world": the fitted boxes in every frame, found True). Arguments as ``propose``."""
         frames, masks = self._check_inputs(frames, masks)
         masks = self._foreground(frames, masks)
-        boxes, found = self._search_boxes(masks)
-        if found is None:
+        boxes, where = self._search_boxes(masks)
+        if where is None:
             return boxes.expand(masks.shape[0], -1, -1, -1), torch.ones(masks.shape[0], dtype=torch.bool,
                                                                          device=boxes.device)
-        return boxes, found
+        return boxes, where.found
 
-    def _search_boxes(self, masks: Tensor) -> tuple[Tensor, Tensor | None]:
-        """The search boxes of (B, V, H, W) silhouettes: (B, L, 2, 3) and found (B,) for the person-relative
-        search, the world boxes (L, 2, 3) and None for the paper's."""
+    def _search_boxes(self, masks: Tensor) -> tuple[Tensor, PersonLocation | None]:
+        """The search boxes of (B, V, H, W) silhouettes: (B, L, 2, 3) and the person located in each frame for the
+        person-relative search, the world boxes (L, 2, 3) and None for the paper's."""
         if self.config.search == "world":
             return self.models.boxes, None
         search = self.models.search
         where = search.locate(masks, self.rig, self.config.person_voxel_m,  # type: ignore[union-attr]
                               self.config.views_needed(self.rig.num_views))
-        return search.boxes(where), where.found  # type: ignore[union-attr]
+        return search.boxes(where), where  # type: ignore[union-attr]
 
     def _occluders(self, masks: Tensor, boxes: Tensor, found: Tensor | None) -> Hull:
         """The person's hull in the batch's search boxes (L or B, L, 2, 3; those of frames with a person, ``found``),

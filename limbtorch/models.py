@@ -81,6 +81,12 @@ class DetectorConfig:
             walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on one leg in
             50 of 110 frames; with the rule the right calf's strict best median is 26 mm instead of 176 mm, the left
             calf's 59 mm instead of 43 mm (README).
+        off_axis: with the person-relative search, a limb's candidates nearer the person's vertical axis (through the
+            located centre) than its centre came in training, less 2 cm (``PersonSearch.inner``; the arms 0.16-0.21 m
+            on the built-in capture, the head and calves 0), are not proposed; a limb left with no candidate keeps
+            them all. An arm's best proposal otherwise often sits on the torso on new motion: G-motion's left upper
+            arm's tolerant best median 128 -> 45 mm, G-subjects' right lower arm 162 -> 77 mm (README). False: off
+            (the paper); models fitted before limbtorch learned it (format 4 and older) have no clearance.
         top_k: proposals kept per limb and frame (the paper's 25).
         refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
             keep the best of each (the paper's suggested refinement below the step size; 0 = off).
@@ -113,6 +119,7 @@ class DetectorConfig:
     occlusion: bool = False
     sides: str = "facing"
     apart_m: float | None = 0.1
+    off_axis: bool = True
     top_k: int = 25
     refine_top: int = 5
     background_per_frame: int = 12
@@ -149,6 +156,8 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if not isinstance(self.off_axis, bool):
+            raise TypeError(f"off_axis: expected a bool, got {type(self.off_axis).__name__}")
         if self.apart_m is not None and (isinstance(self.apart_m, bool) or not isinstance(self.apart_m, (int, float))
                                          or not 0 < self.apart_m < math.inf):
             raise ValueError(f"apart_m: expected a positive finite distance in metres or None, got {self.apart_m!r}")
@@ -320,5 +329,6 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "n_rays", "step_m", "max_candidates", "min_views",
-                   "occlusion", "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "off_axis", "n_rays", "step_m", "max_candidates",
+                   "min_views", "occlusion", "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points",
+                   "seed")

@@ -7,6 +7,7 @@ person (with the estimator's own bias and noise) and searched wherever the perso
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -16,8 +17,9 @@ from limbtorch._check import check_non_negative, check_positive, check_shape, ch
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import visual_hull
 
-__all__ = ["PersonLocation", "PersonSearch", "fit_person_search", "locate_person"]
+__all__ = ["INNER_MARGIN_M", "PersonLocation", "PersonSearch", "fit_person_search", "locate_person"]
 
+INNER_MARGIN_M = 0.02  # a limb's learned clearance from the person's axis: the least seen in training, less this
 _COARSE = 4  # the hull's first cells, voxels a side (one person in a room: 13.9 ms against 15.7 ms at 8, the same hull)
 
 
@@ -123,11 +125,15 @@ class PersonSearch:
             holds the limb whichever way the person faces; along the up axis it spans the training offsets.
         volume: (2, 3) the box the person is looked for in, world frame, metres.
         up_axis: the world axis that points up (0, 1 or 2).
+        inner: (L,) each limb's clearance from the person's vertical axis through the centre, across the floor,
+            metres: the least that training showed, less ``INNER_MARGIN_M`` (the arms keep 0.16-0.21 m off it on the
+            built-in capture; the head and calves 0). None: none learned (model files before format 5).
     """
 
     regions: Tensor
     volume: Tensor
     up_axis: int
+    inner: Tensor | None = None
 
     def __post_init__(self) -> None:
         check_tensor(self.regions, "regions")
@@ -137,6 +143,11 @@ class PersonSearch:
         for name, box in (("regions", self.regions), ("volume", self.volume)):
             if not bool(torch.isfinite(box).all()) or bool((box[..., 0, :] > box[..., 1, :]).any()):
                 raise ValueError(f"{name}: expected finite [min_xyz, max_xyz] with min <= max")
+        if self.inner is not None:
+            check_tensor(self.inner, "inner")
+            check_shape(self.inner, f"{self.regions.shape[0]}", "inner")
+            if not bool(((self.inner >= 0) & (self.inner < math.inf)).all()):
+                raise ValueError("inner: expected non-negative finite clearances in metres")
 
     def locate(self, masks: Tensor, rig: CameraRig, voxel_m: float, min_views: int | None = None) -> PersonLocation:
         """``locate_person`` in this search's volume, along its up axis."""
@@ -151,10 +162,21 @@ class PersonSearch:
         nowhere = self.volume[0].to(where.centre).expand_as(boxes)
         return torch.where(where.found[:, None, None, None], boxes, nowhere)
 
+    def off_axis(self, points: Tensor, where: PersonLocation) -> Tensor:
+        """(B, L, N) bool: whether each limb's points (B, L, N, 3) keep its ``inner`` clearance from the vertical
+        axis through the person's centre (``where``, the B frames' location), across the floor; all True without a
+        learned clearance and in a frame where nobody was found."""
+        if self.inner is None:
+            return torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+        floor = [a for a in range(3) if a != self.up_axis]
+        offset = points[..., floor] - where.centre[:, None, None, floor].to(points)  # (B, L, N, 2)
+        clear = offset.norm(dim=-1) >= self.inner.to(points)[:, None]
+        return clear | ~where.found[:, None, None]
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PersonSearch:
         """A copy on ``device`` / in ``dtype``."""
         return PersonSearch(self.regions.to(device=device, dtype=dtype), self.volume.to(device=device, dtype=dtype),
-                            self.up_axis)
+                            self.up_axis, None if self.inner is None else self.inner.to(device=device, dtype=dtype))
 
 
 def fit_person_search(centres: Tensor, where: PersonLocation, volume: Tensor, up_axis: int, margin_m: float
@@ -171,8 +193,9 @@ def fit_person_search(centres: Tensor, where: PersonLocation, volume: Tensor, up
 
     Returns:
         ``PersonSearch``: across the floor the square of half-side (farthest offset + margin) about the centre,
-        along the up axis the span of the offsets grown by the margin. ValueError when nobody was found in any
-        frame, or a limb has no finite centre in the frames where the person was found.
+        along the up axis the span of the offsets grown by the margin; each limb's ``inner`` clearance the nearest
+        its centre came to the centre's vertical axis, less ``INNER_MARGIN_M`` (at least 0). ValueError when nobody
+        was found in any frame, or a limb has no finite centre in the frames where the person was found.
     """
     check_shape(centres, "T L 3", "centres")
     check_non_negative(margin_m, "margin_m", "a non-negative finite distance")
@@ -188,14 +211,16 @@ def fit_person_search(centres: Tensor, where: PersonLocation, volume: Tensor, up
     if unseen:
         raise ValueError(f"centres: limbs {unseen} have no finite centre in the frames where the person was found")
     floor = [a for a in range(3) if a != up_axis]
-    reach = torch.where(seen, offsets[..., floor].norm(dim=-1), 0.0).amax(0) + margin_m  # (L,)
+    radial = offsets[..., floor].norm(dim=-1)  # (T', L) distance from the centre's vertical axis
+    reach = torch.where(seen, radial, 0.0).amax(0) + margin_m  # (L,)
+    inner = (torch.where(seen, radial, torch.inf).amin(0) - INNER_MARGIN_M).clamp_min(0)  # (L,)
     up = offsets[..., up_axis]
     inf = up.new_tensor(float("inf"))
     lo, hi = torch.where(seen, up, inf).amin(0) - margin_m, torch.where(seen, up, -inf).amax(0) + margin_m
     regions = torch.zeros(offsets.shape[1], 2, 3, dtype=centres.dtype, device=centres.device)
     regions[:, 0, floor], regions[:, 1, floor] = -reach[:, None], reach[:, None]
     regions[:, 0, up_axis], regions[:, 1, up_axis] = lo, hi
-    return PersonSearch(regions, volume.to(centres), up_axis)
+    return PersonSearch(regions, volume.to(centres), up_axis, inner)
 
 
 def _check_up_axis(up_axis: object) -> None:

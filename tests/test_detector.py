@@ -206,6 +206,11 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
     ruled = torch.where(side[:, None] * lateral < -0.05, -torch.inf, scores)
     assert not torch.equal(ruled, scores)  # the rule drops candidates on these frames
+    # off_axis: a limb's candidates nearer the person's vertical axis than its centres came in training (less 2 cm)
+    clear = models.search.off_axis(cand.points, where)  # (B, L, N)
+    assert not clear[cand.valid].all() and models.search.inner[detector.limbs.index("head")] == 0
+    kept = torch.where(clear, ruled, -torch.inf)
+    ruled = torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, ruled)
     points, scores, views = select_top(cand.points, ruled, views, cfg.top_k)
     points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
                                           count=cfg.refine_top, **crops)

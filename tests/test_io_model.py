@@ -163,3 +163,26 @@ def test_limb_lengths_round_trip_and_older_files_derive_them(detector, tmp_path)
     old = lt.Detector.load(older)
     assert old.models.length is None
     torch.testing.assert_close(old.limb_lengths, lengths)  # the crop side over crop_scale: the same median
+
+
+def test_the_axis_clearance_round_trips_and_older_files_have_none(capture, detector, tmp_path):
+    # Format 5 stores each limb's learned clearance from the person's axis (search.inner); a format-4 file has none,
+    # and proposes as off_axis=False does.
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    loaded = lt.Detector.load(path)
+    assert torch.equal(loaded.models.search.inner, detector.models.search.inner)
+    tensors = load_file(path)
+    del tensors["search.inner"]
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    older = tmp_path / "older.safetensors"
+    save_file(tensors, str(older), metadata={**meta, "format_version": "4"})
+    old = lt.Detector.load(older)
+    assert old.models.search.inner is None
+    frames = capture.frames([_TRAIN + 2])
+    off = detector.with_config(off_axis=False).propose(frames)
+    assert torch.equal(old.propose(frames).position, off.position)
+    assert not torch.equal(detector.propose(frames).position, off.position)  # the clearance drops candidates here
+    with pytest.raises(TypeError, match="off_axis"):
+        detector.with_config(off_axis=1)

@@ -10,7 +10,7 @@ import torch
 
 import limbtorch as lt
 from limbtorch.body import JOINT_NAMES
-from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, locate_person
+from limbtorch.person import INNER_MARGIN_M, PersonLocation, PersonSearch, fit_person_search, locate_person
 from tests.conftest import assert_close
 from tests.test_carving import make_rig, sphere_masks
 
@@ -87,6 +87,32 @@ def test_fit_person_search_regions_hold_the_offsets_at_any_heading():
     assert inside[seen & elsewhere.found[:, None]].all()
     assert torch.equal(boxes[3], volume[0].expand(n_limbs, 2, 3))  # nobody found: an empty box
     assert search.to(dtype=torch.float32).regions.dtype == torch.float32
+    # Each limb's clearance from the centre's vertical axis: the nearest its centre came, less INNER_MARGIN_M.
+    radial = offsets[..., :2].norm(dim=-1).masked_fill(~seen, math.inf)
+    want = [max(0.0, min(radial[:, i].tolist()) - INNER_MARGIN_M) for i in range(n_limbs)]
+    assert search.inner.tolist() == pytest.approx(want, abs=1e-12)
+    assert search.to(dtype=torch.float32).inner.dtype == torch.float32
+
+
+def test_person_search_off_axis_keeps_the_learned_clearance():
+    # A limb's points nearer the vertical axis through the person's centre than its clearance are not clear of
+    # it (distance across the floor only: height does not count); a frame where nobody was found keeps them all.
+    regions = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]).expand(2, 2, 3)
+    volume = torch.tensor([[-3.0, -3.0, 0.0], [3.0, 3.0, 2.0]])
+    search = PersonSearch(regions, volume, 2, torch.tensor([0.0, 0.2]))
+    where = PersonLocation(torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 1.0]]), torch.zeros(2), torch.full((2,), 1.8),
+                           torch.full((2,), 0.15), torch.tensor([True, False]))
+    offsets = torch.tensor([[0.1, 0.0, 0.9], [0.0, -0.25, -0.5], [0.15, 0.15, 0.0]])  # radial 0.1, 0.25, 0.21
+    points = (where.centre[:, None, None] + offsets).expand(2, 2, 3, 3)  # (B, L, N, 3)
+    clear = search.off_axis(points, where)
+    assert clear[0, 0].all()  # no clearance
+    assert clear[0, 1].tolist() == [False, True, True]
+    assert clear[1].all()  # nobody found
+    assert PersonSearch(regions, volume, 2).off_axis(points, where).all()  # none learned (an older model file)
+    with pytest.raises(ValueError, match="inner"):
+        PersonSearch(regions, volume, 2, torch.tensor([0.1, -0.1]))
+    with pytest.raises(ValueError, match="inner"):
+        PersonSearch(regions, volume, 2, torch.zeros(3))
 
 
 def test_fit_person_search_and_person_search_errors():

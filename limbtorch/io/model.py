@@ -27,7 +27,8 @@ from limbtorch.silhouette import BackgroundModel
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
-FORMAT_VERSION = 4  # 4: the crops' silhouette channel (config.silhouette_channel; older files read as False); 3:
+FORMAT_VERSION = 5  # 5: each limb's clearance from the person's axis (search.inner; older files have none); 4: the
+# crops' silhouette channel (config.silhouette_channel; older files read as False); 3:
 # single-view models (view_appearance.<limb>, view_background.<limb>; older files read as
 # appearance="composite"); 2: the person-relative search (search.*; format 1 reads as search="world")
 
@@ -51,7 +52,9 @@ def save_model(path: str | Path, config: DetectorConfig, rig: CameraRig, backgro
     if models.length is not None:
         tensors["limbs.length"] = models.length.contiguous().cpu()
     if models.search is not None:
-        tensors.update(_flatten("search", {"regions": models.search.regions, "volume": models.search.volume}))
+        search = {"regions": models.search.regions, "volume": models.search.volume}
+        tensors.update(_flatten("search", search if models.search.inner is None else
+                                {**search, "inner": models.search.inner}))
     for i, name in enumerate(config.limbs):
         tensors.update(_flatten(f"appearance.{name}", models.appearance[i].state_dict()))
         tensors.update(_flatten(f"background_model.{name}", models.background[i].state_dict()))
@@ -123,8 +126,8 @@ def load_model(path: str | Path, device: torch.device | str | None = None
         bg_models = tuple(EigenModel.from_state_dict(_section(tensors, f"background_model.{n}"))
                           for n in config.limbs)
         poses = tuple(PoseTable.from_state_dict(_section(tensors, f"pose.{n}")) for n in config.limbs)
-        search = (PersonSearch(tensors["search.regions"], tensors["search.volume"], int(meta["search_up_axis"]))
-                  if "search_up_axis" in meta else None)
+        search = (PersonSearch(tensors["search.regions"], tensors["search.volume"], int(meta["search_up_axis"]),
+                               tensors.get("search.inner")) if "search_up_axis" in meta else None)
         views = None, None
         if any(k.startswith("view_appearance.") for k in tensors):
             views = tuple(tuple(EigenModel.from_state_dict(_section(tensors, f"{kind}.{n}")) for n in config.limbs)
