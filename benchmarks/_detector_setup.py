@@ -18,6 +18,7 @@ import limbtorch as lt
 from limbtorch.carving import sample_candidates
 from limbtorch.crops import to_float_images
 from limbtorch.io.model import FORMAT_VERSION
+from limbtorch.person import INNER_MARGIN_M
 
 __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
@@ -36,7 +37,7 @@ def fitted_detector(cap: lt.Capture | list[lt.Capture], train: range | list[rang
     """A detector fitted on ``train`` frames of ``cap`` (or of each of several captures, pooled), loaded from the
     cache when fitted before (with ``config``'s run-time settings)."""
     fitting = json.dumps({k: v for k, v in asdict(config).items() if k not in _RUN_ONLY})
-    digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}|{FORMAT_VERSION}".encode()
+    digest = hashlib.sha256(f"{key}|{list(train)}|{fitting}|{lt.__version__}|{FORMAT_VERSION}|{INNER_MARGIN_M}".encode()
                             ).hexdigest()[:12]  # a new model format: fitted again
     path = _CACHE / f"detector-{digest}.safetensors"
     if path.exists():

@@ -130,6 +130,8 @@ def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[f
     extent, size = _check(images, rig, points, extent_m, size_px)
     if not isinstance(chunk_points, int) or chunk_points < 1:
         raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
+    if not isinstance(each_view, bool):
+        raise TypeError(f"each_view: expected a bool, got {type(each_view).__name__}")
     views, valid = _sample(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
                            chunk_points, images.shape[2])
     return views, valid if each_view else valid.all(1)

@@ -262,7 +262,8 @@ class Detector:
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:
         """``config.off_axis``: scores (B, L, N) with -inf for a limb's candidates nearer the person's vertical axis
-        than its learned clearance (``PersonSearch.off_axis``); a limb with no candidate left keeps its scores."""
+        than its learned clearance (``PersonSearch.off_axis``); a limb with no candidate left keeps its scores. It
+        rules on the candidates: the refinement after it may move a kept one by up to ``step_m`` / 3 per axis."""
         kept = torch.where(self.models.search.off_axis(points, where), scores, -torch.inf)  # type: ignore[union-attr]
         return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
 
@@ -444,8 +445,8 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
-        apart_m, n_rays, step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch,
-        chunk_points, seed); the others are fixed by fitting (ValueError)."""
+        apart_m, off_axis, n_rays, step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior,
+        frames_per_batch, chunk_points, seed); the others are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

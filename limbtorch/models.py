@@ -156,8 +156,6 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
-        if not isinstance(self.off_axis, bool):
-            raise TypeError(f"off_axis: expected a bool, got {type(self.off_axis).__name__}")
         if self.apart_m is not None and (isinstance(self.apart_m, bool) or not isinstance(self.apart_m, (int, float))
                                          or not 0 < self.apart_m < math.inf):
             raise ValueError(f"apart_m: expected a positive finite distance in metres or None, got {self.apart_m!r}")
@@ -173,7 +171,7 @@ class DetectorConfig:
             raise ValueError(f"search: expected one of {SEARCHES}, got {self.search!r}")
         if self.sides not in SIDES:
             raise ValueError(f"sides: expected one of {SIDES}, got {self.sides!r}")
-        for name in ("grey", "silhouette_channel", "occlusion"):
+        for name in ("grey", "silhouette_channel", "occlusion", "off_axis"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if isinstance(self.crop_size_px, str):

@@ -166,6 +166,7 @@ class PersonSearch:
         """(B, L, N) bool: whether each limb's points (B, L, N, 3) keep its ``inner`` clearance from the vertical
         axis through the person's centre (``where``, the B frames' location), across the floor; all True without a
         learned clearance and in a frame where nobody was found."""
+        check_shape(points, f"{where.centre.shape[0]} {self.regions.shape[0]} N 3", "points")
         if self.inner is None:
             return torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
         floor = [a for a in range(3) if a != self.up_axis]

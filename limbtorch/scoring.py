@@ -63,8 +63,9 @@ def score_points(images: Tensor, rig: CameraRig, models: ScoringModels, points: 
             data, not evidence. Without masks every view counts (the paper).
         in_image: without masks, score each point on the views whose own image it falls in (the crop's centre,
             ``CameraRig.project``), the others missing data: a k-of-V search's candidates, seen by some views
-            only. The same as masks of every camera's own pixels (``CameraRig.own_pixels``), without projecting
-            twice. False: a point outside some view scores -inf.
+            only. The same as masks of every camera's own pixels (``CameraRig.own_pixels``; but for a point that
+            projects exactly onto an image's far edge), without projecting twice. False: a point outside some view
+            scores -inf.
         occluders: optional (B, X, Y, Z) hull of the person (``carving.visual_hull``): the views in which a point
             is hidden behind it (``carving.hidden_views``, beyond ``OCCLUSION_CLEARANCE_M``) are missing data too
             (the paper's suggested self-occlusion reasoning); a point hidden in every view it is seen in is scored
@@ -115,6 +116,7 @@ def _check_scoring(images: Tensor, rig: CameraRig, models: ScoringModels, points
 
 
 def _check_in_image(in_image: object, masks: Tensor | None) -> None:
+    """TypeError unless ``in_image`` is a bool; ValueError when it is True with masks."""
     if not isinstance(in_image, bool):
         raise TypeError(f"in_image: expected a bool, got {type(in_image).__name__}")
     if in_image and masks is not None:

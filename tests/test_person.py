@@ -109,6 +109,12 @@ def test_person_search_off_axis_keeps_the_learned_clearance():
     assert clear[0, 1].tolist() == [False, True, True]
     assert clear[1].all()  # nobody found
     assert PersonSearch(regions, volume, 2).off_axis(points, where).all()  # none learned (an older model file)
+    # up along x: the same points turned so, with a large offset along the up axis, rule the same
+    turned = PersonSearch(regions, volume, 0, torch.tensor([0.0, 0.2]))
+    up_x = PersonLocation(where.centre.roll(1, -1), where.low, where.high, where.volume_m3, where.found)
+    assert torch.equal(turned.off_axis(points.roll(1, -1), up_x), clear)
+    with pytest.raises(ValueError, match="points"):
+        search.off_axis(points[:1], where)
     with pytest.raises(ValueError, match="inner"):
         PersonSearch(regions, volume, 2, torch.tensor([0.1, -0.1]))
     with pytest.raises(ValueError, match="inner"):
