@@ -257,15 +257,13 @@ class Detector:
         side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
                                    for n in self.limbs])[:, None]  # (L, 1)
         wrong = (side * lateral < -_SIDE_MARGIN_M) & agree[:, None, None]  # (B, L, N); never for the middle limbs
-        kept = torch.where(wrong, -torch.inf, scores)
-        return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
+        return _ruled_out(scores, wrong)
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:
         """``config.off_axis``: scores (B, L, N) with -inf for a limb's candidates nearer the person's vertical axis
         than its learned clearance (``PersonSearch.off_axis``); a limb with no candidate left keeps its scores. It
         rules on the candidates: the refinement after it may move a kept one by up to ``step_m`` / 3 per axis."""
-        kept = torch.where(self.models.search.off_axis(points, where), scores, -torch.inf)  # type: ignore[union-attr]
-        return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
+        return _ruled_out(scores, ~self.models.search.off_axis(points, where))  # type: ignore[union-attr]
 
     def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,
@@ -457,3 +455,10 @@ class Detector:
         m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
              zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
         return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
+
+
+def _ruled_out(scores: Tensor, drop: Tensor) -> Tensor:
+    """Scores (B, L, N) with -inf where ``drop`` (B, L, N) bool; a frame's limb that would have no finite score left
+    keeps all its scores (a rule never empties a limb)."""
+    kept = torch.where(drop, -torch.inf, scores)
+    return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)

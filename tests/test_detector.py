@@ -187,9 +187,9 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     assert where.found.all()
     cand = sample_candidates(masks, rig, models.search.boxes(where), cfg.n_rays, cfg.step_m, keys,
                              rays=ray_table(rig), max_candidates=cfg.max_candidates, min_views=k)
-    in_image = rig.own_pixels()[None].expand(2, -1, -1, -1)  # scored on the views whose image a point falls in
     crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, appearance=cfg.appearance,
-                 masks=in_image, silhouettes=masks if cfg.silhouette_channel else None)  # the crops' channel
+                 in_image=True,  # scored on the views whose image a point falls in
+                 silhouettes=masks if cfg.silhouette_channel else None)  # the crops' channel
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
     # sides="facing": the person's left from the head's best candidate (the majority of its views' left axes,
     # lt.pose.consensus_axis), and each left (right) limb's candidates more than 5 cm on the right (left) dropped
