@@ -35,6 +35,7 @@ from limbtorch.scoring import (
     score_points,
     select_top,
     sort_by_score,
+    support_first,
 )
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
@@ -222,12 +223,22 @@ class Detector:
             scores = self._off_axis(cand.points, scores, where)
         points, scores, views = select_top(cand.points, scores, views, cfg.top_k)  # (B, L, K, ...)
         if cfg.refine_top > 0:
+            points, scores, views = sort_by_score(points, scores, views, key=self._ranked(points, scores))
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
+        points, scores, views = sort_by_score(points, self._ranked(points, scores), views)
+        return self._with_pose(points, scores, views)
+
+    def _ranked(self, points: Tensor, scores: Tensor) -> Tensor:
+        """The order of proposals (B, L, K, 3) with log ratios (B, L, K): the scores with the twins kept apart
+        (``config.apart_m``) and each limb's best-supported place first (``config.support_m``)."""
+        cfg = self.config
         twins = twin_pairs(self.limbs)
         if cfg.apart_m is not None and twins:
-            points, scores, views = sort_by_score(points, apart_twins(points, scores, twins, cfg.apart_m), views)
-        return self._with_pose(points, scores, views)
+            scores = apart_twins(points, scores, twins, cfg.apart_m)
+        if cfg.support_m is not None:
+            scores = support_first(points, scores, cfg.support_m, cfg.support_temperature)
+        return scores
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
         """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
@@ -443,8 +454,9 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
-        apart_m, off_axis, n_rays, step_m, max_candidates, min_views, occlusion, top_k, refine_top, fg_prior,
-        frames_per_batch, chunk_points, seed); the others are fixed by fitting (ValueError)."""
+        apart_m, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates, min_views, occlusion,
+        top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed by fitting
+        (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

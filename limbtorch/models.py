@@ -81,6 +81,15 @@ class DetectorConfig:
             walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on one leg in
             50 of 110 frames; with the rule the right calf's strict best median is 26 mm instead of 176 mm, the left
             calf's 59 mm instead of 43 mm (README).
+        support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's
+            support is the tempered likelihood mass of the proposals within this distance of it (metres;
+            ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring above
+            that place's best drop to just below it (scores never rise; the set of proposals is the same). The
+            refinement takes the first ``refine_top`` in that order. None: off (the paper). Chosen on the
+            ``generalisation`` group (README): G-motion's right upper arm's strict best median 155 -> 127 mm,
+            G-subjects' right lower arm 116 -> 66 mm; the default protocol unchanged.
+        support_temperature: T of the support, log-ratio units: ``T log sum exp(log ratio / T)`` over a place's
+            proposals (the larger, the more its weaker proposals count; T -> 0 is the plain best score).
         off_axis: with the person-relative search, a limb's candidates nearer the person's vertical axis (through the
             located centre) than its centre came in training, less 2 cm (``PersonSearch.inner``; the arms 0.16-0.21 m
             on the built-in capture, the head and calves 0), are not proposed; a limb left with no candidate keeps
@@ -119,6 +128,8 @@ class DetectorConfig:
     occlusion: bool = False
     sides: str = "facing"
     apart_m: float | None = 0.1
+    support_m: float | None = 0.1
+    support_temperature: float = 20.0
     off_axis: bool = True
     top_k: int = 25
     refine_top: int = 5
@@ -159,6 +170,14 @@ class DetectorConfig:
         if self.apart_m is not None and (isinstance(self.apart_m, bool) or not isinstance(self.apart_m, (int, float))
                                          or not 0 < self.apart_m < math.inf):
             raise ValueError(f"apart_m: expected a positive finite distance in metres or None, got {self.apart_m!r}")
+        if self.support_m is not None and (isinstance(self.support_m, bool)
+                                           or not isinstance(self.support_m, (int, float))
+                                           or not 0 < self.support_m < math.inf):
+            raise ValueError(f"support_m: expected a positive finite distance in metres or None, got "
+                             f"{self.support_m!r}")
+        t = self.support_temperature
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t < math.inf:
+            raise ValueError(f"support_temperature: expected a positive finite number (log-ratio units), got {t!r}")
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):
                 raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")
@@ -327,6 +346,6 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "off_axis", "n_rays", "step_m", "max_candidates",
-                   "min_views", "occlusion", "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points",
-                   "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "support_m", "support_temperature", "off_axis", "n_rays",
+                   "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top", "fg_prior",
+                   "frames_per_batch", "chunk_points", "seed")

@@ -24,7 +24,7 @@ from limbtorch.crops import crop_views
 from limbtorch.eigen import EigenModel, RatioBank
 
 __all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "refine_points", "score_points", "select_top",
-           "sort_by_score"]
+           "sort_by_score", "support_first"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -317,10 +317,44 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
     return out
 
 
-def sort_by_score(points: Tensor, scores: Tensor, views: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Points (B, L, K, 3), scores (B, L, K) and crop vectors (V, B, L, K, D / V) sorted by score, descending;
-    equal scores keep their order."""
-    order = scores.argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
+def support_first(points: Tensor, scores: Tensor, radius_m: float, temperature: float) -> Tensor:
+    """Scores (B, L, K) that put each limb's best-supported place first: its best proposal, not a lone spike's.
+
+    A proposal's support is the tempered likelihood mass of the proposals within ``radius_m`` of it (itself
+    included), on the log-ratio scale: ``T log sum_j exp(scores_j / T)`` over those neighbours, T = ``temperature``
+    (at least its own score; an isolated proposal's is its score). The best-supported proposal names the mode; the
+    mode's members within ``radius_m`` of it keep their scores, and every other proposal scoring above the mode's
+    best is lowered to just below it. Scores never rise; -inf stays -inf; a limb whose best proposal has the most
+    support is left as it was.
+
+    Args:
+        points: (B, L, K, 3) proposals' points, world frame, metres; scores: (B, L, K) (-inf: not valid).
+        radius_m: the mode's radius, metres (> 0).
+        temperature: T, log-ratio units (> 0): the larger, the more a place's weaker proposals count.
+
+    Returns:
+        (B, L, K) scores, not sorted (``sort_by_score``).
+    """
+    check_positive(radius_m, "radius_m", "a positive distance in metres")
+    check_positive(temperature, "temperature", "a positive temperature in log-ratio units")
+    dims = check_shape(scores, "B L K", "scores")
+    check_shape(points, "B L K 3", "points", dims)
+    finite = torch.isfinite(scores)
+    near = (points[:, :, :, None] - points[:, :, None, :]).norm(dim=-1) < radius_m  # (B, L, K, K)
+    tempered = torch.where(near & finite[:, :, None, :], scores[:, :, None, :] / temperature, -math.inf)
+    support = torch.where(finite, temperature * torch.logsumexp(tempered, -1), -math.inf)  # (B, L, K)
+    mode = support.argmax(-1, keepdim=True)  # (B, L, 1)
+    member = torch.gather(near, 2, mode[..., None].expand(-1, -1, -1, near.shape[-1]))[:, :, 0] & finite
+    peak = torch.where(member, scores, -math.inf).amax(-1, keepdim=True)  # (B, L, 1)
+    below = torch.nextafter(peak, peak.new_tensor(-math.inf))
+    return torch.where(member | ~finite, scores, torch.minimum(scores, below))
+
+
+def sort_by_score(points: Tensor, scores: Tensor, views: Tensor, key: Tensor | None = None
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+    """Points (B, L, K, 3), scores (B, L, K) and crop vectors (V, B, L, K, D / V) sorted by score (or by ``key``
+    (B, L, K), the scores kept as they are), descending; equal keys keep their order."""
+    order = (scores if key is None else key).argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
     return _take(points, order), torch.gather(scores, 2, order), _take_views(views, order)
 
 

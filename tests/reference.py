@@ -425,3 +425,30 @@ def apart_twins_loop(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]
                                         if float((points[bi, me, k] - points[bi, twin, j]).norm()) >= radius_m])
                     out[bi, me, k] = float(scores[bi, me, k]) - (max(other) - room)
     return out
+
+
+def support_first_loop(points: Tensor, scores: Tensor, radius_m: float, temperature: float) -> Tensor:
+    """``scoring.support_first`` with loops: each proposal's support T log sum exp(s_j / T) over the finite proposals
+    within radius_m (itself included); the first best-supported one names the mode; proposals outside it (not within
+    radius_m of it) scoring at or above the mode members' best drop to just below that best."""
+    out = scores.clone()
+    for bi in range(scores.shape[0]):
+        for li in range(scores.shape[1]):
+            s, p = scores[bi, li], points[bi, li]
+            finite = [k for k in range(len(s)) if math.isfinite(float(s[k]))]
+            if not finite:
+                continue
+
+            def near(i: int, j: int, p: Tensor = p) -> bool:
+                return float((p[i] - p[j]).norm()) < radius_m
+
+            support = {i: temperature * math.log(sum(math.exp(float(s[j]) / temperature - float(s[i]) / temperature)
+                                                     for j in finite if near(i, j))) + float(s[i]) for i in finite}
+            mode = max(finite, key=lambda i: (support[i], -i))
+            members = [j for j in finite if near(mode, j)]
+            peak = max(float(s[j]) for j in members)
+            below = math.nextafter(peak, -math.inf)
+            for k in finite:
+                if k not in members and float(s[k]) > below:
+                    out[bi, li, k] = below
+    return out

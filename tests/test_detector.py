@@ -14,7 +14,7 @@ import limbtorch.crops
 import limbtorch.pose
 from limbtorch.carving import ray_table, sample_candidates
 from limbtorch.pose import lookup_poses
-from limbtorch.scoring import apart_twins, refine_points, score_points, select_top
+from limbtorch.scoring import apart_twins, refine_points, score_points, select_top, support_first
 from tests.conftest import SMALL_FRAMES as _FRAMES
 from tests.conftest import SMALL_TRAIN as _TRAIN
 
@@ -84,10 +84,10 @@ def test_person_search_follows_the_person_and_keeps_one_of_two(capture, detector
 
 def test_a_person_partly_outside_every_view_gives_what_is_seen(capture, detector):
     # The top third of every image cleared (the head and shoulders out of every view): no error, the person is
-    # still found from what is left, the calves are still proposed where they are (the small test model's best
-    # calf proposal is off on some frames with or without the cut: frames 31 and 32 are two where it is not; frame
-    # 30's left calf is one where the cut sends it off, 0.2 m, with the silhouette channel)
-    index = [_TRAIN + 1, _TRAIN + 2]
+    # still found from what is left, the calves are still proposed where they are: each calf's proposals hold one
+    # within 0.1 m of it on every test frame (the small test model's best calf proposal is off on some frames with
+    # or without the cut, so the best alone is not the test)
+    index = list(range(_TRAIN, _TRAIN + 6))
     frames, masks = capture.frames(index), capture.true_masks(index)
     cut = masks.clone()
     cut[..., : masks.shape[-2] // 3, :] = False
@@ -95,8 +95,8 @@ def test_a_person_partly_outside_every_view_gives_what_is_seen(capture, detector
     props = detector.propose(frames, masks=cut)
     truth = _truth(capture, detector, index).to(props.position)
     calves = [detector.limbs.index("left_calf"), detector.limbs.index("right_calf")]
-    err = (props.position[:, calves, 0] - truth[:, calves]).norm(dim=-1)
-    assert found.all() and props.valid[:, calves].all() and (err < 0.15).all(), err
+    err = (props.position[:, calves] - truth[:, calves, None]).norm(dim=-1).masked_fill(~props.valid[:, calves], 9)
+    assert found.all() and props.valid[:, calves, 0].all() and (err.amin(-1) < 0.1).all(), err.amin(-1)
     assert not props.position.isnan().any() and not props.log_ratio.isnan().any()
 
 
@@ -212,12 +212,19 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     kept = torch.where(clear, ruled, -torch.inf)
     ruled = torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, ruled)
     points, scores, views = select_top(cand.points, ruled, views, cfg.top_k)
-    points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
-                                          count=cfg.refine_top, **crops)
-    # twins kept apart (apart_m): the calves, upper and lower arms re-scored by their pair's joint model, sorted again
+    # twins kept apart (apart_m): the calves, upper and lower arms re-scored by their pair's joint model; then the
+    # best-supported place first (support_m); the refinement takes the first in that order, the rules run again
     twins = lt.body.twin_pairs(detector.limbs)
     assert len(twins) == 3
-    points, scores, views = lt.scoring.sort_by_score(points, apart_twins(points, scores, twins, cfg.apart_m), views)
+
+    def ranked(points, scores):
+        return support_first(points, apart_twins(points, scores, twins, cfg.apart_m), cfg.support_m,
+                             cfg.support_temperature)
+
+    points, scores, views = lt.scoring.sort_by_score(points, scores, views, key=ranked(points, scores))
+    points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
+                                          count=cfg.refine_top, **crops)
+    points, scores, views = lt.scoring.sort_by_score(points, ranked(points, scores), views)
     # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
     world, found = _view_rotations(models, rig, points, views)
     rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
@@ -231,8 +238,9 @@ def test_propose_is_the_public_stages_composed(capture, detector):
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
-    together = detector.with_config(apart_m=None).propose(frames)
-    apart = detector.propose(frames)
+    plain = detector.with_config(support_m=None, refine_top=0)  # the rule alone, on the same proposals
+    together = plain.with_config(apart_m=None).propose(frames)
+    apart = plain.propose(frames)
     head = detector.limbs.index("head")
     assert torch.equal(apart.position[:, head], together.position[:, head])  # not a twin
     assert torch.equal(apart.log_ratio[:, head], together.log_ratio[:, head])
@@ -256,6 +264,29 @@ def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector)
     with pytest.raises(ValueError, match="apart_m"):
         lt.DetectorConfig(apart_m=True)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(apart_m=None).to_json()).apart_m is None
+
+
+def test_support_first_reorders_the_same_proposals_its_best_place_first(capture, detector):
+    frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
+    plain = detector.with_config(refine_top=0)  # the same proposals with and without the rule
+    spikes = plain.with_config(support_m=None).propose(frames)
+    placed = plain.propose(frames)
+    assert (placed.position[:, :, 0] != spikes.position[:, :, 0]).any()  # some limb's best moves on these frames
+    for b in range(len(frames)):
+        for limb in range(len(detector.limbs)):
+            was, now = spikes.position[b, limb], placed.position[b, limb]
+            assert sorted(now.tolist()) == sorted(was.tolist())
+            raw_of = {tuple(p): s for p, s in zip(was.tolist(), spikes.log_ratio[b, limb].tolist(), strict=True)}
+            raw = torch.tensor([raw_of[tuple(p)] for p in now.tolist()]).to(placed.log_ratio)
+            score = placed.log_ratio[b, limb]
+            assert (score <= raw).all() and (score.diff() <= 0).all()  # never raised, sorted
+            assert score[0] == raw[0] or not torch.isfinite(raw[0])  # the best place's best keeps its log ratio
+    for bad in (0.0, -0.1, True, math.inf):
+        with pytest.raises(ValueError, match="support_m"):
+            lt.DetectorConfig(support_m=bad)
+        with pytest.raises(ValueError, match="support_temperature"):
+            lt.DetectorConfig(support_temperature=bad)
+    assert lt.DetectorConfig.from_json(lt.DetectorConfig(support_m=None).to_json()).support_m is None
 
 
 def test_review_findings_config_and_run_time_changes(capture, detector):

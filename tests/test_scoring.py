@@ -10,7 +10,14 @@ import torch
 
 import limbtorch as lt
 from limbtorch.carving import pick_valid, sample_candidates
-from limbtorch.scoring import OCCLUSION_CLEARANCE_M, apart_twins, refine_points, score_points, select_top
+from limbtorch.scoring import (
+    OCCLUSION_CLEARANCE_M,
+    apart_twins,
+    refine_points,
+    score_points,
+    select_top,
+    support_first,
+)
 from tests import reference
 from tests.conftest import SMALL_TRAIN as _TRAIN
 from tests.conftest import assert_close
@@ -318,3 +325,48 @@ def test_apart_twins_errors() -> None:
     for pairs in ([(0, 0)], [(0, 2)]):
         with pytest.raises(ValueError, match="pairs"):
             apart_twins(points, scores, pairs, 0.1)
+
+
+def test_support_first_matches_the_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
+    g = torch.Generator().manual_seed(1)
+    points = torch.rand(3, 4, 12, 3, generator=g, dtype=torch.float64) * 0.3  # several within 0.1 m of each other
+    scores = torch.randn(3, 4, 12, generator=g, dtype=torch.float64) * 15
+    scores[0, 1, 8:] = -math.inf  # invalid proposals
+    scores[1, 2] = -math.inf  # a limb with none valid stays as it is
+    points, scores = points.to(device, dtype), scores.to(device, dtype)
+    got = support_first(points, scores, 0.1, 20.0)
+    assert got.dtype == dtype and got.device == scores.device
+    want = reference.support_first_loop(points.cpu().double(), scores.cpu().double(), 0.1, 20.0).to(dtype)
+    got, scores = got.cpu(), scores.cpu()
+    assert torch.equal(torch.isinf(got), torch.isinf(scores)) and not got.isnan().any()
+    assert not torch.equal(got, scores)  # some limbs' spikes are lowered
+    finite = torch.isfinite(scores)
+    tol = 1e-9 if dtype == torch.float64 else 1e-4  # the support's sums round differently
+    assert_close(got[finite], want[finite], atol=tol * 20, rtol=tol)
+    assert (got[finite] <= scores[finite]).all()  # never raised
+
+
+def test_support_first_puts_the_peak_of_a_dense_place_before_a_lone_spike() -> None:
+    # A lone spike (score 30) and a place of five proposals within 4 cm (best 25): at T = 20 the place's support
+    # (20 log sum exp(s / 20) over its five) beats the spike's 30, so its best comes first and the spike drops just
+    # below it; at T = 1 the spike's own score wins and nothing changes. One proposal alone is left as it is.
+    place = torch.tensor([[0.0, 0.0, 1.0], [0.02, 0.0, 1.0], [0.0, 0.02, 1.0], [0.0, 0.0, 1.02], [0.02, 0.02, 1.0]])
+    points = torch.cat([torch.tensor([[0.5, 0.0, 1.0]]), place])[None, None].double()  # (1, 1, 6, 3)
+    scores = torch.tensor([[[30.0, 25.0, 24.0, 23.0, 22.0, 21.0]]], dtype=torch.float64)
+    got = support_first(points, scores, 0.1, 20.0)
+    assert got[0, 0, 1:].tolist() == scores[0, 0, 1:].tolist()  # the place keeps its scores
+    assert got[0, 0, 0] == math.nextafter(25.0, -math.inf) and got[0, 0].argmax() == 1
+    assert torch.equal(support_first(points, scores, 0.1, 1.0), scores)
+    one = torch.tensor([[[7.0, -math.inf]]], dtype=torch.float64)
+    assert torch.equal(support_first(points[:, :, :2], one, 0.1, 20.0), one)
+
+
+def test_support_first_errors() -> None:
+    points, scores = torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 3)
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="radius_m"):
+            support_first(points, scores, bad, 20.0)
+        with pytest.raises(ValueError, match="temperature"):
+            support_first(points, scores, 0.1, bad)
+    with pytest.raises(ValueError, match="points"):
+        support_first(points[:, :, :2], scores, 0.1, 20.0)
