@@ -86,8 +86,8 @@ class DetectorConfig:
             ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring above
             that place's best drop to just below it (scores never rise; the set of proposals is the same). The
             refinement takes the first ``refine_top`` in that order. None: off (the paper). Chosen on the
-            ``generalisation`` group (README): G-motion's right upper arm's strict best median 155 -> 127 mm,
-            G-subjects' right lower arm 116 -> 66 mm; the default protocol unchanged.
+            ``generalisation`` group (README): G-motion's right upper arm's strict best median 156 -> 136 mm,
+            G-subjects' right lower arm 122 -> 69 mm; the default protocol within 2 mm.
         support_temperature: T of the support, log-ratio units: ``T log sum exp(log ratio / T)`` over a place's
             proposals (the larger, the more its weaker proposals count; T -> 0 is the plain best score).
         off_axis: with the person-relative search, a limb's candidates nearer the person's vertical axis (through the
