@@ -29,7 +29,8 @@ def main() -> None:
     frames = cap.frames([550])
     cases = {"defaults (person, views, 3 of 4 views, sides)": det,
              "paper (world, composite, every view)": det.with_config(search="world", appearance="composite",
-                                                                      min_views=None, sides="any", apart_m=None),
+                                                                      min_views=None, sides="any", apart_m=None,
+                                                                      support_m=None),
              "silhouette channel": channel,
              "person, composite": det.with_config(appearance="composite"),
              "every view": det.with_config(min_views=None),

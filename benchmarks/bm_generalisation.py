@@ -19,9 +19,10 @@ each G-silhouette case at the defaults (``min_views="auto"``: 3 of the 4 views, 
 whose image it falls in) and with every view required (``_every_view``, the paper's rule).
 
 Every case runs the defaults: person-relative search, view-relative appearance and pose, crops of the image alone,
-left limbs kept on the person's left, twins (left and right calf, upper arm, lower arm) kept 0.1 m apart
-(``g_place_composite``: the paper's multi-view composite appearance; ``g_place_world``: the paper's world boxes and
-composite, every view required, no left/right rule, twins not kept apart: the paper's detector; ``_together``: twins
+left limbs kept on the person's left, twins (left and right calf, upper arm, lower arm) kept 0.1 m apart, each
+limb's best-supported place first (``support_m``) (``g_place_composite``: the paper's multi-view composite
+appearance; ``g_place_world``: the paper's world boxes and composite, every view required, no left/right rule, twins
+not kept apart, no support rule: the paper's detector; ``_together``: twins
 not kept apart, ``apart_m=None``; ``g_place_occlusion``: views in which a candidate is hidden behind the person's
 hull left out; ``g_place_sides_any``: no left/right rule; ``_silhouette_channel``: crops that also hold the
 silhouette's, a channel after the image's) and reports, per limb, top-25 recall within 100 mm and the best
@@ -116,11 +117,12 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
 
 
 def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
-             min_views: int | str | None = "auto", apart_m: float | None = 0.1) -> dict[str, float | str]:
+             min_views: int | str | None = "auto", apart_m: float | None = 0.1, support_m: float | None = 0.1
+             ) -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
     config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance, sides=sides,
-                               min_views=min_views, apart_m=apart_m)
+                               min_views=min_views, apart_m=apart_m, support_m=support_m)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(100, 60))  # issue 14's
@@ -243,7 +245,7 @@ def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm:
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
     params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views", "sides": "facing",
-              "min_views": "auto", "apart_m": 0.1}
+              "min_views": "auto", "apart_m": 0.1, "support_m": 0.1}
     place = {"train": "0-99", "test": "110-210 every 2nd"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
            Metric(_GROUP, "g_place_composite", lambda: _g_place(quick, "person", appearance="composite"),
@@ -253,9 +255,9 @@ def cases(quick: bool) -> list[Metric]:
            Metric(_GROUP, "g_place_sides_any", lambda: _g_place(quick, "person", sides="any"),
                   {**params, **place, "sides": "any"}),
            Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite", sides="any",
-                                                             min_views=None, apart_m=None),
+                                                             min_views=None, apart_m=None, support_m=None),
                   {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
-                   "sides": "any", "min_views": "all", "apart_m": None})]
+                   "sides": "any", "min_views": "all", "apart_m": None, "support_m": None})]
     out.append(Metric(_GROUP, "g_rig", lambda: _g_rig(quick),
                       {**params, "train": "0-499 on the 4 cameras", "test": "500-599 on 6 other cameras (4.2 m ring, "
                        "1.6 m high, turned 25 deg)"}))
