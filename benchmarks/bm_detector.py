@@ -1,8 +1,8 @@
 """Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored candidates
 per limb; the metric reports how many) with the default person-relative search and per-view appearance, the same
 with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the same
-fitted models, every view required, no left/right rule, twins not kept apart), with crops that also hold the
-silhouette's (``silhouette_channel=True``, fitted on the same frames), with every view required
+fitted models, every view required, no left/right rule, twins not kept apart, no support rule), with crops that
+also hold the silhouette's (``silhouette_channel=True``, fitted on the same frames), with every view required
 (``min_views=None``), without the left/right rule (``sides="any"``) and with ``occlusion``, against a naive
 reference that scores the same candidates one at a time in a Python loop (crop each view, normalise, eigen
 log-likelihoods); and the share of the machine's ceiling that two stages reach, both as ``propose`` runs them (view

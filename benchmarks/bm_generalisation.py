@@ -116,7 +116,7 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
     return out
 
 
-def _g_place(quick: bool, search: str, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
+def _g_place(quick: bool, search: str, *, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
              min_views: int | str | None = "auto", apart_m: float | None = 0.1, support_m: float | None = 0.1
              ) -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))

@@ -230,14 +230,15 @@ class Detector:
         return self._with_pose(points, scores, views)
 
     def _ranked(self, points: Tensor, scores: Tensor) -> Tensor:
-        """The order of proposals (B, L, K, 3) with log ratios (B, L, K): the scores with the twins kept apart
-        (``config.apart_m``) and each limb's best-supported place first (``config.support_m``)."""
+        """The ranking scores of proposals (B, L, K, 3) with log ratios (B, L, K): each limb's best-supported place
+        first (``config.support_m``, on the log ratios), then the twins kept apart (``config.apart_m``, last, so
+        its pairs hold)."""
         cfg = self.config
+        if cfg.support_m is not None:
+            scores = support_first(points, scores, cfg.support_m, cfg.support_temperature)
         twins = twin_pairs(self.limbs)
         if cfg.apart_m is not None and twins:
             scores = apart_twins(points, scores, twins, cfg.apart_m)
-        if cfg.support_m is not None:
-            scores = support_first(points, scores, cfg.support_m, cfg.support_temperature)
         return scores
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:

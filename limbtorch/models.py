@@ -77,17 +77,18 @@ class DetectorConfig:
         apart_m: a left limb and its right twin (the calves, the upper arms, the lower arms) are not proposed in one
             place: the twins' proposals are re-scored by a joint model of the pair in which the two lie at least
             this far apart, metres (``scoring.apart_twins``: each proposal's log ratio less what its twin loses by
-            making room for it), and sorted again. None: off (the paper). On the built-in capture's figure-eight
+            making room for it), and sorted again (after ``support_m``'s rule; the refinement takes the first
+            ``refine_top`` in that order). None: off (the paper). On the built-in capture's figure-eight
             walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on one leg in
             50 of 110 frames; with the rule the right calf's strict best median is 26 mm instead of 176 mm, the left
-            calf's 59 mm instead of 43 mm (README).
+            calf's 59 mm instead of 43 mm (README; measured when the refinement took the best log ratios).
         support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's
             support is the tempered likelihood mass of the proposals within this distance of it (metres;
-            ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring above
-            that place's best drop to just below it (scores never rise; the set of proposals is the same). The
-            refinement takes the first ``refine_top`` in that order. None: off (the paper). Chosen on the
-            ``generalisation`` group (README): G-motion's right upper arm's strict best median 156 -> 136 mm,
-            G-subjects' right lower arm 122 -> 69 mm; the default protocol within 2 mm.
+            ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring at or
+            above that place's best drop to just below it (scores never rise); then ``apart_m``'s rule. The same
+            candidates are kept (with ``refine_top=0`` the same proposals); the refinement takes the first
+            ``refine_top`` in this order. None: off (the paper). Model files saved before it existed load with the
+            default, 0.1. Its effect on the ``generalisation`` group: README.
         support_temperature: T of the support, log-ratio units: ``T log sum exp(log ratio / T)`` over a place's
             proposals (the larger, the more its weaker proposals count; T -> 0 is the plain best score).
         off_axis: with the person-relative search, a limb's candidates nearer the person's vertical axis (through the
@@ -97,8 +98,9 @@ class DetectorConfig:
             arm's tolerant best median 128 -> 45 mm, G-subjects' right lower arm 162 -> 77 mm (README). False: off
             (the paper); models fitted before limbtorch learned it (format 4 and older) have no clearance.
         top_k: proposals kept per limb and frame (the paper's 25).
-        refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of this many best candidates and
-            keep the best of each (the paper's suggested refinement below the step size; 0 = off).
+        refine_top: score a 3x3x3 grid of offsets (step/3 apart) around each of the first this many proposals (by
+            the ``support_m`` and ``apart_m`` rules' ranking, else by log ratio) and keep the best of each (the
+            paper's suggested refinement below the step size; 0 = off).
         background_per_frame: non-limb crops per training frame and limb for the background eigen model.
         background_clearance_m: a background point lies this far outside the limb's surface, at least.
         background_components: Gaussians per pixel of the silhouette model.

@@ -39,7 +39,9 @@ class Proposals:
     rotation: (B, L, K, 3, 3) rotation of the matched training pose (columns x, y, axis).
     log_ratio: (B, L, K) log P(x | limb) - log P(x | background); -inf where not valid. With
         ``DetectorConfig.apart_m`` a twin limb's (left/right calves, upper and lower arms) is that less what its
-        twin loses by making room for it (``scoring.apart_twins``): never higher.
+        twin loses by making room for it (``scoring.apart_twins``): never higher. With ``DetectorConfig.support_m``
+        a proposal outside its limb's best-supported place scoring at or above that place's best is lowered to just
+        below it (``scoring.support_first``; several may share that value): never higher.
     train_index: (B, L, K) int64; train_index[b, l, k] = t means proposal k of limb l in frame b took its pose
         from training frame t (-1 where not valid).
     valid: (B, L, K) bool.

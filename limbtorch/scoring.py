@@ -240,9 +240,10 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
 
     Args:
         images, rig, models: as in ``score_points``.
-        points: (B, L, K, 3) sorted by score; scores: (B, L, K); views: (V, B, L, K, D / V) their crops.
+        points: (B, L, K, 3) in the order to refine (by score, or the detector's ranking); scores: (B, L, K); views:
+            (V, B, L, K, D / V) their crops.
         step_m: the search step, metres (the grid spans it).
-        count: how many of the best points to refine (at most K).
+        count: how many of the first points to refine (at most K).
         masks, in_image, occluders, appearance, silhouettes: as in ``score_points`` (the grid points scored on the
             views that see them).
 
@@ -322,14 +323,15 @@ def support_first(points: Tensor, scores: Tensor, radius_m: float, temperature: 
 
     A proposal's support is the tempered likelihood mass of the proposals within ``radius_m`` of it (itself
     included), on the log-ratio scale: ``T log sum_j exp(scores_j / T)`` over those neighbours, T = ``temperature``
-    (at least its own score; an isolated proposal's is its score). The best-supported proposal names the mode; the
-    mode's members within ``radius_m`` of it keep their scores, and every other proposal scoring above the mode's
-    best is lowered to just below it. Scores never rise; -inf stays -inf; a limb whose best proposal has the most
-    support is left as it was.
+    (at least its own score; an isolated proposal's is its score). The best-supported proposal (the first, on ties)
+    names the place; its members (the proposals within ``radius_m`` of it) keep their scores, and every other
+    proposal scoring at or above the members' best is lowered to just below it (``nextafter``: several may then
+    share that value). Scores never rise; -inf stays -inf; a limb whose best proposal also has the most support keeps
+    its scores (up to ties). Memory: (B, L, K, K) pairs (K is the detector's top-K).
 
     Args:
         points: (B, L, K, 3) proposals' points, world frame, metres; scores: (B, L, K) (-inf: not valid).
-        radius_m: the mode's radius, metres (> 0).
+        radius_m: the place's radius, metres (> 0).
         temperature: T, log-ratio units (> 0): the larger, the more a place's weaker proposals count.
 
     Returns:
@@ -339,14 +341,16 @@ def support_first(points: Tensor, scores: Tensor, radius_m: float, temperature: 
     check_positive(temperature, "temperature", "a positive temperature in log-ratio units")
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
+    if dims["K"] == 0:
+        return scores.clone()
     finite = torch.isfinite(scores)
-    near = (points[:, :, :, None] - points[:, :, None, :]).norm(dim=-1) < radius_m  # (B, L, K, K)
-    tempered = torch.where(near & finite[:, :, None, :], scores[:, :, None, :] / temperature, -math.inf)
+    near = torch.cdist(points, points, compute_mode="donot_use_mm_for_euclid_dist") < radius_m  # (B, L, K, K)
+    tempered = torch.where(near & finite[:, :, None, :], scores[:, :, None, :] / temperature, -math.inf)  # (B,L,K,K)
     support = torch.where(finite, temperature * torch.logsumexp(tempered, -1), -math.inf)  # (B, L, K)
     mode = support.argmax(-1, keepdim=True)  # (B, L, 1)
-    member = torch.gather(near, 2, mode[..., None].expand(-1, -1, -1, near.shape[-1]))[:, :, 0] & finite
-    peak = torch.where(member, scores, -math.inf).amax(-1, keepdim=True)  # (B, L, 1)
-    below = torch.nextafter(peak, peak.new_tensor(-math.inf))
+    member = torch.gather(near, 2, mode[..., None].expand(-1, -1, -1, near.shape[-1]))[:, :, 0] & finite  # (B,L,K)
+    peak = torch.where(member, scores, -math.inf).amax(-1, keepdim=True)  # (B, L, 1) the place's best
+    below = torch.nextafter(peak, peak.new_tensor(-math.inf))  # (B, L, 1)
     return torch.where(member | ~finite, scores, torch.minimum(scores, below))
 
 

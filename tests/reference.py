@@ -429,8 +429,9 @@ def apart_twins_loop(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]
 
 def support_first_loop(points: Tensor, scores: Tensor, radius_m: float, temperature: float) -> Tensor:
     """``scoring.support_first`` with loops: each proposal's support T log sum exp(s_j / T) over the finite proposals
-    within radius_m (itself included); the first best-supported one names the mode; proposals outside it (not within
-    radius_m of it) scoring at or above the mode members' best drop to just below that best."""
+    within radius_m (itself included), in float64; the first best-supported one names the mode; proposals outside it
+    (not within radius_m of it) scoring at or above the mode members' best drop to the next value below that best in
+    the scores' dtype."""
     out = scores.clone()
     for bi in range(scores.shape[0]):
         for li in range(scores.shape[1]):
@@ -446,9 +447,9 @@ def support_first_loop(points: Tensor, scores: Tensor, radius_m: float, temperat
                                                      for j in finite if near(i, j))) + float(s[i]) for i in finite}
             mode = max(finite, key=lambda i: (support[i], -i))
             members = [j for j in finite if near(mode, j)]
-            peak = max(float(s[j]) for j in members)
-            below = math.nextafter(peak, -math.inf)
+            peak = s[max(members, key=lambda j: float(s[j]))]
+            below = torch.nextafter(peak, peak.new_tensor(-math.inf))  # in the scores' dtype
             for k in finite:
-                if k not in members and float(s[k]) > below:
+                if k not in members and s[k] > below:
                     out[bi, li, k] = below
     return out

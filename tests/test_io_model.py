@@ -186,3 +186,20 @@ def test_the_axis_clearance_round_trips_and_older_files_have_none(capture, detec
     assert not torch.equal(detector.propose(frames).position, off.position)  # the clearance drops candidates here
     with pytest.raises(TypeError, match="off_axis"):
         detector.with_config(off_axis=1)
+
+
+def test_a_file_saved_before_the_support_rule_loads_with_it(capture, detector, tmp_path):
+    # Configs written before support_m and support_temperature existed have neither key: the defaults apply.
+    path = tmp_path / "model.safetensors"
+    detector.save(path)
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    config = json.loads(meta["config"])
+    for key in ("support_m", "support_temperature"):
+        del config[key]
+    older = tmp_path / "older.safetensors"
+    save_file(load_file(path), str(older), metadata={**meta, "config": json.dumps(config)})
+    old = lt.Detector.load(older)
+    assert old.config.support_m == 0.1 and old.config.support_temperature == 20.0
+    frames = capture.frames([_TRAIN + 2])
+    assert torch.equal(old.propose(frames).position, detector.propose(frames).position)

@@ -336,14 +336,12 @@ def test_support_first_matches_the_loop_reference(dtype: torch.dtype, device: to
     points, scores = points.to(device, dtype), scores.to(device, dtype)
     got = support_first(points, scores, 0.1, 20.0)
     assert got.dtype == dtype and got.device == scores.device
-    want = reference.support_first_loop(points.cpu().double(), scores.cpu().double(), 0.1, 20.0).to(dtype)
+    want = reference.support_first_loop(points.cpu().double(), scores.cpu(), 0.1, 20.0)
     got, scores = got.cpu(), scores.cpu()
-    assert torch.equal(torch.isinf(got), torch.isinf(scores)) and not got.isnan().any()
+    assert torch.equal(got, want)  # every value is a score or the next one below a place's best, in its dtype
     assert not torch.equal(got, scores)  # some limbs' spikes are lowered
     finite = torch.isfinite(scores)
-    tol = 1e-9 if dtype == torch.float64 else 1e-4  # the support's sums round differently
-    assert_close(got[finite], want[finite], atol=tol * 20, rtol=tol)
-    assert (got[finite] <= scores[finite]).all()  # never raised
+    assert torch.equal(torch.isinf(got), ~finite) and (got[finite] <= scores[finite]).all()  # never raised
 
 
 def test_support_first_puts_the_peak_of_a_dense_place_before_a_lone_spike() -> None:
@@ -368,5 +366,12 @@ def test_support_first_errors() -> None:
             support_first(points, scores, bad, 20.0)
         with pytest.raises(ValueError, match="temperature"):
             support_first(points, scores, 0.1, bad)
+    for bad in (True, "0.1"):
+        with pytest.raises(ValueError, match="radius_m"):
+            support_first(points, scores, bad, 20.0)
     with pytest.raises(ValueError, match="points"):
         support_first(points[:, :, :2], scores, 0.1, 20.0)
+    with pytest.raises(ValueError, match="scores"):
+        support_first(points, scores[0], 0.1, 20.0)
+    empty = torch.zeros(1, 2, 0)
+    assert support_first(torch.zeros(1, 2, 0, 3), empty, 0.1, 20.0).shape == empty.shape
