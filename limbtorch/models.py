@@ -125,7 +125,7 @@ class DetectorConfig:
     box_margin_m: float = 0.15
     n_rays: int = 5000
     step_m: float = 0.05
-    max_candidates: int = 1536
+    max_candidates: int = 2048
     min_views: int | str | None = "auto"
     occlusion: bool = False
     sides: str = "facing"
