@@ -375,3 +375,15 @@ def test_support_first_errors() -> None:
         support_first(points, scores[0], 0.1, 20.0)
     empty = torch.zeros(1, 2, 0)
     assert support_first(torch.zeros(1, 2, 0, 3), empty, 0.1, 20.0).shape == empty.shape
+
+
+def test_sort_by_score_orders_by_a_key_and_keeps_the_scores() -> None:
+    points = torch.arange(6.0).reshape(1, 1, 2, 3)
+    scores, key = torch.tensor([[[1.0, 2.0]]]), torch.tensor([[[5.0, 3.0]]])
+    views = torch.arange(4.0).reshape(2, 1, 1, 2, 1)  # (V, B, L, K, D / V)
+    p, s, v = lt.scoring.sort_by_score(points, scores, views, key=key)
+    assert torch.equal(p, points) and torch.equal(s, scores) and torch.equal(v, views)  # already in the key's order
+    p, s, v = lt.scoring.sort_by_score(points, scores, views)
+    assert torch.equal(p, points.flip(2)) and s.tolist() == [[[2.0, 1.0]]] and torch.equal(v, views.flip(3))
+    with pytest.raises(ValueError, match="key"):
+        lt.scoring.sort_by_score(points, scores, views, key=key[..., :1])
