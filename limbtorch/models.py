@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_shape
+from limbtorch._check import check_positive, check_shape
 from limbtorch.body import PAPER_LIMB_NAMES, limb
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.person import PersonSearch
@@ -169,17 +169,10 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
-        if self.apart_m is not None and (isinstance(self.apart_m, bool) or not isinstance(self.apart_m, (int, float))
-                                         or not 0 < self.apart_m < math.inf):
-            raise ValueError(f"apart_m: expected a positive finite distance in metres or None, got {self.apart_m!r}")
-        if self.support_m is not None and (isinstance(self.support_m, bool)
-                                           or not isinstance(self.support_m, (int, float))
-                                           or not 0 < self.support_m < math.inf):
-            raise ValueError(f"support_m: expected a positive finite distance in metres or None, got "
-                             f"{self.support_m!r}")
-        t = self.support_temperature
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t < math.inf:
-            raise ValueError(f"support_temperature: expected a positive finite number (log-ratio units), got {t!r}")
+        for name in ("apart_m", "support_m"):
+            if getattr(self, name) is not None:
+                check_positive(getattr(self, name), name, "a positive finite distance in metres or None")
+        check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):
                 raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")

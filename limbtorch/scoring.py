@@ -359,7 +359,7 @@ def sort_by_score(points: Tensor, scores: Tensor, views: Tensor, key: Tensor | N
     """Points (B, L, K, 3), scores (B, L, K) and crop vectors (V, B, L, K, D / V) sorted by score (or by ``key``
     (B, L, K), the scores kept as they are), descending; equal keys keep their order."""
     if key is not None:
-        check_shape(key, " ".join(str(n) for n in scores.shape), "key")
+        check_shape(key, "B L K", "key", check_shape(scores, "B L K", "scores"))
     order = (scores if key is None else key).argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
     return _take(points, order), torch.gather(scores, 2, order), _take_views(views, order)
 
