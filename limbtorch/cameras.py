@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from kornia.geometry.camera import project_points
 from torch import Tensor
 
 from limbtorch import lens
@@ -215,21 +214,28 @@ class CameraRig:
             valid: (*, V, N) bool: finite, in front of the camera, inside the distortion's monotonic radius,
                 and (``within_image``) inside that camera's own image; invalid points get finite pixels.
         """
-        x_cam = self.to_camera(points)  # (*, V, N, 3)
-        depth = x_cam[..., 2]  # (*, V, N)
-        in_front = (depth > MIN_DEPTH_M) & torch.isfinite(x_cam).all(-1)  # non-finite points: invalid, no NaN pixels
-        safe = torch.where(in_front[..., None], x_cam, x_cam.new_tensor([0.0, 0.0, 1.0]))
-        eye = torch.eye(3, dtype=points.dtype, device=points.device)
-        xy_norm = project_points(safe, eye)  # (*, V, N, 2) undistorted normalised coordinates
-        radius2 = xy_norm.square().sum(-1)  # (*, V, N)
-        xd, yd = distort_points(xy_norm[..., 0], xy_norm[..., 1], tuple(self.dist[:, None].unbind(-1)))
+        check_shape(points, "* N 3", "points")
+        self._check_operand(points, "points")
+        # Coordinate-major camera frames (*, V, 3, N): each of x, y, z is a contiguous row, so the ~30 elementwise
+        # steps below run on contiguous memory (interleaved (N, 3) views made this 5x slower).
+        x, y, depth = (torch.einsum("vij,...nj->...vin", self.R, points) + self.t[:, :, None]).unbind(-2)
+        # Non-finite points (and ones so far out that x + y + z overflows) are invalid and get no NaN pixels: the sum
+        # is finite only when all three are, and then times 0 it is 0 (NaN otherwise), one pass for three isfinite.
+        in_front = (depth > MIN_DEPTH_M) & ((x + y + depth) * 0.0 == 0.0)
+        inverse = 1.0 / torch.where(in_front, depth, 1.0)  # (*, V, N); behind the camera: the axis point (0, 0, 1)
+        x_norm = torch.where(in_front, x, 0.0) * inverse  # undistorted normalised coordinates
+        y_norm = torch.where(in_front, y, 0.0) * inverse
+        radius2 = x_norm * x_norm + y_norm * y_norm  # (*, V, N)
+        xd, yd = distort_points(x_norm, y_norm, tuple(self.dist[:, None].unbind(-1)))
         f, c = self.K[:, None, [0, 1], [0, 1]], self.K[:, None, :2, 2]  # (V, 1, 2) each
-        pixels = torch.stack([xd, yd], -1) * f + c  # (*, V, N, 2)
+        u, v = torch.addcmul(c[..., 0], xd, f[..., 0]), torch.addcmul(c[..., 1], yd, f[..., 1])  # (*, V, N)
         valid = in_front & (radius2 <= self.valid_radius[:, None].square())
         if within_image:
-            valid = valid & self._inside(pixels)
+            hw = self.image_size.to(u.dtype)[:, None, :]  # (V, 1, 2)
+            valid &= (u >= -0.5) & (v >= -0.5) & (u <= hw[..., 1] - 0.5) & (v <= hw[..., 0] - 0.5)
         # Points so far off axis that the polynomial overflows (1e30 m sideways in float32) are invalid; their
         # pixels become (-1, -1), outside every image, rather than NaN.
+        pixels = torch.stack([u, v], -1)  # (*, V, N, 2)
         return torch.where(torch.isfinite(pixels), pixels, -1.0), depth, valid
 
     def inside(self, pixels: Tensor) -> Tensor:
