@@ -26,7 +26,7 @@ from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.person import PersonLocation
-from limbtorch.pose import consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
+from limbtorch.pose import fuse_rotations, lookup_poses, nearest_poses, pooled_axis, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
@@ -40,9 +40,11 @@ from limbtorch.scoring import (
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
-_SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
-_SIDE_CONSENSUS_DEG = 60.0  # ... by the views whose estimates of the person's left lie this close to one another
-_SIDE_AGREEMENT = 0.8  # ... and agree this well (mean resultant length)
+_SIDE_MARGIN_M = 0.05  # config.sides="facing": an arm's candidate this far on the person's other side is dropped
+_SIDE_NEIGHBOURS = 20  # ... the person's left: the mean left axis of the head crop's nearest training crops per view
+_SIDE_AGREEMENT = 0.5  # ... summed over the views, taken where they agree this well (mean resultant length)
+_SIDED_PARTS = ("upper_arm", "lower_arm")  # the limbs the rule places: the arms hang beside the shoulders; a calf
+# can be 0.3 m ahead of its hip, where a facing 20-25 degrees off (the head turns into a curve) moves it across
 
 __all__ = ["Detector"]
 
@@ -242,33 +244,34 @@ class Detector:
         return scores
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
-        """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
-        ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left. The person's left is the left axis
-        of the head's best candidate's pose, through that candidate, as the views' majority sees it: each view's
-        estimate of that axis gathers the views within ``_SIDE_CONSENSUS_DEG`` of it; the largest such group, when
-        it holds 2 views or more and more than half of the views with an estimate, and its axes agree (mean
-        resultant length at least ``_SIDE_AGREEMENT``), gives the axis as its mean. A frame without such a majority
-        (no head in view, a stray head candidate, views split) and a limb with no candidate left on its side keep
-        their scores. Models without single-view pose tables keep them all."""
+        """``config.sides="facing"``: scores (B, L, N) with -inf for a left arm's candidates more than
+        ``_SIDE_MARGIN_M`` on the person's right and a right arm's on the left (``_SIDED_PARTS``). The person's left
+        is the left axis of the head's best candidate's pose, through that candidate, as the views see it together:
+        each view's estimate is the mean left axis of the ``_SIDE_NEIGHBOURS`` training crops nearest the head's
+        crop there (``pose.nearest_poses``) turned along its line of sight; their sum gives the axis where its mean
+        resultant length is at least ``_SIDE_AGREEMENT`` over 2 views or more (``pose.pooled_axis``). A frame
+        without that agreement (no head in view, a stray head candidate, views split) and a limb with no candidate
+        left on its side keep their scores. Models without single-view pose tables keep them all."""
         if self.models.view_pose_bank is None:
             return scores
         h = self.limbs.index("head")
         best = scores[:, h].argmax(-1)  # (B,)
         b = torch.arange(scores.shape[0], device=scores.device)
         centre = points[b, h, best]  # (B, 3)
-        # each view's estimate of the head's rotation (the single-view lookup of _view_rotations, for one limb)
-        crops = views[:, b, h, best]  # (V, B, D / V)
-        m = nearest_pose(self.models.view_appearance[h].coefficients(crops), self.models.view_poses[h])  # (V, B)
-        found = (m >= 0).T  # (B, V)
+        table = self.models.view_poses[h]
+        crops = views[:, b, h, best]  # (V, B, D / V), the head's best candidate in each view
+        near = nearest_poses(self.models.view_appearance[h].coefficients(crops), table, _SIDE_NEIGHBOURS)  # (V, B, k)
+        found = (near[..., 0] >= 0).T  # (B, V)
+        left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3) in each view's sight frame
         sight = ray_frames(self.rig.centers, self.rig.R, centre)  # (B, V, 3, 3)
-        left_axes = (sight @ self.models.view_poses[h].rotation[m.T.clamp(min=0)].to(sight))[..., 1]  # (B, V, 3)
-        left, agree = consensus_axis(left_axes, found, math.cos(math.radians(_SIDE_CONSENSUS_DEG)), _SIDE_AGREEMENT)
+        left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
+        left, agree = pooled_axis(left_axes, found, _SIDE_AGREEMENT)
         agree &= torch.isfinite(scores[b, h, best])
         left = left.to(points)
         lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
-        side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
+        side = lateral.new_tensor([(1.0 if n.startswith("left_") else -1.0) if n.endswith(_SIDED_PARTS) else 0.0
                                    for n in self.limbs])[:, None]  # (L, 1)
-        wrong = (side * lateral < -_SIDE_MARGIN_M) & agree[:, None, None]  # (B, L, N); never for the middle limbs
+        wrong = (side * lateral < -_SIDE_MARGIN_M) & agree[:, None, None]  # (B, L, N); only for the arms
         return _ruled_out(scores, wrong)
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:

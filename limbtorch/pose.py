@@ -18,7 +18,8 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 
-__all__ = ["PoseBank", "PoseTable", "consensus_axis", "fuse_rotations", "lookup_poses", "nearest_pose", "ray_frames"]
+__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "nearest_poses", "pooled_axis",
+           "ray_frames"]
 
 _SHORTLIST = 8  # nearest-example lookups: rows shortlisted by the matmul distance, then compared exactly
 
@@ -90,6 +91,30 @@ def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
     query = coefficients.reshape(1, -1, coefficients.shape[-1]).to(table.coefficients.dtype)  # (1, Q, J)
     nearest = _nearest_rows(query, table.coefficients[None])[0]  # (Q,)
     return torch.where(torch.isfinite(query[0]).all(-1), nearest, -1).reshape(lead)
+
+
+def nearest_poses(coefficients: Tensor, table: PoseTable, k: int) -> Tensor:
+    """Indices of the ``k`` nearest training examples, nearest first (Euclidean, in coefficient space, by exact
+    distances; at most M).
+
+    Args:
+        coefficients: (*, J) query coefficients.
+        table: the limb's training examples, (M, J) coefficients.
+        k: how many, at least 1.
+
+    Returns:
+        (*, min(k, M)) int64; -1 throughout for a query that is not finite.
+    """
+    check_shape(coefficients, f"* {table.coefficients.shape[1]}", "coefficients")
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"k: expected a positive int, got {k!r}")
+    lead = coefficients.shape[:-1]
+    query = coefficients.reshape(-1, coefficients.shape[-1]).to(table.coefficients.dtype)  # (Q, J)
+    finite = torch.isfinite(query).all(-1)  # (Q,)
+    distance = torch.cdist(torch.where(finite[:, None], query, 0.0), table.coefficients,
+                           compute_mode="donot_use_mm_for_euclid_dist")  # (Q, M), from the differences
+    near = distance.topk(min(k, table.coefficients.shape[0]), -1, largest=False).indices  # (Q, k)
+    return torch.where(finite[:, None], near, -1).reshape(*lead, -1)
 
 
 def _nearest_rows(query: Tensor, rows: Tensor, padding: Tensor | None = None) -> Tensor:
@@ -215,26 +240,22 @@ def fuse_rotations(rotations: Tensor, weights: Tensor) -> Tensor:
     return torch.where(none[..., None, None], torch.eye(3, dtype=out.dtype, device=out.device), out)
 
 
-def consensus_axis(axes: Tensor, found: Tensor, min_cos: float, min_agreement: float) -> tuple[Tensor, Tensor]:
-    """The direction most of the views see: each view's unit axis gathers the views whose axes lie within
-    ``arccos(min_cos)`` of it; the largest such group (the first on ties) gives the mean direction, accepted when it
-    holds 2 views or more and more than half of those with an estimate, and its axes agree (mean resultant length
-    at least ``min_agreement``).
+def pooled_axis(axes: Tensor, found: Tensor, min_agreement: float) -> tuple[Tensor, Tensor]:
+    """The direction the views see together: the unit sum of their axes, accepted when 2 views or more have an
+    estimate and the sum is at least ``min_agreement`` times as long as their number (their mean resultant length).
 
     Args:
-        axes: (B, V, 3) unit vectors, one per view.
+        axes: (B, V, 3) one vector per view of length at most 1 (a unit axis, or the mean of several: shorter
+            where they disagree); rows where ``found`` is False may hold anything finite.
         found: (B, V) bool, which views have an estimate.
-        min_cos: cosine of the largest angle between two axes of a group.
-        min_agreement: the group's least mean resultant length, in [0, 1].
+        min_agreement: the least mean resultant length, in [0, 1].
 
     Returns:
-        axis: (B, 3) unit mean of the group (arbitrary where not accepted).
+        axis: (B, 3) unit sum (arbitrary where not accepted).
         accepted: (B,) bool.
     """
-    close = (axes @ axes.transpose(-1, -2) >= min_cos) & found[:, :, None] & found[:, None, :]  # (B, V, V)
-    members = close.gather(1, close.sum(-1).argmax(-1)[:, None, None].expand(-1, 1, close.shape[-1]))[:, 0]
-    size = members.sum(-1)  # (B,)
-    resultant = (axes * members[..., None]).sum(1)  # (B, 3)
-    accepted = (size >= 2) & (2 * size > found.sum(-1)) & (resultant.norm(dim=-1) >= min_agreement * size)
+    count = found.sum(-1)  # (B,)
+    resultant = (axes * found[..., None]).sum(1)  # (B, 3)
+    accepted = (count >= 2) & (resultant.norm(dim=-1) >= min_agreement * count)
     return torch.nn.functional.normalize(resultant, dim=-1), accepted
 

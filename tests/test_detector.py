@@ -191,19 +191,20 @@ def test_propose_is_the_public_stages_composed(capture, detector):
                  in_image=True,  # scored on the views whose image a point falls in
                  silhouettes=masks if cfg.silhouette_channel else None)  # the crops' channel
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
-    # sides="facing": the person's left from the head's best candidate (the majority of its views' left axes,
-    # lt.pose.consensus_axis), and each left (right) limb's candidates more than 5 cm on the right (left) dropped
-    # where a majority agrees
+    # sides="facing": the person's left from the head's best candidate (each view's mean left axis of the 20 nearest
+    # training crops, turned along its line of sight, summed over the views: lt.pose.pooled_axis), and each left
+    # (right) arm's candidates more than 5 cm on the right (left) dropped where the views agree; not the calves
     head, b = detector.limbs.index("head"), torch.arange(2)
     best = scores[:, head].argmax(-1)
     centre = cand.points[b, head, best]  # (B, 3)
-    world, found = _view_rotations(models, rig, centre[:, None, None].expand(-1, 7, 1, -1),
-                                   views[:, b, head, best][:, :, None, None].expand(-1, -1, 7, 1, -1))
-    left, agree = lt.pose.consensus_axis(world[:, :, head, 0, :, 1].transpose(0, 1), found[:, :, head, 0].T,
-                                         math.cos(math.radians(60)), 0.8)
-    assert agree.all()  # a majority of the views agrees here
+    table = models.view_poses[head]
+    near = lt.pose.nearest_poses(models.view_appearance[head].coefficients(views[:, b, head, best]), table, 20)
+    sight = lt.pose.ray_frames(rig.centers, rig.R, centre)  # (B, V, 3, 3)
+    left_axes = (sight @ table.rotation[near.clamp(min=0)].mean(-3).transpose(0, 1).to(sight))[..., 1]  # (B, V, 3)
+    left, agree = lt.pose.pooled_axis(left_axes, (near[..., 0] >= 0).T, 0.5)
+    assert agree.all()  # the views agree here
     lateral = ((cand.points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N)
-    side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
+    side = torch.tensor([0.0 if "arm" not in n else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
     ruled = torch.where(side[:, None] * lateral < -0.05, -torch.inf, scores)
     assert not torch.equal(ruled, scores)  # the rule drops candidates on these frames
     # off_axis: a limb's candidates nearer the person's vertical axis than its centres came in training (less 2 cm)
@@ -234,7 +235,8 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     torch.testing.assert_close(props.rotation, rotation.to(points))
     torch.testing.assert_close(props.axis, rotation[..., 2].to(points))
     anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
-    assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
+    for limb in map(detector.limbs.index, ("head", "left_calf", "right_calf")):  # the rule does not move them
+        assert torch.equal(anywhere.position[:, limb], props.position[:, limb])
 
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):

@@ -9,7 +9,16 @@ import pytest
 import torch
 
 from limbtorch.cameras import look_at
-from limbtorch.pose import PoseBank, PoseTable, consensus_axis, fuse_rotations, lookup_poses, nearest_pose, ray_frames
+from limbtorch.pose import (
+    PoseBank,
+    PoseTable,
+    fuse_rotations,
+    lookup_poses,
+    nearest_pose,
+    nearest_poses,
+    pooled_axis,
+    ray_frames,
+)
 from tests import reference
 
 
@@ -157,34 +166,51 @@ def test_fuse_rotations_is_the_chordal_mean():
                                torch.eye(3, dtype=torch.float64))
 
 
-def _consensus_loop(axes: np.ndarray, found: np.ndarray, min_cos: float, min_agreement: float):
-    """Naive float64 reference of consensus_axis for one frame: (3,) axis or None."""
-    groups = [[w for w in range(len(axes)) if found[v] and found[w] and axes[v] @ axes[w] >= min_cos]
-              for v in range(len(axes))]
-    group = max(groups, key=len)  # the first largest
-    total = axes[group].sum(0) if group else np.zeros(3)
-    if len(group) >= 2 and 2 * len(group) > found.sum() and np.linalg.norm(total) >= min_agreement * len(group):
-        return total / np.linalg.norm(total)
-    return None
-
-
-def test_consensus_axis_is_the_majority_and_matches_a_loop():
+def test_pooled_axis_is_the_views_sum_where_they_agree():
     left = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     tilt = torch.nn.functional.normalize(torch.tensor([0.2, 1.0, 0.1], dtype=torch.float64), dim=0)
-    cases = torch.stack([torch.stack([left, tilt, left, -left]),  # one view of four flipped: the other three
-                         torch.stack([left, left, -left, -tilt]),  # two against two: no majority
-                         torch.stack([left, -left, left, left])])  # view 1 flipped but without an estimate
-    found = torch.tensor([[True] * 4, [True] * 4, [True, False, True, False]])
-    axis, accepted = consensus_axis(cases, found, 0.5, 0.8)
-    assert accepted.tolist() == [True, False, True]
-    torch.testing.assert_close(axis[0], torch.nn.functional.normalize(2 * left + tilt, dim=0))
+    cases = torch.stack([torch.stack([left, tilt, left, -left]),  # one view of four flipped: the sum still agrees
+                         torch.stack([left, left, -left, -tilt]),  # two against two: no agreement
+                         torch.stack([left, -left, 0.5 * left, left]),  # view 1 without an estimate; a short mean
+                         torch.stack([left, -left, -left, -left])])  # one view with an estimate: not enough
+    found = torch.tensor([[True] * 4, [True] * 4, [True, False, True, True], [True, False, False, False]])
+    axis, accepted = pooled_axis(cases, found, 0.4)
+    assert accepted.tolist() == [True, False, True, False]
+    torch.testing.assert_close(axis[0], torch.nn.functional.normalize(left + tilt, dim=0))
     torch.testing.assert_close(axis[2], left)
-    g = torch.Generator().manual_seed(1)  # random frames against the naive loop
-    axes = torch.nn.functional.normalize(torch.randn(200, 5, 3, generator=g, dtype=torch.float64), dim=-1)
+    g = torch.Generator().manual_seed(1)  # random frames against a naive float64 loop
+    axes = torch.randn(200, 5, 3, generator=g, dtype=torch.float64)
+    axes = axes / axes.norm(dim=-1, keepdim=True) * torch.rand(200, 5, 1, generator=g, dtype=torch.float64)
     found = torch.rand(200, 5, generator=g) < 0.8
-    axis, accepted = consensus_axis(axes, found, 0.3, 0.7)
+    axis, accepted = pooled_axis(axes, found, 0.5)
     for b in range(200):
-        want = _consensus_loop(axes[b].numpy(), found[b].numpy(), 0.3, 0.7)
-        assert bool(accepted[b]) == (want is not None)
-        if want is not None:
-            np.testing.assert_allclose(axis[b].numpy(), want, atol=1e-12)
+        a, f = axes[b].numpy(), found[b].numpy()
+        total = a[f].sum(0) if f.any() else np.zeros(3)
+        want = f.sum() >= 2 and np.linalg.norm(total) >= 0.5 * f.sum()
+        assert bool(accepted[b]) == want
+        if want:
+            np.testing.assert_allclose(axis[b].numpy(), total / np.linalg.norm(total), atol=1e-12)
+
+
+def test_nearest_poses_are_the_k_nearest_of_a_loop():
+    g = torch.Generator().manual_seed(2)
+    m, j = 60, 5
+    table = PoseTable(torch.randn(m, j, generator=g, dtype=torch.float64), torch.zeros(m, 3, dtype=torch.float64),
+                      torch.eye(3, dtype=torch.float64).expand(m, 3, 3), torch.zeros(m, 3, dtype=torch.float64),
+                      torch.arange(m))
+    query = torch.randn(3, 4, j, generator=g, dtype=torch.float64)
+    query[1, 2, 0] = float("nan")  # a query that is not finite
+    near = nearest_poses(query, table, 7)
+    assert near.shape == (3, 4, 7) and near.dtype == torch.int64
+    for q in np.ndindex(3, 4):
+        if q == (1, 2):
+            assert (near[q] == -1).all()
+            continue
+        distance = np.linalg.norm(table.coefficients.numpy() - query[q].numpy(), axis=-1)
+        np.testing.assert_array_equal(near[q].numpy(), np.argsort(distance, kind="stable")[:7])
+    assert nearest_poses(query, table, 1)[..., 0].tolist() == [
+        [-1 if (a, b) == (1, 2) else int(nearest_pose(query[a, b], table)) for b in range(4)] for a in range(3)]
+    assert nearest_poses(query, table, 500).shape[-1] == m  # at most M
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="k"):
+            nearest_poses(query, table, bad)
