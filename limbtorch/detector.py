@@ -40,11 +40,14 @@ from limbtorch.scoring import (
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
-_SIDE_MARGIN_M = 0.05  # config.sides="facing": an arm's candidate this far on the person's other side is dropped
+_SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
 _SIDE_NEIGHBOURS = 20  # ... the person's left: the mean left axis of the head crop's nearest training crops per view
-_SIDE_AGREEMENT = 0.5  # ... summed over the views, taken where they agree this well (mean resultant length)
-_SIDED_PARTS = ("upper_arm", "lower_arm")  # the limbs the rule places: the arms hang beside the shoulders; a calf
-# can be 0.3 m ahead of its hip, where a facing 20-25 degrees off (the head turns into a curve) moves it across
+# ... summed over the views, where they agree this well (mean resultant length) for each part the rule places. The
+# arms hang about 0.2 m beside the body and swing about as far ahead: a facing within ~50 degrees (cos ~0.6) tells
+# their side. A calf lies 0.1 m beside its leg's axis and swings up to 0.3 m ahead of it: within ~18 degrees (cos
+# ~0.95), and the head, the rule's reference, turns into a curve (22 degrees off the shoulders on the figure-eight
+# walk, median), so the legs are placed only where the views agree closely.
+_SIDE_AGREEMENT = {"upper_arm": 0.5, "lower_arm": 0.5, "thigh": 0.9, "calf": 0.9}
 
 __all__ = ["Detector"]
 
@@ -244,14 +247,15 @@ class Detector:
         return scores
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
-        """``config.sides="facing"``: scores (B, L, N) with -inf for a left arm's candidates more than
-        ``_SIDE_MARGIN_M`` on the person's right and a right arm's on the left (``_SIDED_PARTS``). The person's left
-        is the left axis of the head's best candidate's pose, through that candidate, as the views see it together:
-        each view's estimate is the mean left axis of the ``_SIDE_NEIGHBOURS`` training crops nearest the head's
-        crop there (``pose.nearest_poses``) turned along its line of sight; their sum gives the axis where its mean
-        resultant length is at least ``_SIDE_AGREEMENT`` over 2 views or more (``pose.pooled_axis``). A frame
-        without that agreement (no head in view, a stray head candidate, views split) and a limb with no candidate
-        left on its side keep their scores. Models without single-view pose tables keep them all."""
+        """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
+        ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left. The person's left is the left axis
+        of the head's best candidate's pose, through that candidate, as the views see it together: each view's
+        estimate is the mean left axis of the ``_SIDE_NEIGHBOURS`` training crops nearest the head's crop there
+        (``pose.nearest_poses``) turned along its line of sight, and their sum the axis (``pose.pooled_axis``). A
+        limb is placed where the views' agreement (mean resultant length, over 2 views or more) reaches its part's
+        ``_SIDE_AGREEMENT``: the arms at 0.5, the legs at 0.9, other limbs never. A frame without it (no head in
+        view, a stray head candidate, views split) and a limb with no candidate left on its side keep their
+        scores. Models without single-view pose tables keep them all."""
         if self.models.view_pose_bank is None:
             return scores
         h = self.limbs.index("head")
@@ -265,13 +269,15 @@ class Detector:
         left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3) in each view's sight frame
         sight = ray_frames(self.rig.centers, self.rig.R, centre)  # (B, V, 3, 3)
         left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
-        left, agree = pooled_axis(left_axes, found, _SIDE_AGREEMENT)
-        agree &= torch.isfinite(scores[b, h, best])
+        left, agreement = pooled_axis(left_axes, found)  # (B, 3), (B,)
+        agreement = torch.where(torch.isfinite(scores[b, h, best]), agreement, 0.0)
         left = left.to(points)
         lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
-        side = lateral.new_tensor([(1.0 if n.startswith("left_") else -1.0) if n.endswith(_SIDED_PARTS) else 0.0
+        side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
                                    for n in self.limbs])[:, None]  # (L, 1)
-        wrong = (side * lateral < -_SIDE_MARGIN_M) & agree[:, None, None]  # (B, L, N); only for the arms
+        needed = agreement.new_tensor([next((a for part, a in _SIDE_AGREEMENT.items() if n.endswith(part)), math.inf)
+                                       for n in self.limbs])  # (L,) the agreement each limb's placing needs
+        wrong = (side * lateral < -_SIDE_MARGIN_M) & (agreement[:, None] >= needed)[..., None]  # (B, L, N)
         return _ruled_out(scores, wrong)
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:

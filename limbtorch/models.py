@@ -70,12 +70,13 @@ class DetectorConfig:
             visual hull at half ``person_voxel_m`` on the line of sight: ``carving.hidden_views``), by the exact
             marginal of the eigen models over the views left (the paper's suggested self-occlusion reasoning). Off
             by default: on the built-in capture it costs accuracy (``benchmarks`` ``generalisation`` group).
-        sides: "facing" (default): a left arm's candidates (upper and lower) that lie more than 5 cm on the
-            person's right are not proposed (and the mirror for right arms), the person's left taken from the head's
-            best proposal (its pose's left axis, from the nearest training crops of every view) through the head's
-            centre; a limb left with no candidate keeps them all. The legs keep theirs: a calf swings up to 0.3 m
-            ahead of its hip, where the head's facing (20-25 degrees off the shoulders' on a curving walk) cannot
-            tell its side. "any": no such rule (the paper). Only with "head" among the limbs.
+        sides: "facing" (default): a left limb's candidates that lie more than 5 cm on the person's right are not
+            proposed (and the mirror for right limbs), the person's left taken from the head's best proposal (its
+            pose's left axis, from the nearest training crops of every view, summed over the views) through the
+            head's centre, where the views agree well enough: the arms at a mean resultant length of 0.5, the legs
+            at 0.9 (a calf swings up to 0.3 m ahead of its hip, where a facing 20 degrees off moves it across, and
+            the head turns into a curve); a limb left with no candidate keeps them all. "any": no such rule (the
+            paper). Only with "head" among the limbs.
         apart_m: a left limb and its right twin (the calves, the upper arms, the lower arms) are not proposed in one
             place: the twins' proposals are re-scored by a joint model of the pair in which the two lie at least
             this far apart, metres (``scoring.apart_twins``: each proposal's log ratio less what its twin loses by

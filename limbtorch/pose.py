@@ -240,22 +240,21 @@ def fuse_rotations(rotations: Tensor, weights: Tensor) -> Tensor:
     return torch.where(none[..., None, None], torch.eye(3, dtype=out.dtype, device=out.device), out)
 
 
-def pooled_axis(axes: Tensor, found: Tensor, min_agreement: float) -> tuple[Tensor, Tensor]:
-    """The direction the views see together: the unit sum of their axes, accepted when 2 views or more have an
-    estimate and the sum is at least ``min_agreement`` times as long as their number (their mean resultant length).
+def pooled_axis(axes: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
+    """The direction the views see together: the unit sum of their axes, and how well they agree: the sum's length
+    over the number of views with an estimate (their mean resultant length; 0 with fewer than 2 such views).
 
     Args:
         axes: (B, V, 3) one vector per view of length at most 1 (a unit axis, or the mean of several: shorter
             where they disagree); rows where ``found`` is False may hold anything finite.
         found: (B, V) bool, which views have an estimate.
-        min_agreement: the least mean resultant length, in [0, 1].
 
     Returns:
-        axis: (B, 3) unit sum (arbitrary where not accepted).
-        accepted: (B,) bool.
+        axis: (B, 3) unit sum (arbitrary where agreement is 0).
+        agreement: (B,) in [0, 1].
     """
     count = found.sum(-1)  # (B,)
     resultant = (axes * found[..., None]).sum(1)  # (B, 3)
-    accepted = (count >= 2) & (resultant.norm(dim=-1) >= min_agreement * count)
-    return torch.nn.functional.normalize(resultant, dim=-1), accepted
+    agreement = torch.where(count >= 2, resultant.norm(dim=-1) / count.clamp(min=1), 0.0)
+    return torch.nn.functional.normalize(resultant, dim=-1), agreement
 

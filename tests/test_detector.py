@@ -193,19 +193,24 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
     # sides="facing": the person's left from the head's best candidate (each view's mean left axis of the 20 nearest
     # training crops, turned along its line of sight, summed over the views: lt.pose.pooled_axis), and each left
-    # (right) arm's candidates more than 5 cm on the right (left) dropped where the views agree; not the calves
+    # (right) limb's candidates more than 5 cm on the right (left) dropped where the views agree well enough: 0.5 for
+    # the arms, 0.9 for the calves
     head, b = detector.limbs.index("head"), torch.arange(2)
     best = scores[:, head].argmax(-1)
     centre = cand.points[b, head, best]  # (B, 3)
     table = models.view_poses[head]
     near = lt.pose.nearest_poses(models.view_appearance[head].coefficients(views[:, b, head, best]), table, 20)
     sight = lt.pose.ray_frames(rig.centers, rig.R, centre)  # (B, V, 3, 3)
-    left_axes = (sight @ table.rotation[near.clamp(min=0)].mean(-3).transpose(0, 1).to(sight))[..., 1]  # (B, V, 3)
-    left, agree = lt.pose.pooled_axis(left_axes, (near[..., 0] >= 0).T, 0.5)
-    assert agree.all()  # the views agree here
+    left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3)
+    left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
+    left, agreement = lt.pose.pooled_axis(left_axes, (near[..., 0] >= 0).T)
+    assert agreement[0] >= 0.5 and (agreement < 0.9).all()  # the arms are placed in the first frame, the calves not
     lateral = ((cand.points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N)
-    side = torch.tensor([0.0 if "arm" not in n else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
-    ruled = torch.where(side[:, None] * lateral < -0.05, -torch.inf, scores)
+    side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
+    needed = torch.tensor([0.5 if "arm" in n else 0.9 if "calf" in n else math.inf for n in detector.limbs],
+                          dtype=agreement.dtype)
+    placed = (agreement[:, None] >= needed)[..., None]  # (B, L, 1)
+    ruled = torch.where((side[:, None] * lateral < -0.05) & placed, -torch.inf, scores)
     assert not torch.equal(ruled, scores)  # the rule drops candidates on these frames
     # off_axis: a limb's candidates nearer the person's vertical axis than its centres came in training (less 2 cm)
     clear = models.search.off_axis(cand.points, where)  # (B, L, N)
@@ -235,8 +240,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     torch.testing.assert_close(props.rotation, rotation.to(points))
     torch.testing.assert_close(props.axis, rotation[..., 2].to(points))
     anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
-    for limb in map(detector.limbs.index, ("head", "left_calf", "right_calf")):  # the rule does not move them
-        assert torch.equal(anywhere.position[:, limb], props.position[:, limb])
+    assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
 
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):

@@ -166,29 +166,30 @@ def test_fuse_rotations_is_the_chordal_mean():
                                torch.eye(3, dtype=torch.float64))
 
 
-def test_pooled_axis_is_the_views_sum_where_they_agree():
+def test_pooled_axis_is_the_views_sum_and_their_agreement():
     left = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     tilt = torch.nn.functional.normalize(torch.tensor([0.2, 1.0, 0.1], dtype=torch.float64), dim=0)
-    cases = torch.stack([torch.stack([left, tilt, left, -left]),  # one view of four flipped: the sum still agrees
-                         torch.stack([left, left, -left, -tilt]),  # two against two: no agreement
+    cases = torch.stack([torch.stack([left, tilt, left, -left]),  # one view of four flipped
+                         torch.stack([left, left, -left, -left]),  # two against two: no agreement
                          torch.stack([left, -left, 0.5 * left, left]),  # view 1 without an estimate; a short mean
-                         torch.stack([left, -left, -left, -left])])  # one view with an estimate: not enough
+                         torch.stack([left, -left, -left, -left])])  # one view with an estimate: none
     found = torch.tensor([[True] * 4, [True] * 4, [True, False, True, True], [True, False, False, False]])
-    axis, accepted = pooled_axis(cases, found, 0.4)
-    assert accepted.tolist() == [True, False, True, False]
+    axis, agreement = pooled_axis(cases, found)
+    torch.testing.assert_close(agreement, torch.stack([(left + tilt).norm() / 4, torch.tensor(0.0).double(),
+                                                       torch.tensor(2.5 / 3).double(), torch.tensor(0.0).double()]))
     torch.testing.assert_close(axis[0], torch.nn.functional.normalize(left + tilt, dim=0))
     torch.testing.assert_close(axis[2], left)
     g = torch.Generator().manual_seed(1)  # random frames against a naive float64 loop
     axes = torch.randn(200, 5, 3, generator=g, dtype=torch.float64)
     axes = axes / axes.norm(dim=-1, keepdim=True) * torch.rand(200, 5, 1, generator=g, dtype=torch.float64)
     found = torch.rand(200, 5, generator=g) < 0.8
-    axis, accepted = pooled_axis(axes, found, 0.5)
+    axis, agreement = pooled_axis(axes, found)
     for b in range(200):
         a, f = axes[b].numpy(), found[b].numpy()
         total = a[f].sum(0) if f.any() else np.zeros(3)
-        want = f.sum() >= 2 and np.linalg.norm(total) >= 0.5 * f.sum()
-        assert bool(accepted[b]) == want
-        if want:
+        want = np.linalg.norm(total) / f.sum() if f.sum() >= 2 else 0.0
+        np.testing.assert_allclose(float(agreement[b]), want, atol=1e-12)
+        if want > 0:
             np.testing.assert_allclose(axis[b].numpy(), total / np.linalg.norm(total), atol=1e-12)
 
 
