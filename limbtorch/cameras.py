@@ -5,8 +5,8 @@ integer (u, v), so a view of size (H, W) spans u in [-0.5, W - 0.5] and v in [-0
 OpenCV's Brown-Conrady vector ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4]]])``; the skew entry
 ``K[0, 1]`` is ignored, as in ``cv2.projectPoints``.
 
-The lens model itself lives in ``limbtorch.lens``; this is the one module that talks to kornia's camera models
-(``kornia.geometry.camera``) and the one place that builds per-pixel rays (``pixel_rays``).
+The lens model itself lives in ``limbtorch.lens`` (the same Brown-Conrady model as kornia's
+``kornia.geometry.calibration.distort_points``); this is the one place that builds per-pixel rays (``pixel_rays``).
 """
 
 from __future__ import annotations
@@ -211,8 +211,9 @@ class CameraRig:
         Returns:
             pixels: (*, V, N, 2) distorted pixel coordinates (u = column, v = row).
             depth: (*, V, N) z in each camera frame, metres.
-            valid: (*, V, N) bool: finite, in front of the camera, inside the distortion's monotonic radius,
-                and (``within_image``) inside that camera's own image; invalid points get finite pixels.
+            valid: (*, V, N) bool: finite (and not so far out that x + y + z overflows in the camera frame), in
+                front of the camera, inside the distortion's monotonic radius, and (``within_image``) inside that
+                camera's own image; invalid points get finite pixels.
         """
         check_shape(points, "* N 3", "points")
         self._check_operand(points, "points")
@@ -228,7 +229,7 @@ class CameraRig:
         radius2 = x_norm * x_norm + y_norm * y_norm  # (*, V, N)
         xd, yd = distort_points(x_norm, y_norm, tuple(self.dist[:, None].unbind(-1)))
         f, c = self.K[:, None, [0, 1], [0, 1]], self.K[:, None, :2, 2]  # (V, 1, 2) each
-        u, v = torch.addcmul(c[..., 0], xd, f[..., 0]), torch.addcmul(c[..., 1], yd, f[..., 1])  # (*, V, N)
+        u, v = xd * f[..., 0] + c[..., 0], yd * f[..., 1] + c[..., 1]  # (*, V, N); not addcmul, which fuses
         valid = in_front & (radius2 <= self.valid_radius[:, None].square())
         if within_image:
             hw = self.image_size.to(u.dtype)[:, None, :]  # (V, 1, 2)
