@@ -26,12 +26,14 @@ from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.person import PersonLocation
-from limbtorch.pose import fuse_rotations, lookup_poses, nearest_poses, pooled_axis, ray_frames
+from limbtorch.pose import fuse_rotations, lookup_poses, person_left, ray_frames
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
     apart_twins,
+    keep_sides,
     refine_points,
+    rule_out,
     score_points,
     select_top,
     sort_by_score,
@@ -43,10 +45,11 @@ from limbtorch.training import Silhouettes, fit_limb_models
 _SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
 _SIDE_NEIGHBOURS = 20  # ... the person's left: the mean left axis of the head crop's nearest training crops per view
 # ... summed over the views, where they agree this well (mean resultant length) for each part the rule places. The
-# arms hang about 0.2 m beside the body and swing about as far ahead: a facing within ~50 degrees (cos ~0.6) tells
-# their side. A calf lies 0.1 m beside its leg's axis and swings up to 0.3 m ahead of it: within ~18 degrees (cos
-# ~0.95), and the head, the rule's reference, turns into a curve (22 degrees off the shoulders on the figure-eight
-# walk, median), so the legs are placed only where the views agree closely.
+# arms hang about 0.2 m beside the body and swing about as far ahead: a facing some 50 degrees off still tells their
+# side. A calf lies 0.1 m beside its leg's axis and swings up to 0.3 m ahead of it: it needs ~18 degrees, and the
+# head, the rule's reference, turns into a curve (22 degrees off the shoulders on the figure-eight walk, median), so
+# the legs are placed only where the views agree closely. The values were picked among 0.5 / 0.7 / 0.8 / 0.9 on the
+# generalisation benchmark.
 _SIDE_AGREEMENT = {"upper_arm": 0.5, "lower_arm": 0.5, "thigh": 0.9, "calf": 0.9}
 
 __all__ = ["Detector"]
@@ -90,6 +93,7 @@ class Detector:
         self.background = background
         self.models = models
         self._rays: RayTable | None = None  # built by ray_table() on first use
+        self._sides: tuple[Tensor, Tensor] | None = None  # built by _side_rule() on first use
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -248,43 +252,43 @@ class Detector:
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
         """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
-        ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left. The person's left is the left axis
-        of the head's best candidate's pose, through that candidate, as the views see it together: each view's
-        estimate is the mean left axis of the ``_SIDE_NEIGHBOURS`` training crops nearest the head's crop there
-        (``pose.nearest_poses``) turned along its line of sight, and their sum the axis (``pose.pooled_axis``). A
-        limb is placed where the views' agreement (mean resultant length, over 2 views or more) reaches its part's
-        ``_SIDE_AGREEMENT``: the arms at 0.5, the legs at 0.9, other limbs never. A frame without it (no head in
-        view, a stray head candidate, views split) and a limb with no candidate left on its side keep their
-        scores. Models without single-view pose tables keep them all."""
+        ``_SIDE_MARGIN_M`` on the person's right and a right limb's on the left (``scoring.keep_sides``). The
+        person's left is the head's best candidate's, through it, as the views that see it agree
+        (``pose.person_left``, ``_SIDE_NEIGHBOURS`` nearest training crops each); a limb is placed where that
+        agreement reaches its part's ``_SIDE_AGREEMENT`` (the arms 0.5, the legs 0.9, other limbs never). A frame
+        without it (no head in view, a stray head candidate, views split) and a limb with no candidate left on its
+        side keep their scores. Models without single-view pose tables keep them all."""
         if self.models.view_pose_bank is None:
             return scores
         h = self.limbs.index("head")
         best = scores[:, h].argmax(-1)  # (B,)
         b = torch.arange(scores.shape[0], device=scores.device)
         centre = points[b, h, best]  # (B, 3)
-        table = self.models.view_poses[h]
-        crops = views[:, b, h, best]  # (V, B, D / V), the head's best candidate in each view
-        near = nearest_poses(self.models.view_appearance[h].coefficients(crops), table, _SIDE_NEIGHBOURS)  # (V, B, k)
-        found = (near[..., 0] >= 0).T  # (B, V)
-        left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3) in each view's sight frame
-        sight = ray_frames(self.rig.centers, self.rig.R, centre)  # (B, V, 3, 3)
-        left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
-        left, agreement = pooled_axis(left_axes, found)  # (B, 3), (B,)
-        agreement = torch.where(torch.isfinite(scores[b, h, best]), agreement, 0.0)
-        left = left.to(points)
-        lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
-        side = lateral.new_tensor([1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0
-                                   for n in self.limbs])[:, None]  # (L, 1)
-        needed = agreement.new_tensor([next((a for part, a in _SIDE_AGREEMENT.items() if n.endswith(part)), math.inf)
-                                       for n in self.limbs])  # (L,) the agreement each limb's placing needs
-        wrong = (side * lateral < -_SIDE_MARGIN_M) & (agreement[:, None] >= needed)[..., None]  # (B, L, N)
-        return _ruled_out(scores, wrong)
+        seen = self.rig.project(centre[:, None])[2][..., 0]  # (B, V): the views whose image holds it
+        left, agreement = person_left(self.models.view_appearance[h].coefficients(views[:, b, h, best]),
+                                      self.models.view_poses[h], ray_frames(self.rig.centers, self.rig.R, centre),
+                                      seen, _SIDE_NEIGHBOURS)
+        agreement = torch.where(torch.isfinite(scores[b, h, best]), agreement, 0.0)  # no head, no left
+        side, needed = self._side_rule(agreement.dtype)
+        return keep_sides(points, scores, centre=centre, left=left.to(points), agreement=agreement, side=side,
+                          needed=needed, margin_m=_SIDE_MARGIN_M)
+
+    def _side_rule(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """Each limb's side (L,) (+1 left, -1 right, 0 neither) and the agreement (L,) its placing needs (inf:
+        never), on the rig's device, built once."""
+        if self._sides is None or self._sides[1].dtype != dtype:
+            side = [1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0 for n in self.limbs]
+            needed = [next((a for part, a in _SIDE_AGREEMENT.items() if n.endswith(part)), math.inf)
+                      for n in self.limbs]
+            self._sides = (torch.tensor(side, dtype=dtype, device=self.rig.device),
+                           torch.tensor(needed, dtype=dtype, device=self.rig.device))
+        return self._sides
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:
         """``config.off_axis``: scores (B, L, N) with -inf for a limb's candidates nearer the person's vertical axis
         than its learned clearance (``PersonSearch.off_axis``); a limb with no candidate left keeps its scores. It
         rules on the candidates: the refinement after it may move a kept one by up to ``step_m`` / 3 per axis."""
-        return _ruled_out(scores, ~self.models.search.off_axis(points, where))  # type: ignore[union-attr]
+        return rule_out(scores, ~self.models.search.off_axis(points, where))  # type: ignore[union-attr]
 
     def search_boxes(self, frames: Tensor, masks: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Where ``propose`` searches for each limb: (B, L, 2, 3) boxes [min_xyz, max_xyz], world frame, metres,
@@ -477,10 +481,3 @@ class Detector:
         m = [f"{n}:{a.num_components}/{b.num_components}" for n, a, b in
              zip(self.limbs, self.models.appearance, self.models.background, strict=True)]
         return f"Detector(views={self.rig.num_views}, limbs(M limb/bg)=[{', '.join(m)}])"
-
-
-def _ruled_out(scores: Tensor, drop: Tensor) -> Tensor:
-    """Scores (B, L, N) with -inf where ``drop`` (B, L, N) bool; a frame's limb that would have no finite score left
-    keeps all its scores (a rule never empties a limb)."""
-    kept = torch.where(drop, -torch.inf, scores)
-    return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)

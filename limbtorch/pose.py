@@ -18,8 +18,8 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 
-__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "nearest_poses", "pooled_axis",
-           "ray_frames"]
+__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "nearest_poses", "person_left",
+           "pooled_axis", "ray_frames"]
 
 _SHORTLIST = 8  # nearest-example lookups: rows shortlisted by the matmul distance, then compared exactly
 
@@ -94,27 +94,54 @@ def nearest_pose(coefficients: Tensor, table: PoseTable) -> Tensor:
 
 
 def nearest_poses(coefficients: Tensor, table: PoseTable, k: int) -> Tensor:
-    """Indices of the ``k`` nearest training examples, nearest first (Euclidean, in coefficient space, by exact
-    distances; at most M).
+    """Indices of the ``k`` nearest training examples (Euclidean, in coefficient space, by exact distances).
 
     Args:
         coefficients: (*, J) query coefficients.
         table: the limb's training examples, (M, J) coefficients.
-        k: how many, at least 1.
+        k: how many (at most M are returned), at least 1.
 
     Returns:
-        (*, min(k, M)) int64; -1 throughout for a query that is not finite.
+        (*, min(k, M)) int64; out[..., i] = m means example m is the query's (i + 1)-th nearest (equally near ones in
+        any order, which may differ between devices); -1 throughout for a query that is not finite.
     """
     check_shape(coefficients, f"* {table.coefficients.shape[1]}", "coefficients")
-    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"k: expected a positive int, got {k!r}")
+    if not isinstance(k, int) or isinstance(k, bool):
+        raise TypeError(f"k: expected a positive int, got {type(k).__name__}")
+    if k < 1:
+        raise ValueError(f"k: expected a positive int, got {k}")
     lead = coefficients.shape[:-1]
     query = coefficients.reshape(-1, coefficients.shape[-1]).to(table.coefficients.dtype)  # (Q, J)
     finite = torch.isfinite(query).all(-1)  # (Q,)
     distance = torch.cdist(torch.where(finite[:, None], query, 0.0), table.coefficients,
                            compute_mode="donot_use_mm_for_euclid_dist")  # (Q, M), from the differences
     near = distance.topk(min(k, table.coefficients.shape[0]), -1, largest=False).indices  # (Q, k)
-    return torch.where(finite[:, None], near, -1).reshape(*lead, -1)
+    return torch.where(finite[:, None], near, -1).reshape(*lead, near.shape[-1])
+
+
+def person_left(coefficients: Tensor, table: PoseTable, sight: Tensor, seen: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The person's left as the views see one limb (the head): each view's estimate is the mean left axis (the
+    rotations' second column) of the ``k`` training crops nearest its crop (``nearest_poses``), turned from that
+    view's line of sight to the world; the views that see the limb pooled (``pooled_axis``).
+
+    Args:
+        coefficients: (V, B, J) each view's crop of the limb in B frames, as the single-view model's coefficients.
+        table: the limb's single-view training crops (rotations in each crop's sight frame, ``ray_frames``).
+        sight: (B, V, 3, 3) each view's sight frame at the limb (``ray_frames``).
+        seen: (B, V) bool, the views whose image holds the limb (a view that does not see it has no estimate).
+        k: neighbours per view.
+
+    Returns:
+        left: (B, 3) unit, world frame (arbitrary where agreement is 0); agreement: (B,) the views' mean resultant
+        length, in [0, 1] (0 with fewer than 2 views).
+    """
+    v, b = coefficients.shape[:2]
+    check_shape(sight, f"{b} {v} 3 3", "sight")
+    check_shape(seen, f"{b} {v}", "seen")
+    near = nearest_poses(coefficients, table, k)  # (V, B, k)
+    left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3) in each view's sight frame
+    left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
+    return pooled_axis(left_axes, seen & (near[..., 0] >= 0).T)
 
 
 def _nearest_rows(query: Tensor, rows: Tensor, padding: Tensor | None = None) -> Tensor:
@@ -253,6 +280,10 @@ def pooled_axis(axes: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
         axis: (B, 3) unit sum (arbitrary where agreement is 0).
         agreement: (B,) in [0, 1].
     """
+    dims = check_shape(axes, "B V 3", "axes")
+    check_shape(found, "B V", "found", dims)
+    if found.dtype != torch.bool:
+        raise TypeError(f"found: expected dtype torch.bool, got {found.dtype}")
     count = found.sum(-1)  # (B,)
     resultant = (axes * found[..., None]).sum(1)  # (B, 3)
     agreement = torch.where(count >= 2, resultant.norm(dim=-1) / count.clamp(min=1), 0.0)

@@ -23,8 +23,8 @@ from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import crop_views
 from limbtorch.eigen import EigenModel, RatioBank
 
-__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "refine_points", "score_points", "select_top",
-           "sort_by_score", "support_first"]
+__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "keep_sides", "refine_points", "rule_out",
+           "score_points", "select_top", "sort_by_score", "support_first"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -274,6 +274,37 @@ def refine_points(images: Tensor, rig: CameraRig, models: ScoringModels, points:
     points = torch.cat([_take(grid, pick), points[:, :, r:]], 2)
     views = torch.cat([_take_views(grid_views, pick), views[:, :, :, r:]], 3)
     return sort_by_score(points, torch.cat([best, scores[:, :, r:]], 2), views)
+
+
+def keep_sides(points: Tensor, scores: Tensor, *, centre: Tensor, left: Tensor, agreement: Tensor, side: Tensor,
+               needed: Tensor, margin_m: float) -> Tensor:
+    """Scores (B, L, N) with -inf for a left limb's candidates more than ``margin_m`` on the person's right of
+    ``centre`` along ``left``, and a right limb's on the left, in the frames whose ``agreement`` reaches the limb's
+    ``needed``; a limb left with no finite score keeps all its scores.
+
+    Args:
+        points: (B, L, N, 3) candidates, world frame, metres; scores: (B, L, N) their log ratios.
+        centre: (B, 3) the person's reference point (the head), metres; left: (B, 3) unit, the person's left.
+        agreement: (B,) how sure the left is (``pose.person_left``).
+        side: (L,) +1 for a left limb, -1 for a right one, 0 for neither.
+        needed: (L,) the least agreement at which each limb is placed (inf: never).
+        margin_m: metres.
+    """
+    dims = check_shape(scores, "B L N", "scores")
+    check_shape(points, "B L N 3", "points", dims)
+    for name, value, shape in (("centre", centre, "B 3"), ("left", left, "B 3"), ("agreement", agreement, "B"),
+                               ("side", side, "L"), ("needed", needed, "L")):
+        check_shape(value, shape, name, dims)
+    lateral = ((points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N) metres, + = left
+    placed = agreement[:, None] >= needed  # (B, L)
+    return rule_out(scores, (side[:, None] * lateral < -margin_m) & placed[..., None])
+
+
+def rule_out(scores: Tensor, drop: Tensor) -> Tensor:
+    """Scores (B, L, N) with -inf where ``drop`` (B, L, N) bool; a frame's limb that would have no finite score left
+    keeps all its scores (a rule never empties a limb)."""
+    kept = torch.where(drop, -torch.inf, scores)
+    return torch.where(torch.isfinite(kept).any(-1, keepdim=True), kept, scores)
 
 
 def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], radius_m: float) -> Tensor:

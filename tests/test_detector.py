@@ -191,26 +191,22 @@ def test_propose_is_the_public_stages_composed(capture, detector):
                  in_image=True,  # scored on the views whose image a point falls in
                  silhouettes=masks if cfg.silhouette_channel else None)  # the crops' channel
     scores, views = score_points(images, rig, models, cand.points, cand.valid, return_views=True, **crops)
-    # sides="facing": the person's left from the head's best candidate (each view's mean left axis of the 20 nearest
-    # training crops, turned along its line of sight, summed over the views: lt.pose.pooled_axis), and each left
+    # sides="facing": the person's left from the head's best candidate (each view that sees it: the mean left axis of
+    # the 20 nearest training crops, turned along its line of sight; summed: lt.pose.person_left), and each left
     # (right) limb's candidates more than 5 cm on the right (left) dropped where the views agree well enough: 0.5 for
-    # the arms, 0.9 for the calves
+    # the arms, 0.9 for the calves (lt.scoring.keep_sides)
     head, b = detector.limbs.index("head"), torch.arange(2)
     best = scores[:, head].argmax(-1)
     centre = cand.points[b, head, best]  # (B, 3)
-    table = models.view_poses[head]
-    near = lt.pose.nearest_poses(models.view_appearance[head].coefficients(views[:, b, head, best]), table, 20)
-    sight = lt.pose.ray_frames(rig.centers, rig.R, centre)  # (B, V, 3, 3)
-    left_in_sight = table.rotation[near.clamp(min=0), :, 1].mean(-2)  # (V, B, 3)
-    left_axes = (sight @ left_in_sight.transpose(0, 1)[..., None].to(sight))[..., 0]  # (B, V, 3) world
-    left, agreement = lt.pose.pooled_axis(left_axes, (near[..., 0] >= 0).T)
-    assert agreement[0] >= 0.5 and (agreement < 0.9).all()  # the arms are placed in the first frame, the calves not
-    lateral = ((cand.points - centre[:, None, None]) * left[:, None, None]).sum(-1)  # (B, L, N)
+    seen = rig.project(centre[:, None])[2][..., 0]  # (B, V)
+    left, agreement = lt.pose.person_left(models.view_appearance[head].coefficients(views[:, b, head, best]),
+                                          models.view_poses[head], lt.pose.ray_frames(rig.centers, rig.R, centre),
+                                          seen, 20)
+    assert seen.all() and agreement[0] >= 0.5 and (agreement < 0.9).all()  # the arms placed in frame 0, no calf
     side = torch.tensor([0.0 if n == "head" else 1.0 if n.startswith("left_") else -1.0 for n in detector.limbs])
-    needed = torch.tensor([0.5 if "arm" in n else 0.9 if "calf" in n else math.inf for n in detector.limbs],
-                          dtype=agreement.dtype)
-    placed = (agreement[:, None] >= needed)[..., None]  # (B, L, 1)
-    ruled = torch.where((side[:, None] * lateral < -0.05) & placed, -torch.inf, scores)
+    needed = torch.tensor([0.5 if "arm" in n else 0.9 if "calf" in n else math.inf for n in detector.limbs])
+    ruled = lt.scoring.keep_sides(cand.points, scores, centre=centre, left=left.to(cand.points),
+                                  agreement=agreement, side=side.double(), needed=needed.double(), margin_m=0.05)
     assert not torch.equal(ruled, scores)  # the rule drops candidates on these frames
     # off_axis: a limb's candidates nearer the person's vertical axis than its centres came in training (less 2 cm)
     clear = models.search.off_axis(cand.points, where)  # (B, L, N)

@@ -16,6 +16,7 @@ from limbtorch.pose import (
     lookup_poses,
     nearest_pose,
     nearest_poses,
+    person_left,
     pooled_axis,
     ray_frames,
 )
@@ -191,6 +192,12 @@ def test_pooled_axis_is_the_views_sum_and_their_agreement():
         np.testing.assert_allclose(float(agreement[b]), want, atol=1e-12)
         if want > 0:
             np.testing.assert_allclose(axis[b].numpy(), total / np.linalg.norm(total), atol=1e-12)
+    with pytest.raises(ValueError, match="found"):
+        pooled_axis(axes, found[:, :4])
+    with pytest.raises(TypeError, match="found"):
+        pooled_axis(axes, found.double())
+    with pytest.raises(ValueError, match="axes"):
+        pooled_axis(axes[0], found[0])
 
 
 def test_nearest_poses_are_the_k_nearest_of_a_loop():
@@ -212,6 +219,31 @@ def test_nearest_poses_are_the_k_nearest_of_a_loop():
     assert nearest_poses(query, table, 1)[..., 0].tolist() == [
         [-1 if (a, b) == (1, 2) else int(nearest_pose(query[a, b], table)) for b in range(4)] for a in range(3)]
     assert nearest_poses(query, table, 500).shape[-1] == m  # at most M
-    for bad in (0, -1, 2.0, True):
-        with pytest.raises(ValueError, match="k"):
+    assert nearest_poses(query[:, :0], table, 3).shape == (3, 0, 3)  # no queries
+    for bad, error in ((0, ValueError), (-1, ValueError), (2.0, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="k"):
             nearest_poses(query, table, bad)
+
+
+def test_person_left_turns_each_views_neighbours_to_the_world_and_pools_the_views_that_see():
+    # Two training crops, the person's left along +x of the sight frame in one and -x in the other; every view's
+    # crop is nearest the first, so each view sees the left along its own sight frame's x axis.
+    columns = torch.eye(3, dtype=torch.float64)[:, [2, 0, 1]]  # the second column (the left) is x
+    rot = torch.stack([columns, -columns])
+    table = PoseTable(torch.tensor([[0.0, 0.0], [10.0, 0.0]], dtype=torch.float64), rot[..., 2], rot,
+                      torch.zeros(2, 3, dtype=torch.float64), torch.arange(2))
+    left_world = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    # sight frames (B=2, V=3) whose x axis is the world's +y in views 0, 1 and -y in view 2
+    sight = torch.eye(3, dtype=torch.float64)[[1, 0, 2]].T.expand(2, 3, 3, 3).clone()
+    sight[:, 2] = -sight[:, 2]
+    coefficients = torch.zeros(3, 2, 2, dtype=torch.float64)
+    seen = torch.tensor([[True, True, False], [True, True, True]])
+    left, agreement = person_left(coefficients, table, sight, seen, 1)
+    torch.testing.assert_close(left[0], left_world)  # view 2 (flipped) does not see the limb: not counted
+    torch.testing.assert_close(agreement, torch.tensor([1.0, 1.0 / 3.0], dtype=torch.float64))
+    _, mixed = person_left(coefficients, table, sight, seen, 2)  # the mean of both crops: no direction at all
+    torch.testing.assert_close(mixed, torch.zeros(2, dtype=torch.float64))
+    coefficients[0, 0, 0] = float("nan")  # view 0's crop not finite in frame 0: only view 1 left
+    torch.testing.assert_close(person_left(coefficients, table, sight, seen, 1)[1][0], torch.tensor(0.0).double())
+    with pytest.raises(ValueError, match="seen"):
+        person_left(coefficients, table, sight, seen[:, :2], 1)

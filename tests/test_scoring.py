@@ -13,6 +13,7 @@ from limbtorch.carving import pick_valid, sample_candidates
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
     apart_twins,
+    keep_sides,
     refine_points,
     score_points,
     select_top,
@@ -387,3 +388,36 @@ def test_sort_by_score_orders_by_a_key_and_keeps_the_scores() -> None:
     assert torch.equal(p, points.flip(2)) and s.tolist() == [[[2.0, 1.0]]] and torch.equal(v, views.flip(3))
     with pytest.raises(ValueError, match="key"):
         lt.scoring.sort_by_score(points, scores, views, key=key[..., :1])
+
+
+def test_keep_sides_drops_the_other_sides_candidates_where_the_agreement_is_enough():
+    # limbs: a middle one, a left and a right arm (need 0.5), a left leg (need 0.9); the person's left is +y
+    side = torch.tensor([0.0, 1.0, -1.0, 1.0])
+    needed = torch.tensor([math.inf, 0.5, 0.5, 0.9])
+    lateral = torch.tensor([0.3, -0.2, -0.04, 0.2])  # candidate 0 of each limb at +0.3 m; candidate 1 at these
+    points = torch.zeros(2, 4, 2, 3)
+    points[:, :, 0, 1] = 0.3
+    points[:, :, 1, 1] = lateral
+    points[:, :, :, 0] = torch.tensor([0.0, 0.4])  # 0.4 m ahead: the rule looks across only
+    scores = torch.tensor([[1.0, 2.0]]).expand(2, 4, 2).clone()
+    centre, left = torch.zeros(2, 3), torch.tensor([[0.0, 1.0, 0.0]]).expand(2, 3)
+    kept = keep_sides(points, scores, centre=centre, left=left, agreement=torch.tensor([0.6, 0.95]), side=side,
+                      needed=needed, margin_m=0.05)
+    inf = -math.inf
+    # frame 0 (agreement 0.6): the left arm's candidate at -0.2 m dropped, the right arm's at +0.3 m dropped (its
+    # -0.04 m one stays: within the margin); the leg not placed; frame 1 (0.95): the leg's +0.2 m candidate kept too
+    assert kept[0].tolist() == [[1.0, 2.0], [1.0, inf], [inf, 2.0], [1.0, 2.0]]
+    assert kept[1].tolist() == [[1.0, 2.0], [1.0, inf], [inf, 2.0], [1.0, 2.0]]
+    points[1, 3, :, 1] = -0.3  # the leg's candidates both on the right in frame 1: it keeps them all
+    kept = keep_sides(points, scores, centre=centre, left=left, agreement=torch.tensor([0.6, 0.95]), side=side,
+                      needed=needed, margin_m=0.05)
+    assert kept[1, 3].tolist() == [1.0, 2.0]
+    points[1, 3, 1, 1] = 0.1  # one of them back on the left: the other one is dropped
+    kept = keep_sides(points, scores, centre=centre, left=left, agreement=torch.tensor([0.6, 0.95]), side=side,
+                      needed=needed, margin_m=0.05)
+    assert kept[1, 3].tolist() == [inf, 2.0]
+    assert torch.equal(keep_sides(points, scores, centre=centre, left=left, agreement=torch.zeros(2), side=side,
+                                  needed=needed, margin_m=0.05), scores)  # no agreement: nothing placed
+    with pytest.raises(ValueError, match="needed"):
+        keep_sides(points, scores, centre=centre, left=left, agreement=torch.zeros(2), side=side, needed=needed[:3],
+                   margin_m=0.05)
