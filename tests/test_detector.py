@@ -239,6 +239,15 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
 
 
+def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenths(detector):
+    # the documented thresholds (DetectorConfig.sides): arms 0.5, legs 0.9, the head and the torso never
+    side, needed = detector._side_rule(torch.float64)
+    want = {"head": (0.0, math.inf), "left_upper_arm": (1.0, 0.5), "right_upper_arm": (-1.0, 0.5),
+            "left_lower_arm": (1.0, 0.5), "right_lower_arm": (-1.0, 0.5), "left_calf": (1.0, 0.9),
+            "right_calf": (-1.0, 0.9)}
+    assert [(float(a), float(b)) for a, b in zip(side, needed, strict=True)] == [want[n] for n in detector.limbs]
+
+
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
     plain = detector.with_config(support_m=None, refine_top=0)  # the rule alone, on the same proposals
