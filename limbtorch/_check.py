@@ -80,7 +80,7 @@ def check_unit_range(x: Tensor, name: str) -> None:
     """Raise ValueError unless float frames hold values in [0, 1] (NaN is outside); uint8 frames pass."""
     if x.is_floating_point() and x.numel():
         low, high = torch.aminmax(x)
-        if not (bool(low >= 0) and bool(high <= 1)):
+        if not bool((low >= 0) & (high <= 1)):  # one read-back
             raise ValueError(f"{name}: expected float values in [0, 1] (or uint8 frames), got values from "
                              f"{float(low)} to {float(high)} (scale 0-255 floats by 1/255)")
 

@@ -97,9 +97,12 @@ def _check_masks(masks: Tensor, rig: CameraRig) -> dict[str, int]:
 def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
     if not boxes.is_floating_point():
         raise TypeError(f"{name}: expected a floating-point tensor, got dtype {boxes.dtype}")
-    if not torch.isfinite(boxes).all():
-        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    finite = torch.isfinite(boxes).all()
     inverted = (boxes[..., 0, :] > boxes[..., 1, :]).any(-1)
+    if bool(finite & ~inverted.any()):  # one read-back when the boxes are fine
+        return
+    if not finite:
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
     if inverted.any():
         first = boxes[tuple(inverted.nonzero()[0])].tolist()
         raise ValueError(f"{name}: expected [min_xyz, max_xyz] with min <= max, got {int(inverted.sum())} inverted "

@@ -121,7 +121,7 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
     need = _min_views(min_views, rig)
     masks = _own_pixels(masks, rig)
     box = box.to(device=rig.device, dtype=rig.dtype)
-    sizes = [max(1, math.ceil(float(e) / voxel_m - 1e-6)) for e in (box[1] - box[0])]
+    sizes = [max(1, math.ceil(e / voxel_m - 1e-6)) for e in (box[1] - box[0]).tolist()]  # one read-back
     if not isinstance(coarse, int) or coarse < 1 or coarse & (coarse - 1):
         raise ValueError(f"coarse: expected a power of two (1, 2, 4, ...), got {coarse!r}")
     if math.prod(sizes) >= 2 ** 31 or masks.shape[0] * math.prod(sizes) > _MAX_GRID_BYTES:
