@@ -232,8 +232,7 @@ class CameraRig:
         u, v = xd * f[..., 0] + c[..., 0], yd * f[..., 1] + c[..., 1]  # (*, V, N); not addcmul, which fuses
         valid = in_front & (radius2 <= self.valid_radius[:, None].square())
         if within_image:
-            hw = self.image_size.to(u.dtype)[:, None, :]  # (V, 1, 2)
-            valid &= (u >= -0.5) & (v >= -0.5) & (u <= hw[..., 1] - 0.5) & (v <= hw[..., 0] - 0.5)
+            valid &= self._inside(u, v)
         # Points so far off axis that the polynomial overflows (1e30 m sideways in float32) are invalid; their
         # pixels become (-1, -1), outside every image, rather than NaN.
         pixels = torch.stack([u, v], -1)  # (*, V, N, 2)
@@ -249,11 +248,11 @@ class CameraRig:
             (*, V, N) bool.
         """
         check_shape(pixels, f"* {self.num_views} N 2", "pixels")
-        return self._inside(pixels)
+        return self._inside(pixels[..., 0], pixels[..., 1])
 
-    def _inside(self, pixels: Tensor) -> Tensor:
-        hw = self.image_size.to(pixels.dtype)[:, None, :]  # (V, 1, 2)
-        u, v = pixels[..., 0], pixels[..., 1]
+    def _inside(self, u: Tensor, v: Tensor) -> Tensor:
+        """(*, V, N) bool: pixel coordinates u, v (*, V, N) inside each camera's own image."""
+        hw = self.image_size.to(u.dtype)[:, None, :]  # (V, 1, 2)
         return (u >= -0.5) & (v >= -0.5) & (u <= hw[..., 1] - 0.5) & (v <= hw[..., 0] - 0.5)
 
     def rays(self, view: Tensor, pixels: Tensor, *, return_valid: bool = False

@@ -269,19 +269,19 @@ class Detector:
                                       self.models.view_poses[h], ray_frames(self.rig.centers, self.rig.R, centre),
                                       seen, _SIDE_NEIGHBOURS)
         agreement = torch.where(torch.isfinite(scores[b, h, best]), agreement, 0.0)  # no head, no left
-        side, needed = self._side_rule(agreement.dtype)
+        side, needed = self._side_rule()
         return keep_sides(points, scores, centre=centre, left=left.to(points), agreement=agreement, side=side,
                           needed=needed, margin_m=_SIDE_MARGIN_M)
 
-    def _side_rule(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    def _side_rule(self) -> tuple[Tensor, Tensor]:
         """Each limb's side (L,) (+1 left, -1 right, 0 neither) and the agreement (L,) its placing needs (inf:
-        never), on the rig's device, built once."""
-        if self._sides is None or self._sides[1].dtype != dtype:
+        never), in the rig's dtype (the agreement's) and on its device, built once."""
+        if self._sides is None:
             side = [1.0 if n.startswith("left_") else -1.0 if n.startswith("right_") else 0.0 for n in self.limbs]
             needed = [next((a for part, a in _SIDE_AGREEMENT.items() if n.endswith(part)), math.inf)
                       for n in self.limbs]
-            self._sides = (torch.tensor(side, dtype=dtype, device=self.rig.device),
-                           torch.tensor(needed, dtype=dtype, device=self.rig.device))
+            col = dict(dtype=self.rig.dtype, device=self.rig.device)
+            self._sides = (torch.tensor(side, **col), torch.tensor(needed, **col))
         return self._sides
 
     def _off_axis(self, points: Tensor, scores: Tensor, where: PersonLocation) -> Tensor:

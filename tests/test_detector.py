@@ -241,7 +241,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
 
 def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenths(detector):
     # the documented thresholds (DetectorConfig.sides): arms 0.5, legs 0.9, the head and the torso never
-    side, needed = detector._side_rule(torch.float64)
+    side, needed = detector._side_rule()
     want = {"head": (0.0, math.inf), "left_upper_arm": (1.0, 0.5), "right_upper_arm": (-1.0, 0.5),
             "left_lower_arm": (1.0, 0.5), "right_lower_arm": (-1.0, 0.5), "left_calf": (1.0, 0.9),
             "right_calf": (-1.0, 0.9)}
