@@ -221,7 +221,7 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
         scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
         if normalised < c:  # the silhouette's channel
             out[:, :, s:e, split:] = crops[..., split:].transpose(0, 1)
-        out[:, :, s:e, :split] = ((image - lo) * scale).transpose(0, 1)  # a flat crop normalises to zeros
+        out[:, :, s:e, :split] = image.sub_(lo).mul_(scale).transpose(0, 1)  # in place (a temporary); flat: zeros
     return out, valid
 
 

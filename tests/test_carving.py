@@ -460,6 +460,21 @@ def test_box_interval_side_through_the_source_centre_parallel_to_the_ray() -> No
     assert lo.item() == -math.inf and hi.item() == math.inf  # a NaN direction bounds nothing, no NaN out
 
 
+def test_order_statistic_equals_sort() -> None:
+    # The k-of-V interval's network against torch.sort: every k, both ends, ties and infinities, 1 to 16 views.
+    import limbtorch.carving._cull as cull
+
+    g = torch.Generator().manual_seed(11)
+    for views in (1, 2, 3, 4, 7, 16):
+        values = torch.randint(-3, 4, (2, views, 500), generator=g).to(torch.float64)  # many ties
+        values[values == 3] = math.inf
+        values[values == -3] = -math.inf
+        for k in range(views):
+            assert torch.equal(cull._order_statistic(values, k), values.sort(1).values[:, k])
+            assert torch.equal(cull._order_statistic(values, k, largest=True),
+                               values.sort(1, descending=True).values[:, k])
+
+
 def test_segment_minima_loop_and_scatter_agree() -> None:
     import limbtorch.carving._cull as cull
 
