@@ -221,7 +221,9 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
         scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
         if normalised < c:  # the silhouette's channel
             out[:, :, s:e, split:] = crops[..., split:].transpose(0, 1)
-        out[:, :, s:e, :split] = image.sub_(lo).mul_(scale).transpose(0, 1)  # in place (a temporary); flat: zeros
+        # In place in the sampled temporary (one pass less) unless autograd needs it; a flat crop gives zeros.
+        image = (image - lo) * scale if image.requires_grad else image.sub_(lo).mul_(scale)
+        out[:, :, s:e, :split] = image.transpose(0, 1)
     return out, valid
 
 
