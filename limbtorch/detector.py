@@ -2,8 +2,8 @@
 
 ``propose``: silhouettes (``silhouette``) -> candidates (``carving.sample_candidates``) -> scores
 (``scoring.score_points``) -> the best, refined (``scoring.select_top``, ``scoring.refine_points``) -> the
-nearest training pose (``pose.lookup_poses``) -> ``Proposals``. Fitting is ``training.fit_limb_models``; model
-files are ``io.model``.
+nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> ``Proposals``. Fitting is
+``training.fit_limb_models``; model files are ``io.model``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
 from limbtorch.models import RUN_TIME_FIELDS, DetectorConfig, LimbModels
 from limbtorch.person import PersonLocation
-from limbtorch.pose import fuse_rotations, lookup_poses, person_left, ray_frames
+from limbtorch.pose import composite_proposals, person_left, ray_frames, view_proposals
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
@@ -333,44 +333,13 @@ class Detector:
 
     def _with_pose(self, points: Tensor, scores: Tensor, views: Tensor) -> Proposals:
         """Proposals of scored points (B, L, K, 3) and their crop vectors (V, B, L, K, D / V): the nearest
-        training pose of each point's limb (``appearance="views"``: from every view, ``_with_view_pose``)."""
-        if self.config.appearance == "views" and self.models.view_pose_bank is not None:
-            return self._with_view_pose(points, scores, views)
+        training pose of each point's limb (``appearance="views"``: from every view, ``pose.view_proposals``)."""
+        models = self.models
+        if self.config.appearance == "views" and models.view_pose_bank is not None:
+            return view_proposals(self.limbs, points, scores, models.view_bank.coefficients(views),  # type: ignore
+                                  models.view_pose_bank, self.rig.centers, self.rig.R)
         vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
-        bank = self.models.pose_bank
-        m = lookup_poses(self.models.bank.coefficients(vectors), bank)  # (B, L, K)
-        limb = torch.arange(len(self.limbs), device=m.device)[:, None]  # (L, 1) against (B, L, K)
-        valid = torch.isfinite(scores)
-        index = torch.where(valid, bank.frame[limb, m], -1)
-        return Proposals(self.limbs, points + bank.offset[limb, m].to(points), bank.axis[limb, m].to(points),
-                         bank.rotation[limb, m].to(points), scores, index, valid)
-
-    def _view_rotations(self, points: Tensor, views: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Each view's estimate of the limb's rotation at scored points (B, L, K, 3) from their crops (V, B, L, K,
-        D / V): the nearest training crop of any training camera gives the rotation relative to the line of sight,
-        seen along this view's ray and turned to the world. Returns the rotations (V, B, L, K, 3, 3), whether the
-        view had a finite crop (V, B, L, K) and the training frame of each view's match (V, B, L, K)."""
-        bank = self.models.view_pose_bank
-        coefficients = self.models.view_bank.coefficients(views)  # (V, B, L, K, J)  # type: ignore[union-attr]
-        m = lookup_poses(coefficients, bank)  # type: ignore[arg-type]  # (V, B, L, K)
-        limb = torch.arange(len(self.limbs), device=m.device)[:, None]  # (L, 1) against (V, B, L, K)
-        found = m >= 0
-        m = m.clamp(min=0)
-        sight = ray_frames(self.rig.centers, self.rig.R, points).movedim(-3, 0)  # (V, B, L, K, 3, 3)
-        world = sight @ bank.rotation[limb, m].to(sight)  # type: ignore[union-attr]
-        distance = (coefficients - bank.coefficients[limb, m].to(coefficients)).norm(dim=-1)  # type: ignore
-        frame = bank.frame[limb, m].masked_fill(~found, -1)  # type: ignore[union-attr]
-        return world, found, distance.masked_fill(~found, torch.inf), frame
-
-    def _with_view_pose(self, points: Tensor, scores: Tensor, views: Tensor) -> Proposals:
-        """The pose from any view (``_view_rotations``), the views' rotations averaged (chordal mean over the views
-        with a finite crop); ``train_index`` is the training frame of the view whose match is closest."""
-        world, found, distance, frame = self._view_rotations(points, views)
-        rotation = fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world)).to(points)  # (B, L, K, 3, 3)
-        frame = frame.gather(0, distance.argmin(0, keepdim=True))[0]  # (B, L, K)
-        valid = torch.isfinite(scores) & found.any(0)
-        return Proposals(self.limbs, points, rotation[..., 2].contiguous(), rotation, scores,
-                         torch.where(valid, frame, -1), valid)
+        return composite_proposals(self.limbs, points, scores, models.bank.coefficients(vectors), models.pose_bank)
 
     def score_limbs(self, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
         """Every limb's log likelihood ratio at its own 3D positions, in one batched call (a tracker's local

@@ -17,9 +17,10 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import check_shape
+from limbtorch.proposals import Proposals
 
-__all__ = ["PoseBank", "PoseTable", "fuse_rotations", "lookup_poses", "nearest_pose", "nearest_poses", "person_left",
-           "pooled_axis", "ray_frames"]
+__all__ = ["PoseBank", "PoseTable", "composite_proposals", "fuse_rotations", "lookup_poses", "nearest_pose",
+           "nearest_poses", "person_left", "pooled_axis", "ray_frames", "view_proposals", "view_rotations"]
 
 _SHORTLIST = 8  # nearest-example lookups: rows shortlisted by the matmul distance, then compared exactly
 
@@ -289,3 +290,68 @@ def pooled_axis(axes: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
     agreement = torch.where(count >= 2, resultant.norm(dim=-1) / count.clamp(min=1), 0.0)
     return torch.nn.functional.normalize(resultant, dim=-1), agreement
 
+
+
+def composite_proposals(limbs: tuple[str, ...], points: Tensor, scores: Tensor, coefficients: Tensor,
+                        bank: PoseBank) -> Proposals:
+    """Proposals of scored points with the pose of each one's nearest composite training example (the paper's).
+
+    Args:
+        limbs: the L limb names.
+        points: (B, L, K, 3) world frame, metres; scores: (B, L, K) log ratios (-inf: not a proposal).
+        coefficients: (B, L, K, J) their multi-view crops under each limb's composite model
+            (``EigenBank.coefficients``).
+        bank: the composite pose tables.
+
+    Returns:
+        ``Proposals``: each position moved by its example's offset, its axis and rotation, the example's training
+        frame (-1 where not valid).
+    """
+    m = lookup_poses(coefficients, bank)  # (B, L, K)
+    limb = torch.arange(len(limbs), device=m.device)[:, None]  # (L, 1) against (B, L, K)
+    valid = torch.isfinite(scores)
+    return Proposals(limbs, points + bank.offset[limb, m].to(points), bank.axis[limb, m].to(points),
+                     bank.rotation[limb, m].to(points), scores, torch.where(valid, bank.frame[limb, m], -1), valid)
+
+
+def view_rotations(coefficients: Tensor, bank: PoseBank, centers: Tensor, R: Tensor, points: Tensor
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Each view's estimate of the limb's rotation at points from its own crop: the nearest single-view training
+    crop (of any training camera) gives the rotation relative to the line of sight, seen along this view's ray and
+    turned to the world.
+
+    Args:
+        coefficients: (V, *, L, K, J) each view's crop under each limb's single-view model.
+        bank: the single-view pose tables (rotations in the training camera's line-of-sight frame).
+        centers: (V, 3) camera centres; R: (V, 3, 3) world -> camera.
+        points: (*, L, K, 3) world frame, metres.
+
+    Returns:
+        rotations (V, *, L, K, 3, 3) world; found (V, *, L, K), whether the view's crop was finite; distance (V, *,
+        L, K) to the match in coefficient space (inf where not found); the training frame of each match (-1).
+    """
+    m = lookup_poses(coefficients, bank)  # (V, *, L, K)
+    limb = torch.arange(bank.coefficients.shape[0], device=m.device)[:, None]  # (L, 1) against (..., L, K)
+    found = m >= 0
+    m = m.clamp(min=0)
+    sight = ray_frames(centers, R, points).movedim(-3, 0)  # (V, *, L, K, 3, 3)
+    world = sight @ bank.rotation[limb, m].to(sight)
+    distance = (coefficients - bank.coefficients[limb, m].to(coefficients)).norm(dim=-1)
+    return world, found, distance.masked_fill(~found, torch.inf), bank.frame[limb, m].masked_fill(~found, -1)
+
+
+def view_proposals(limbs: tuple[str, ...], points: Tensor, scores: Tensor, coefficients: Tensor, bank: PoseBank,
+                   centers: Tensor, R: Tensor) -> Proposals:
+    """Proposals with the pose from any view (``view_rotations``): the views' rotations averaged (chordal mean over
+    the views with a finite crop); the training frame is that of the view whose match is closest.
+
+    Args:
+        limbs: the L names; points (B, L, K, 3); scores (B, L, K); coefficients (V, B, L, K, J); bank, centers, R:
+            as ``view_rotations``.
+    """
+    world, found, distance, frame = view_rotations(coefficients, bank, centers, R, points)
+    rotation = fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world)).to(points)  # (B, L, K, 3, 3)
+    frame = frame.gather(0, distance.argmin(0, keepdim=True))[0]  # (B, L, K)
+    valid = torch.isfinite(scores) & found.any(0)
+    return Proposals(limbs, points, rotation[..., 2].contiguous(), rotation, scores, torch.where(valid, frame, -1),
+                     valid)

@@ -12,6 +12,7 @@ from limbtorch.cameras import look_at
 from limbtorch.pose import (
     PoseBank,
     PoseTable,
+    composite_proposals,
     fuse_rotations,
     lookup_poses,
     nearest_pose,
@@ -19,6 +20,8 @@ from limbtorch.pose import (
     person_left,
     pooled_axis,
     ray_frames,
+    view_proposals,
+    view_rotations,
 )
 from tests import reference
 
@@ -247,3 +250,52 @@ def test_person_left_turns_each_views_neighbours_to_the_world_and_pools_the_view
     torch.testing.assert_close(person_left(coefficients, table, sight, seen, 1)[1][0], torch.tensor(0.0).double())
     with pytest.raises(ValueError, match="seen"):
         person_left(coefficients, table, sight, seen[:, :2], 1)
+
+
+def _turn(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def test_view_proposals_turn_each_views_match_along_its_sight_and_fuse_the_views():
+    # One limb, two training crops (rotations 0 and 90 degrees about the sight ray); two cameras. View 0's crop
+    # matches crop 1 exactly, view 1's lies 0.5 from crop 0; a NaN crop is no estimate.
+    rot = torch.stack([_turn(0), _turn(90)])
+    table = PoseTable(torch.tensor([[0.0, 0.0], [4.0, 0.0]], dtype=torch.float64), rot[..., 2], rot,
+                      torch.zeros(2, 3, dtype=torch.float64), torch.tensor([7, 9]))
+    bank = PoseBank.stack([table])
+    eye = torch.tensor([[0.0, -4.0, 1.0], [4.0, 0.0, 1.0]], dtype=torch.float64)
+    R, _ = look_at(eye, torch.zeros(2, 3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    points = torch.tensor([[[[0.1, 0.2, 0.9], [0.0, 0.0, 1.0]]]], dtype=torch.float64)  # (B=1, L=1, K=2, 3)
+    coefficients = torch.tensor([[[[[4.0, 0.0], [4.0, 0.0]]]], [[[[0.0, 0.5], [math.nan, 0.0]]]]],
+                                dtype=torch.float64)  # (V=2, B, L, K, J)
+    world, found, distance, frame = view_rotations(coefficients, bank, eye, R, points)
+    sight = ray_frames(eye, R, points)  # (B, L, K, V, 3, 3)
+    torch.testing.assert_close(world[0, 0, 0], sight[0, 0, :, 0] @ rot[1])
+    torch.testing.assert_close(world[1, 0, 0, 0], sight[0, 0, 0, 1] @ rot[0])
+    assert found[:, 0, 0].tolist() == [[True, True], [True, False]]
+    torch.testing.assert_close(distance[:, 0, 0], torch.tensor([[0.0, 0.0], [0.5, math.inf]], dtype=torch.float64))
+    assert frame[:, 0, 0].tolist() == [[9, 9], [7, -1]]
+    scores = torch.tensor([[[1.0, -math.inf]]], dtype=torch.float64)
+    props = view_proposals(("head",), points, scores, coefficients, bank, eye, R)
+    torch.testing.assert_close(props.rotation[0, 0, 0], fuse_rotations(world[:, 0, 0, 0].unsqueeze(0),
+                                                                       torch.ones(1, 2, dtype=torch.float64))[0])
+    torch.testing.assert_close(props.rotation[0, 0, 1], world[0, 0, 0, 1])  # the one view with an estimate
+    torch.testing.assert_close(props.axis, props.rotation[..., 2])
+    assert props.valid.tolist() == [[[True, False]]] and props.train_index.tolist() == [[[9, -1]]]
+    assert torch.equal(props.position, points)
+
+
+def test_composite_proposals_move_by_the_examples_offset_and_keep_its_pose():
+    table = _table(m=6, j=3, seed=4)
+    table = PoseTable(table.coefficients, table.axis, table.rotation, torch.randn(6, 3, dtype=torch.float64),
+                      table.frame)
+    bank = PoseBank.stack([table, table])
+    points = torch.randn(1, 2, 3, 3, dtype=torch.float64)
+    m = torch.tensor([[[1, 4, 2], [5, 0, 0]]])
+    coefficients = table.coefficients[m]  # (B=1, L=2, K=3, J): each query an example exactly
+    scores = torch.tensor([[[0.5, 1.0, -math.inf], [2.0, 0.0, 1.0]]], dtype=torch.float64)
+    props = composite_proposals(("a", "b"), points, scores, coefficients, bank)
+    torch.testing.assert_close(props.position, points + table.offset[m])
+    torch.testing.assert_close(props.axis, table.axis[m])
+    assert props.train_index.tolist() == [[[2, 8, -1], [10, 0, 0]]] and not props.valid[0, 0, 2]
