@@ -73,13 +73,10 @@ def _padded(masks: Tensor) -> Tensor:
     return torch.nn.functional.pad(masks, (1, 1, 1, 1))
 
 
-def _steps_to_cover(boxes: Tensor, step_m: float) -> int:
-    """Steps from the midpoint outwards that cover every segment of (..., 2, 3) boxes: 1 + 2 floor(d / 2 step)
-    with d the longest box diagonal (1 for no boxes)."""
-    if boxes.numel() == 0:
-        return 1
-    diag = float((boxes[..., 1, :] - boxes[..., 0, :]).norm(dim=-1).max())
-    return 1 + 2 * int(math.floor(diag / (2 * step_m) + 1e-9))
+def _steps_to_cover(diagonal_m: float, step_m: float) -> int:
+    """Steps from the midpoint outwards that cover every segment of boxes whose longest diagonal is
+    ``diagonal_m`` (``_check_boxes``): 1 + 2 floor(d / 2 step) (1 for no boxes, d = 0)."""
+    return 1 + 2 * int(math.floor(diagonal_m / (2 * step_m) + 1e-9))
 
 
 def _check_masks(masks: Tensor, rig: CameraRig) -> dict[str, int]:
@@ -94,13 +91,21 @@ def _check_masks(masks: Tensor, rig: CameraRig) -> dict[str, int]:
     return dims
 
 
-def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
+def _check_boxes(boxes: Tensor, name: str = "boxes") -> tuple[float, list[float]]:
+    """Validate (..., 2, 3) floating-point boxes [min_xyz, max_xyz] (finite, min <= max); returns their longest
+    diagonal and their largest extent along x, y and z, metres (0 for no boxes), read back with the check: one
+    read-back when the boxes are fine."""
     if not boxes.is_floating_point():
         raise TypeError(f"{name}: expected a floating-point tensor, got dtype {boxes.dtype}")
+    if boxes.numel() == 0:
+        return 0.0, [0.0, 0.0, 0.0]
     finite = torch.isfinite(boxes).all()
     inverted = (boxes[..., 0, :] > boxes[..., 1, :]).any(-1)
-    if bool(finite & ~inverted.any()):  # one read-back when the boxes are fine
-        return
+    extent = (boxes[..., 1, :] - boxes[..., 0, :]).reshape(-1, 3)  # (n, 3)
+    fine = (finite & ~inverted.any()).to(extent.dtype)
+    ok, diagonal, *largest = torch.cat([fine[None], extent.norm(dim=-1).amax()[None], extent.amax(0)]).tolist()
+    if ok:
+        return diagonal, largest
     if not finite:
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     if inverted.any():

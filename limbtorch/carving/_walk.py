@@ -56,11 +56,11 @@ def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, i
     leave it (or the rest of the group) under an eighth of that size (every chunk costs some 40 tensor
     operations). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether the
     counts differ)]; rays of no steps are left out."""
-    longest = int(count.max()) if count.numel() else 0
+    longest, top = torch.stack([count.max(), group.max()]).tolist() if count.numel() else (0, 0)  # one read-back
     key = group * (longest + 1) + (longest - count)  # (R,) by group, longest first in each
-    order = _argsort_small(key, int(group.max()) * (longest + 1) + longest + 1 if count.numel() else 1)
-    neg = -count.index_select(0, order).cpu().numpy()  # ascending within each group (tolist costs ~0.2 ms)
-    sizes = torch.bincount(group).tolist()
+    order = _argsort_small(key, top * (longest + 1) + longest + 1 if count.numel() else 1)
+    host = torch.stack([count, group]).index_select(1, order).cpu().numpy()  # one more (tolist costs ~0.2 ms)
+    neg, sizes = -host[0], np.bincount(host[1]).tolist()  # steps, ascending within each group; rays per group
     per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
     end = 0
     for g, size in enumerate(sizes):

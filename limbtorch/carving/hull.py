@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_positive, check_shape
+from limbtorch._check import check_floating, check_positive, check_shape
 from limbtorch.cameras import MIN_DEPTH_M, CameraRig
 from limbtorch.carving._common import _LENGTH, _check_boxes, _check_masks, _Draws, _min_views, _own_pixels, _padded
 from limbtorch.carving._walk import _pixel_index, _project_views, _view_set, _ViewSet
@@ -116,12 +116,12 @@ def visual_hull(masks: Tensor, rig: CameraRig, box: Tensor, voxel_m: float, *, c
         masks = masks[None]
     _check_masks(masks, rig)
     check_shape(box, "2 3", "box")
-    _check_boxes(box[None], "box")
+    check_floating(box, "box")
     check_positive(voxel_m, "voxel_m", _LENGTH)
     need = _min_views(min_views, rig)
     masks = _own_pixels(masks, rig)
     box = box.to(device=rig.device, dtype=rig.dtype)
-    sizes = [max(1, math.ceil(e / voxel_m - 1e-6)) for e in (box[1] - box[0]).tolist()]  # one read-back
+    sizes = [max(1, math.ceil(e / voxel_m - 1e-6)) for e in _check_boxes(box[None], "box")[1]]  # one read-back
     if not isinstance(coarse, int) or coarse < 1 or coarse & (coarse - 1):
         raise ValueError(f"coarse: expected a power of two (1, 2, 4, ...), got {coarse!r}")
     if math.prod(sizes) >= 2 ** 31 or masks.shape[0] * math.prod(sizes) > _MAX_GRID_BYTES:

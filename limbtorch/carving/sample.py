@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_count, check_positive, check_shape, check_tensor
+from limbtorch._check import check_count, check_floating, check_positive, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
 from limbtorch.carving._common import (
     _LENGTH,
@@ -92,15 +92,16 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     dims = _check_masks(masks, rig)
     check_tensor(boxes, "boxes")
     check_shape(boxes, "L 2 3" if boxes.dim() == 3 else "B L 2 3", "boxes", dims)
-    _check_boxes(boxes)
+    check_floating(boxes, "boxes")
     check_count(n_rays, "n_rays")
     check_positive(step_m, "step_m", _LENGTH)
     if sampler not in ("rays", "hull"):
         raise ValueError(f"sampler: expected 'rays' or 'hull', got {sampler!r}")
     boxes = boxes.to(device=rig.device, dtype=rig.dtype)
+    diagonal, _ = _check_boxes(boxes)
     boxes = boxes.expand(dims["B"], *boxes.shape[-3:]) if boxes.dim() == 3 else boxes  # (B, L, 2, 3)
     if max_steps is None:
-        max_steps = _steps_to_cover(boxes, step_m)
+        max_steps = _steps_to_cover(diagonal, step_m)
     else:
         check_count(max_steps, "max_steps")
     n_limbs = boxes.shape[1]
@@ -108,7 +109,7 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     padded_bytes = n_padded * (3 * rig.K.element_size() + 1)  # the padded layout's points and valid flags
     if n_padded >= 2 ** 31 or (max_candidates is None and padded_bytes > _MAX_PADDED_BYTES):
         raise ValueError(f"step_m: {step_m} m makes S = {max_steps} steps per ray over boxes up to "
-                         f"{_longest_diagonal(boxes):.1f} m across, B x L x n_rays x S = {n_padded} padded candidates "
+                         f"{diagonal:.1f} m across, B x L x n_rays x S = {n_padded} padded candidates "
                          f"({padded_bytes / 2 ** 30:.1f} GiB; at most 2^31 and {_MAX_PADDED_BYTES / 2 ** 30:.0f} GiB): "
                          "boxes that large suggest millimetres or centimetres read as metres; otherwise pass a larger "
                          "step_m, fewer n_rays, a max_steps or max_candidates")
@@ -145,11 +146,6 @@ def sample_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int,
     frame = torch.div(index, per_frame, rounding_mode="floor")
     keys = draws.bits(frame, index - frame * per_frame, 40, stream=1)  # named within the frame
     return Candidates(*pick_compact(group, found, b * n_limbs, max_candidates, keys=keys, shape=(b, n_limbs)))
-
-
-def _longest_diagonal(boxes: Tensor) -> float:
-    """The longest diagonal of (..., 2, 3) boxes, metres."""
-    return float((boxes[..., 1, :] - boxes[..., 0, :]).norm(dim=-1).max()) if boxes.numel() else 0.0
 
 
 def _ray_candidates(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
