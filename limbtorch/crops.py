@@ -119,8 +119,11 @@ def crop_vectors(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple
 
 def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
                size_px: tuple[int, int], *, chunk_points: int = 1024, silhouettes: Tensor | None = None,
-               each_view: bool = False) -> tuple[Tensor, Tensor]:
+               each_view: bool = False, angle_deg: float = 0.0) -> tuple[Tensor, Tensor]:
     """``crop_vectors`` stored view by view, the layout the eigen scorer reads without a transpose.
+
+    ``angle_deg`` turns every crop's sampling lattice about its centre in the image, in pixels (x right, y down:
+    positive turns clockwise as displayed), e.g. to show a model its training limbs at other in-plane angles.
 
     Returns:
         views: (V, B, N, C * h * w) ((C + 1) * h * w with silhouettes): ``views[:, b, n].flatten()`` is the vector
@@ -132,8 +135,10 @@ def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[f
         raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
     if not isinstance(each_view, bool):
         raise TypeError(f"each_view: expected a bool, got {type(each_view).__name__}")
+    if isinstance(angle_deg, bool) or not isinstance(angle_deg, (int, float)) or not math.isfinite(angle_deg):
+        raise ValueError(f"angle_deg: expected a finite number of degrees, got {angle_deg!r}")
     views, valid = _sample(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
-                           chunk_points, images.shape[2])
+                           chunk_points, images.shape[2], math.radians(angle_deg))
     return views, valid if each_view else valid.all(1)
 
 
@@ -180,10 +185,10 @@ def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float
 
 
 def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
-            chunk: int, normalised: int) -> tuple[Tensor, Tensor]:
+            chunk: int, normalised: int, angle: float = 0.0) -> tuple[Tensor, Tensor]:
     """Crops (V, B, N, C * h * w) and validity (B, V, N); ``chunk`` points per grid_sample call. Each crop's first
     ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette) kept as
-    sampled."""
+    sampled. ``angle``: the lattice turned by this many radians in pixels (``crop_views``)."""
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px
@@ -195,22 +200,29 @@ def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, si
     size = pixels.new_tensor([W, H])
     # Centre and half-size of each crop in grid_sample's normalised coordinates (align_corners=False). The
     # sample grid is affine in them: (u, v) of sample j = (cu + ru su_j, cv + rv sv_j), built chunk by chunk
-    # (so it stays in cache) as one (n, 4) x (4, h*w*2) product that writes grid_sample's interleaved layout.
+    # (so it stays in cache) as one (n, 4) x (4, h*w*2) product (6 when turned) that writes grid_sample's
+    # interleaved layout.
     centre = ((pixels + 0.5) / size * 2 - 1).to(images.dtype)  # (B, V, N, 2)
     radius = (half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None] / size * 2).to(images.dtype)
-    coeffs = torch.stack([radius[..., 0], centre[..., 0], radius[..., 1], centre[..., 1]], -1)  # (B, V, N, 4)
     steps_u = torch.linspace(-1.0, 1.0, w, dtype=images.dtype, device=images.device) * (w - 1) / w
     steps_v = torch.linspace(-1.0, 1.0, h, dtype=images.dtype, device=images.device) * (h - 1) / h
     su, sv = (s.reshape(-1) for s in torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]))  # (h*w,)
     zero, one = torch.zeros_like(su), torch.ones_like(su)
-    basis = torch.stack([torch.stack([su, zero], -1), torch.stack([one, zero], -1), torch.stack([zero, sv], -1),
-                         torch.stack([zero, one], -1)]).reshape(4, h * w * 2)  # rows: ru, cu, rv, cv
+    if angle == 0.0:
+        coeffs = torch.stack([radius[..., 0], centre[..., 0], radius[..., 1], centre[..., 1]], -1)  # (B, V, N, 4)
+        rows = [(su, zero), (one, zero), (zero, sv), (zero, one)]  # ru, cu, rv, cv
+    else:  # turned in pixels: du = cos ru su - sin rv (H / W) sv, dv = sin ru (W / H) su + cos rv sv
+        cos, sin, ru, rv = math.cos(angle), math.sin(angle), radius[..., 0], radius[..., 1]
+        coeffs = torch.stack([cos * ru, -sin * rv * (H / W), centre[..., 0], sin * ru * (W / H), cos * rv,
+                              centre[..., 1]], -1)  # (B, V, N, 6)
+        rows = [(su, zero), (sv, zero), (one, zero), (zero, su), (zero, sv), (zero, one)]
+    basis = torch.stack([torch.stack(r, -1) for r in rows]).reshape(len(rows), h * w * 2)
     flat_images = images.reshape(b * v, c, H, W)
     out = images.new_empty(v, b, n, c * h * w)
     chunk = chunk if images.device.type == "cpu" else max(chunk, _ACCELERATOR_CHUNK)  # few large launches there
     for s in range(0, n, chunk):  # cache-sized chunks
         e = min(s + chunk, n)
-        grid = (coeffs[:, :, s:e].reshape(-1, 4) @ basis).reshape(b * v, (e - s) * h, w, 2)
+        grid = (coeffs[:, :, s:e].reshape(-1, len(rows)) @ basis).reshape(b * v, (e - s) * h, w, 2)
         sampled = F.grid_sample(flat_images, grid, mode="bilinear",
                                 padding_mode="border", align_corners=False)  # (B*V, C, n*h, w)
         crops = sampled.reshape(b, v, c, e - s, h * w).transpose(2, 3).reshape(b, v, e - s, -1)  # (B, V, n, C*h*w)

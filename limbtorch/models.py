@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import check_positive, check_shape
-from limbtorch.body import PAPER_LIMB_NAMES, limb
+from limbtorch.body import LIMB_NAMES, PAPER_LIMB_NAMES, limb
 from limbtorch.eigen import EigenBank, EigenModel, RatioBank
 from limbtorch.person import PersonSearch
 from limbtorch.pose import PoseBank, PoseTable
@@ -48,6 +48,18 @@ class DetectorConfig:
             camera index, so a limb seen from another side than in training still scores); "composite": the
             paper's multi-view composite, the V crops concatenated in camera order and scored as one vector.
         explained_variance: share of variance the eigen models keep (the paper's 80 %).
+        train_turns_deg: in-plane turns, degrees, of the training crops of the limbs of ``turned_parts``: their
+            single-view models (``appearance="views"``) also learn each training crop with its sampling lattice
+            turned by each of these angles (``crops.crop_views(angle_deg=)``), so that a limb swinging further
+            than it did in training still looks like itself. The composite models and the pose tables learn the
+            unturned crops only. () = off (models fitted before limbtorch learned it have none). On the
+            ``generalisation`` benchmarks, +-10 degrees on the lower arms and calves: G-motion's strict best
+            medians 101 -> 78 mm (left lower arm), 48 -> 28 and 35 -> 24 mm (calves), for +1 to +7 mm on the
+            default protocol and +8 to +17 mm on G-subjects' calves and left lower arm; +-20 degrees cost the
+            default protocol up to 28 mm (subject 1's left calf); with the upper arms turned too, G-motion's right
+            upper arm went 105 -> 132-139 mm.
+        turned_parts: the parts (limb names without ``left_`` / ``right_``) whose single-view models learn the
+            turned crops.
         search: where each limb is searched for. "person" (default): in a region relative to the person, who is
             located in every frame from the silhouettes alone (``limbtorch.person``; the region learned relative
             to the person located the same way in training), so limbs are found wherever the person stands;
@@ -123,6 +135,8 @@ class DetectorConfig:
     silhouette_channel: bool = False
     appearance: str = "views"
     explained_variance: float = 0.8
+    train_turns_deg: tuple[float, ...] = (-10.0, 10.0)
+    turned_parts: tuple[str, ...] = ("lower_arm", "calf")
     search: str = "person"
     person_voxel_m: float = 0.1
     box_margin_m: float = 0.15
@@ -146,6 +160,10 @@ class DetectorConfig:
     frames_per_batch: int = 4
     chunk_points: int = 1024
     seed: int = 0
+
+    def turned(self, limb_name: str) -> bool:
+        """Whether this limb's single-view models learn the turned training crops (``turned_parts``)."""
+        return limb_name.removeprefix("left_").removeprefix("right_") in self.turned_parts
 
     @property
     def image_channels(self) -> int:
@@ -176,6 +194,16 @@ class DetectorConfig:
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, "a positive finite distance in metres or None")
         check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
+        if isinstance(self.train_turns_deg, (str, bytes)) or isinstance(self.turned_parts, (str, bytes)):
+            raise TypeError("train_turns_deg, turned_parts: expected sequences (of degrees, of part names)")
+        object.__setattr__(self, "train_turns_deg", tuple(self.train_turns_deg))
+        object.__setattr__(self, "turned_parts", tuple(self.turned_parts))
+        for angle in self.train_turns_deg:
+            if isinstance(angle, bool) or not isinstance(angle, (int, float)) or not math.isfinite(angle):
+                raise ValueError(f"train_turns_deg: expected finite numbers of degrees, got {self.train_turns_deg!r}")
+        parts = {n.removeprefix("left_").removeprefix("right_") for n in LIMB_NAMES}
+        if not set(self.turned_parts) <= parts:
+            raise ValueError(f"turned_parts: expected parts among {sorted(parts)}, got {self.turned_parts!r}")
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):
                 raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")

@@ -29,7 +29,7 @@ from limbtorch.body import JOINT_NAMES, LimbPoses, limb, limb_endpoints, limb_po
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture, frame_indices
 from limbtorch.carving import RayTable, pick_valid, ray_table, sample_candidates
-from limbtorch.crops import crop_vectors, to_float_images
+from limbtorch.crops import crop_vectors, crop_views, to_float_images
 from limbtorch.eigen import EigenModel
 from limbtorch.models import DetectorConfig, LimbModels
 from limbtorch.person import PersonLocation, PersonSearch, fit_person_search, locate_person
@@ -140,6 +140,7 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
                                  progress) for p, fb, sil in zip(parts, frame_boxes, silhouettes, strict=True)]
     limb_vectors = torch.cat([v[0] for v in vectors])  # (T, L, D) over the captures
     bg_vectors = torch.cat([v[1] for v in vectors])
+    turned = torch.cat([v[2] for v in vectors])  # (T, A, L, V, D / V)
     offsets = torch.tensor([0] + [len(p.capture) for p in parts[:-1]]).cumsum(0).tolist()
     frame_index = torch.cat([torch.tensor(p.frames) + o for p, o in zip(parts, offsets, strict=True)]).to(rig.device)
     axis = torch.cat([p.poses.axis for p in parts])
@@ -157,9 +158,13 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
             raise ValueError(f"capture: too few background samples for limb {name!r}; widen n_rays or frames")
         bg_models.append(EigenModel.fit(bg, explained_variance=config.explained_variance))
         appearance.append(model)
-        # The view-relative pair: every training camera's crop is a sample of the same single-view model.
-        view_models.append(EigenModel.fit(x[keep].reshape(-1, x.shape[-1] // n_views),
-                                          explained_variance=config.explained_variance))
+        # The view-relative pair: every training camera's crop is a sample of the same single-view model (and,
+        # for the turned parts, every turned crop).
+        singles = x[keep].reshape(-1, x.shape[-1] // n_views)
+        if config.turned(name):
+            more = turned[:, :, i].reshape(-1, singles.shape[-1])
+            singles = torch.cat([singles, more[more.isfinite().all(-1)]])
+        view_models.append(EigenModel.fit(singles, explained_variance=config.explained_variance))
         view_bg.append(EigenModel.fit(bg.reshape(-1, x.shape[-1] // n_views),
                                       explained_variance=config.explained_variance))
         tables.append(PoseTable(model.coefficients(x[keep]), axis[keep, i].float(), rotation[keep, i].float(),
@@ -338,12 +343,13 @@ def _crop_extents(length: Tensor, config: DetectorConfig) -> Tensor:
 
 def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends: Tensor, boxes: Tensor,
                       extents: Tensor, silhouettes: Silhouettes | None, config: DetectorConfig,
-                      gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor]:
-    """Limb vectors (T, L, D) (NaN rows: skipped) and background vectors (T, L, S, D) (NaN rows: none); background
-    candidates in ``boxes``: (L, 2, 3) world boxes, or (T, L, 2, 3) each training frame's search boxes."""
+                      gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Limb vectors (T, L, D) (NaN rows: skipped), background vectors (T, L, S, D) (NaN rows: none) and the turned
+    single-view crops of the limbs (T, A, L, V, D / V) (``_turned_views``); background candidates in ``boxes``:
+    (L, 2, 3) world boxes, or (T, L, 2, 3) each training frame's search boxes."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
     rays = ray_table(rig) if silhouettes is not None else None
-    limb_out, bg_out = [], []
+    limb_out, bg_out, turned_out = [], [], []
     step = config.frames_per_batch
     for start in tqdm(range(0, len(frames), step), desc="fit: crops", disable=not progress, unit="batch"):
         idx = frames[start : start + step]
@@ -356,6 +362,8 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size,
                                    silhouettes=shape)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
+        turned_out.append(_turned_views(images, rig, torch.nan_to_num(c).to(rig.dtype), ok & inside, extents, config,
+                                        shape))
         frame_boxes = boxes if boxes.dim() == 3 else boxes[start : start + step]  # (L or B, L, 2, 3)
         points, valid = _background_points(raw, rig, frame_boxes, ends[start : start + step].to(rig.device), masks,
                                            config, gen, rays)  # (B, L, S, 3), (B, L, S)
@@ -365,7 +373,20 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
                                          silhouettes=shape)
         keep = (valid.reshape(b, -1) & bg_inside)[..., None]
         bg_out.append(bg_vec.masked_fill(~keep, math.nan).reshape(b, n_limbs, s, -1))
-    return torch.cat(limb_out), torch.cat(bg_out)
+    return torch.cat(limb_out), torch.cat(bg_out), torch.cat(turned_out)
+
+
+def _turned_views(images: Tensor, rig: CameraRig, centres: Tensor, ok: Tensor, extents: Tensor,
+                  config: DetectorConfig, silhouettes: Tensor | None) -> Tensor:
+    """(B, A, L, V, D / V) each view's crop of the limbs at ``centres`` (B, L, 3) with its lattice turned by each of
+    the A ``config.train_turns_deg``; NaN where ``ok`` (B, L) is False (the limb's unturned vector is skipped)."""
+    b, n_limbs, v = centres.shape[0], centres.shape[1], rig.num_views
+    turned = [crop_views(images, rig, centres, extents, config.crop_size_px, silhouettes=silhouettes,
+                         angle_deg=float(angle))[0].permute(1, 2, 0, 3) for angle in config.train_turns_deg]
+    if not turned:
+        return images.new_zeros(b, 0, n_limbs, v, (images.shape[2] + (silhouettes is not None))
+                                * math.prod(config.crop_size_px))
+    return torch.stack(turned, 1).masked_fill(~ok[:, None, :, None, None], math.nan)
 
 
 def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor, masks: Tensor | None,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from limbtorch.cameras import CameraRig, look_at
-from limbtorch.crops import crop_vectors, extract_crops, to_float_images
+from limbtorch.crops import crop_vectors, crop_views, extract_crops, to_float_images
 
 
 def _rig(views: int = 3, size: tuple[int, int] = (60, 80)) -> CameraRig:
@@ -31,15 +31,18 @@ def _bilinear_border(img: np.ndarray, u: float, v: float) -> np.ndarray:
             + (1 - a) * b * img[:, v1, u0] + a * b * img[:, v1, u1])
 
 
-def _reference_crop(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size) -> np.ndarray:
+def _reference_crop(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size,
+                    angle_deg: float = 0.0) -> np.ndarray:
     """One view's crop of one point, normalised to [0, 1], by loops (the house's naive reference)."""
-    out = _reference_samples(img, rig, view, point, extent, size)
+    out = _reference_samples(img, rig, view, point, extent, size, angle_deg)
     lo, hi = out.min(), out.max()
     return (out - lo) / (hi - lo) if hi - lo > 1e-6 else np.zeros_like(out)
 
 
-def _reference_samples(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size) -> np.ndarray:
-    """One view's (C, h, w) samples around one point, as sampled (cv2.projectPoints, bilinear loops)."""
+def _reference_samples(img: np.ndarray, rig: CameraRig, view: int, point: np.ndarray, extent, size,
+                       angle_deg: float = 0.0) -> np.ndarray:
+    """One view's (C, h, w) samples around one point, as sampled (cv2.projectPoints, bilinear loops); the lattice
+    turned by ``angle_deg`` in pixels (x right, y down)."""
     R, t = rig.R[view].numpy(), rig.t[view].numpy()
     rvec, _ = cv2.Rodrigues(R)
     px, _ = cv2.projectPoints(point[None], rvec, t, rig.K[view].numpy(), rig.dist[view].numpy())
@@ -52,7 +55,8 @@ def _reference_samples(img: np.ndarray, rig: CameraRig, view: int, point: np.nda
         for j in range(w):
             du = ((j + 0.5) / w - 0.5) * extent[1] * fx / depth
             dv = ((i + 0.5) / h - 0.5) * extent[0] * fy / depth
-            out[:, i, j] = _bilinear_border(img, u + du, v + dv)
+            c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+            out[:, i, j] = _bilinear_border(img, u + c * du - s * dv, v + s * du + c * dv)
     return out
 
 
@@ -69,6 +73,27 @@ def test_batched_crops_match_per_point_loop():
             for v in range(3):
                 ref = _reference_crop(images[b, v].numpy(), rig, v, points[b, n].numpy(), extent, size)
                 np.testing.assert_allclose(crops.values[b, n, v].numpy(), ref, atol=1e-6)
+
+
+def test_turned_crops_match_the_loop_turning_its_lattice_in_pixels():
+    # fx != fy, a non-square extent and lattice: the turn is in pixels; 0 degrees is the unturned crop bit for bit
+    g = torch.Generator().manual_seed(7)
+    rig = _rig()
+    images = torch.rand(1, 3, 1, 60, 80, generator=g, dtype=torch.float64)
+    points = (torch.rand(1, 4, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    extent, size = (0.3, 0.2), (6, 5)
+    plain, _ = crop_views(images, rig, points, extent, size)
+    assert torch.equal(crop_views(images, rig, points, extent, size, angle_deg=0.0)[0], plain)
+    for angle in (30.0, -75.0, 90):
+        turned, valid = crop_views(images, rig, points, extent, size, angle_deg=angle)  # (V, B, N, h * w)
+        assert valid.all()
+        for n in range(4):
+            for v in range(3):
+                ref = _reference_crop(images[0, v].numpy(), rig, v, points[0, n].numpy(), extent, size, angle)
+                np.testing.assert_allclose(turned[v, 0, n].numpy(), ref.reshape(-1), atol=1e-6)
+    for bad in (float("nan"), "30", True):
+        with pytest.raises(ValueError, match="angle_deg"):
+            crop_views(images, rig, points, extent, size, angle_deg=bad)
 
 
 def test_silhouette_channel_is_the_masks_crop_after_the_images_normalised_crop():

@@ -150,6 +150,20 @@ def test_files_before_the_silhouette_channel_read_without_it(capture, detector, 
                                                             silhouette_detector.propose(frames).log_ratio)
 
 
+def test_files_before_the_turned_training_crops_read_without_them(detector, tmp_path):
+    path = tmp_path / "now.safetensors"
+    detector.save(path)
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    config = json.loads(meta["config"])
+    assert config["train_turns_deg"] == list(detector.config.train_turns_deg) != []
+    del config["train_turns_deg"]  # a file fitted before limbtorch turned training crops
+    older = tmp_path / "older.safetensors"
+    save_file(load_file(path), str(older), metadata={**meta, "config": json.dumps(config)})
+    assert lt.Detector.load(older).config.train_turns_deg == ()
+    assert lt.Detector.load(path).config == detector.config
+
+
 def test_limb_lengths_round_trip_and_older_files_derive_them(detector, tmp_path):
     path = tmp_path / "model.safetensors"
     detector.save(path)

@@ -34,6 +34,32 @@ def test_fit_limb_models_returns_the_parts_a_detector_runs(capture, detector):
     assert all(torch.equal(a.basis, b.basis) for a, b in zip(models.appearance, again.appearance, strict=True))
 
 
+def test_turned_training_crops_join_only_the_turned_parts_single_view_models(capture, detector):
+    limbs = ("head", "left_lower_arm", "left_calf")
+    config = replace(detector.config, limbs=limbs, train_turns_deg=(-10.0, 10.0), turned_parts=("lower_arm",))
+    _, turned = fit_limb_models(capture, range(12), config, progress=False)
+    _, plain = fit_limb_models(capture, range(12), replace(config, train_turns_deg=()), progress=False)
+    # the lower arm's single-view model: the mean of every view's crop of its training centres, unturned and turned
+    images = lt.crops.to_float_images(capture.frames(list(range(12))))
+    order = [capture.joint_names.index(n) for n in JOINT_NAMES]
+    centre = limb_poses(capture.joints[:12][:, order].double(), limbs).centre[:, 1:2]  # (T, 1, 3)
+    ok = centre.isfinite().all(-1)[:, 0]
+    crops = [lt.crops.crop_views(images, capture.rig, centre.nan_to_num(), turned.extents[1:2], config.crop_size_px,
+                                 angle_deg=a) for a in (0.0, -10.0, 10.0)]
+    rows = torch.cat([views[:, ok & valid[:, 0], 0].reshape(-1, views.shape[-1]) for views, valid in crops])
+    torch.testing.assert_close(turned.view_appearance[1].mean, rows.mean(0).to(turned.view_appearance[1].mean))
+    assert not torch.equal(turned.view_appearance[1].mean, plain.view_appearance[1].mean)
+    for i in (0, 2):  # not a turned part: the same single-view models
+        assert torch.equal(turned.view_appearance[i].basis, plain.view_appearance[i].basis)
+    for a, b in zip(turned.appearance, plain.appearance, strict=True):  # the composites learn the unturned crops
+        assert torch.equal(a.basis, b.basis)
+    assert torch.equal(turned.view_poses[1].rotation, plain.view_poses[1].rotation)  # the same examples' poses
+    with pytest.raises(ValueError, match="turned_parts"):
+        replace(config, turned_parts=("elbow",))
+    with pytest.raises(ValueError, match="train_turns_deg"):
+        replace(config, train_turns_deg=(float("inf"),))
+
+
 def test_fit_limb_models_refuses_what_it_cannot_fit(capture, detector):
     no_joints = lt.Capture.from_tensors(capture.rig, capture.frames([0, 1]))
     with pytest.raises(ValueError, match="joints"):

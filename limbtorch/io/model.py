@@ -119,6 +119,8 @@ def load_model(path: str | Path, device: torch.device | str | None = None
             config = replace(config, appearance="composite")
         if "silhouette_channel" not in json.loads(meta["config"]):  # formats 1-3: crops of the images alone
             config = replace(config, silhouette_channel=False)
+        if "train_turns_deg" not in json.loads(meta["config"]):  # fitted before the turned training crops
+            config = replace(config, train_turns_deg=())
         rig = CameraRig.from_state_dict(_section(tensors, "rig"))
         background = (BackgroundModel.from_state_dict(_section(tensors, "background"))
                       if json.loads(meta.get("has_background", "false")) else None)
