@@ -52,7 +52,7 @@ class DetectorConfig:
             single-view models (``appearance="views"``) also learn each training crop with its sampling lattice
             turned by each of these angles (``crops.crop_views(angle_deg=)``), so that a limb swinging further
             than it did in training still looks like itself. The composite models and the pose tables learn the
-            unturned crops only. () = off (models fitted before limbtorch learned it have none). On the
+            unturned crops only. () = off (model files of format 5 and older have none). On the
             ``generalisation`` benchmarks, +-10 degrees on the lower arms and calves: G-motion's strict best
             medians 101 -> 78 mm (left lower arm), 48 -> 28 and 35 -> 24 mm (calves), for +1 to +7 mm on the
             default protocol and +8 to +17 mm on G-subjects' calves and left lower arm; +-20 degrees cost the
@@ -194,15 +194,25 @@ class DetectorConfig:
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, "a positive finite distance in metres or None")
         check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
-        if isinstance(self.train_turns_deg, (str, bytes)) or isinstance(self.turned_parts, (str, bytes)):
-            raise TypeError("train_turns_deg, turned_parts: expected sequences (of degrees, of part names)")
-        object.__setattr__(self, "train_turns_deg", tuple(self.train_turns_deg))
-        object.__setattr__(self, "turned_parts", tuple(self.turned_parts))
+        for name, what in (("train_turns_deg", "angles in degrees"), ("turned_parts", "part names")):
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+                raise TypeError(f"{name}: expected a sequence of {what}, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        angles = []
         for angle in self.train_turns_deg:
-            if isinstance(angle, bool) or not isinstance(angle, (int, float)) or not math.isfinite(angle):
-                raise ValueError(f"train_turns_deg: expected finite numbers of degrees, got {self.train_turns_deg!r}")
+            try:
+                angles.append(float(angle))
+            except (TypeError, ValueError):
+                angles.append(math.nan)
+            if isinstance(angle, bool) or not math.isfinite(angles[-1]) or angles[-1] % 360 == 0:
+                raise ValueError(f"train_turns_deg: expected finite angles in degrees, none a whole turn (0, 360, "
+                                 f"...), got {self.train_turns_deg!r}")
+        if len(set(angles)) != len(angles):
+            raise ValueError(f"train_turns_deg: expected distinct angles, got {self.train_turns_deg!r}")
+        object.__setattr__(self, "train_turns_deg", tuple(angles))
         parts = {n.removeprefix("left_").removeprefix("right_") for n in LIMB_NAMES}
-        if not set(self.turned_parts) <= parts:
+        if not all(isinstance(p, str) and p in parts for p in self.turned_parts):
             raise ValueError(f"turned_parts: expected parts among {sorted(parts)}, got {self.turned_parts!r}")
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):

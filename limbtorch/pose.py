@@ -291,7 +291,6 @@ def pooled_axis(axes: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
     return torch.nn.functional.normalize(resultant, dim=-1), agreement
 
 
-
 def composite_proposals(limbs: tuple[str, ...], points: Tensor, scores: Tensor, coefficients: Tensor,
                         bank: PoseBank) -> Proposals:
     """Proposals of scored points with the pose of each one's nearest composite training example (the paper's).
@@ -305,11 +304,12 @@ def composite_proposals(limbs: tuple[str, ...], points: Tensor, scores: Tensor, 
 
     Returns:
         ``Proposals``: each position moved by its example's offset, its axis and rotation, the example's training
-        frame (-1 where not valid).
+        frame; not valid (frame -1) where the score is -inf or the crops are not finite.
     """
-    m = lookup_poses(coefficients, bank)  # (B, L, K)
+    m = lookup_poses(coefficients, bank)  # (B, L, K); -1 for a crop that is not finite
     limb = torch.arange(len(limbs), device=m.device)[:, None]  # (L, 1) against (B, L, K)
-    valid = torch.isfinite(scores)
+    valid = torch.isfinite(scores) & (m >= 0)
+    m = m.clamp(min=0)
     return Proposals(limbs, points + bank.offset[limb, m].to(points), bank.axis[limb, m].to(points),
                      bank.rotation[limb, m].to(points), scores, torch.where(valid, bank.frame[limb, m], -1), valid)
 

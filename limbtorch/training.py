@@ -140,7 +140,8 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
                                  progress) for p, fb, sil in zip(parts, frame_boxes, silhouettes, strict=True)]
     limb_vectors = torch.cat([v[0] for v in vectors])  # (T, L, D) over the captures
     bg_vectors = torch.cat([v[1] for v in vectors])
-    turned = torch.cat([v[2] for v in vectors])  # (T, A, L, V, D / V)
+    turned = torch.cat([v[2] for v in vectors])  # (T, A, L', V, D / V) the turned limbs' (``_turned_views``)
+    turned_column = {name: j for j, name in enumerate(n for n in config.limbs if config.turned(n))}
     offsets = torch.tensor([0] + [len(p.capture) for p in parts[:-1]]).cumsum(0).tolist()
     frame_index = torch.cat([torch.tensor(p.frames) + o for p, o in zip(parts, offsets, strict=True)]).to(rig.device)
     axis = torch.cat([p.poses.axis for p in parts])
@@ -161,8 +162,8 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
         # The view-relative pair: every training camera's crop is a sample of the same single-view model (and,
         # for the turned parts, every turned crop).
         singles = x[keep].reshape(-1, x.shape[-1] // n_views)
-        if config.turned(name):
-            more = turned[:, :, i].reshape(-1, singles.shape[-1])
+        if name in turned_column:
+            more = turned[:, :, turned_column[name]].reshape(-1, singles.shape[-1])
             singles = torch.cat([singles, more[more.isfinite().all(-1)]])
         view_models.append(EigenModel.fit(singles, explained_variance=config.explained_variance))
         view_bg.append(EigenModel.fit(bg.reshape(-1, x.shape[-1] // n_views),
@@ -345,7 +346,7 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
                       extents: Tensor, silhouettes: Silhouettes | None, config: DetectorConfig,
                       gen: torch.Generator, progress: bool) -> tuple[Tensor, Tensor, Tensor]:
     """Limb vectors (T, L, D) (NaN rows: skipped), background vectors (T, L, S, D) (NaN rows: none) and the turned
-    single-view crops of the limbs (T, A, L, V, D / V) (``_turned_views``); background candidates in ``boxes``:
+    single-view crops of the turned limbs (T, A, L', V, D / V) (``_turned_views``); background candidates in ``boxes``:
     (L, 2, 3) world boxes, or (T, L, 2, 3) each training frame's search boxes."""
     rig, size, n_limbs = capture.rig, config.crop_size_px, len(config.limbs)
     rays = ray_table(rig) if silhouettes is not None else None
@@ -378,15 +379,18 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
 
 def _turned_views(images: Tensor, rig: CameraRig, centres: Tensor, ok: Tensor, extents: Tensor,
                   config: DetectorConfig, silhouettes: Tensor | None) -> Tensor:
-    """(B, A, L, V, D / V) each view's crop of the limbs at ``centres`` (B, L, 3) with its lattice turned by each of
-    the A ``config.train_turns_deg``; NaN where ``ok`` (B, L) is False (the limb's unturned vector is skipped)."""
-    b, n_limbs, v = centres.shape[0], centres.shape[1], rig.num_views
-    turned = [crop_views(images, rig, centres, extents, config.crop_size_px, silhouettes=silhouettes,
-                         angle_deg=float(angle))[0].permute(1, 2, 0, 3) for angle in config.train_turns_deg]
-    if not turned:
-        return images.new_zeros(b, 0, n_limbs, v, (images.shape[2] + (silhouettes is not None))
-                                * math.prod(config.crop_size_px))
-    return torch.stack(turned, 1).masked_fill(~ok[:, None, :, None, None], math.nan)
+    """(B, A, L', V, D / V) each view's crop of the L' turned limbs (``config.turned``, in ``config.limbs`` order) at
+    ``centres`` (B, L, 3), its lattice turned by each of the A ``config.train_turns_deg``; NaN where ``ok`` (B, L) is
+    False (the limb's unturned vector is skipped too)."""
+    b, v = centres.shape[0], rig.num_views
+    cols = [i for i, name in enumerate(config.limbs) if config.turned(name)]
+    if not cols or not config.train_turns_deg:
+        d = (images.shape[2] + (silhouettes is not None)) * math.prod(config.crop_size_px)
+        return images.new_zeros(b, len(config.train_turns_deg), len(cols), v, d)
+    at, size = centres[:, cols], extents[cols]
+    turned = [crop_views(images, rig, at, size, config.crop_size_px, silhouettes=silhouettes,
+                         angle_deg=angle)[0].permute(1, 2, 0, 3) for angle in config.train_turns_deg]
+    return torch.stack(turned, 1).masked_fill(~ok[:, None, cols, None, None], math.nan)
 
 
 def _background_points(raw: Tensor, rig: CameraRig, boxes: Tensor, ends: Tensor, masks: Tensor | None,

@@ -473,6 +473,8 @@ def test_order_statistic_equals_sort() -> None:
             assert torch.equal(cull._order_statistic(values, k), values.sort(1).values[:, k])
             assert torch.equal(cull._order_statistic(values, k, largest=True),
                                values.sort(1, descending=True).values[:, k])
+        with pytest.raises(ValueError, match="k"):
+            cull._order_statistic(values, views, largest=True)
 
 
 def test_segment_minima_loop_and_scatter_agree() -> None:

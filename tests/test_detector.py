@@ -84,9 +84,9 @@ def test_person_search_follows_the_person_and_keeps_one_of_two(capture, detector
 
 def test_a_person_partly_outside_every_view_gives_what_is_seen(capture, detector):
     # The top third of every image cleared (the head and shoulders out of every view): no error, the person is
-    # still found from what is left, the calves are still proposed where they are: one of each calf's top-k
-    # proposals within 0.1 m (the small test model's best calf proposal is off on some frames with or without the
-    # cut: frame 35's, and frame 32's with the cut)
+    # still found from what is left, the calves' best proposals still lie on the two calves, left/right tolerant
+    # (the small test model, with its turned training calf crops, swaps the calves of frame 32 under the cut: each
+    # best proposal 0.01-0.02 m from the other calf; without the turned crops 0.09 and 0.04 m from its own)
     index = [_TRAIN + 1, _TRAIN + 2]
     frames, masks = capture.frames(index), capture.true_masks(index)
     cut = masks.clone()
@@ -95,8 +95,10 @@ def test_a_person_partly_outside_every_view_gives_what_is_seen(capture, detector
     props = detector.propose(frames, masks=cut)
     truth = _truth(capture, detector, index).to(props.position)
     calves = [detector.limbs.index("left_calf"), detector.limbs.index("right_calf")]
-    err = (props.position[:, calves] - truth[:, calves, None]).norm(dim=-1).amin(-1)  # (B, 2) nearest of the top-k
-    assert found.all() and props.valid[:, calves].all() and (err < 0.1).all(), err
+    best = props.position[:, calves, 0]  # (B, 2, 3)
+    straight = (best - truth[:, calves]).norm(dim=-1).amax(-1)  # (B,) the worse calf
+    swapped = (best - truth[:, calves].flip(1)).norm(dim=-1).amax(-1)
+    assert found.all() and props.valid[:, calves].all() and (torch.minimum(straight, swapped) < 0.1).all()
     assert not props.position.isnan().any() and not props.log_ratio.isnan().any()
 
 

@@ -299,3 +299,6 @@ def test_composite_proposals_move_by_the_examples_offset_and_keep_its_pose():
     torch.testing.assert_close(props.position, points + table.offset[m])
     torch.testing.assert_close(props.axis, table.axis[m])
     assert props.train_index.tolist() == [[[2, 8, -1], [10, 0, 0]]] and not props.valid[0, 0, 2]
+    coefficients[0, 1, 0, 0] = math.nan  # a crop that is not finite: no pose, not a proposal
+    props = composite_proposals(("a", "b"), points, scores, coefficients, bank)
+    assert not props.valid[0, 1, 0] and props.train_index[0, 1, 0] == -1 and props.valid[0, 1, 1:].all()

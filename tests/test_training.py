@@ -56,8 +56,15 @@ def test_turned_training_crops_join_only_the_turned_parts_single_view_models(cap
     assert torch.equal(turned.view_poses[1].rotation, plain.view_poses[1].rotation)  # the same examples' poses
     with pytest.raises(ValueError, match="turned_parts"):
         replace(config, turned_parts=("elbow",))
-    with pytest.raises(ValueError, match="train_turns_deg"):
-        replace(config, train_turns_deg=(float("inf"),))
+    for bad in ((float("inf"),), (0.0,), (10.0, 10), (360,), ("ten",)):
+        with pytest.raises(ValueError, match="train_turns_deg"):
+            replace(config, train_turns_deg=bad)
+    for bad in (None, 10.0, "10"):
+        with pytest.raises(TypeError, match="train_turns_deg"):
+            replace(config, train_turns_deg=bad)
+    with pytest.raises(TypeError, match="turned_parts"):
+        replace(config, turned_parts=None)
+    assert replace(config, train_turns_deg=[5, -7.5]).train_turns_deg == (5.0, -7.5)
 
 
 def test_fit_limb_models_refuses_what_it_cannot_fit(capture, detector):

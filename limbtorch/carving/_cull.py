@@ -113,10 +113,15 @@ def _order_statistic(values: Tensor, k: int, *, largest: bool = False) -> Tensor
 
     An odd-even transposition network (V rounds of elementwise minimum and maximum of neighbouring rows): the same
     values as ``values.sort(1).values[:, k]``, and for the few views of a rig some 10x faster on the CPU than
-    ``sort`` along a short middle dimension (4 x 35,000 float64: 0.18 ms against 2.3 ms).
+    ``sort`` along a short middle dimension (4 x 35,000 float64: 0.18 ms against 2.3 ms; 16 views: 7.0 against
+    14.4 ms for both ends). Off the CPU, ``sort`` (one kernel launch instead of V^2 / 2).
     """
+    n = values.shape[1]
+    if not 0 <= k < n:
+        raise ValueError(f"k: expected an index in [0, {n}), got {k}")
+    if values.device.type != "cpu":  # one sort kernel rather than V^2 / 2 small ones
+        return values.sort(1, descending=largest).values[:, k]
     rows = list(values.unbind(1))
-    n = len(rows)
     for step in range(n):
         for i in range(step % 2, n - 1, 2):
             rows[i], rows[i + 1] = torch.minimum(rows[i], rows[i + 1]), torch.maximum(rows[i], rows[i + 1])
