@@ -25,6 +25,11 @@ APPEARANCES = ("views", "composite")  # DetectorConfig.appearance: per-view mode
 SIDES = ("facing", "any")  # DetectorConfig.sides: left limbs on the person's left (by the head's facing), or anywhere
 
 
+def _part(limb_name: str) -> str:
+    """A limb's part: its name without ``left_`` / ``right_`` ("left_calf" -> "calf")."""
+    return limb_name.removeprefix("left_").removeprefix("right_")
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Everything that sets how a detector is fitted and run. Units are in the names.
@@ -161,9 +166,11 @@ class DetectorConfig:
     chunk_points: int = 1024
     seed: int = 0
 
-    def turned(self, limb_name: str) -> bool:
-        """Whether this limb's single-view models learn the turned training crops (``turned_parts``)."""
-        return limb_name.removeprefix("left_").removeprefix("right_") in self.turned_parts
+    @property
+    def turned_limbs(self) -> tuple[str, ...]:
+        """The limbs, in ``limbs`` order, whose single-view models learn the turned training crops
+        (``turned_parts``)."""
+        return tuple(n for n in self.limbs if _part(n) in self.turned_parts)
 
     @property
     def image_channels(self) -> int:
@@ -199,19 +206,17 @@ class DetectorConfig:
             if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
                 raise TypeError(f"{name}: expected a sequence of {what}, got {value!r}")
             object.__setattr__(self, name, tuple(value))
-        angles = []
-        for angle in self.train_turns_deg:
-            try:
-                angles.append(float(angle))
-            except (TypeError, ValueError):
-                angles.append(math.nan)
-            if isinstance(angle, bool) or not math.isfinite(angles[-1]) or angles[-1] % 360 == 0:
-                raise ValueError(f"train_turns_deg: expected finite angles in degrees, none a whole turn (0, 360, "
-                                 f"...), got {self.train_turns_deg!r}")
+        try:
+            angles = tuple(float(a) for a in self.train_turns_deg if not isinstance(a, (bool, str, bytes)))
+        except (TypeError, ValueError):
+            angles = ()
+        if len(angles) != len(self.train_turns_deg) or not all(math.isfinite(a) and a % 360 for a in angles):
+            raise ValueError(f"train_turns_deg: expected finite angles in degrees, none a whole turn (0, 360, ...), "
+                             f"got {self.train_turns_deg!r}")
         if len(set(angles)) != len(angles):
             raise ValueError(f"train_turns_deg: expected distinct angles, got {self.train_turns_deg!r}")
-        object.__setattr__(self, "train_turns_deg", tuple(angles))
-        parts = {n.removeprefix("left_").removeprefix("right_") for n in LIMB_NAMES}
+        object.__setattr__(self, "train_turns_deg", angles)
+        parts = {_part(n) for n in LIMB_NAMES}
         if not all(isinstance(p, str) and p in parts for p in self.turned_parts):
             raise ValueError(f"turned_parts: expected parts among {sorted(parts)}, got {self.turned_parts!r}")
         if self.min_views is not None and self.min_views != "auto":

@@ -141,7 +141,6 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
     limb_vectors = torch.cat([v[0] for v in vectors])  # (T, L, D) over the captures
     bg_vectors = torch.cat([v[1] for v in vectors])
     turned = torch.cat([v[2] for v in vectors])  # (T, A, L', V, D / V) the turned limbs' (``_turned_views``)
-    turned_column = {name: j for j, name in enumerate(n for n in config.limbs if config.turned(n))}
     offsets = torch.tensor([0] + [len(p.capture) for p in parts[:-1]]).cumsum(0).tolist()
     frame_index = torch.cat([torch.tensor(p.frames) + o for p, o in zip(parts, offsets, strict=True)]).to(rig.device)
     axis = torch.cat([p.poses.axis for p in parts])
@@ -162,8 +161,8 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
         # The view-relative pair: every training camera's crop is a sample of the same single-view model (and,
         # for the turned parts, every turned crop).
         singles = x[keep].reshape(-1, x.shape[-1] // n_views)
-        if name in turned_column:
-            more = turned[:, :, turned_column[name]].reshape(-1, singles.shape[-1])
+        if name in config.turned_limbs:
+            more = turned[:, :, config.turned_limbs.index(name)].reshape(-1, singles.shape[-1])
             singles = torch.cat([singles, more[more.isfinite().all(-1)]])
         view_models.append(EigenModel.fit(singles, explained_variance=config.explained_variance))
         view_bg.append(EigenModel.fit(bg.reshape(-1, x.shape[-1] // n_views),
@@ -360,11 +359,10 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
         shape = masks if config.silhouette_channel else None  # the crops' silhouette channel
         c = centres[start : start + step].to(rig.device)  # (B, L, 3)
         ok = torch.isfinite(c).all(-1)  # (B, L)
-        vec, inside = crop_vectors(images, rig, torch.nan_to_num(c).to(rig.dtype), extents, size,
-                                   silhouettes=shape)  # (B, L, D)
+        at = torch.nan_to_num(c).to(rig.dtype)
+        vec, inside = crop_vectors(images, rig, at, extents, size, silhouettes=shape)  # (B, L, D)
         limb_out.append(vec.masked_fill(~(ok & inside)[..., None], math.nan))
-        turned_out.append(_turned_views(images, rig, torch.nan_to_num(c).to(rig.dtype), ok & inside, extents, config,
-                                        shape))
+        turned_out.append(_turned_views(images, rig, at, ok & inside, extents, config, shape))
         frame_boxes = boxes if boxes.dim() == 3 else boxes[start : start + step]  # (L or B, L, 2, 3)
         points, valid = _background_points(raw, rig, frame_boxes, ends[start : start + step].to(rig.device), masks,
                                            config, gen, rays)  # (B, L, S, 3), (B, L, S)
@@ -379,11 +377,11 @@ def _training_vectors(capture: Capture, frames: list[int], centres: Tensor, ends
 
 def _turned_views(images: Tensor, rig: CameraRig, centres: Tensor, ok: Tensor, extents: Tensor,
                   config: DetectorConfig, silhouettes: Tensor | None) -> Tensor:
-    """(B, A, L', V, D / V) each view's crop of the L' turned limbs (``config.turned``, in ``config.limbs`` order) at
-    ``centres`` (B, L, 3), its lattice turned by each of the A ``config.train_turns_deg``; NaN where ``ok`` (B, L) is
-    False (the limb's unturned vector is skipped too)."""
+    """(B, A, L', V, D / V) each view's crop of the L' ``config.turned_limbs`` at ``centres`` (B, L, 3), its lattice
+    turned by each of the A ``config.train_turns_deg``; NaN where ``ok`` (B, L) is False (the limb's unturned vector
+    is skipped too)."""
     b, v = centres.shape[0], rig.num_views
-    cols = [i for i, name in enumerate(config.limbs) if config.turned(name)]
+    cols = [config.limbs.index(name) for name in config.turned_limbs]
     if not cols or not config.train_turns_deg:
         d = (images.shape[2] + (silhouettes is not None)) * math.prod(config.crop_size_px)
         return images.new_zeros(b, len(config.train_turns_deg), len(cols), v, d)
