@@ -20,7 +20,17 @@ from limbtorch._check import as_generator, check_shape, check_tensor, check_unit
 from limbtorch.body import twin_pairs
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
-from limbtorch.carving import Hull, RayTable, frame_keys, lattice_box, ray_table, sample_candidates, visual_hull
+from limbtorch.carving import (
+    Hull,
+    RayTable,
+    VoxelTable,
+    frame_keys,
+    lattice_box,
+    ray_table,
+    sample_candidates,
+    visual_hull,
+)
+from limbtorch.carving.voxels import table_bytes
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model
@@ -42,6 +52,7 @@ from limbtorch.scoring import (
 from limbtorch.silhouette import BackgroundModel
 from limbtorch.training import Silhouettes, fit_limb_models
 
+_PERSON_TABLE_BYTES = 2 ** 28  # the person search's voxel table is built up to this size (4 views, 0.1 m: 3 MB)
 _SIDE_MARGIN_M = 0.05  # config.sides="facing": a limb's candidate this far on the person's other side is dropped
 _SIDE_NEIGHBOURS = 20  # ... the person's left: the mean left axis of the head crop's nearest training crops per view
 # ... summed over the views, where they agree this well (mean resultant length) for each part the rule places. The
@@ -94,6 +105,7 @@ class Detector:
         self.models = models
         self._rays: RayTable | None = None  # built by ray_table() on first use
         self._sides: tuple[Tensor, Tensor] | None = None  # built by _side_rule() on first use
+        self._person_voxels: tuple[VoxelTable | None] | None = None  # built by _person_table() on first use
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -309,8 +321,18 @@ class Detector:
             return self.models.boxes, None
         search = self.models.search
         where = search.locate(masks, self.rig, self.config.person_voxel_m,  # type: ignore[union-attr]
-                              self.config.views_needed(self.rig.num_views))
+                              self.config.views_needed(self.rig.num_views), table=self._person_table())
         return search.boxes(where), where  # type: ignore[union-attr]
+
+    def _person_table(self) -> VoxelTable | None:
+        """The person search's hull as a lookup (``PersonSearch.table``), built once per detector; None where the
+        table could pass ``_PERSON_TABLE_BYTES`` (the coarse-to-fine hull then, the same voxels)."""
+        if self._person_voxels is None:
+            search, voxel_m = self.models.search, self.config.person_voxel_m
+            fits = table_bytes(self.rig, search.volume, voxel_m) <= _PERSON_TABLE_BYTES  # type: ignore[union-attr]
+            self._person_voxels = (search.table(self.rig, voxel_m,  # type: ignore[union-attr]
+                                                self.config.views_needed(self.rig.num_views)) if fits else None,)
+        return self._person_voxels[0]
 
     def _occluders(self, masks: Tensor, boxes: Tensor, found: Tensor | None) -> Hull:
         """The person's hull in the batch's search boxes (L or B, L, 2, 3; those of frames with a person, ``found``),

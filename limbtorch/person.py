@@ -15,7 +15,7 @@ from torch import Tensor
 
 from limbtorch._check import check_non_negative, check_positive, check_shape, check_tensor
 from limbtorch.cameras import CameraRig
-from limbtorch.carving import visual_hull
+from limbtorch.carving import VoxelTable, visual_hull, voxel_table
 
 __all__ = ["INNER_MARGIN_M", "PersonLocation", "PersonSearch", "fit_person_search", "locate_person"]
 
@@ -48,7 +48,7 @@ class PersonLocation:
 
 def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: float = 0.1, up_axis: int = 2,
                   radius_m: float = 0.6, min_volume_m3: float = 0.01, max_volume_m3: float = 1.0,
-                  min_views: int | None = None) -> PersonLocation:
+                  min_views: int | None = None, table: VoxelTable | None = None) -> PersonLocation:
     """Locate the person in every frame: the visual hull of the silhouettes over ``volume`` at ``voxel_m``; on the
     floor plane, the square of half-side ``radius_m`` / 2 holding the most hull voxels seeds the person, and every
     hull voxel within ``radius_m`` of the seed across the floor is theirs (a second
@@ -66,6 +66,8 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
         max_volume_m3: nor is a larger one (a person's hull is 0.1-0.2 m^3 at 0.1 m voxels from 4 views; an
             all-black or overexposed frame reads as foreground everywhere and fills the volume: ~3 m^3).
         min_views: passed to ``visual_hull`` (default: every view).
+        table: a ``voxel_table(rig, volume, voxel_m)`` to look the hull up in instead (the same voxels, faster
+            when reused).
 
     Returns:
         ``PersonLocation`` of the B frames; empty silhouettes give found False, never an error.
@@ -76,8 +78,15 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     check_positive(min_volume_m3, "min_volume_m3", "a positive volume in cubic metres")
     check_positive(max_volume_m3, "max_volume_m3", "a positive volume in cubic metres")
     _check_up_axis(up_axis)
-    hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views,
-                       coarse=_COARSE)  # the same voxels at any coarse
+    if table is None:
+        hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views,
+                           coarse=_COARSE)  # the same voxels at any coarse
+    elif not table.matches(rig, volume, voxel_m):
+        raise ValueError(f"table: expected a voxel table of this rig, volume and voxel_m ({voxel_m} m), got one of "
+                         f"{table.rig} over {table.box.tolist()} at {table.voxel_m} m; build it with "
+                         "voxel_table(rig, volume, voxel_m)")
+    else:
+        hull = table.hull(masks, min_views)
     occ = hull.occupied.movedim(up_axis + 1, -1)  # (B, P, Q, U): two floor axes, then up
     columns = occ.sum(-1, dtype=torch.float32)  # (B, P, Q) voxels per floor cell
     reach = max(1, round(radius_m / voxel_m))
@@ -149,10 +158,15 @@ class PersonSearch:
             if not bool(((self.inner >= 0) & (self.inner < math.inf)).all()):
                 raise ValueError("inner: expected non-negative finite clearances in metres")
 
-    def locate(self, masks: Tensor, rig: CameraRig, voxel_m: float, min_views: int | None = None) -> PersonLocation:
-        """``locate_person`` in this search's volume, along its up axis."""
+    def locate(self, masks: Tensor, rig: CameraRig, voxel_m: float, min_views: int | None = None,
+               table: VoxelTable | None = None) -> PersonLocation:
+        """``locate_person`` in this search's volume, along its up axis (``table``: one from ``self.table``)."""
         return locate_person(masks, rig, self.volume.to(rig.dtype), voxel_m=voxel_m, up_axis=self.up_axis,
-                             min_views=min_views)
+                             min_views=min_views, table=table)
+
+    def table(self, rig: CameraRig, voxel_m: float, min_views: int | None = None) -> VoxelTable:
+        """The voxel table of this search's volume at ``voxel_m`` for ``rig`` (``locate``'s hull as a lookup)."""
+        return voxel_table(rig, self.volume.to(rig.dtype), voxel_m, min_views=min_views)
 
     def boxes(self, where: PersonLocation) -> Tensor:
         """(B, L, 2, 3) every limb's search box in each frame, world frame, metres: its region about the person's

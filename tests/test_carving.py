@@ -21,6 +21,7 @@ from limbtorch.carving import (
     ray_table,
     sample_candidates,
     visual_hull,
+    voxel_table,
 )
 from limbtorch.viz import reproject_hull
 from tests import reference
@@ -659,30 +660,80 @@ def test_visual_hull_matches_loop_reference(dtype: torch.dtype, device: torch.de
     assert looped.any()
 
 
-@pytest.mark.parametrize("case", ["mild", "folding", "near_and_behind", "sizes"])
-def test_coarse_to_fine_hull_equals_dense(case: str) -> None:
-    # The coarse pass only settles what its bounds prove: the occupancy is the voxel-by-voxel one, exactly.
+_HULL_CASES = ["mild", "folding", "near_and_behind", "sizes"]
+
+
+def _hull_case(case: str) -> tuple[torch.Tensor, CameraRig, torch.Tensor]:
+    """Masks (2, V, H, W) of two spheres (the second frame salted with isolated foreground pixels), their rig and a
+    box, for one of ``_HULL_CASES``."""
     if case == "folding":  # Utrecht-like barrel distortion that folds before the image corners
         rig = make_rig(4, (48, 64), k1=-0.37, focal=49.0)
-    elif case == "sizes":
+    elif case == "sizes":  # smaller cameras: their padding is not their own
         rig = make_rig(3, (60, 80), sizes=[(60, 80), (44, 70), (60, 52)])
     else:
         rig = make_rig(4, (48, 64))
     g = torch.Generator().manual_seed(11)
     masks = sphere_masks(rig, torch.tensor([[0.1, -0.1, 1.0], [0.0, 0.0, 1.2]], dtype=torch.float64),
                          torch.tensor([0.35, 0.5]))
-    masks[1] |= torch.rand(masks[1].shape, generator=g) < 0.05  # salt: isolated foreground pixels
+    masks[1] |= torch.rand(masks[1].shape, generator=g) < 0.05
     box = torch.tensor([[-0.6, -0.7, 0.4], [0.7, 0.6, 1.7]], dtype=torch.float64)
     if case == "near_and_behind":  # a box holding camera 0: voxels right at and behind it
         c = rig.centers[0]
         box = torch.stack([c - 0.6, c + 0.6])
         masks[:] = True
+    return masks, rig, box
+
+
+@pytest.mark.parametrize("case", _HULL_CASES)
+def test_coarse_to_fine_hull_equals_dense(case: str) -> None:
+    # The coarse pass only settles what its bounds prove: the occupancy is the voxel-by-voxel one, exactly.
+    masks, rig, box = _hull_case(case)
     dense = visual_hull(masks, rig, box, 0.03, coarse=1).occupied
     for coarse in (2, 8):
         assert torch.equal(visual_hull(masks, rig, box, 0.03, coarse=coarse).occupied, dense)
     assert dense.any() or case == "near_and_behind"
     with pytest.raises(ValueError, match="coarse"):
         visual_hull(masks, rig, box, 0.03, coarse=3)
+
+
+@pytest.mark.parametrize("case", _HULL_CASES)
+def test_voxel_table_hull_equals_the_visual_hull(case: str, device: torch.device) -> None:
+    # The table looks up the same projection at the same voxel centres: the same voxels, every view or k of V.
+    masks, rig, box = _hull_case(case)
+    rig, masks, box = rig.to(device), masks.to(device), box.to(device)
+    v = rig.num_views
+    for need in (v, v - 1):
+        table = voxel_table(rig, box, 0.03, min_views=need)
+        for k in range(need, v + 1):
+            hull = table.hull(masks, min_views=k)
+            want = visual_hull(masks, rig, box, 0.03, min_views=k)
+            assert torch.equal(hull.occupied, want.occupied) and torch.equal(hull.origin, want.origin)
+            assert hull.voxel_m == want.voxel_m and (want.occupied.any() or case == "near_and_behind")
+        # it keeps the voxels that all-foreground silhouettes would hold: those inside at least `need` images
+        seen = visual_hull(torch.ones_like(masks[:1]), rig, box, 0.03, min_views=need).occupied.flatten()
+        assert torch.equal(seen.nonzero()[:, 0], table.voxels)
+    assert table.hull(masks[:0], min_views=v).occupied.shape == (0, *table.sizes)
+
+
+def test_voxel_table_is_refused_where_it_does_not_hold_the_grid() -> None:
+    rig = make_rig(3, (30, 40))
+    masks = torch.ones(1, 3, 30, 40, dtype=torch.bool)
+    box = torch.tensor([[-0.4, -0.4, 0.6], [0.4, 0.35, 1.4]], dtype=torch.float64)
+    table = voxel_table(rig, box, 0.1, min_views=2)
+    assert table.matches(rig, box, 0.1) and table.matches(rig, box.clone(), 0.1)
+    moved = CameraRig(rig.K, rig.dist, rig.R, rig.t + 0.05, rig.image_size)
+    assert not table.matches(moved, box, 0.1) and not table.matches(rig, box + 0.1, 0.1)
+    assert not table.matches(rig, box, 0.05)
+    with pytest.raises(ValueError, match="min_views"):
+        table.hull(masks, min_views=1)  # voxels inside one view only were left out
+    with pytest.raises(ValueError, match="masks"):
+        table.hull(masks[:, :2])
+    with pytest.raises(ValueError, match="voxel_m"):
+        voxel_table(rig, box * 1000, 0.01)  # millimetres read as metres: a table of terabytes
+    with pytest.raises(ValueError, match="box"):
+        voxel_table(rig, box.flip(0), 0.1)
+    with pytest.raises(TypeError, match="rig"):
+        voxel_table("rig", box, 0.1)
 
 
 def test_visual_hull_of_a_sphere() -> None:

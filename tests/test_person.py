@@ -30,6 +30,26 @@ def test_locate_person_on_the_built_in_capture():
     assert ((where.height_m - head).abs() < 0.25).all()
 
 
+def test_locate_person_with_a_voxel_table_is_the_same():
+    # The detector locates the person through a voxel table of the search volume: the same location exactly.
+    cap = lt.synthetic.make_capture(frames=40, views=4, size=(120, 160), seed=1, background_frames=0)
+    masks = cap.true_masks([0, 9, 21, 33])
+    masks[1, 2, 40:] = False  # a view that misses the legs: found only with 3 of 4 views
+    masks[2] = False  # nobody
+    volume = _ROOM.to(cap.rig.dtype)
+    for need in (None, 3):
+        table = PersonSearch(torch.zeros(1, 2, 3), volume, 2).table(cap.rig, 0.05, need)
+        where = locate_person(masks, cap.rig, volume, voxel_m=0.05, min_views=need, table=table)
+        want = locate_person(masks, cap.rig, volume, voxel_m=0.05, min_views=need)
+        for field in ("centre", "low", "high", "volume_m3", "found"):
+            assert torch.equal(getattr(where, field), getattr(want, field)), (need, field)
+        assert where.found[[0, 3]].all() and not where.found[2]
+    with pytest.raises(ValueError, match="table"):
+        locate_person(masks, cap.rig, volume, voxel_m=0.1, table=table)  # another voxel size
+    with pytest.raises(ValueError, match="table"):
+        locate_person(masks, cap.rig, volume + 0.5, voxel_m=0.05, table=table)
+
+
 def test_locate_person_keeps_the_largest_blob_and_finds_nobody_in_empty_frames():
     rig = make_rig(4, (60, 80))
     big = sphere_masks(rig, torch.tensor([[0.5, 0.0, 1.0]], dtype=torch.float64), torch.tensor([0.35]))

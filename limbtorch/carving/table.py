@@ -40,12 +40,17 @@ class RayTable:
     def matches(self, rig: CameraRig) -> bool:
         """Whether the table was built for these cameras (the same rig, or one of equal K, dist, R, t and sizes
         on the same device in the same dtype)."""
-        own = self.rig
-        if own is rig:
-            return True
-        if (own.device, own.dtype, own.sizes, own.dist.shape) != (rig.device, rig.dtype, rig.sizes, rig.dist.shape):
-            return False
-        return all(torch.equal(getattr(own, f), getattr(rig, f)) for f in ("K", "dist", "R", "t"))
+        return _same_cameras(self.rig, rig)
+
+
+def _same_cameras(own: CameraRig, rig: CameraRig) -> bool:
+    """Whether two rigs are the same cameras: the same object, or equal K, dist, R, t and sizes on the same device in
+    the same dtype (a per-rig table built for ``own`` serves ``rig``)."""
+    if own is rig:
+        return True
+    if (own.device, own.dtype, own.sizes, own.dist.shape) != (rig.device, rig.dtype, rig.sizes, rig.dist.shape):
+        return False
+    return all(torch.equal(getattr(own, f), getattr(rig, f)) for f in ("K", "dist", "R", "t"))
 
 
 def ray_table(rig: CameraRig) -> RayTable:
