@@ -131,8 +131,7 @@ def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[f
         crop's centre lies in front of view v and inside its own image (``CameraRig.project``).
     """
     extent, size = _check(images, rig, points, extent_m, size_px)
-    if not isinstance(chunk_points, int) or chunk_points < 1:
-        raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
+    _check_chunk(chunk_points)
     if not isinstance(each_view, bool):
         raise TypeError(f"each_view: expected a bool, got {type(each_view).__name__}")
     if isinstance(angle_deg, bool) or not isinstance(angle_deg, (int, float)) or not math.isfinite(angle_deg):
@@ -173,15 +172,26 @@ def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float
         if isinstance(extent_m, (str, bytes)) or len(extent_m) != 2:
             raise ValueError(f"extent_m: expected (height_m, width_m), got {extent_m!r}")
         extent = points.new_tensor([float(e) for e in extent_m], dtype=rig.dtype)
-    if isinstance(size_px, (str, bytes)) or len(size_px) != 2 or not all(
-            isinstance(s, int) and not isinstance(s, bool) for s in size_px):
-        raise ValueError(f"size_px: expected (h, w) ints, got {size_px!r}")
-    h, w = size_px
+    size = _check_size(size_px, "size_px")
     if not bool(((extent > 0) & (extent < math.inf)).all()):
         raise ValueError(f"extent_m: expected positive finite (height_m, width_m), got {extent_m}")
+    return extent, size
+
+
+def _check_size(size_px: object, name: str) -> tuple[int, int]:
+    """A crop's (h, w) samples: two ints of at least 2 each; ValueError naming ``name`` otherwise."""
+    if isinstance(size_px, (str, bytes)) or not hasattr(size_px, "__len__") or len(size_px) != 2 or not all(
+            isinstance(s, int) and not isinstance(s, bool) for s in size_px):
+        raise ValueError(f"{name}: expected (h, w) ints, got {size_px!r}")
+    h, w = size_px
     if h < 2 or w < 2:
-        raise ValueError(f"size_px: expected (h, w) of at least 2 samples each, got {size_px}")
-    return extent, (h, w)
+        raise ValueError(f"{name}: expected (h, w) of at least 2 samples each, got {size_px}")
+    return h, w
+
+
+def _check_chunk(chunk_points: object) -> None:
+    if not isinstance(chunk_points, int) or isinstance(chunk_points, bool) or chunk_points < 1:
+        raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
 
 
 def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],

@@ -150,6 +150,16 @@ def test_scoring_refuses_bad_input(capture, detector):
         refine_points(images, rig, models, points, scores, views, step_m=0.05, count=-2, **crop)
     with pytest.raises(ValueError, match="step_m"):
         refine_points(images, rig, models, points, scores, views, step_m=math.nan, count=2, **crop)
+    # the crops are sampled without crop_views' checks: the crop size and chunk are still checked, naming them
+    for bad in ((1, size[1]), (size[0] * size[1], 1), "88", None):
+        with pytest.raises(ValueError, match="crop_size_px"):
+            score_points(images, rig, models, points, crop_size_px=bad, silhouettes=sil)
+        with pytest.raises(ValueError, match="crop_size_px"):
+            refine_points(images, rig, models, points, scores, views, step_m=0.05, count=2, crop_size_px=bad,
+                          silhouettes=sil)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="chunk_points"):
+            score_points(images, rig, models, points, **crop, chunk_points=bad)
     same = refine_points(images, rig, models, points, scores, views, step_m=0.05, count=0, **crop)
     assert same[1] is scores  # nothing to refine
 
