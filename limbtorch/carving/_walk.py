@@ -168,15 +168,13 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
 def _count_views(t: Tensor, dirs: Tensor, views: _ViewSet, masks: Tensor, past: Tensor | None, need: int) -> Tensor:
     """(Sc, Rc) bool: the steps t (Sc, Rc) along directions (3, Rc) foreground in at least ``need`` of ``views``
     (and not past their ray's end)."""
-    n = len(views.views)
-    b = (views.rotation @ dirs)[:, :, None].expand(-1, -1, t.shape[0], -1).transpose(0, 1)  # (3, n, Sc, Rc)
-    flat_t = t.reshape(-1)  # (Sc*Rc,)
-    fail = None if past is None else past.reshape(-1)
-    fg = _on_foreground(flat_t, b.reshape(3, n, -1), views, masks, fail)  # (n, Sc*Rc)
-    keep = fg.sum(0) >= need
+    b = (views.rotation @ dirs).transpose(0, 1)  # (3, n, Rc): broadcast against the steps (Sc, 1, Rc), not copied
+    fail = None if past is None else past[:, None]
+    fg = _on_foreground(t[:, None], b, views, masks, fail)  # (Sc, n, Rc)
+    keep = fg.view(torch.uint8).sum(1, dtype=torch.uint8 if b.shape[1] < 256 else torch.int32) >= need  # (Sc, Rc)
     if past is not None:  # need = 0 keeps every step: those past the ray's end must still go
-        keep &= fail == 0
-    return keep.view_as(t)
+        keep &= past == 0
+    return keep
 
 
 def _pixel_index(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = None, *, wide: bool = False
