@@ -24,7 +24,7 @@ __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
 # what training never reads, or reads without changing the result
-_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "support_m", "support_temperature", "off_axis",
+_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "elbow_deg", "support_m", "support_temperature", "off_axis",
              "top_k", "refine_top", "max_candidates", "chunk_points")
 
 

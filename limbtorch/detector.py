@@ -42,6 +42,7 @@ from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
     _score,
     apart_twins,
+    clear_of,
     keep_sides,
     refine_points,
     rule_out,
@@ -107,6 +108,7 @@ class Detector:
         self._rays: RayTable | None = None  # built by ray_table() on first use
         self._sides: tuple[Tensor, Tensor] | None = None  # built by _side_rule() on first use
         self._person_voxels: tuple[VoxelTable | None] | None = None  # built by _person_table() on first use
+        self._elbows: list[tuple[int, int, float]] | None = None  # built by _elbow_pairs() on first use
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -254,15 +256,32 @@ class Detector:
 
     def _ranked(self, points: Tensor, scores: Tensor) -> Tensor:
         """The ranking scores of proposals (B, L, K, 3) with log ratios (B, L, K): each limb's best-supported place
-        first (``config.support_m``, on the log ratios), then the twins kept apart (``config.apart_m``, last, so
-        its pairs hold)."""
+        first (``config.support_m``, on the log ratios), then the twins kept apart (``config.apart_m``), then each
+        upper arm's best clear of its lower arm's (``config.elbow_deg``)."""
         cfg = self.config
         if cfg.support_m is not None:
             scores = support_first(points, scores, cfg.support_m, cfg.support_temperature)
         twins = twin_pairs(self.limbs)
         if cfg.apart_m is not None and twins:
             scores = apart_twins(points, scores, twins, cfg.apart_m)
+        if cfg.elbow_deg is not None and self._elbow_pairs():
+            scores = clear_of(points, scores, self._elbow_pairs())
         return scores
+
+    def _elbow_pairs(self) -> list[tuple[int, int, float]]:
+        """``config.elbow_deg``'s (upper arm, its lower arm, least distance of their centres) for each side with
+        both limbs, from their training lengths a and b: the centres' distance at that elbow bend,
+        sqrt(a^2 + b^2 + 2 a b cos(bend)) / 2 (read from the device once)."""
+        if self._elbows is None:
+            lengths = self.limb_lengths.tolist()
+            bend = math.radians(self.config.elbow_deg)  # type: ignore[arg-type]
+            self._elbows = []
+            for side in ("left_", "right_"):
+                if f"{side}upper_arm" in self.limbs and f"{side}lower_arm" in self.limbs:
+                    up, low = self.limbs.index(f"{side}upper_arm"), self.limbs.index(f"{side}lower_arm")
+                    a, b = lengths[up], lengths[low]
+                    self._elbows.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(bend))))
+        return self._elbows
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
         """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than

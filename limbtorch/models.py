@@ -102,6 +102,13 @@ class DetectorConfig:
             walk (``benchmarks`` ``generalisation`` group, G-motion) both calves' best proposals sat on one leg in
             50 of 110 frames; with the rule the right calf's strict best median is 26 mm instead of 176 mm, the left
             calf's 59 mm instead of 43 mm (README; measured when the refinement took the best log ratios).
+        elbow_deg: an upper arm's best proposal is not its elbow: the upper arm's proposals whose centre lies nearer
+            its lower arm's best proposal than an elbow bent this far from straight allows (centres a/2 and b/2
+            from the elbow, a and b the limbs' training lengths: 0.19 m at 90 degrees on the built-in subject) drop
+            below its best proposal that does not (``scoring.clear_of``, after ``apart_m``'s rule; the upper-arm
+            model also fires on the elbow, the lower arm's is surer there). None: off (the paper). Picked on the
+            G-motion split of the ``generalisation`` benchmark (90 degrees, against a walk's elbow bend); a motion
+            that bends the elbows further (folded arms) wants a larger angle or None.
         support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's
             support is the tempered likelihood mass of the proposals within this distance of it (metres;
             ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring at or
@@ -152,6 +159,7 @@ class DetectorConfig:
     occlusion: bool = False
     sides: str = "facing"
     apart_m: float | None = 0.1
+    elbow_deg: float | None = 90.0
     support_m: float | None = 0.1
     support_temperature: float = 20.0
     off_axis: bool = True
@@ -200,6 +208,10 @@ class DetectorConfig:
         for name in ("apart_m", "support_m"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, "a positive finite distance in metres or None")
+        elbow = self.elbow_deg
+        if elbow is not None and (isinstance(elbow, bool) or not isinstance(elbow, (int, float))
+                                  or not 0 < elbow < 180):
+            raise ValueError(f"elbow_deg: expected an angle in (0, 180) degrees or None, got {elbow!r}")
         check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
         for name, what in (("train_turns_deg", "angles in degrees"), ("turned_parts", "part names")):
             value = getattr(self, name)
@@ -387,6 +399,6 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "support_m", "support_temperature", "off_axis", "n_rays",
-                   "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top", "fg_prior",
-                   "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "elbow_deg", "support_m", "support_temperature",
+                   "off_axis", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top",
+                   "fg_prior", "frames_per_batch", "chunk_points", "seed")

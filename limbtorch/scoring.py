@@ -23,8 +23,8 @@ from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import _check_chunk, _check_size, _sample, with_silhouettes
 from limbtorch.eigen import EigenModel, RatioBank
 
-__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "keep_sides", "refine_points", "rule_out",
-           "score_points", "select_top", "sort_by_score", "support_first"]
+__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "clear_of", "keep_sides", "refine_points",
+           "rule_out", "score_points", "select_top", "sort_by_score", "support_first"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -351,6 +351,39 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
             beside = torch.where(room, other[:, None, :], -math.inf).amax(-1)  # (B, K) the twin's best apart
             loss = other.amax(-1, keepdim=True) - torch.maximum(beside, lowest)  # >= 0 where the twin has any
             out[:, me] = torch.where(torch.isfinite(lowest), own - loss, own)
+    return out
+
+
+def clear_of(points: Tensor, scores: Tensor, pairs: list[tuple[int, int, float]]) -> Tensor:
+    """Scores (B, L, K) that put a limb's best proposal clear of another limb's best first: for each (a, b, r), limb
+    a's proposals within ``r`` metres of limb b's best proposal (the first of its highest scores) that score at or
+    above a's best proposal clear of it drop to just below that one (``nextafter``: several may then share that
+    value). Scores never rise; -inf stays -inf; a frame where b has no finite score, or a has no finite proposal
+    clear of b's best, keeps a's scores. The pairs apply in order, each to the scores the ones before it left.
+
+    Args:
+        points: (B, L, K, 3) proposals' points, world frame, metres; scores: (B, L, K) (-inf: not valid).
+        pairs: (a, b, radius_m): two different limb indices and the least distance of a's best from b's best.
+
+    Returns:
+        (B, L, K) scores, not sorted (``sort_by_score``).
+    """
+    dims = check_shape(scores, "B L K", "scores")
+    check_shape(points, "B L K 3", "points", dims)
+    for a, b, radius in pairs:
+        if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]):
+            raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), got {(a, b)}")
+        check_positive(radius, "pairs", "radii that are positive distances in metres")
+    out = scores.clone()
+    for a, b, radius in pairs:
+        reference = out[:, b].argmax(-1)  # (B,) b's best (the first of equal ones)
+        there = torch.gather(points[:, b], 1, reference[:, None, None].expand(-1, 1, 3))  # (B, 1, 3)
+        near = (points[:, a] - there).norm(dim=-1) < radius  # (B, K)
+        own = out[:, a]
+        clear = torch.where(near, -math.inf, own).amax(-1, keepdim=True)  # (B, 1) a's best clear of b's best
+        lowered = torch.where(near & (own >= clear), torch.nextafter(clear, own.new_tensor(-math.inf)), own)
+        applies = torch.isfinite(clear) & torch.isfinite(out[:, b].amax(-1, keepdim=True))
+        out[:, a] = torch.where(applies, lowered, own)
     return out
 
 

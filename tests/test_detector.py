@@ -221,10 +221,18 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     # again on the refined log ratios
     twins = lt.body.twin_pairs(detector.limbs)
     assert len(twins) == 3
+    # then each upper arm's best clear of its lower arm's best by the centres' distance at a 90-degree elbow
+    lengths = detector.limb_lengths.tolist()
+    elbows = []
+    for side in ("left_", "right_"):
+        up, low = detector.limbs.index(side + "upper_arm"), detector.limbs.index(side + "lower_arm")
+        a, b = lengths[up], lengths[low]
+        elbows.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(math.radians(cfg.elbow_deg)))))
 
     def ranked(points, scores):
-        return apart_twins(points, support_first(points, scores, cfg.support_m, cfg.support_temperature), twins,
-                           cfg.apart_m)
+        apart = apart_twins(points, support_first(points, scores, cfg.support_m, cfg.support_temperature), twins,
+                            cfg.apart_m)
+        return lt.scoring.clear_of(points, apart, elbows)
 
     points, scores, views = lt.scoring.sort_by_score(points, scores, views, key=ranked(points, scores))
     points, scores, views = refine_points(images, rig, models, points, scores, views, step_m=cfg.step_m,
@@ -252,7 +260,7 @@ def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenth
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
-    plain = detector.with_config(support_m=None, refine_top=0)  # the rule alone, on the same proposals
+    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None)  # the rule alone, on the same proposals
     together = plain.with_config(apart_m=None).propose(frames)
     apart = plain.propose(frames)
     head = detector.limbs.index("head")
@@ -281,9 +289,36 @@ def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(apart_m=None).to_json()).apart_m is None
 
 
+def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, detector):
+    frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
+    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None)  # the rule alone, on the same proposals
+    bent = plain.with_config(elbow_deg=None).propose(frames)
+    ruled = plain.propose(frames)
+    lengths = detector.limb_lengths
+    for side in ("left_", "right_"):
+        up, low = detector.limbs.index(side + "upper_arm"), detector.limbs.index(side + "lower_arm")
+        reach = float(torch.hypot(lengths[up], lengths[low])) / 2  # the centres' distance at a right angle
+        assert torch.equal(ruled.position[:, low], bent.position[:, low])  # the lower arm is the reference
+        for b in range(len(frames)):
+            assert sorted(ruled.position[b, up].tolist()) == sorted(bent.position[b, up].tolist())
+            away = (ruled.position[b, up] - ruled.position[b, low, 0]).norm(dim=-1) >= reach - 1e-6
+            finite = torch.isfinite(ruled.log_ratio[b, up])
+            if (away & finite).any():  # its best is clear of the lower arm's best wherever one can be
+                assert away[0]
+            score = ruled.log_ratio[b, up]
+            assert (score[:-1] >= score[1:]).all() and score.max() <= bent.log_ratio[b, up].max()
+    head = detector.limbs.index("head")
+    assert torch.equal(ruled.position[:, head], bent.position[:, head])
+    assert (ruled.log_ratio != bent.log_ratio).any()  # some upper arm's proposals sat on its elbow on these frames
+    for bad in (0.0, 180.0, -10.0, True, "90", math.nan):
+        with pytest.raises(ValueError, match="elbow_deg"):
+            lt.DetectorConfig(elbow_deg=bad)
+    assert lt.DetectorConfig.from_json(lt.DetectorConfig(elbow_deg=None).to_json()).elbow_deg is None
+
+
 def test_support_first_reorders_the_same_proposals_its_best_place_first(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None)  # the same proposals with and without the rule alone
+    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None)  # the same proposals, with and without it
     spikes = plain.with_config(support_m=None).propose(frames)
     placed = plain.propose(frames)
     assert (placed.position[:, :, 0] != spikes.position[:, :, 0]).any()  # some limb's best moves on these frames

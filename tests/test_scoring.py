@@ -388,6 +388,32 @@ def test_support_first_errors() -> None:
     assert support_first(torch.zeros(1, 2, 0, 3), empty, 0.1, 20.0).shape == empty.shape
 
 
+def test_clear_of_puts_the_best_proposal_clear_of_the_references_best_first() -> None:
+    # Limb 0 (an upper arm) against limb 1 (its lower arm), whose best lies at the origin: limb 0's proposals within
+    # 0.2 m of it that score at or above its best clear one (8) drop just below that one; the others keep theirs.
+    points = torch.zeros(2, 2, 4, 3, dtype=torch.float64)
+    points[:, 0, :, 0] = torch.tensor([0.05, 0.5, 0.1, 0.6], dtype=torch.float64)  # near, far, near, far
+    points[:, 1, :, 0] = torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=torch.float64)
+    scores = torch.tensor([[[10.0, 8.0, 9.0, 3.0], [5.0, 1.0, -math.inf, 0.0]],
+                           [[10.0, 8.0, 9.0, 3.0], [-math.inf, -math.inf, -math.inf, -math.inf]]], dtype=torch.float64)
+    got = lt.scoring.clear_of(points, scores, [(0, 1, 0.2)])
+    below = math.nextafter(8.0, -math.inf)
+    assert got[0, 0].tolist() == [below, 8.0, below, 3.0] and got[0, 0].argmax() == 1
+    assert torch.equal(got[0, 1], scores[0, 1]) and torch.equal(got[1], scores[1])  # the reference; none to clear
+    near = points.clone()
+    near[:, 0, :, 0] = 0.01  # every proposal near the reference's best: nothing to put first
+    assert torch.equal(lt.scoring.clear_of(near, scores, [(0, 1, 0.2)]), scores)
+    assert torch.equal(lt.scoring.clear_of(points, scores, []), scores)
+    with pytest.raises(ValueError, match="pairs"):
+        lt.scoring.clear_of(points, scores, [(0, 0, 0.2)])
+    with pytest.raises(ValueError, match="pairs"):
+        lt.scoring.clear_of(points, scores, [(0, 2, 0.2)])
+    with pytest.raises(ValueError, match="pairs"):
+        lt.scoring.clear_of(points, scores, [(0, 1, 0.0)])
+    with pytest.raises(ValueError, match="points"):
+        lt.scoring.clear_of(points[:, :, :2], scores, [(0, 1, 0.2)])
+
+
 def test_sort_by_score_orders_by_a_key_and_keeps_the_scores() -> None:
     points = torch.arange(6.0).reshape(1, 1, 2, 3)
     scores, key = torch.tensor([[[1.0, 2.0]]]), torch.tensor([[[5.0, 3.0]]])
