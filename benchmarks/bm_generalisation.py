@@ -27,10 +27,11 @@ not kept apart, ``apart_m=None``; ``g_place_occlusion``: views in which a candid
 hull left out; ``g_place_sides_any``: no left/right rule; ``_silhouette_channel``: crops that also hold the
 silhouette's, a channel after the image's) and reports, per limb, top-25 recall within 100 mm and the best
 proposal's median error, strict and left/right-tolerant (``_lr``), the share of the test limb centres inside the
-search regions (each frame's own boxes) and the cost of finding the person (``locate_ms_per_frame``: the coarse hull
-on the detector's silhouettes, 4-frame batches, median of 5 runs; 0 for the world boxes). Targets (issue): G-place
-tolerant top-25 >= 90 % head and calves, >= 75 % each arm; tolerant best median <= 60 mm head and calves, <= 100 mm
-arms; G-silhouette: every limb's top-25 recall within 5 points of the clean run.
+search regions (each frame's own boxes) and the cost of finding the person (``locate_ms_per_frame``: the coarse
+hull, looked up in the detector's voxel table as ``propose`` does, on the detector's silhouettes, 4-frame batches,
+median of 5 runs; 0 for the world boxes). Targets (issue): G-place tolerant top-25 >= 90 % head and calves, >= 75 %
+each arm; tolerant best median <= 60 mm head and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall
+within 5 points of the clean run.
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ def _search_figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: 
     seconds = []
     for _ in range(5):
         start = time.perf_counter()
-        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.views_needed(det.rig.num_views))
+        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.views_needed(det.rig.num_views),
+                                 table=det._person_table())  # as propose locates it: the voxel table's hull
         seconds.append(time.perf_counter() - start)
     return torch.cat(inside).double().mean(0), 1e3 * statistics.median(seconds) / len(frames)
 
