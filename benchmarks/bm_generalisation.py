@@ -80,11 +80,12 @@ def _search_figures(det: lt.Detector, cap: lt.synthetic.SyntheticCapture, test: 
     frames = cap.frames(test[:_BATCH])
     fg = det.background.foreground(frames, prior_fg=det.config.fg_prior) if masks is None else masks(test[:_BATCH],
                                                                                                        frames)
+    need, voxel_m = det.config.views_needed(det.rig.num_views), det.config.person_voxel_m
+    table = det.models.search.table(det.rig, voxel_m, need)  # as propose locates the person (built once there too)
     seconds = []
     for _ in range(5):
         start = time.perf_counter()
-        det.models.search.locate(fg, det.rig, det.config.person_voxel_m, det.config.views_needed(det.rig.num_views),
-                                 table=det._person_table())  # as propose locates it: the voxel table's hull
+        det.models.search.locate(fg, det.rig, voxel_m, need, table=table)
         seconds.append(time.perf_counter() - start)
     return torch.cat(inside).double().mean(0), 1e3 * statistics.median(seconds) / len(frames)
 

@@ -7,8 +7,9 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["as_generator", "as_index", "check_count", "check_floating", "check_non_negative", "check_positive",
-           "check_same_device", "check_shape", "check_tensor", "check_unit_range"]
+__all__ = ["as_generator", "as_index", "check_chunk_points", "check_count", "check_crop_size", "check_floating",
+           "check_non_negative", "check_positive", "check_same_device", "check_shape", "check_tensor",
+           "check_unit_range"]
 
 
 def check_tensor(x: object, name: str) -> Tensor:
@@ -74,6 +75,23 @@ def as_index(x: Tensor, name: str) -> Tensor:
     if x.dtype.is_floating_point or x.dtype == torch.bool or x.is_complex():
         raise TypeError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
     return x.long()
+
+
+def check_crop_size(size_px: object, name: str) -> tuple[int, int]:
+    """A crop's (h, w) samples: two ints of at least 2 each; ValueError naming ``name`` otherwise."""
+    if isinstance(size_px, (str, bytes)) or not hasattr(size_px, "__len__") or len(size_px) != 2 or not all(
+            isinstance(s, int) and not isinstance(s, bool) for s in size_px):
+        raise ValueError(f"{name}: expected (h, w) ints, got {size_px!r}")
+    h, w = size_px
+    if h < 2 or w < 2:
+        raise ValueError(f"{name}: expected (h, w) of at least 2 samples each, got {size_px}")
+    return h, w
+
+
+def check_chunk_points(chunk_points: object) -> None:
+    """Raise ValueError unless ``chunk_points`` (points per crop-sampling call) is a positive int."""
+    if not isinstance(chunk_points, int) or isinstance(chunk_points, bool) or chunk_points < 1:
+        raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
 
 
 def check_unit_range(x: Tensor, name: str) -> None:

@@ -14,17 +14,22 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from limbtorch._check import check_floating, check_same_device, check_shape, check_tensor
+from limbtorch._check import (
+    check_chunk_points,
+    check_crop_size,
+    check_floating,
+    check_same_device,
+    check_shape,
+    check_tensor,
+)
+from limbtorch._sampling import sample_views
 from limbtorch.cameras import CameraRig
 
 __all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images", "with_silhouettes"]
 
 _GREY_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma, as cv2.cvtColor(RGB2GRAY)
-_FLAT_EPS = 1e-6  # a crop whose range is below this is flat: it normalises to zeros
-_ACCELERATOR_CHUNK = 1 << 14  # least points per grid_sample call off the CPU (the CPU chunk is cache-sized)
 
 
 @dataclass(frozen=True)
@@ -87,7 +92,7 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
     extent, (h, w) = _check(images, rig, points, extent_m, size_px)
     stacked = with_silhouettes(images, silhouettes)
     b, v, c = stacked.shape[:3]
-    values, valid = _sample(stacked, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]),
+    values, valid = sample_views(stacked, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]),
                             images.shape[2])
     return Crops(values.permute(1, 2, 0, 3).reshape(b, points.shape[1], v, c, h, w), valid.permute(0, 2, 1))
 
@@ -131,12 +136,12 @@ def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[f
         crop's centre lies in front of view v and inside its own image (``CameraRig.project``).
     """
     extent, size = _check(images, rig, points, extent_m, size_px)
-    _check_chunk(chunk_points)
+    check_chunk_points(chunk_points)
     if not isinstance(each_view, bool):
         raise TypeError(f"each_view: expected a bool, got {type(each_view).__name__}")
     if isinstance(angle_deg, bool) or not isinstance(angle_deg, (int, float)) or not math.isfinite(angle_deg):
         raise ValueError(f"angle_deg: expected a finite number of degrees, got {angle_deg!r}")
-    views, valid = _sample(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
+    views, valid = sample_views(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
                            chunk_points, images.shape[2], math.radians(angle_deg))
     return views, valid if each_view else valid.all(1)
 
@@ -172,80 +177,7 @@ def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float
         if isinstance(extent_m, (str, bytes)) or len(extent_m) != 2:
             raise ValueError(f"extent_m: expected (height_m, width_m), got {extent_m!r}")
         extent = points.new_tensor([float(e) for e in extent_m], dtype=rig.dtype)
-    size = _check_size(size_px, "size_px")
+    size = check_crop_size(size_px, "size_px")
     if not bool(((extent > 0) & (extent < math.inf)).all()):
         raise ValueError(f"extent_m: expected positive finite (height_m, width_m), got {extent_m}")
     return extent, size
-
-
-def _check_size(size_px: object, name: str) -> tuple[int, int]:
-    """A crop's (h, w) samples: two ints of at least 2 each; ValueError naming ``name`` otherwise."""
-    if isinstance(size_px, (str, bytes)) or not hasattr(size_px, "__len__") or len(size_px) != 2 or not all(
-            isinstance(s, int) and not isinstance(s, bool) for s in size_px):
-        raise ValueError(f"{name}: expected (h, w) ints, got {size_px!r}")
-    h, w = size_px
-    if h < 2 or w < 2:
-        raise ValueError(f"{name}: expected (h, w) of at least 2 samples each, got {size_px}")
-    return h, w
-
-
-def _check_chunk(chunk_points: object) -> None:
-    if not isinstance(chunk_points, int) or isinstance(chunk_points, bool) or chunk_points < 1:
-        raise ValueError(f"chunk_points: expected a positive int, got {chunk_points!r}")
-
-
-def _sample(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
-            chunk: int, normalised: int, angle: float = 0.0) -> tuple[Tensor, Tensor]:
-    """Crops (V, B, N, C * h * w) and validity (B, V, N); ``chunk`` points per grid_sample call. Each crop's first
-    ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette) kept as
-    sampled. ``angle``: the lattice turned by this many radians in pixels (``crop_views``)."""
-    b, v, c, H, W = images.shape
-    n = points.shape[1]
-    h, w = size_px
-    if b == 0:
-        return (images.new_zeros(v, 0, n, c * h * w), torch.zeros(0, v, n, dtype=torch.bool, device=images.device))
-    pixels, depth, valid = rig.project(points)  # (B, V, N, 2), (B, V, N), (B, V, N) in the rig's dtype
-    focal = torch.stack([rig.K[:, 0, 0], rig.K[:, 1, 1]], -1)  # (V, 2) fx, fy
-    half = extent_m.flip(-1) / 2  # (2,) or (N, 2) half width, half height, metres
-    size = pixels.new_tensor([W, H])
-    # Centre and half-size of each crop in grid_sample's normalised coordinates (align_corners=False). The
-    # sample grid is affine in them: (u, v) of sample j = (cu + ru su_j, cv + rv sv_j), built chunk by chunk
-    # (so it stays in cache) as one (n, 4) x (4, h*w*2) product (6 when turned) that writes grid_sample's
-    # interleaved layout.
-    centre = ((pixels + 0.5) / size * 2 - 1).to(images.dtype)  # (B, V, N, 2)
-    radius = (half * focal[:, None, :] / depth.clamp_min(1e-6)[..., None] / size * 2).to(images.dtype)
-    steps_u = torch.linspace(-1.0, 1.0, w, dtype=images.dtype, device=images.device) * (w - 1) / w
-    steps_v = torch.linspace(-1.0, 1.0, h, dtype=images.dtype, device=images.device) * (h - 1) / h
-    su, sv = (s.reshape(-1) for s in torch.broadcast_tensors(steps_u[None, :], steps_v[:, None]))  # (h*w,)
-    zero, one = torch.zeros_like(su), torch.ones_like(su)
-    if angle == 0.0:
-        coeffs = torch.stack([radius[..., 0], centre[..., 0], radius[..., 1], centre[..., 1]], -1)  # (B, V, N, 4)
-        rows = [(su, zero), (one, zero), (zero, sv), (zero, one)]  # ru, cu, rv, cv
-    else:  # turned in pixels: du = cos ru su - sin rv (H / W) sv, dv = sin ru (W / H) su + cos rv sv
-        cos, sin, ru, rv = math.cos(angle), math.sin(angle), radius[..., 0], radius[..., 1]
-        coeffs = torch.stack([cos * ru, -sin * rv * (H / W), centre[..., 0], sin * ru * (W / H), cos * rv,
-                              centre[..., 1]], -1)  # (B, V, N, 6)
-        rows = [(su, zero), (sv, zero), (one, zero), (zero, su), (zero, sv), (zero, one)]
-    basis = torch.stack([torch.stack(r, -1) for r in rows]).reshape(len(rows), h * w * 2)
-    flat_images = images.reshape(b * v, c, H, W)
-    out = images.new_empty(v, b, n, c * h * w)
-    chunk = chunk if images.device.type == "cpu" else max(chunk, _ACCELERATOR_CHUNK)  # few large launches there
-    for s in range(0, n, chunk):  # cache-sized chunks
-        e = min(s + chunk, n)
-        grid = (coeffs[:, :, s:e].reshape(-1, len(rows)) @ basis).reshape(b * v, (e - s) * h, w, 2)
-        sampled = F.grid_sample(flat_images, grid, mode="bilinear",
-                                padding_mode="border", align_corners=False)  # (B*V, C, n*h, w)
-        crops = sampled.reshape(b, v, c, e - s, h * w).transpose(2, 3).reshape(b, v, e - s, -1)  # (B, V, n, C*h*w)
-        split = normalised * h * w  # the image's channels end here; a silhouette's follow, as sampled
-        image = crops[..., :split]
-        lo = image.amin(-1, keepdim=True)
-        span = image.amax(-1, keepdim=True) - lo
-        scale = torch.where(span > _FLAT_EPS, span.clamp_min(_FLAT_EPS).reciprocal(), torch.zeros_like(span))
-        if normalised < c:  # the silhouette's channel
-            out[:, :, s:e, split:] = crops[..., split:].transpose(0, 1)
-        # In place in the sampled temporary (one pass less) unless autograd needs it; a flat crop gives zeros.
-        image = (image - lo) * scale if image.requires_grad else image.sub_(lo).mul_(scale)
-        out[:, :, s:e, :split] = image.transpose(0, 1)
-    return out, valid
-
-

@@ -40,7 +40,6 @@ from limbtorch.pose import composite_proposals, person_left, ray_frames, view_pr
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
-    _score,
     apart_twins,
     clear_of,
     keep_sides,
@@ -239,9 +238,8 @@ class Detector:
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, in_image=missing,
                      occluders=occluders, appearance=cfg.appearance,
                      silhouettes=masks if cfg.silhouette_channel else None)
-        # our own images and candidates: scored without score_points' checks of them (each a read-back)
-        scores, views = _score(images, self.rig, self.models, cand.points, cand.valid,
-                               **crops)  # (B, L, N), (V, B, L, N, D / V)
+        scores, views = score_points(images, self.rig, self.models, cand.points, cand.valid, return_views=True,
+                                     **crops)  # (B, L, N), (V, B, L, N, D / V)
         if cfg.sides == "facing" and "head" in self.limbs:
             scores = self._on_their_side(cand.points, scores, views)
         if cfg.off_axis and where is not None:

@@ -17,10 +17,19 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from limbtorch._check import check_count, check_positive, check_shape, check_tensor, check_unit_range
+from limbtorch._check import (
+    check_chunk_points,
+    check_count,
+    check_crop_size,
+    check_positive,
+    check_shape,
+    check_tensor,
+    check_unit_range,
+)
+from limbtorch._sampling import sample_views
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import Hull, foreground_views, hidden_views
-from limbtorch.crops import _check_chunk, _check_size, _sample, with_silhouettes
+from limbtorch.crops import with_silhouettes
 from limbtorch.eigen import EigenModel, RatioBank
 
 __all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "clear_of", "keep_sides", "refine_points",
@@ -138,8 +147,8 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
            in_image: bool = False) -> tuple[Tensor, Tensor]:
     """``score_points`` without the checks of its tensors (the crop size and chunk are checked, on the host):
     scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
-    crop_size_px = _check_size(crop_size_px, "crop_size_px")
-    _check_chunk(chunk_points)
+    crop_size_px = check_crop_size(crop_size_px, "crop_size_px")
+    check_chunk_points(chunk_points)
     b, n_limbs, n, _ = points.shape
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
     channels = images.shape[2] + (silhouettes is not None)
@@ -147,7 +156,7 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
                      silhouettes is not None)  # before the crops are made
     # the models' extents were checked when they were made: sampled straight (crop_views would check them again,
     # a read-back)
-    views, inside = _sample(with_silhouettes(images, silhouettes), rig, points.reshape(b, n_limbs * n, 3),
+    views, inside = sample_views(with_silhouettes(images, silhouettes), rig, points.reshape(b, n_limbs * n, 3),
                             extents.to(rig.dtype), crop_size_px, chunk_points, images.shape[2])
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
     inside = inside.reshape(b, -1, n_limbs, n).permute(0, 2, 3, 1)  # (B, L, N, V)

@@ -21,6 +21,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.lens",),
     ("limbtorch.cameras",),
     ("limbtorch.body",),
+    ("limbtorch._sampling",),  # the crops' sampling, unchecked (crops and scoring call it)
     ("limbtorch.silhouette", "limbtorch.carving", "limbtorch.person", "limbtorch.crops", "limbtorch.eigen",
      "limbtorch.pose", "limbtorch.scoring", "limbtorch.proposals"),  # the stages
     ("limbtorch.models",),  # fitted-model types
