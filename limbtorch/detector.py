@@ -478,8 +478,8 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
-        apart_m, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates, min_views, occlusion,
-        top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed by fitting
+        apart_m, elbow_deg, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates, min_views,
+        occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed by fitting
         (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
