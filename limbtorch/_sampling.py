@@ -1,6 +1,7 @@
 """The crops' sampling without the checks of ``limbtorch.crops`` (whose functions check their arguments and call
 it): one affine lattice per crop, bilinear ``grid_sample``, each crop's image channels min-max normalised. Scoring
-calls it for the fitted models' extents, checked when the models were made (a check of a tensor is a read-back)."""
+calls it for the fitted models' extents (``LimbModels`` checks them when made; a check of a tensor's values is a
+read-back), after ``check_sampling_inputs``."""
 
 from __future__ import annotations
 
@@ -10,17 +11,33 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from limbtorch._check import check_floating, check_same_device, check_shape
 from limbtorch.cameras import CameraRig
 
-__all__ = ["sample_views"]
+__all__ = ["check_sampling_inputs", "sample_views"]
 
 _FLAT_EPS = 1e-6  # a crop whose range is below this is flat: it normalises to zeros
 _ACCELERATOR_CHUNK = 1 << 14  # least points per grid_sample call off the CPU (the CPU chunk is cache-sized)
 
 
+def check_sampling_inputs(images: Tensor, rig: CameraRig, points: Tensor) -> dict[str, int]:
+    """The host-side checks (no read-back) of crops of (B, V, C, H, W) float images, (H, W) the rig's largest image,
+    at (B, N, 3) points on the images' device: ValueError / TypeError naming the argument. Returns the dims (B, V,
+    C, H, W, N)."""
+    dims: dict[str, int] = {"V": rig.num_views}
+    check_shape(images, "B V C H W", "images", dims)
+    check_shape(points, "B N 3", "points", dims)
+    check_floating(images, "images")
+    check_same_device(images, points, "images", "points")
+    if (dims["H"], dims["W"]) != rig.max_image_size:
+        raise ValueError(f"images: expected (H, W) = {rig.max_image_size} (the rig's), got {(dims['H'], dims['W'])}")
+    return dims
+
+
 def sample_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
-            chunk: int, normalised: int, angle: float = 0.0) -> tuple[Tensor, Tensor]:
-    """``crops.crop_views``' sampling, unchecked (its callers check): crops (V, B, N, C * h * w) and validity
+                 chunk: int, normalised: int, angle: float = 0.0) -> tuple[Tensor, Tensor]:
+    """``crops.crop_views``' sampling, unchecked (its callers check, ``check_sampling_inputs`` and the extents):
+    crops (V, B, N, C * h * w) and validity
     (B, V, N) of (B, V, C, H, W) float images at (B, N, 3) points in the rig's dtype, (N, 2) or (2,) positive extents
     (height_m, width_m); ``chunk`` points per grid_sample call. Each crop's first
     ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette) kept as

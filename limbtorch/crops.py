@@ -24,7 +24,7 @@ from limbtorch._check import (
     check_shape,
     check_tensor,
 )
-from limbtorch._sampling import sample_views
+from limbtorch._sampling import check_sampling_inputs, sample_views
 from limbtorch.cameras import CameraRig
 
 __all__ = ["Crops", "crop_vectors", "crop_views", "extract_crops", "to_float_images", "with_silhouettes"]
@@ -93,7 +93,7 @@ def extract_crops(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tupl
     stacked = with_silhouettes(images, silhouettes)
     b, v, c = stacked.shape[:3]
     values, valid = sample_views(stacked, rig, points.to(rig.dtype), extent, (h, w), max(1, points.shape[1]),
-                            images.shape[2])
+                                 images.shape[2])
     return Crops(values.permute(1, 2, 0, 3).reshape(b, points.shape[1], v, c, h, w), valid.permute(0, 2, 1))
 
 
@@ -142,7 +142,7 @@ def crop_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[f
     if isinstance(angle_deg, bool) or not isinstance(angle_deg, (int, float)) or not math.isfinite(angle_deg):
         raise ValueError(f"angle_deg: expected a finite number of degrees, got {angle_deg!r}")
     views, valid = sample_views(with_silhouettes(images, silhouettes), rig, points.to(rig.dtype), extent, size,
-                           chunk_points, images.shape[2], math.radians(angle_deg))
+                                chunk_points, images.shape[2], math.radians(angle_deg))
     return views, valid if each_view else valid.all(1)
 
 
@@ -163,13 +163,7 @@ def with_silhouettes(images: Tensor, silhouettes: Tensor | None) -> Tensor:
 def _check(images: Tensor, rig: CameraRig, points: Tensor, extent_m: tuple[float, float] | Tensor,
            size_px: tuple[int, int]) -> tuple[Tensor, tuple[int, int]]:
     """Validate the crop arguments; the extent as a (2,) or (N, 2) tensor in the rig's dtype, and (h, w)."""
-    dims: dict[str, int] = {"V": rig.num_views}
-    check_shape(images, "B V C H W", "images", dims)
-    check_shape(points, "B N 3", "points", dims)
-    check_floating(images, "images")
-    check_same_device(images, points, "images", "points")
-    if (dims["H"], dims["W"]) != rig.max_image_size:
-        raise ValueError(f"images: expected (H, W) = {rig.max_image_size} (the rig's), got {(dims['H'], dims['W'])}")
+    dims = check_sampling_inputs(images, rig, points)
     if isinstance(extent_m, Tensor):
         check_shape(extent_m, "N 2", "extent_m", dims)
         extent = extent_m.to(device=points.device, dtype=rig.dtype)

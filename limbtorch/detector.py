@@ -28,9 +28,9 @@ from limbtorch.carving import (
     lattice_box,
     ray_table,
     sample_candidates,
+    table_bytes,
     visual_hull,
 )
-from limbtorch.carving.voxels import table_bytes
 from limbtorch.crops import crop_vectors, to_float_images
 from limbtorch.eigen import log_likelihood_ratio
 from limbtorch.io.model import load_model, save_model

@@ -81,6 +81,11 @@ def locate_person(masks: Tensor, rig: CameraRig, volume: Tensor, *, voxel_m: flo
     if table is None:
         hull = visual_hull(masks, rig, volume, voxel_m, min_views=min_views,
                            coarse=_COARSE)  # the same voxels at any coarse
+    elif not isinstance(table, VoxelTable):
+        raise TypeError(f"table: expected a VoxelTable (voxel_table(rig, volume, voxel_m)) or None, got "
+                        f"{type(table).__name__}")
+    elif not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
     elif not table.matches(rig, volume, voxel_m):
         raise ValueError(f"table: expected a voxel table of this rig, volume and voxel_m ({voxel_m} m), got one of "
                          f"{table.rig} over {table.box.tolist()} at {table.voxel_m} m; build it with "

@@ -26,7 +26,7 @@ from limbtorch._check import (
     check_tensor,
     check_unit_range,
 )
-from limbtorch._sampling import sample_views
+from limbtorch._sampling import check_sampling_inputs, sample_views
 from limbtorch.cameras import CameraRig
 from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import with_silhouettes
@@ -149,15 +149,17 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
     scores (B, L, N) and crop vectors (V, B, L, N, D / V)."""
     crop_size_px = check_crop_size(crop_size_px, "crop_size_px")
     check_chunk_points(chunk_points)
+    check_shape(points, "B L N 3", "points")
     b, n_limbs, n, _ = points.shape
+    points = points.to(rig.dtype)
+    flat = points.reshape(b, n_limbs * n, 3)
+    check_sampling_inputs(images, rig, flat)  # crop_views' checks but the extents' (the models': checked when made)
     extents = models.extents.repeat_interleave(n, 0)  # (L*N, 2)
     channels = images.shape[2] + (silhouettes is not None)
-    _check_crop_size(channels * crop_size_px[0] * crop_size_px[1], rig.num_views, models, appearance,
-                     silhouettes is not None)  # before the crops are made
-    # the models' extents were checked when they were made: sampled straight (crop_views would check them again,
-    # a read-back)
-    views, inside = sample_views(with_silhouettes(images, silhouettes), rig, points.reshape(b, n_limbs * n, 3),
-                            extents.to(rig.dtype), crop_size_px, chunk_points, images.shape[2])
+    _check_fitted_size(channels * crop_size_px[0] * crop_size_px[1], rig.num_views, models, appearance,
+                       silhouettes is not None)  # before the crops are made
+    views, inside = sample_views(with_silhouettes(images, silhouettes), rig, flat, extents.to(rig.dtype),
+                                 crop_size_px, chunk_points, images.shape[2])
     views = views.reshape(views.shape[0], b, n_limbs, n, -1)  # (V, B, L, N, D / V)
     inside = inside.reshape(b, -1, n_limbs, n).permute(0, 2, 3, 1)  # (B, L, N, V)
     observed = None  # (B, L, N, V) the views that count; None: every view
@@ -190,7 +192,7 @@ def _score(images: Tensor, rig: CameraRig, models: ScoringModels, points: Tensor
     return torch.where(ok, ratio, ratio.new_tensor(-math.inf)), views
 
 
-def _check_crop_size(per_view: int, n_views: int, models: ScoringModels, appearance: str, with_silhouettes: bool
+def _check_fitted_size(per_view: int, n_views: int, models: ScoringModels, appearance: str, with_silhouettes: bool
                      ) -> None:
     """ValueError unless each of the ``n_views`` views' crops has the size the models were fitted on (``per_view``
     values)."""
@@ -379,11 +381,17 @@ def clear_of(points: Tensor, scores: Tensor, pairs: list[tuple[int, int, float]]
     """
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
-    for a, b, radius in pairs:
+    for pair in pairs:
+        if not isinstance(pair, (tuple, list)) or len(pair) != 3 or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in pair[:2]):
+            raise ValueError(f"pairs: expected (a, b, radius_m) with int limb indices a and b, got {pair!r}")
+        a, b, radius = pair
         if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]):
             raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), got {(a, b)}")
         check_positive(radius, "pairs", "radii that are positive distances in metres")
     out = scores.clone()
+    if dims["K"] == 0:
+        return out
     for a, b, radius in pairs:
         reference = out[:, b].argmax(-1)  # (B,) b's best (the first of equal ones)
         there = torch.gather(points[:, b], 1, reference[:, None, None].expand(-1, 1, 3))  # (B, 1, 3)

@@ -20,6 +20,7 @@ from limbtorch.carving import (
     ray_box_intersect,
     ray_table,
     sample_candidates,
+    table_bytes,
     visual_hull,
     voxel_table,
 )
@@ -734,6 +735,13 @@ def test_voxel_table_is_refused_where_it_does_not_hold_the_grid() -> None:
         voxel_table(rig, box.flip(0), 0.1)
     with pytest.raises(TypeError, match="rig"):
         voxel_table("rig", box, 0.1)
+    # table_bytes: the most the table holds (every voxel: V int32 pixels and an int64 index), before it is built
+    full = voxel_table(rig, box, 0.1, min_views=1)
+    assert table_bytes(rig, box, 0.1) == full.pixels.numel() * 4 + full.voxels.numel() * 8 == 8 * 8 * 8 * (3 * 4 + 8)
+    with pytest.raises(ValueError, match="box"):
+        table_bytes(rig, box[0], 0.1)
+    with pytest.raises(ValueError, match="voxel_m"):
+        table_bytes(rig, box, -0.1)
 
 
 def test_visual_hull_of_a_sphere() -> None:

@@ -289,6 +289,19 @@ def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(apart_m=None).to_json()).apart_m is None
 
 
+def test_propose_finds_the_person_the_same_with_and_without_its_voxel_table(capture, detector, monkeypatch):
+    # The person's hull is looked up in a voxel table up to _PERSON_TABLE_BYTES, carved coarse to fine beyond.
+    frames = capture.frames([_TRAIN, _TRAIN + 5])
+    fresh = detector.with_config()
+    assert fresh._person_table() is not None
+    monkeypatch.setattr(lt.detector, "_PERSON_TABLE_BYTES", 1)
+    carved = detector.with_config()
+    assert carved._person_table() is None
+    a, b = fresh.propose(frames), carved.propose(frames)
+    for name in ("position", "log_ratio", "valid", "train_index"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
     plain = detector.with_config(refine_top=0, apart_m=None, support_m=None)  # the rule alone, on the same proposals

@@ -48,6 +48,12 @@ def test_locate_person_with_a_voxel_table_is_the_same():
         locate_person(masks, cap.rig, volume, voxel_m=0.1, table=table)  # another voxel size
     with pytest.raises(ValueError, match="table"):
         locate_person(masks, cap.rig, volume + 0.5, voxel_m=0.05, table=table)
+    with pytest.raises(TypeError, match="table"):
+        locate_person(masks, cap.rig, volume, voxel_m=0.05, table=lt.carving.ray_table(cap.rig))
+    with pytest.raises(TypeError, match="rig"):
+        locate_person(masks, "rig", volume, voxel_m=0.05, table=table)
+    one = table.hull(masks[0], 3)  # one frame's (V, H, W) masks, as visual_hull takes them
+    assert torch.equal(one.occupied, table.hull(masks[:1], 3).occupied)
 
 
 def test_locate_person_keeps_the_largest_blob_and_finds_nobody_in_empty_frames():

@@ -160,6 +160,18 @@ def test_scoring_refuses_bad_input(capture, detector):
     for bad in (0, 2.0, True):
         with pytest.raises(ValueError, match="chunk_points"):
             score_points(images, rig, models, points, **crop, chunk_points=bad)
+    # and the images' size, views and dtype (found in review: these had gone with crop_views' checks)
+    half = images[..., ::2, ::2].contiguous()
+    with pytest.raises(ValueError, match="images"):
+        score_points(half, rig, models, points, **crop)
+    with pytest.raises(ValueError, match="images"):
+        refine_points(half, rig, models, points, scores, views, step_m=0.05, count=2, **crop)
+    with pytest.raises(ValueError, match="images"):
+        refine_points(images[:, :3], rig, models, points, scores, views, step_m=0.05, count=2, **crop)
+    with pytest.raises(TypeError, match="images"):
+        refine_points((images * 255).to(torch.uint8), rig, models, points, scores, views, step_m=0.05, count=2, **crop)
+    refined = refine_points(images, rig, models, points.float(), scores, views, step_m=0.05, count=2, **crop)
+    assert refined[0].dtype == torch.float32 and torch.isfinite(refined[1]).any()  # scored in the rig's dtype
     same = refine_points(images, rig, models, points, scores, views, step_m=0.05, count=0, **crop)
     assert same[1] is scores  # nothing to refine
 
@@ -412,6 +424,15 @@ def test_clear_of_puts_the_best_proposal_clear_of_the_references_best_first() ->
         lt.scoring.clear_of(points, scores, [(0, 1, 0.0)])
     with pytest.raises(ValueError, match="points"):
         lt.scoring.clear_of(points[:, :, :2], scores, [(0, 1, 0.2)])
+    for bad in ((0, 1), (0.0, 1, 0.2), (True, 1, 0.2)):
+        with pytest.raises(ValueError, match="pairs"):
+            lt.scoring.clear_of(points, scores, [bad])
+    none = lt.scoring.clear_of(points[:, :, :0], scores[:, :, :0], [(0, 1, 0.2)])  # no proposals: nothing to rank
+    assert none.shape == (2, 2, 0)
+    tied = scores.clone()
+    tied[0, 0] = torch.tensor([10.0, 8.0, 8.0, 3.0], dtype=torch.float64)  # a near proposal tied with the clear best
+    got = lt.scoring.clear_of(points, tied, [(0, 1, 0.2)])
+    assert got[0, 0].tolist() == [below, 8.0, below, 3.0]  # ties go below: the clear proposal ranks first
 
 
 def test_sort_by_score_orders_by_a_key_and_keeps_the_scores() -> None:

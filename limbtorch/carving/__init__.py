@@ -18,8 +18,8 @@ from limbtorch.carving.hull import Hull, lattice_box, visual_hull
 from limbtorch.carving.occlusion import hidden_views
 from limbtorch.carving.sample import Candidates, foreground_views, pick_compact, pick_valid, sample_candidates
 from limbtorch.carving.table import RayTable, ray_table
-from limbtorch.carving.voxels import VoxelTable, voxel_table
+from limbtorch.carving.voxels import VoxelTable, table_bytes, voxel_table
 
 __all__ = ["Candidates", "Hull", "RayTable", "VoxelTable", "foreground_views", "frame_keys", "hidden_views",
            "lattice_box", "pick_compact", "pick_valid", "ray_box_intersect", "ray_table", "sample_candidates",
-           "visual_hull", "voxel_table"]
+           "table_bytes", "visual_hull", "voxel_table"]

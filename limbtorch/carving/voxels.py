@@ -49,16 +49,18 @@ class VoxelTable:
     rig: CameraRig = field(repr=False)
 
     def matches(self, rig: CameraRig, box: Tensor, voxel_m: float) -> bool:
-        """Whether the table holds this grid (``box`` at ``voxel_m``) of these cameras (one read-back unless
-        ``box`` is the table's own tensor and ``rig`` its own rig)."""
+        """Whether the table holds this grid (``box`` at ``voxel_m``) of these cameras: no read-back when ``box`` is
+        the table's own tensor and ``rig`` its own rig, else up to five (``torch.equal`` of the cameras and box)."""
         if voxel_m != self.voxel_m or not _same_cameras(self.rig, rig) or box.shape != self.box.shape:
             return False
         return box is self.box or torch.equal(box.to(self.box), self.box)
 
     def hull(self, masks: Tensor, min_views: int | None = None) -> Hull:
-        """The visual hull of (B, V, H, W) bool ``masks`` over the table's grid: the voxels whose centre falls on
-        foreground in at least ``min_views`` views (default: every view; at least the table's ``min_views``), the
-        same voxels as ``visual_hull(masks, rig, box, voxel_m, min_views=min_views)``."""
+        """The visual hull of (B, V, H, W) (or (V, H, W)) bool ``masks`` over the table's grid: the voxels whose
+        centre falls on foreground in at least ``min_views`` views (default: every view; at least the table's
+        ``min_views``), the same voxels as ``visual_hull(masks, rig, box, voxel_m, min_views=min_views)``."""
+        if isinstance(masks, Tensor) and masks.dim() == 3:
+            masks = masks[None]
         _check_masks(masks, self.rig)
         need = _min_views(min_views, self.rig)
         if need < self.min_views:
@@ -106,15 +108,20 @@ def voxel_table(rig: CameraRig, box: Tensor, voxel_m: float, *, min_views: int |
 
 
 def table_bytes(rig: CameraRig, box: Tensor, voxel_m: float) -> int:
-    """The most bytes ``voxel_table(rig, box, voxel_m)`` can take (every voxel kept): to decide before building it."""
+    """The most bytes ``voxel_table(rig, box, voxel_m)`` holds (every voxel kept: its pixels and index), to decide
+    before building it; the build itself needs some three times that while it projects the grid."""
+    if not isinstance(rig, CameraRig):
+        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    check_shape(box, "2 3", "box")
+    check_floating(box, "box")
     check_positive(voxel_m, "voxel_m", _LENGTH)
     return _layout(rig, box.to(device=rig.device, dtype=rig.dtype), voxel_m)[1]
 
 
 def _layout(rig: CameraRig, box: Tensor, voxel_m: float) -> tuple[tuple[int, int, int], int, bool]:
-    """The grid's voxels per axis (as ``visual_hull``'s), the table's most bytes and whether its pixel indices need
-    int64 (one read-back: the box's check)."""
+    """The grid's voxels per axis (as ``visual_hull``'s), the table's most bytes (each voxel's V pixel indices and
+    its int64 index) and whether its pixel indices need int64 (one read-back: the box's check)."""
     sizes = tuple(max(1, math.ceil(e / voxel_m - 1e-6)) for e in _check_boxes(box[None], "box")[1])
     (h, w), v = rig.max_image_size, rig.num_views
     wide = v * (h + 2) * (w + 2) >= 2 ** 31
-    return sizes, math.prod(sizes) * v * (8 if wide else 4), wide  # type: ignore[return-value]
+    return sizes, math.prod(sizes) * (v * (8 if wide else 4) + 8), wide  # type: ignore[return-value]
