@@ -17,6 +17,7 @@ So a limb-local point ``(x, y, z)`` sits at ``centre + rotation @ (x, y, z)`` in
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ __all__ = [
     "PAPER_LIMB_NAMES",
     "Limb",
     "LimbPoses",
+    "elbow_pairs",
     "joint_index",
     "limb",
     "limb_endpoints",
@@ -165,6 +167,24 @@ def twin_pairs(limbs: Sequence[str]) -> list[tuple[int, int]]:
     """(left, right) indices into ``limbs`` of each left limb whose right twin is there too."""
     return [(i, limbs.index(mirror_limb(name))) for i, name in enumerate(limbs)
             if name.startswith("left_") and mirror_limb(name) in limbs]
+
+
+def elbow_pairs(limbs: Sequence[str], lengths: Sequence[float], bend_deg: float) -> list[tuple[int, int, float]]:
+    """(upper arm, its lower arm, distance) indices into ``limbs`` for each side with both, and the distance of the two
+    centres with the elbow bent ``bend_deg`` from straight: centres a/2 and b/2 from the elbow (a, b the limbs'
+    ``lengths``, metres), sqrt(a^2 + b^2 + 2 a b cos(bend)) / 2 (the elbow rule's least distance,
+    ``DetectorConfig.elbow_deg``)."""
+    names = tuple(limbs)
+    if len(lengths) != len(names):
+        raise ValueError(f"lengths: expected one length per limb ({len(names)}), got {len(lengths)}")
+    bend = math.radians(bend_deg)
+    out = []
+    for side in ("left_", "right_"):
+        if f"{side}upper_arm" in names and f"{side}lower_arm" in names:
+            up, low = names.index(f"{side}upper_arm"), names.index(f"{side}lower_arm")
+            a, b = float(lengths[up]), float(lengths[low])
+            out.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(bend))))
+    return out
 
 
 def joint_index(name: str, joint_names: Sequence[str] = JOINT_NAMES) -> int:

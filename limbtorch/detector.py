@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
-from limbtorch.body import twin_pairs
+from limbtorch.body import elbow_pairs, twin_pairs
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.carving import (
@@ -267,18 +267,9 @@ class Detector:
         return scores
 
     def _elbow_pairs(self) -> list[tuple[int, int, float]]:
-        """``config.elbow_deg``'s (upper arm, its lower arm, least distance of their centres) for each side with
-        both limbs, from their training lengths a and b: the centres' distance at that elbow bend,
-        sqrt(a^2 + b^2 + 2 a b cos(bend)) / 2 (read from the device once)."""
+        """``config.elbow_deg``'s pairs (``body.elbow_pairs`` of the training lengths, read from the device once)."""
         if self._elbows is None:
-            lengths = self.limb_lengths.tolist()
-            bend = math.radians(self.config.elbow_deg)  # type: ignore[arg-type]
-            self._elbows = []
-            for side in ("left_", "right_"):
-                if f"{side}upper_arm" in self.limbs and f"{side}lower_arm" in self.limbs:
-                    up, low = self.limbs.index(f"{side}upper_arm"), self.limbs.index(f"{side}lower_arm")
-                    a, b = lengths[up], lengths[low]
-                    self._elbows.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(bend))))
+            self._elbows = elbow_pairs(self.limbs, self.limb_lengths.tolist(), self.config.elbow_deg)  # type: ignore
         return self._elbows
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:

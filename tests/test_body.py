@@ -226,3 +226,16 @@ def test_standing_joints_arguments():
             body.standing_joints(height)
     with pytest.raises(TypeError, match="dtype"):
         body.standing_joints(dtype=torch.long)
+
+
+def test_elbow_pairs_is_the_centres_distance_at_the_bend():
+    # Centres a/2 and b/2 from the elbow: straight, (a + b) / 2; at a right angle, hypot(a, b) / 2; folded, |a - b| / 2.
+    limbs = ("head", "left_upper_arm", "left_lower_arm", "right_upper_arm", "right_lower_arm")
+    lengths = [0.25, 0.3, 0.24, 0.3, 0.24]
+    for bend, want in ((0.0, 0.27), (90.0, math.hypot(0.3, 0.24) / 2), (180.0, 0.03)):
+        got = body.elbow_pairs(limbs, lengths, bend)
+        assert [(a, b) for a, b, _ in got] == [(1, 2), (3, 4)]
+        assert all(abs(r - want) < 1e-9 for _, _, r in got), (bend, got)
+    assert body.elbow_pairs(("head", "left_upper_arm", "right_lower_arm"), [0.2, 0.3, 0.24], 90.0) == []
+    with pytest.raises(ValueError, match="lengths"):
+        body.elbow_pairs(limbs, lengths[:2], 90.0)

@@ -222,12 +222,7 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     twins = lt.body.twin_pairs(detector.limbs)
     assert len(twins) == 3
     # then each upper arm's best clear of its lower arm's best by the centres' distance at a 90-degree elbow
-    lengths = detector.limb_lengths.tolist()
-    elbows = []
-    for side in ("left_", "right_"):
-        up, low = detector.limbs.index(side + "upper_arm"), detector.limbs.index(side + "lower_arm")
-        a, b = lengths[up], lengths[low]
-        elbows.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(math.radians(cfg.elbow_deg)))))
+    elbows = lt.body.elbow_pairs(detector.limbs, detector.limb_lengths.tolist(), cfg.elbow_deg)
 
     def ranked(points, scores):
         apart = apart_twins(points, support_first(points, scores, cfg.support_m, cfg.support_temperature), twins,
