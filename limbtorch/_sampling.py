@@ -37,11 +37,10 @@ def check_sampling_inputs(images: Tensor, rig: CameraRig, points: Tensor) -> dic
 def sample_views(images: Tensor, rig: CameraRig, points: Tensor, extent_m: Tensor, size_px: tuple[int, int],
                  chunk: int, normalised: int, angle: float = 0.0) -> tuple[Tensor, Tensor]:
     """``crops.crop_views``' sampling, unchecked (its callers check, ``check_sampling_inputs`` and the extents):
-    crops (V, B, N, C * h * w) and validity
-    (B, V, N) of (B, V, C, H, W) float images at (B, N, 3) points in the rig's dtype, (N, 2) or (2,) positive extents
-    (height_m, width_m); ``chunk`` points per grid_sample call. Each crop's first
-    ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette) kept as
-    sampled. ``angle``: the lattice turned by this many radians in pixels (``crop_views``)."""
+    crops (V, B, N, C * h * w) and validity (B, V, N) of (B, V, C, H, W) float images at (B, N, 3) points in the
+    rig's dtype, (N, 2) or (2,) positive extents (height_m, width_m); ``chunk`` points per grid_sample call. Each
+    crop's first ``normalised`` channels (the image's) are min-max normalised together, the others (a silhouette)
+    kept as sampled. ``angle``: the lattice turned by this many radians in pixels (``crop_views``)."""
     b, v, c, H, W = images.shape
     n = points.shape[1]
     h, w = size_px

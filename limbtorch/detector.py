@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -106,8 +107,6 @@ class Detector:
         self.models = models
         self._rays: RayTable | None = None  # built by ray_table() on first use
         self._sides: tuple[Tensor, Tensor] | None = None  # built by _side_rule() on first use
-        self._person_voxels: tuple[VoxelTable | None] | None = None  # built by _person_table() on first use
-        self._elbows: list[tuple[int, int, float]] | None = None  # built by _elbow_pairs() on first use
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -262,15 +261,14 @@ class Detector:
         twins = twin_pairs(self.limbs)
         if cfg.apart_m is not None and twins:
             scores = apart_twins(points, scores, twins, cfg.apart_m)
-        if cfg.elbow_deg is not None and self._elbow_pairs():
-            scores = clear_of(points, scores, self._elbow_pairs())
+        if cfg.elbow_deg is not None and self._elbow_pairs:
+            scores = clear_of(points, scores, self._elbow_pairs)
         return scores
 
+    @cached_property
     def _elbow_pairs(self) -> list[tuple[int, int, float]]:
         """``config.elbow_deg``'s pairs (``body.elbow_pairs`` of the training lengths, read from the device once)."""
-        if self._elbows is None:
-            self._elbows = elbow_pairs(self.limbs, self.limb_lengths.tolist(), self.config.elbow_deg)  # type: ignore
-        return self._elbows
+        return elbow_pairs(self.limbs, self.limb_lengths.tolist(), self.config.elbow_deg)  # type: ignore[arg-type]
 
     def _on_their_side(self, points: Tensor, scores: Tensor, views: Tensor) -> Tensor:
         """``config.sides="facing"``: scores (B, L, N) with -inf for a left limb's candidates more than
@@ -331,18 +329,17 @@ class Detector:
             return self.models.boxes, None
         search = self.models.search
         where = search.locate(masks, self.rig, self.config.person_voxel_m,  # type: ignore[union-attr]
-                              self.config.views_needed(self.rig.num_views), table=self._person_table())
+                              self.config.views_needed(self.rig.num_views), table=self._person_table)
         return search.boxes(where), where  # type: ignore[union-attr]
 
+    @cached_property
     def _person_table(self) -> VoxelTable | None:
         """The person search's hull as a lookup (``PersonSearch.table``), built once per detector; None where the
         table could pass ``_PERSON_TABLE_BYTES`` (the coarse-to-fine hull then, the same voxels)."""
-        if self._person_voxels is None:
-            search, voxel_m = self.models.search, self.config.person_voxel_m
-            fits = table_bytes(self.rig, search.volume, voxel_m) <= _PERSON_TABLE_BYTES  # type: ignore[union-attr]
-            self._person_voxels = (search.table(self.rig, voxel_m,  # type: ignore[union-attr]
-                                                self.config.views_needed(self.rig.num_views)) if fits else None,)
-        return self._person_voxels[0]
+        search, voxel_m = self.models.search, self.config.person_voxel_m
+        if table_bytes(self.rig, search.volume, voxel_m) > _PERSON_TABLE_BYTES:  # type: ignore[union-attr]
+            return None
+        return search.table(self.rig, voxel_m, self.config.views_needed(self.rig.num_views))  # type: ignore
 
     def _occluders(self, masks: Tensor, boxes: Tensor, found: Tensor | None) -> Hull:
         """The person's hull in the batch's search boxes (L or B, L, 2, 3; those of frames with a person, ``found``),

@@ -60,11 +60,16 @@ def _reference_samples(img: np.ndarray, rig: CameraRig, view: int, point: np.nda
     return out
 
 
+def _random_scene(seed: int, frames: int, channels: int, points: int) -> tuple[CameraRig, torch.Tensor, torch.Tensor]:
+    """``_rig()``, random float64 images (frames, 3 views, channels, 60, 80) and points (frames, points, 3) near the
+    origin, metres."""
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(frames, 3, channels, 60, 80, generator=g, dtype=torch.float64)
+    return _rig(), images, (torch.rand(frames, points, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+
+
 def test_batched_crops_match_per_point_loop():
-    g = torch.Generator().manual_seed(0)
-    rig = _rig()
-    images = torch.rand(2, 3, 3, 60, 80, generator=g, dtype=torch.float64)
-    points = (torch.rand(2, 5, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    rig, images, points = _random_scene(0, frames=2, channels=3, points=5)
     extent, size = (0.3, 0.2), (6, 5)
     crops = extract_crops(images, rig, points, extent, size)
     assert crops.values.shape == (2, 5, 3, 3, 6, 5) and crops.valid.all()
@@ -77,10 +82,7 @@ def test_batched_crops_match_per_point_loop():
 
 def test_turned_crops_match_the_loop_turning_its_lattice_in_pixels():
     # fx != fy, a non-square extent and lattice: the turn is in pixels; 0 degrees is the unturned crop bit for bit
-    g = torch.Generator().manual_seed(7)
-    rig = _rig()
-    images = torch.rand(1, 3, 1, 60, 80, generator=g, dtype=torch.float64)
-    points = (torch.rand(1, 4, 3, generator=g, dtype=torch.float64) - 0.5) * 0.6
+    rig, images, points = _random_scene(7, frames=1, channels=1, points=4)
     extent, size = (0.3, 0.2), (6, 5)
     plain, _ = crop_views(images, rig, points, extent, size)
     assert torch.equal(crop_views(images, rig, points, extent, size, angle_deg=0.0)[0], plain)

@@ -288,10 +288,10 @@ def test_propose_finds_the_person_the_same_with_and_without_its_voxel_table(capt
     # The person's hull is looked up in a voxel table up to _PERSON_TABLE_BYTES, carved coarse to fine beyond.
     frames = capture.frames([_TRAIN, _TRAIN + 5])
     fresh = detector.with_config()
-    assert fresh._person_table() is not None
+    assert fresh._person_table is not None
     monkeypatch.setattr(lt.detector, "_PERSON_TABLE_BYTES", 1)
     carved = detector.with_config()
-    assert carved._person_table() is None
+    assert carved._person_table is None
     a, b = fresh.propose(frames), carved.propose(frames)
     for name in ("position", "log_ratio", "valid", "train_index"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name

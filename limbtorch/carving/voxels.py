@@ -80,14 +80,8 @@ def voxel_table(rig: CameraRig, box: Tensor, voxel_m: float, *, min_views: int |
     """The ``VoxelTable`` of the grid over ``box`` at ``voxel_m`` (``visual_hull``'s grid) for ``rig``, keeping the
     voxels inside at least ``min_views`` views (default: every view). ValueError for a table over
     ``_MAX_TABLE_BYTES`` (1 GiB)."""
-    if not isinstance(rig, CameraRig):
-        raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
-    check_shape(box, "2 3", "box")
-    check_floating(box, "box")
-    check_positive(voxel_m, "voxel_m", _LENGTH)
+    box, sizes, size_bytes, wide = _layout(rig, box, voxel_m)
     need = _min_views(min_views, rig)
-    box = box.to(device=rig.device, dtype=rig.dtype)
-    sizes, size_bytes, wide = _layout(rig, box, voxel_m)
     if size_bytes > _MAX_TABLE_BYTES:
         raise ValueError(f"voxel_m: {voxel_m} m makes a grid of {list(sizes)} voxels, a table of "
                          f"{size_bytes / 2 ** 30:.1f} GiB for {rig.num_views} views (at most "
@@ -110,18 +104,20 @@ def voxel_table(rig: CameraRig, box: Tensor, voxel_m: float, *, min_views: int |
 def table_bytes(rig: CameraRig, box: Tensor, voxel_m: float) -> int:
     """The most bytes ``voxel_table(rig, box, voxel_m)`` holds (every voxel kept: its pixels and index), to decide
     before building it; the build itself needs some three times that while it projects the grid."""
+    return _layout(rig, box, voxel_m)[2]
+
+
+def _layout(rig: CameraRig, box: Tensor, voxel_m: float) -> tuple[Tensor, tuple[int, int, int], int, bool]:
+    """The arguments checked; the box in the rig's dtype and on its device, the grid's voxels per axis (as
+    ``visual_hull``'s), the table's most bytes (each voxel's V pixel indices and its int64 index) and whether its
+    pixel indices need int64 (one read-back: the box's check)."""
     if not isinstance(rig, CameraRig):
         raise TypeError(f"rig: expected a CameraRig, got {type(rig).__name__}")
     check_shape(box, "2 3", "box")
     check_floating(box, "box")
     check_positive(voxel_m, "voxel_m", _LENGTH)
-    return _layout(rig, box.to(device=rig.device, dtype=rig.dtype), voxel_m)[1]
-
-
-def _layout(rig: CameraRig, box: Tensor, voxel_m: float) -> tuple[tuple[int, int, int], int, bool]:
-    """The grid's voxels per axis (as ``visual_hull``'s), the table's most bytes (each voxel's V pixel indices and
-    its int64 index) and whether its pixel indices need int64 (one read-back: the box's check)."""
+    box = box.to(device=rig.device, dtype=rig.dtype)
     sizes = tuple(max(1, math.ceil(e / voxel_m - 1e-6)) for e in _check_boxes(box[None], "box")[1])
     (h, w), v = rig.max_image_size, rig.num_views
     wide = v * (h + 2) * (w + 2) >= 2 ** 31
-    return sizes, math.prod(sizes) * (v * (8 if wide else 4) + 8), wide  # type: ignore[return-value]
+    return box, sizes, math.prod(sizes) * (v * (8 if wide else 4) + 8), wide  # type: ignore[return-value]
