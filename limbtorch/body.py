@@ -36,6 +36,7 @@ __all__ = [
     "LimbPoses",
     "elbow_pairs",
     "joint_index",
+    "joint_pairs",
     "limb",
     "limb_endpoints",
     "limb_poses",
@@ -184,6 +185,25 @@ def elbow_pairs(limbs: Sequence[str], lengths: Sequence[float], bend_deg: float)
             up, low = names.index(f"{side}upper_arm"), names.index(f"{side}lower_arm")
             a, b = float(lengths[up]), float(lengths[low])
             out.append((up, low, 0.5 * math.sqrt(a * a + b * b + 2 * a * b * math.cos(bend))))
+    return out
+
+
+def joint_pairs(limbs: Sequence[str], lengths: Sequence[float]) -> list[tuple[int, int, float, float]]:
+    """(parent, child, a / 2, b / 2) for each two of ``limbs`` that meet at a joint: the parent's distal joint is the
+    child's proximal one (upper and lower arm at the elbow, thigh and calf at the knee, torso and head at the neck),
+    indices into ``limbs``, with half of each one's length (``lengths``, metres): the distance from its centre to the
+    joint along its axis (``DetectorConfig.joint_sigma_m``'s rule, ``scoring.joint_first``). No limb is in two pairs
+    (``LIMBS`` has no joint with three limbs)."""
+    names = tuple(limbs)
+    if len(lengths) != len(names):
+        raise ValueError(f"lengths: expected one length per limb ({len(names)}), got {len(lengths)}")
+    for length in lengths:
+        check_positive(length, "lengths", "positive limb lengths in metres")
+    out = []
+    for i, parent in enumerate(names):
+        for j, child in enumerate(names):
+            if limb(parent).distal == limb(child).proximal:
+                out.append((i, j, 0.5 * float(lengths[i]), 0.5 * float(lengths[j])))
     return out
 
 

@@ -2,8 +2,9 @@
 
 ``propose``: silhouettes (``silhouette``) -> candidates (``carving.sample_candidates``) -> scores
 (``scoring.score_points``) -> the best, refined (``scoring.select_top``, ``scoring.refine_points``) -> the
-nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> ``Proposals``. Fitting is
-``training.fit_limb_models``; model files are ``io.model``.
+nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> limbs that meet at a joint
+ranked together (``scoring.joint_first``) -> ``Proposals``. Fitting is ``training.fit_limb_models``; model files are
+``io.model``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
-from limbtorch.body import elbow_pairs, twin_pairs
+from limbtorch.body import elbow_pairs, joint_pairs, twin_pairs
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
 from limbtorch.carving import (
@@ -43,6 +44,7 @@ from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
     apart_twins,
     clear_of,
+    joint_first,
     keep_sides,
     refine_points,
     rule_out,
@@ -249,7 +251,7 @@ class Detector:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
         points, scores, views = sort_by_score(points, self._ranked(points, scores), views)
-        return self._with_pose(points, scores, views)
+        return self._joints_first(self._with_pose(points, scores, views))
 
     def _ranked(self, points: Tensor, scores: Tensor) -> Tensor:
         """The ranking scores of proposals (B, L, K, 3) with log ratios (B, L, K): each limb's best-supported place
@@ -264,6 +266,20 @@ class Detector:
         if cfg.elbow_deg is not None and self._elbow_pairs:
             scores = clear_of(points, scores, self._elbow_pairs)
         return scores
+
+    def _joints_first(self, proposals: Proposals) -> Proposals:
+        """``config.joint_sigma_m``: the proposals ranked again with each two limbs meeting at a joint placing it
+        together (``scoring.joint_first`` on their centres and pose axes)."""
+        sigma = self.config.joint_sigma_m
+        if sigma is None or not self._joint_pairs:
+            return proposals
+        return proposals.ranked_by(joint_first(proposals.position, proposals.axis, proposals.log_ratio,
+                                               self._joint_pairs, sigma))
+
+    @cached_property
+    def _joint_pairs(self) -> list[tuple[int, int, float, float]]:
+        """``config.joint_sigma_m``'s pairs (``body.joint_pairs`` of the training lengths, read back once)."""
+        return joint_pairs(self.limbs, self.limb_lengths.tolist())  # type: ignore[arg-type]
 
     @cached_property
     def _elbow_pairs(self) -> list[tuple[int, int, float]]:
@@ -466,9 +482,9 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
-        apart_m, elbow_deg, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates, min_views,
-        occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed by fitting
-        (ValueError)."""
+        apart_m, elbow_deg, joint_sigma_m, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates,
+        min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed
+        by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

@@ -109,6 +109,14 @@ class DetectorConfig:
             model also fires on the elbow, the lower arm's is surer there). None: off (the paper). Picked on the
             G-motion split of the ``generalisation`` benchmark (90 degrees, against a walk's elbow bend); a motion
             that bends the elbows further (folded arms) wants a larger angle or None.
+        joint_sigma_m: limbs that meet at a joint (upper and lower arm at the elbow; thigh and calf, torso and head
+            where the config has them) get their best proposals together: the two proposals, one of each limb's
+            ``top_k``, that maximise the sum of their log ratios less d^2 / (2 sigma^2), d the distance between
+            the joint as the two place it (each proposal's centre and pose axis, half its limb's training length
+            along it; ``body.joint_pairs``, ``scoring.joint_first``), go first; the proposals above them drop to
+            just below (scores never rise). After the pose lookup and the rules above. None: off (the paper).
+            Picked on the ``generalisation`` benchmark among 0.02 - 0.2 m (0.03: G-motion's upper arms 53 / 74
+            -> 39 / 49 mm strict best median, G-subjects' 158 / 200 -> 104 / 109 mm, on their proposals).
         support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's
             support is the tempered likelihood mass of the proposals within this distance of it (metres;
             ``scoring.support_first``), the best-supported one names the place, and proposals elsewhere scoring at or
@@ -160,6 +168,7 @@ class DetectorConfig:
     sides: str = "facing"
     apart_m: float | None = 0.1
     elbow_deg: float | None = 90.0
+    joint_sigma_m: float | None = 0.03
     support_m: float | None = 0.1
     support_temperature: float = 20.0
     off_axis: bool = True
@@ -205,7 +214,7 @@ class DetectorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value!r}")
-        for name in ("apart_m", "support_m"):
+        for name in ("apart_m", "support_m", "joint_sigma_m"):
             if getattr(self, name) is not None:
                 check_positive(getattr(self, name), name, "a positive finite distance in metres or None")
         elbow = self.elbow_deg
@@ -399,6 +408,6 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "elbow_deg", "support_m", "support_temperature",
-                   "off_axis", "n_rays", "step_m", "max_candidates", "min_views", "occlusion", "top_k", "refine_top",
-                   "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "elbow_deg", "joint_sigma_m", "support_m",
+                   "support_temperature", "off_axis", "n_rays", "step_m", "max_candidates", "min_views", "occlusion",
+                   "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
@@ -41,7 +41,8 @@ class Proposals:
         ``DetectorConfig.apart_m`` a twin limb's (left/right calves, upper and lower arms) is that less what its
         twin loses by making room for it (``scoring.apart_twins``): never higher. With ``DetectorConfig.support_m``
         a proposal outside its limb's best-supported place scoring at or above that place's best is lowered to just
-        below it (``scoring.support_first``; several may share that value): never higher.
+        below it (``scoring.support_first``; several may share that value): never higher. ``elbow_deg`` and
+        ``joint_sigma_m`` lower proposals the same way (``scoring.clear_of``, ``scoring.joint_first``).
     train_index: (B, L, K) int64; train_index[b, l, k] = t means proposal k of limb l in frame b took its pose
         from training frame t (-1 where not valid).
     valid: (B, L, K) bool.
@@ -117,6 +118,17 @@ class Proposals:
     def best(self) -> Proposals:
         """The MAP proposal of each limb and frame (K = 1)."""
         return self._map(lambda t: t[:, :, :1])
+
+    def ranked_by(self, scores: Tensor) -> Proposals:
+        """The same proposals with new ranking scores (B, L, K) as their log ratios, sorted by them, descending
+        (stable: equal scores keep their order); a re-ranking rule's output (``scoring.joint_first``)."""
+        check_shape(scores, f"{self.num_frames} {len(self.limbs)} {self.top_k}", "scores")
+        order = scores.argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
+
+        def take(t: Tensor) -> Tensor:
+            return torch.gather(t, 2, order.view(*order.shape, *([1] * (t.dim() - 3))).expand_as(t))
+
+        return replace(self._map(take), log_ratio=take(scores))
 
     def weights(self, temperature: float = 1.0) -> Tensor:
         """(B, L, K) normalised weights softmax(log_ratio / temperature) over valid proposals; zeros where none.

@@ -32,8 +32,8 @@ from limbtorch.carving import Hull, foreground_views, hidden_views
 from limbtorch.crops import with_silhouettes
 from limbtorch.eigen import EigenModel, RatioBank
 
-__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "clear_of", "keep_sides", "refine_points",
-           "rule_out", "score_points", "select_top", "sort_by_score", "support_first"]
+__all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "clear_of", "joint_first", "keep_sides",
+           "refine_points", "rule_out", "score_points", "select_top", "sort_by_score", "support_first"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -401,6 +401,61 @@ def clear_of(points: Tensor, scores: Tensor, pairs: list[tuple[int, int, float]]
         lowered = torch.where(near & (own >= clear), torch.nextafter(clear, own.new_tensor(-math.inf)), own)
         applies = torch.isfinite(clear) & torch.isfinite(out[:, b].amax(-1, keepdim=True))
         out[:, a] = torch.where(applies, lowered, own)
+    return out
+
+
+def joint_first(points: Tensor, axes: Tensor, scores: Tensor, pairs: list[tuple[int, int, float, float]],
+                sigma_m: float) -> Tensor:
+    """Scores (B, L, K) that put first, for each two limbs meeting at a joint, the two proposals that agree best on
+    where it is: for each (a, b, r_a, r_b), a's proposal i and b's proposal j maximising
+    ``scores[a, i] + scores[b, j] - d_ij^2 / (2 sigma_m^2)``, d_ij the distance between the joint as a places it
+    (its point + r_a along its axis: a's distal end) and as b places it (its point - r_b along its axis: b's
+    proximal end). a's proposals scoring at or above i drop to just below it (``nextafter``: several may then share
+    that value), the same for b's and j. Scores never rise; -inf stays -inf; a frame where a or b has no finite
+    score keeps both limbs' scores. No limb may be in two pairs.
+
+    Args:
+        points: (B, L, K, 3) proposals' centres, world frame, metres; axes: (B, L, K, 3) their unit axes, proximal
+            to distal (``Proposals.axis``); scores: (B, L, K) (-inf: not valid).
+        pairs: (a, b, r_a, r_b) from ``body.joint_pairs``: two limb indices and each one's centre-to-joint distance.
+        sigma_m: the spread of the joint's two placements, metres.
+
+    Returns:
+        (B, L, K) scores, not sorted (``sort_by_score``).
+    """
+    dims = check_shape(scores, "B L K", "scores")
+    check_shape(points, "B L K 3", "points", dims)
+    check_shape(axes, "B L K 3", "axes", dims)
+    check_positive(sigma_m, "sigma_m", "a positive finite distance in metres")
+    seen: set[int] = set()
+    for pair in pairs:
+        if not isinstance(pair, (tuple, list)) or len(pair) != 4 or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in pair[:2]):
+            raise ValueError(f"pairs: expected (a, b, r_a, r_b) with int limb indices a and b, got {pair!r}")
+        a, b, r_a, r_b = pair
+        if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]) or {a, b} & seen:
+            raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), each in one pair only, "
+                             f"got {(a, b)}")
+        seen |= {a, b}
+        check_positive(r_a, "pairs", "centre-to-joint distances that are positive lengths in metres")
+        check_positive(r_b, "pairs", "centre-to-joint distances that are positive lengths in metres")
+    out = scores.clone()
+    if dims["K"] == 0:
+        return out
+    for a, b, r_a, r_b in pairs:
+        at_a = points[:, a] + r_a * axes[:, a]  # (B, K, 3) the joint as each of a's proposals places it
+        at_b = points[:, b] - r_b * axes[:, b]
+        apart = torch.cdist(at_a, at_b).square().to(scores.dtype)  # (B, K, K)
+        total = scores[:, a, :, None] + scores[:, b, None, :] - apart / (2 * sigma_m ** 2)
+        total = torch.where(torch.isfinite(total), total, -math.inf)  # an invalid proposal's NaN point counts as none
+        best = total.flatten(1).argmax(-1)  # (B,) the first of equal pairs
+        applies = torch.isfinite(total.flatten(1).amax(-1))[:, None]  # (B, 1)
+        for limb, pick in ((a, best // dims["K"]), (b, best % dims["K"])):
+            own = out[:, limb]
+            chosen = torch.gather(own, 1, pick[:, None])  # (B, 1)
+            lowered = torch.where(own >= chosen, torch.nextafter(chosen, own.new_tensor(-math.inf)), own)
+            lowered = lowered.scatter(1, pick[:, None], chosen)
+            out[:, limb] = torch.where(applies, lowered, own)
     return out
 
 

@@ -239,3 +239,17 @@ def test_elbow_pairs_is_the_centres_distance_at_the_bend():
     assert body.elbow_pairs(("head", "left_upper_arm", "right_lower_arm"), [0.2, 0.3, 0.24], 90.0) == []
     with pytest.raises(ValueError, match="lengths"):
         body.elbow_pairs(limbs, lengths[:2], 90.0)
+
+
+def test_joint_pairs_are_the_limbs_meeting_at_a_joint_with_half_their_lengths():
+    # The parent's distal joint is the child's proximal one: elbow, knee, neck; each limb in one pair at most.
+    limbs = ("head", "left_upper_arm", "left_lower_arm", "right_lower_arm", "torso", "left_thigh", "left_calf")
+    lengths = [0.26, 0.3, 0.24, 0.25, 0.5, 0.44, 0.42]
+    assert body.joint_pairs(limbs, lengths) == [(1, 2, 0.15, 0.12), (4, 0, 0.25, 0.13), (5, 6, 0.22, 0.21)]
+    assert body.joint_pairs(body.PAPER_LIMB_NAMES, [0.3] * 7) == [(1, 3, 0.15, 0.15), (2, 4, 0.15, 0.15)]
+    assert body.joint_pairs(("head", "left_calf", "right_upper_arm"), [0.2, 0.4, 0.3]) == []  # no two meet
+    with pytest.raises(ValueError, match="lengths"):
+        body.joint_pairs(limbs, lengths[:3])
+    for bad in (0.0, -0.3, math.nan, True):
+        with pytest.raises(ValueError, match="lengths"):
+            body.joint_pairs(limbs, [bad, *lengths[1:]])

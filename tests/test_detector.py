@@ -236,10 +236,20 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
     world, found = _view_rotations(models, rig, points, views)
     rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
+    posed = detector.with_config(joint_sigma_m=None).propose(frames, masks=masks)
+    assert torch.equal(posed.position, points) and torch.equal(posed.log_ratio, scores) and posed.valid.any()
+    torch.testing.assert_close(posed.rotation, rotation.to(points))
+    torch.testing.assert_close(posed.axis, rotation[..., 2].to(points))
+    # last, each upper and lower arm ranked together where their proposals place the elbow (joint_sigma_m, 3 cm):
+    # the joint as the upper arm's centre and axis place it, half its training length along, and the lower arm's
+    joints = lt.body.joint_pairs(detector.limbs, detector.limb_lengths.tolist())
+    assert [(detector.limbs[a], detector.limbs[b]) for a, b, _, _ in joints] == [
+        ("left_upper_arm", "left_lower_arm"), ("right_upper_arm", "right_lower_arm")]
     props = detector.propose(frames, masks=masks)
-    assert torch.equal(props.position, points) and torch.equal(props.log_ratio, scores) and props.valid.any()
-    torch.testing.assert_close(props.rotation, rotation.to(points))
-    torch.testing.assert_close(props.axis, rotation[..., 2].to(points))
+    want = posed.ranked_by(lt.scoring.joint_first(posed.position, posed.axis, posed.log_ratio, joints,
+                                                  cfg.joint_sigma_m))
+    for name in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"):
+        assert torch.equal(getattr(props, name), getattr(want, name)), name
     anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
     assert torch.equal(anywhere.position[:, head], props.position[:, head])  # the head is not moved
 
@@ -255,7 +265,8 @@ def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenth
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
-    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None)  # the rule alone, on the same proposals
+    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None,
+                                 joint_sigma_m=None)  # the rule alone, on the same proposals
     together = plain.with_config(apart_m=None).propose(frames)
     apart = plain.propose(frames)
     head = detector.limbs.index("head")
@@ -299,7 +310,8 @@ def test_propose_finds_the_person_the_same_with_and_without_its_voxel_table(capt
 
 def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None)  # the rule alone, on the same proposals
+    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None,
+                                 joint_sigma_m=None)  # the rule alone, on the same proposals
     bent = plain.with_config(elbow_deg=None).propose(frames)
     ruled = plain.propose(frames)
     lengths = detector.limb_lengths
@@ -324,9 +336,45 @@ def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, d
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(elbow_deg=None).to_json()).elbow_deg is None
 
 
+def test_joint_rule_ranks_each_arms_upper_and_lower_proposals_together(capture, detector):
+    frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
+    alone = detector.with_config(joint_sigma_m=None).propose(frames)
+    sigma = detector.config.joint_sigma_m
+    joined = detector.propose(frames)
+    lengths = detector.limb_lengths.double()
+    moved = 0
+    for side in ("left_", "right_"):
+        up, low = detector.limbs.index(side + "upper_arm"), detector.limbs.index(side + "lower_arm")
+        for b in range(len(frames)):
+            for limb in (up, low):  # the same proposals, never raised, sorted
+                assert sorted(joined.position[b, limb].tolist()) == sorted(alone.position[b, limb].tolist())
+                score = joined.log_ratio[b, limb]
+                assert (score[:-1] >= score[1:]).all() and score.max() <= alone.log_ratio[b, limb].max()
+            # the first two maximise the log ratios less the elbow's squared mismatch over every pair of proposals
+            elbow_up = alone.position[b, up] + alone.axis[b, up] * lengths[up] / 2  # (K, 3)
+            elbow_low = alone.position[b, low] - alone.axis[b, low] * lengths[low] / 2
+            total = (alone.log_ratio[b, up, :, None].double() + alone.log_ratio[b, low, None].double()
+                     - torch.cdist(elbow_up, elbow_low).square() / (2 * sigma ** 2))
+            i, j = divmod(int(total.argmax()), total.shape[1])
+            assert torch.equal(joined.position[b, up, 0], alone.position[b, up, i])
+            assert torch.equal(joined.position[b, low, 0], alone.position[b, low, j])
+            assert joined.log_ratio[b, up, 0] == alone.log_ratio[b, up, i]  # the chosen keep their log ratios
+            moved += (i, j) != (0, 0)
+    assert moved > 0  # some arm's pair is not its two bests on these frames
+    for name in ("head", "left_calf", "right_calf"):  # at no joint with another limb
+        limb = detector.limbs.index(name)
+        assert torch.equal(joined.position[:, limb], alone.position[:, limb])
+        assert torch.equal(joined.log_ratio[:, limb], alone.log_ratio[:, limb])
+    for bad in (0.0, -0.03, math.inf, True, "0.03"):
+        with pytest.raises(ValueError, match="joint_sigma_m"):
+            lt.DetectorConfig(joint_sigma_m=bad)
+    assert lt.DetectorConfig.from_json(lt.DetectorConfig(joint_sigma_m=None).to_json()).joint_sigma_m is None
+
+
 def test_support_first_reorders_the_same_proposals_its_best_place_first(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None)  # the same proposals, with and without it
+    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None,
+                                 joint_sigma_m=None)  # the same proposals, with and without it
     spikes = plain.with_config(support_m=None).propose(frames)
     placed = plain.propose(frames)
     assert (placed.position[:, :, 0] != spikes.position[:, :, 0]).any()  # some limb's best moves on these frames

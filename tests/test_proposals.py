@@ -80,3 +80,16 @@ def test_review_findings_out_of_range_frames_and_nan_jitter():
         p.sample(3, position_sigma_m=float("nan"))
     with pytest.raises(ValueError, match="axis_kappa"):
         p.sample(3, axis_kappa=float("nan"))
+
+
+def test_ranked_by_sorts_the_same_proposals_by_new_scores():
+    p = _proposals(b=2, k=4)
+    scores = p.log_ratio.clone()
+    scores[0, 0] = torch.tensor([1.0, 3.0, 2.0, 3.0])  # a tie: the first of the two stays first
+    got = p.ranked_by(scores)
+    assert got.log_ratio[0, 0].tolist() == [3.0, 3.0, 2.0, 1.0]
+    for name in ("position", "axis", "rotation", "train_index", "valid"):
+        assert torch.equal(getattr(got, name)[0, 0], getattr(p, name)[0, 0][[1, 3, 2, 0]]), name
+        assert torch.equal(getattr(got, name)[:, 1], getattr(p, name)[:, 1]), name  # already in order
+    with pytest.raises(ValueError, match="scores"):
+        p.ranked_by(scores[:, :, :2])

@@ -435,6 +435,42 @@ def test_clear_of_puts_the_best_proposal_clear_of_the_references_best_first() ->
     assert got[0, 0].tolist() == [below, 8.0, below, 3.0]  # ties go below: the clear proposal ranks first
 
 
+def test_joint_first_puts_the_pair_that_agrees_on_the_joint_first() -> None:
+    # Limb 0 (an upper arm, centre-to-elbow 0.15 m) and limb 1 (its lower arm, 0.1 m), axes along +z: limb 0's
+    # proposals place the elbow at z = 0.15, 1.15, 2.15; limb 1's at z = -0.1, 0.9, 2.1. With sigma 0.1 m the two
+    # third proposals, 0.05 m apart, give 9 + 4 - 0.125; the two bests, 0.25 m apart, 10 + 5 - 3.125; the rest less.
+    points = torch.zeros(2, 3, 3, 3, dtype=torch.float64)
+    points[:, 0, :, 2] = torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)
+    points[:, 1, :, 2] = torch.tensor([0.0, 1.0, 2.2], dtype=torch.float64)
+    axes = torch.zeros_like(points)
+    axes[..., 2] = 1.0
+    scores = torch.tensor([[[10.0, 1.0, 9.0], [5.0, 2.0, 4.0], [7.0, 6.0, 5.0]],
+                           [[10.0, 1.0, 9.0], [-math.inf, -math.inf, -math.inf], [7.0, 6.0, 5.0]]], dtype=torch.float64)
+    got = lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.15, 0.1)], 0.1)
+    assert got[0, 0].tolist() == [math.nextafter(9.0, -math.inf), 1.0, 9.0]  # 0's third first, nothing rises
+    assert got[0, 1].tolist() == [math.nextafter(4.0, -math.inf), 2.0, 4.0]
+    assert torch.equal(got[0, 2], scores[0, 2]) and torch.equal(got[1], scores[1])  # not paired; no lower arm
+    wide = lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.15, 0.1)], 10.0)  # the joint hardly counts
+    assert torch.equal(wide, scores)  # the two bests stay first
+    assert torch.equal(lt.scoring.joint_first(points, axes, scores, [], 0.1), scores)
+    nan_points = points.clone()
+    nan_points[0, 1, 0] = math.nan  # an invalid proposal's point counts as no pair
+    assert torch.equal(lt.scoring.joint_first(nan_points, axes, scores, [(0, 1, 0.15, 0.1)], 0.1), got)
+    none = lt.scoring.joint_first(points[:, :, :0], axes[:, :, :0], scores[:, :, :0], [(0, 1, 0.15, 0.1)], 0.1)
+    assert none.shape == (2, 3, 0)
+    for bad in ((0, 0, 0.1, 0.1), (0, 3, 0.1, 0.1), (0, 1, 0.0, 0.1), (0, 1, 0.1), (0.0, 1, 0.1, 0.1),
+                (True, 1, 0.1, 0.1)):
+        with pytest.raises(ValueError, match="pairs"):
+            lt.scoring.joint_first(points, axes, scores, [bad], 0.1)
+    with pytest.raises(ValueError, match="pairs"):  # a limb in two pairs
+        lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.1, 0.1), (1, 2, 0.1, 0.1)], 0.1)
+    for bad in (0.0, -1.0, math.nan, True):
+        with pytest.raises(ValueError, match="sigma_m"):
+            lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.15, 0.1)], bad)
+    with pytest.raises(ValueError, match="axes"):
+        lt.scoring.joint_first(points, axes[:, :, :2], scores, [(0, 1, 0.15, 0.1)], 0.1)
+
+
 def test_sort_by_score_orders_by_a_key_and_keeps_the_scores() -> None:
     points = torch.arange(6.0).reshape(1, 1, 2, 3)
     scores, key = torch.tensor([[[1.0, 2.0]]]), torch.tensor([[[5.0, 3.0]]])
