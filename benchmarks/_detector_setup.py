@@ -24,8 +24,8 @@ __all__ = ["capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
 # what training never reads, or reads without changing the result
-_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "elbow_deg", "joint_sigma_m", "support_m",
-             "support_temperature", "off_axis", "top_k", "refine_top", "max_candidates", "chunk_points")
+_RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m",
+             "support_m", "support_temperature", "off_axis", "top_k", "refine_top", "max_candidates", "chunk_points")
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:

@@ -139,7 +139,8 @@ def cases(quick: bool) -> list[Case | Metric]:
     every_view = det.with_config(min_views=None)  # the paper's rule: a candidate on every view's silhouette
     sides_any = det.with_config(sides="any")  # no left/right rule
     world = det.with_config(search="world", appearance="composite", min_views=None, sides="any",
-                            apart_m=None, support_m=None, elbow_deg=None, joint_sigma_m=None)  # the paper's
+                            apart_m=None, support_m=None, elbow_deg=None, silhouette_cost=None,
+                            joint_sigma_m=None)  # the paper's
     channel = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=True), "seed0-600")
     occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
@@ -178,7 +179,7 @@ def cases(quick: bool) -> list[Case | Metric]:
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
              {**params, "search": "world", "appearance": "composite", "min_views": "all", "sides": "any",
-              "apart_m": None, "support_m": None, "elbow_deg": None, "joint_sigma_m": None},
+              "apart_m": None, "support_m": None, "elbow_deg": None, "silhouette_cost": None, "joint_sigma_m": None},
              reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_silhouette_channel", lambda: channel.propose(frames),
              {**params, "D": channel.models.appearance[0].dim, "silhouette_channel": True},

@@ -21,11 +21,13 @@ whose image it falls in) and with every view required (``_every_view``, the pape
 Every case runs the defaults: person-relative search, view-relative appearance and pose, crops of the image alone,
 left limbs kept on the person's left, twins (left and right calf, upper arm, lower arm) kept 0.1 m apart, each
 limb's best-supported place first (``support_m``), each upper arm's best clear of its lower arm's (``elbow_deg``),
-upper and lower arm ranked together where their proposals place the elbow (``joint_sigma_m``)
+each proposal's whole limb segment on the silhouettes (``silhouette_cost``), upper and lower arm ranked together
+where their proposals place the elbow (``joint_sigma_m``)
 (``g_place_composite``: the paper's multi-view composite appearance; ``g_place_world``: the paper's world boxes and
-composite, every view required, no left/right rule, twins not kept apart, no support, elbow or joint rule: the
-paper's detector; ``_together``: twins not kept apart, ``apart_m=None``; ``_bent``: no elbow rule,
-``elbow_deg=None``; ``_unjoined``: no joint rule, ``joint_sigma_m=None``;
+composite, every view required, no left/right rule, twins not kept apart, no support, elbow, segment or joint
+rule: the paper's detector; ``_together``: twins not kept apart, ``apart_m=None``; ``_bent``: no elbow rule,
+``elbow_deg=None``; ``_centres``: only the centres on the silhouettes, ``silhouette_cost=None``; ``_unjoined``: no
+joint rule, ``joint_sigma_m=None``;
 ``g_place_occlusion``: views in which a candidate is hidden behind the person's hull left out;
 ``g_place_sides_any``: no left/right rule; ``_silhouette_channel``: crops that also hold the silhouette's, a channel
 after the image's) and reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict
@@ -123,12 +125,13 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
 
 def _g_place(quick: bool, search: str, *, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
              min_views: int | str | None = "auto", apart_m: float | None = 0.1, support_m: float | None = 0.1,
-             elbow_deg: float | None = 90.0, joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+             elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
+             joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
     config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance, sides=sides,
                                min_views=min_views, apart_m=apart_m, support_m=support_m, elbow_deg=elbow_deg,
-                               joint_sigma_m=joint_sigma_m)
+                               silhouette_cost=silhouette_cost, joint_sigma_m=joint_sigma_m)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(100, 60))  # issue 14's
@@ -185,13 +188,15 @@ def _g_rig(quick: bool) -> dict[str, float | str]:
 
 
 def _g_subjects(quick: bool, silhouette_channel: bool = False, apart_m: float | None = 0.1,
-                elbow_deg: float | None = 90.0, joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+                elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
+                joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
     frames, train = (120, 100) if quick else (600, 500)
     subjects = [capture(seed=s, frames=frames) for s in (0, 1, 2)]
     det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(silhouette_channel=silhouette_channel),
                           f"seeds0-2-{frames}")  # pooled
     test = capture(seed=3, frames=frames)  # another subject, the same cameras and room
     out = _figures(lt.runner.detector_for(det, test).with_config(apart_m=apart_m, elbow_deg=elbow_deg,
+                                                                 silhouette_cost=silhouette_cost,
                                                                  joint_sigma_m=joint_sigma_m),
                    test, list(range(train, frames)), None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
@@ -209,7 +214,8 @@ def _motion_test_frames(cap: lt.synthetic.SyntheticCapture) -> list[int]:
 
 
 def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, apart_m: float | None = 0.1,
-              elbow_deg: float | None = 90.0, joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+              elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
+              joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
     if not _FIGURE8.exists():
         return {"skipped": f"development data not found at {_FIGURE8} (../shared/data beside the repository)"}
     frames, train = (120, 100) if quick else (600, 500)
@@ -218,6 +224,7 @@ def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, 
     walk = lt.synthetic.make_capture(frames=_FIGURE8_FRAMES, seed=0, motion=_FIGURE8, rig=det.rig)
     test = _motion_test_frames(walk)[: 12 if quick else None]
     out = _figures(lt.runner.detector_for(det, walk).with_config(apart_m=apart_m, elbow_deg=elbow_deg,
+                                                                 silhouette_cost=silhouette_cost,
                                                                  joint_sigma_m=joint_sigma_m),
                    walk, test, None)
     out["frames"] = len(test)
@@ -255,7 +262,8 @@ def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm:
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
     params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views", "sides": "facing",
-              "min_views": "auto", "apart_m": 0.1, "elbow_deg": 90.0, "joint_sigma_m": 0.03, "support_m": 0.1}
+              "min_views": "auto", "apart_m": 0.1, "elbow_deg": 90.0, "silhouette_cost": 20.0, "joint_sigma_m": 0.03,
+              "support_m": 0.1}
     place = {"train": "0-99", "test": "110-210 every 2nd"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
            Metric(_GROUP, "g_place_composite", lambda: _g_place(quick, "person", appearance="composite"),
@@ -266,10 +274,11 @@ def cases(quick: bool) -> list[Metric]:
                   {**params, **place, "sides": "any"}),
            Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite", sides="any",
                                                              min_views=None, apart_m=None, support_m=None,
-                                                             elbow_deg=None, joint_sigma_m=None),
+                                                             elbow_deg=None, silhouette_cost=None,
+                                                             joint_sigma_m=None),
                   {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
                    "sides": "any", "min_views": "all", "apart_m": None, "support_m": None, "elbow_deg": None,
-                   "joint_sigma_m": None})]
+                   "silhouette_cost": None, "joint_sigma_m": None})]
     out.append(Metric(_GROUP, "g_rig", lambda: _g_rig(quick),
                       {**params, "train": "0-499 on the 4 cameras", "test": "500-599 on 6 other cameras (4.2 m ring, "
                        "1.6 m high, turned 25 deg)"}))
@@ -279,6 +288,8 @@ def cases(quick: bool) -> list[Metric]:
                       {**params, **subjects, "apart_m": None}))
     out.append(Metric(_GROUP, "g_subjects_bent", lambda: _g_subjects(quick, elbow_deg=None),
                       {**params, **subjects, "elbow_deg": None}))
+    out.append(Metric(_GROUP, "g_subjects_centres", lambda: _g_subjects(quick, silhouette_cost=None),
+                      {**params, **subjects, "silhouette_cost": None}))
     out.append(Metric(_GROUP, "g_subjects_unjoined", lambda: _g_subjects(quick, joint_sigma_m=None),
                       {**params, **subjects, "joint_sigma_m": None}))
     out.append(Metric(_GROUP, "g_subjects_silhouette_channel", lambda: _g_subjects(quick, silhouette_channel=True),
@@ -291,6 +302,8 @@ def cases(quick: bool) -> list[Metric]:
                       {**params, **motion, "apart_m": None}))
     out.append(Metric(_GROUP, "g_motion_bent", lambda: _g_motion(quick, peer=False, elbow_deg=None),
                       {**params, **motion, "elbow_deg": None}))
+    out.append(Metric(_GROUP, "g_motion_centres", lambda: _g_motion(quick, peer=False, silhouette_cost=None),
+                      {**params, **motion, "silhouette_cost": None}))
     out.append(Metric(_GROUP, "g_motion_unjoined", lambda: _g_motion(quick, peer=False, joint_sigma_m=None),
                       {**params, **motion, "joint_sigma_m": None}))
     out.append(Metric(_GROUP, "g_motion_silhouette_channel", lambda: _g_motion(quick, silhouette_channel=True,

@@ -2,9 +2,9 @@
 
 ``propose``: silhouettes (``silhouette``) -> candidates (``carving.sample_candidates``) -> scores
 (``scoring.score_points``) -> the best, refined (``scoring.select_top``, ``scoring.refine_points``) -> the
-nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> limbs that meet at a joint
-ranked together (``scoring.joint_first``) -> ``Proposals``. Fitting is ``training.fit_limb_models``; model files are
-``io.model``.
+nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> each limb's segment on the
+silhouettes (``scoring.off_silhouette``), limbs that meet at a joint ranked together (``scoring.joint_first``) ->
+``Proposals``. Fitting is ``training.fit_limb_models``; model files are ``io.model``.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from limbtorch.scoring import (
     clear_of,
     joint_first,
     keep_sides,
+    off_silhouette,
     refine_points,
     rule_out,
     score_points,
@@ -251,7 +252,7 @@ class Detector:
             points, scores, views = refine_points(images, self.rig, self.models, points, scores, views,
                                                   step_m=cfg.step_m, count=cfg.refine_top, **crops)
         points, scores, views = sort_by_score(points, self._ranked(points, scores), views)
-        return self._joints_first(self._with_pose(points, scores, views))
+        return self._posed_rules(self._with_pose(points, scores, views), masks)
 
     def _ranked(self, points: Tensor, scores: Tensor) -> Tensor:
         """The ranking scores of proposals (B, L, K, 3) with log ratios (B, L, K): each limb's best-supported place
@@ -267,14 +268,21 @@ class Detector:
             scores = clear_of(points, scores, self._elbow_pairs)
         return scores
 
-    def _joints_first(self, proposals: Proposals) -> Proposals:
-        """``config.joint_sigma_m``: the proposals ranked again with each two limbs meeting at a joint placing it
-        together (``scoring.joint_first`` on their centres and pose axes)."""
-        sigma = self.config.joint_sigma_m
-        if sigma is None or not self._joint_pairs:
-            return proposals
-        return proposals.ranked_by(joint_first(proposals.position, proposals.axis, proposals.log_ratio,
-                                               self._joint_pairs, sigma))
+    def _posed_rules(self, proposals: Proposals, masks: Tensor) -> Proposals:
+        """The rules that need each proposal's pose, on its centre and axis, and the proposals ranked again:
+        ``config.silhouette_cost`` (its limb's segment on the (B, V, H, W) silhouettes ``masks``,
+        ``scoring.off_silhouette``), ``config.joint_sigma_m`` (each two limbs meeting at a joint placing it
+        together, ``scoring.joint_first``), then ``config.apart_m``'s twins apart again on what they left."""
+        cfg, scores = self.config, proposals.log_ratio
+        if cfg.silhouette_cost is not None:
+            scores = off_silhouette(proposals.position, proposals.axis, scores, masks, self.rig,
+                                    self.limb_lengths / 2, cfg.silhouette_cost)
+        if cfg.joint_sigma_m is not None and self._joint_pairs:
+            scores = joint_first(proposals.position, proposals.axis, scores, self._joint_pairs, cfg.joint_sigma_m)
+        twins = twin_pairs(self.limbs)
+        if scores is not proposals.log_ratio and cfg.apart_m is not None and twins:
+            scores = apart_twins(proposals.position, scores, twins, cfg.apart_m)
+        return proposals if scores is proposals.log_ratio else proposals.ranked_by(scores)
 
     @cached_property
     def _joint_pairs(self) -> list[tuple[int, int, float, float]]:
@@ -482,9 +490,9 @@ class Detector:
 
     def with_config(self, **changes: Any) -> Detector:
         """The same fitted detector with run-time settings changed (``RUN_TIME_FIELDS``: appearance, search, sides,
-        apart_m, elbow_deg, joint_sigma_m, support_m, support_temperature, off_axis, n_rays, step_m, max_candidates,
-        min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the others are fixed
-        by fitting (ValueError)."""
+        apart_m, elbow_deg, silhouette_cost, joint_sigma_m, support_m, support_temperature, off_axis, n_rays, step_m,
+        max_candidates, min_views, occlusion, top_k, refine_top, fg_prior, frames_per_batch, chunk_points, seed); the
+        others are fixed by fitting (ValueError)."""
         fixed = sorted(set(changes) - set(RUN_TIME_FIELDS))
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed when the detector was fitted (fit again to change them); "

@@ -109,12 +109,20 @@ class DetectorConfig:
             model also fires on the elbow, the lower arm's is surer there). None: off (the paper). Picked on the
             G-motion split of the ``generalisation`` benchmark (90 degrees, against a walk's elbow bend); a motion
             that bends the elbows further (folded arms) wants a larger angle or None.
+        silhouette_cost: a proposal's whole limb lies on the silhouettes, not only its centre (which the search
+            placed there): once the pose is known, each view takes this many log-ratio units times the share of the
+            limb's segment (its centre -+ half its training length along the pose axis, 8 points end to end) that
+            falls off that view's silhouette (``scoring.off_silhouette``; scores never rise), before the joint rule.
+            None: off (the paper). Picked on the ``generalisation`` benchmark's replayed proposals among 10 - 80 per
+            view (20: G-subjects' upper arms' tolerant best medians 101 / 92 -> 66 / 71 mm with the joint rule;
+            G-silhouette's tiles-cleared case pays most, its right lower arm 29 -> 36 mm).
         joint_sigma_m: limbs that meet at a joint (upper and lower arm at the elbow; thigh and calf, torso and head
             where the config has them) get their best proposals together: the two proposals, one of each limb's
             ``top_k``, that maximise the sum of their log ratios less d^2 / (2 sigma^2), d the distance between
             the joint as the two place it (each proposal's centre and pose axis, half its limb's training length
             along it; ``body.joint_pairs``, ``scoring.joint_first``), go first; the proposals above them drop to
-            just below (scores never rise). After the pose lookup and the rules above. None: off (the paper).
+            just below (scores never rise). After the pose lookup and the rules above; ``apart_m``'s rule then runs
+            again, so that a twin's best does not land on its twin's. None: off (the paper).
             Picked on the ``generalisation`` benchmark among 0.02 - 0.2 m (0.03: G-motion's upper arms 53 / 74
             -> 39 / 49 mm strict best median, G-subjects' 158 / 200 -> 104 / 109 mm, on their proposals).
         support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's
@@ -168,6 +176,7 @@ class DetectorConfig:
     sides: str = "facing"
     apart_m: float | None = 0.1
     elbow_deg: float | None = 90.0
+    silhouette_cost: float | None = 20.0
     joint_sigma_m: float | None = 0.03
     support_m: float | None = 0.1
     support_temperature: float = 20.0
@@ -221,6 +230,9 @@ class DetectorConfig:
         if elbow is not None and (isinstance(elbow, bool) or not isinstance(elbow, (int, float))
                                   or not 0 < elbow < 180):
             raise ValueError(f"elbow_deg: expected an angle in (0, 180) degrees or None, got {elbow!r}")
+        if self.silhouette_cost is not None:
+            check_positive(self.silhouette_cost, "silhouette_cost", "a positive finite cost per view (log-ratio units) "
+                           "or None")
         check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
         for name, what in (("train_turns_deg", "angles in degrees"), ("turned_parts", "part names")):
             value = getattr(self, name)
@@ -408,6 +420,6 @@ def _as_int(value: Any, name: str) -> int:
 
 
 # DetectorConfig fields that with_config may change
-RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "elbow_deg", "joint_sigma_m", "support_m",
-                   "support_temperature", "off_axis", "n_rays", "step_m", "max_candidates", "min_views", "occlusion",
-                   "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")
+RUN_TIME_FIELDS = ("appearance", "search", "sides", "apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m",
+                   "support_m", "support_temperature", "off_axis", "n_rays", "step_m", "max_candidates", "min_views",
+                   "occlusion", "top_k", "refine_top", "fg_prior", "frames_per_batch", "chunk_points", "seed")

@@ -42,7 +42,9 @@ class Proposals:
         twin loses by making room for it (``scoring.apart_twins``): never higher. With ``DetectorConfig.support_m``
         a proposal outside its limb's best-supported place scoring at or above that place's best is lowered to just
         below it (``scoring.support_first``; several may share that value): never higher. ``elbow_deg`` and
-        ``joint_sigma_m`` lower proposals the same way (``scoring.clear_of``, ``scoring.joint_first``).
+        ``joint_sigma_m`` lower proposals the same way (``scoring.clear_of``, ``scoring.joint_first``);
+        ``silhouette_cost`` takes off what a proposal's limb segment misses of the silhouettes
+        (``scoring.off_silhouette``).
     train_index: (B, L, K) int64; train_index[b, l, k] = t means proposal k of limb l in frame b took its pose
         from training frame t (-1 where not valid).
     valid: (B, L, K) bool.

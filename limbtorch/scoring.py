@@ -33,7 +33,8 @@ from limbtorch.crops import with_silhouettes
 from limbtorch.eigen import EigenModel, RatioBank
 
 __all__ = ["OCCLUSION_CLEARANCE_M", "ScoringModels", "apart_twins", "clear_of", "joint_first", "keep_sides",
-           "refine_points", "rule_out", "score_points", "select_top", "sort_by_score", "support_first"]
+           "off_silhouette", "refine_points", "rule_out", "score_points", "select_top", "sort_by_score",
+           "support_first"]
 
 OCCLUSION_CLEARANCE_M = 0.15  # a point's own limb (radius <= 0.1 m) is not its occluder: the hull nearer is ignored
 
@@ -402,6 +403,39 @@ def clear_of(points: Tensor, scores: Tensor, pairs: list[tuple[int, int, float]]
         applies = torch.isfinite(clear) & torch.isfinite(out[:, b].amax(-1, keepdim=True))
         out[:, a] = torch.where(applies, lowered, own)
     return out
+
+
+def off_silhouette(points: Tensor, axes: Tensor, scores: Tensor, masks: Tensor, rig: CameraRig, half_lengths: Tensor,
+                   cost_per_view: float, *, samples: int = 8) -> Tensor:
+    """Scores (B, L, K) less what the proposals' whole limbs miss of the silhouettes: each view costs
+    ``cost_per_view`` times the share of the limb's segment (its centre -+ half its length along its axis,
+    ``samples`` points end to end) that falls off that view's silhouette (``carving.foreground_views``: outside
+    the image counts as off). Scores never rise; -inf stays -inf.
+
+    Args:
+        points: (B, L, K, 3) proposals' centres, world frame, metres; axes: (B, L, K, 3) their unit axes
+            (``Proposals.axis``); scores: (B, L, K) (-inf: not valid).
+        masks: (B, V, H, W) bool silhouettes; rig: the V cameras.
+        half_lengths: (L,) each limb's centre-to-end distance, metres (half its training length).
+        cost_per_view: log-ratio units a view takes from a proposal whose segment misses its silhouette entirely.
+        samples: points per segment, at least 2.
+
+    Returns:
+        (B, L, K) scores, not sorted (``sort_by_score``).
+    """
+    dims = check_shape(scores, "B L K", "scores")
+    check_shape(points, "B L K 3", "points", dims)
+    check_shape(axes, "B L K 3", "axes", dims)
+    check_shape(half_lengths, "L", "half_lengths", dims)
+    check_positive(cost_per_view, "cost_per_view", "a positive finite cost in log-ratio units")
+    check_count(samples, "samples")
+    if samples < 2:
+        raise ValueError(f"samples: expected at least 2 points per segment (its two ends), got {samples}")
+    t = torch.linspace(-1.0, 1.0, samples, dtype=points.dtype, device=points.device)[:, None]  # (S, 1)
+    reach = half_lengths.to(points)[:, None, None, None] * axes[..., None, :]  # (B, L, K, 1, 3)
+    on = foreground_views(masks, rig, points[..., None, :] + t * reach)  # (B, L, K, S, V)
+    off = 1.0 - on.to(scores.dtype).mean(-2)  # (B, L, K, V) each view's share off its silhouette
+    return scores - cost_per_view * off.sum(-1)
 
 
 def joint_first(points: Tensor, axes: Tensor, scores: Tensor, pairs: list[tuple[int, int, float, float]],

@@ -111,8 +111,9 @@ def test_occlusion_scores_hidden_views_as_missing(capture, detector):
 
 def test_score_matches_proposals(capture, detector):
     frames = capture.frames([_TRAIN])
-    props = detector.propose(frames, masks=capture.true_masks([_TRAIN]))
-    # Proposals carry the candidate point's score; score() at that point (no pose offset in default fits).
+    # Proposals carry the candidate point's score (less nothing: no segment cost here); score() at that point (no
+    # pose offset in default fits).
+    props = detector.with_config(silhouette_cost=None).propose(frames, masks=capture.true_masks([_TRAIN]))
     scores = detector.score(frames, "head", props.position[:, 0])
     assert scores.shape == (1, detector.config.top_k)
     valid = props.valid[0, 0]
@@ -236,18 +237,22 @@ def test_propose_is_the_public_stages_composed(capture, detector):
     # the pose from any view: each view's nearest single-view training crop, turned along its line of sight
     world, found = _view_rotations(models, rig, points, views)
     rotation = lt.pose.fuse_rotations(world.movedim(0, -3), found.movedim(0, -1).to(world))
-    posed = detector.with_config(joint_sigma_m=None).propose(frames, masks=masks)
+    posed = detector.with_config(silhouette_cost=None, joint_sigma_m=None).propose(frames, masks=masks)
     assert torch.equal(posed.position, points) and torch.equal(posed.log_ratio, scores) and posed.valid.any()
     torch.testing.assert_close(posed.rotation, rotation.to(points))
     torch.testing.assert_close(posed.axis, rotation[..., 2].to(points))
-    # last, each upper and lower arm ranked together where their proposals place the elbow (joint_sigma_m, 3 cm):
-    # the joint as the upper arm's centre and axis place it, half its training length along, and the lower arm's
+    # last, the rules on the poses: each view takes 20 x the share of a proposal's limb segment (its centre -+ half
+    # its training length along its axis) off its silhouette (silhouette_cost); then each upper and lower arm ranked
+    # together where their proposals place the elbow (joint_sigma_m, 3 cm); then the twins kept apart again
+    covered = lt.scoring.off_silhouette(posed.position, posed.axis, posed.log_ratio, masks, rig,
+                                        detector.limb_lengths / 2, cfg.silhouette_cost)
+    assert (covered < posed.log_ratio).any()
     joints = lt.body.joint_pairs(detector.limbs, detector.limb_lengths.tolist())
     assert [(detector.limbs[a], detector.limbs[b]) for a, b, _, _ in joints] == [
         ("left_upper_arm", "left_lower_arm"), ("right_upper_arm", "right_lower_arm")]
     props = detector.propose(frames, masks=masks)
-    want = posed.ranked_by(lt.scoring.joint_first(posed.position, posed.axis, posed.log_ratio, joints,
-                                                  cfg.joint_sigma_m))
+    joined = lt.scoring.joint_first(posed.position, posed.axis, covered, joints, cfg.joint_sigma_m)
+    want = posed.ranked_by(apart_twins(posed.position, joined, twins, cfg.apart_m))
     for name in ("position", "axis", "rotation", "log_ratio", "train_index", "valid"):
         assert torch.equal(getattr(props, name), getattr(want, name)), name
     anywhere = detector.with_config(sides="any").propose(frames, masks=masks)
@@ -265,7 +270,7 @@ def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenth
 
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
-    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None,
+    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None, silhouette_cost=None,
                                  joint_sigma_m=None)  # the rule alone, on the same proposals
     together = plain.with_config(apart_m=None).propose(frames)
     apart = plain.propose(frames)
@@ -310,7 +315,7 @@ def test_propose_finds_the_person_the_same_with_and_without_its_voxel_table(capt
 
 def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None,
+    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None, silhouette_cost=None,
                                  joint_sigma_m=None)  # the rule alone, on the same proposals
     bent = plain.with_config(elbow_deg=None).propose(frames)
     ruled = plain.propose(frames)
@@ -338,9 +343,10 @@ def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, d
 
 def test_joint_rule_ranks_each_arms_upper_and_lower_proposals_together(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    alone = detector.with_config(joint_sigma_m=None).propose(frames)
+    plain = detector.with_config(apart_m=None)  # the rule alone (its twins are not kept apart after it)
+    alone = plain.with_config(joint_sigma_m=None).propose(frames)
     sigma = detector.config.joint_sigma_m
-    joined = detector.propose(frames)
+    joined = plain.propose(frames)
     lengths = detector.limb_lengths.double()
     moved = 0
     for side in ("left_", "right_"):
@@ -368,12 +374,14 @@ def test_joint_rule_ranks_each_arms_upper_and_lower_proposals_together(capture, 
     for bad in (0.0, -0.03, math.inf, True, "0.03"):
         with pytest.raises(ValueError, match="joint_sigma_m"):
             lt.DetectorConfig(joint_sigma_m=bad)
+        with pytest.raises(ValueError, match="silhouette_cost"):
+            lt.DetectorConfig(silhouette_cost=bad)
     assert lt.DetectorConfig.from_json(lt.DetectorConfig(joint_sigma_m=None).to_json()).joint_sigma_m is None
 
 
 def test_support_first_reorders_the_same_proposals_its_best_place_first(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None,
+    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None, silhouette_cost=None,
                                  joint_sigma_m=None)  # the same proposals, with and without it
     spikes = plain.with_config(support_m=None).propose(frames)
     placed = plain.propose(frames)

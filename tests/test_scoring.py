@@ -435,6 +435,54 @@ def test_clear_of_puts_the_best_proposal_clear_of_the_references_best_first() ->
     assert got[0, 0].tolist() == [below, 8.0, below, 3.0]  # ties go below: the clear proposal ranks first
 
 
+def test_off_silhouette_matches_a_per_point_opencv_loop(capture, detector):
+    # Each view takes cost x the share of the segment's 8 points (centre -+ half length along the axis) that land
+    # off its silhouette: cv2.projectPoints per view, the nearest pixel, points behind a camera or outside its image
+    # off.
+    import cv2
+
+    index = [_TRAIN, _TRAIN + 3]
+    masks = capture.true_masks(index)  # (2, V, H, W)
+    rig = detector.rig
+    g = torch.Generator().manual_seed(3)
+    order = [capture.joint_names.index(n) for n in lt.body.JOINT_NAMES]
+    centres = lt.body.limb_poses(capture.joints[index][:, order].double(), detector.limbs).centre  # (2, L, 3)
+    points = centres[:, :, None] + 0.1 * torch.randn(2, len(detector.limbs), 3, 3, generator=g, dtype=torch.float64)
+    axes = torch.nn.functional.normalize(torch.randn(points.shape, generator=g, dtype=torch.float64), dim=-1)
+    scores = torch.randn(points.shape[:-1], generator=g)
+    scores[1, 2, 1] = -math.inf
+    half = detector.limb_lengths / 2
+    got = lt.scoring.off_silhouette(points, axes, scores, masks, rig, half, 20.0)
+    h, w = rig.max_image_size
+    want = scores.clone()
+    for b in range(2):
+        for limb in range(len(detector.limbs)):
+            t = torch.linspace(-1, 1, 8, dtype=torch.float64)[:, None]
+            for k in range(3):
+                segment = points[b, limb, k] + t * float(half[limb]) * axes[b, limb, k]  # (8, 3)
+                for v in range(rig.num_views):
+                    rvec = cv2.Rodrigues(rig.R[v].numpy())[0]
+                    px = cv2.projectPoints(segment.numpy(), rvec, rig.t[v].numpy(), rig.K[v].numpy(),
+                                           rig.dist[v].numpy())[0].reshape(-1, 2)
+                    depth = segment @ rig.R[v, 2] + rig.t[v, 2]
+                    on = 0
+                    for (u, row), z in zip(px.tolist(), depth.tolist(), strict=True):
+                        col, line = math.floor(u + 0.5), math.floor(row + 0.5)
+                        on += z > 0 and 0 <= col < w and 0 <= line < h and bool(masks[b, v, line, col])
+                    want[b, limb, k] -= 20.0 * (1 - on / 8)
+    assert_close(got, want.float(), atol=1e-4, rtol=0)
+    assert torch.isinf(got[1, 2, 1]) and (got <= scores).all()  # never rises; -inf stays
+    assert (got < scores).any() and (got > scores - 20.0 * rig.num_views).any()
+    full = torch.ones_like(masks)
+    assert torch.equal(lt.scoring.off_silhouette(points, axes, scores, full, rig, half, 20.0), scores)
+    with pytest.raises(ValueError, match="cost_per_view"):
+        lt.scoring.off_silhouette(points, axes, scores, masks, rig, half, 0.0)
+    with pytest.raises(ValueError, match="half_lengths"):
+        lt.scoring.off_silhouette(points, axes, scores, masks, rig, half[:2], 20.0)
+    with pytest.raises(ValueError, match="samples"):
+        lt.scoring.off_silhouette(points, axes, scores, masks, rig, half, 20.0, samples=1)
+
+
 def test_joint_first_puts_the_pair_that_agrees_on_the_joint_first() -> None:
     # Limb 0 (an upper arm, centre-to-elbow 0.15 m) and limb 1 (its lower arm, 0.1 m), axes along +z: limb 0's
     # proposals place the elbow at z = 0.15, 1.15, 2.15; limb 1's at z = -0.1, 0.9, 2.1. With sigma 0.1 m the two
