@@ -192,8 +192,9 @@ def joint_pairs(limbs: Sequence[str], lengths: Sequence[float]) -> list[tuple[in
     """(parent, child, a / 2, b / 2) for each two of ``limbs`` that meet at a joint: the parent's distal joint is the
     child's proximal one (upper and lower arm at the elbow, thigh and calf at the knee, torso and head at the neck),
     indices into ``limbs``, with half of each one's length (``lengths``, metres): the distance from its centre to the
-    joint along its axis (``DetectorConfig.joint_sigma_m``'s rule, ``scoring.joint_first``). No limb is in two pairs
-    (``LIMBS`` has no joint with three limbs)."""
+    joint along its axis (``DetectorConfig.joint_sigma_m``'s rule, ``scoring.joint_first``). In ``LIMBS`` no limb is
+    in two pairs (no chain of three limbs: the torso's distal joint, the neck, is the head's proximal one, and no limb
+    starts where the head ends); ``scoring.joint_first`` refuses pairs that share a limb."""
     names = tuple(limbs)
     if len(lengths) != len(names):
         raise ValueError(f"lengths: expected one length per limb ({len(names)}), got {len(lengths)}")

@@ -3,8 +3,9 @@
 ``propose``: silhouettes (``silhouette``) -> candidates (``carving.sample_candidates``) -> scores
 (``scoring.score_points``) -> the best, refined (``scoring.select_top``, ``scoring.refine_points``) -> the
 nearest training pose (``pose.view_proposals``, or ``pose.composite_proposals``) -> each limb's segment on the
-silhouettes (``scoring.off_silhouette``), limbs that meet at a joint ranked together (``scoring.joint_first``) ->
-``Proposals``. Fitting is ``training.fit_limb_models``; model files are ``io.model``.
+silhouettes (``scoring.off_silhouette``), limbs that meet at a joint ranked together (``scoring.joint_first``), the
+twins apart again (``scoring.apart_twins``) -> ``Proposals``. Fitting is ``training.fit_limb_models``; model files
+are ``io.model``.
 """
 
 from __future__ import annotations

@@ -113,16 +113,18 @@ class DetectorConfig:
             placed there): once the pose is known, each view takes this many log-ratio units times the share of the
             limb's segment (its centre -+ half its training length along the pose axis, 8 points end to end) that
             falls off that view's silhouette (``scoring.off_silhouette``; scores never rise), before the joint rule.
-            None: off (the paper). Picked on the ``generalisation`` benchmark's replayed proposals among 10 - 80 per
-            view (20: G-subjects' upper arms' tolerant best medians 101 / 92 -> 66 / 71 mm with the joint rule;
-            G-silhouette's tiles-cleared case pays most, its right lower arm 29 -> 36 mm).
+            A view whose image does not hold the proposal's centre does not count. None: off (the paper). Picked on
+            the ``generalisation`` benchmark's replayed proposals among 10 - 80 per view (20: G-subjects' upper arms'
+            tolerant best medians 103 / 92 -> 74 / 69 mm with the joint rule, in one run at 0e3272e; G-silhouette's
+            tiles-cleared case pays most, its right lower arm 29 -> 36 mm).
         joint_sigma_m: limbs that meet at a joint (upper and lower arm at the elbow; thigh and calf, torso and head
             where the config has them) get their best proposals together: the two proposals, one of each limb's
             ``top_k``, that maximise the sum of their log ratios less d^2 / (2 sigma^2), d the distance between
             the joint as the two place it (each proposal's centre and pose axis, half its limb's training length
             along it; ``body.joint_pairs``, ``scoring.joint_first``), go first; the proposals above them drop to
             just below (scores never rise). After the pose lookup and the rules above; ``apart_m``'s rule then runs
-            again, so that a twin's best does not land on its twin's. None: off (the paper).
+            again, so that a twin's best does not land on its twin's (it can reorder what this rule put first).
+            None: off (the paper).
             Picked on the ``generalisation`` benchmark among 0.02 - 0.2 m (0.03: G-motion's upper arms 53 / 74
             -> 39 / 49 mm strict best median, G-subjects' 158 / 200 -> 104 / 109 mm, on their proposals).
         support_m: each limb's best proposal is the best of its best-supported place, not a lone spike: a proposal's

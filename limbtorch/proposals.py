@@ -44,7 +44,8 @@ class Proposals:
         below it (``scoring.support_first``; several may share that value): never higher. ``elbow_deg`` and
         ``joint_sigma_m`` lower proposals the same way (``scoring.clear_of``, ``scoring.joint_first``);
         ``silhouette_cost`` takes off what a proposal's limb segment misses of the silhouettes
-        (``scoring.off_silhouette``).
+        (``scoring.off_silhouette``); after these two, ``apart_m``'s rule runs once more on what they left (a twin's
+        proposals can lose twice).
     train_index: (B, L, K) int64; train_index[b, l, k] = t means proposal k of limb l in frame b took its pose
         from training frame t (-1 where not valid).
     valid: (B, L, K) bool.
@@ -125,6 +126,9 @@ class Proposals:
         """The same proposals with new ranking scores (B, L, K) as their log ratios, sorted by them, descending
         (stable: equal scores keep their order); a re-ranking rule's output (``scoring.joint_first``)."""
         check_shape(scores, f"{self.num_frames} {len(self.limbs)} {self.top_k}", "scores")
+        if scores.dtype != self.log_ratio.dtype or scores.device != self.log_ratio.device:
+            raise ValueError(f"scores: expected {self.log_ratio.dtype} on {self.log_ratio.device} (those of "
+                             f"log_ratio), got {scores.dtype} on {scores.device}")
         order = scores.argsort(dim=-1, descending=True, stable=True)  # (B, L, K)
 
         def take(t: Tensor) -> Tensor:

@@ -21,6 +21,7 @@ from limbtorch._check import (
     check_chunk_points,
     check_count,
     check_crop_size,
+    check_floating,
     check_positive,
     check_shape,
     check_tensor,
@@ -407,16 +408,17 @@ def clear_of(points: Tensor, scores: Tensor, pairs: list[tuple[int, int, float]]
 
 def off_silhouette(points: Tensor, axes: Tensor, scores: Tensor, masks: Tensor, rig: CameraRig, half_lengths: Tensor,
                    cost_per_view: float, *, samples: int = 8) -> Tensor:
-    """Scores (B, L, K) less what the proposals' whole limbs miss of the silhouettes: each view costs
-    ``cost_per_view`` times the share of the limb's segment (its centre -+ half its length along its axis,
-    ``samples`` points end to end) that falls off that view's silhouette (``carving.foreground_views``: outside
-    the image counts as off). Scores never rise; -inf stays -inf.
+    """Scores (B, L, K) less what the proposals' whole limbs miss of the silhouettes: each view whose image holds a
+    proposal's centre costs ``cost_per_view`` times the share of the limb's segment (its centre -+ half its length
+    along its axis, ``samples`` points end to end) that falls off that view's silhouette (``carving.foreground_views``:
+    a segment point outside the image counts as off). A view that does not see the centre does not count (with k of
+    V views a candidate is scored on the images it falls in). Scores never rise; -inf stays -inf.
 
     Args:
         points: (B, L, K, 3) proposals' centres, world frame, metres; axes: (B, L, K, 3) their unit axes
             (``Proposals.axis``); scores: (B, L, K) (-inf: not valid).
         masks: (B, V, H, W) bool silhouettes; rig: the V cameras.
-        half_lengths: (L,) each limb's centre-to-end distance, metres (half its training length).
+        half_lengths: (L,) float, each limb's centre-to-end distance, metres (half its training length).
         cost_per_view: log-ratio units a view takes from a proposal whose segment misses its silhouette entirely.
         samples: points per segment, at least 2.
 
@@ -426,16 +428,23 @@ def off_silhouette(points: Tensor, axes: Tensor, scores: Tensor, masks: Tensor, 
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
     check_shape(axes, "B L K 3", "axes", dims)
+    check_shape(masks, f"B {rig.num_views} _ _", "masks", dims)
     check_shape(half_lengths, "L", "half_lengths", dims)
+    check_floating(half_lengths, "half_lengths")
     check_positive(cost_per_view, "cost_per_view", "a positive finite cost in log-ratio units")
     check_count(samples, "samples")
     if samples < 2:
         raise ValueError(f"samples: expected at least 2 points per segment (its two ends), got {samples}")
+    if scores.numel() == 0:
+        return scores.clone()
     t = torch.linspace(-1.0, 1.0, samples, dtype=points.dtype, device=points.device)[:, None]  # (S, 1)
     reach = half_lengths.to(points)[:, None, None, None] * axes[..., None, :]  # (B, L, K, 1, 3)
     on = foreground_views(masks, rig, points[..., None, :] + t * reach)  # (B, L, K, S, V)
     off = 1.0 - on.to(scores.dtype).mean(-2)  # (B, L, K, V) each view's share off its silhouette
-    return scores - cost_per_view * off.sum(-1)
+    b, n_limbs, k = dims["B"], dims["L"], dims["K"]
+    seen = rig.project(points.reshape(b, -1, 3).to(device=rig.device, dtype=rig.dtype))[2]  # (B, V, L K)
+    seen = seen.reshape(b, -1, n_limbs, k).permute(0, 2, 3, 1)  # (B, L, K, V) the views whose image holds the centre
+    return scores - cost_per_view * torch.where(seen, off, 0.0).sum(-1)
 
 
 def joint_first(points: Tensor, axes: Tensor, scores: Tensor, pairs: list[tuple[int, int, float, float]],

@@ -82,14 +82,18 @@ def test_review_findings_out_of_range_frames_and_nan_jitter():
         p.sample(3, axis_kappa=float("nan"))
 
 
-def test_ranked_by_sorts_the_same_proposals_by_new_scores():
-    p = _proposals(b=2, k=4)
+def test_ranked_by_sorts_the_same_proposals_by_new_scores(device):
+    p = _proposals(b=2, k=4).to(device)
     scores = p.log_ratio.clone()
-    scores[0, 0] = torch.tensor([1.0, 3.0, 2.0, 3.0])  # a tie: the first of the two stays first
+    scores[0, 0] = torch.tensor([1.0, 3.0, 2.0, 3.0], device=device)  # a tie: the first of the two stays first
     got = p.ranked_by(scores)
     assert got.log_ratio[0, 0].tolist() == [3.0, 3.0, 2.0, 1.0]
+    order = torch.tensor([1, 3, 2, 0], device=device)
     for name in ("position", "axis", "rotation", "train_index", "valid"):
-        assert torch.equal(getattr(got, name)[0, 0], getattr(p, name)[0, 0][[1, 3, 2, 0]]), name
+        assert torch.equal(getattr(got, name)[0, 0], getattr(p, name)[0, 0][order]), name
         assert torch.equal(getattr(got, name)[:, 1], getattr(p, name)[:, 1]), name  # already in order
+    assert got.log_ratio.device == p.log_ratio.device
     with pytest.raises(ValueError, match="scores"):
         p.ranked_by(scores[:, :, :2])
+    with pytest.raises(ValueError, match="scores"):
+        p.ranked_by(scores.double())

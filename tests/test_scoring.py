@@ -436,9 +436,9 @@ def test_clear_of_puts_the_best_proposal_clear_of_the_references_best_first() ->
 
 
 def test_off_silhouette_matches_a_per_point_opencv_loop(capture, detector):
-    # Each view takes cost x the share of the segment's 8 points (centre -+ half length along the axis) that land
-    # off its silhouette: cv2.projectPoints per view, the nearest pixel, points behind a camera or outside its image
-    # off.
+    # Each view whose image holds the centre takes cost x the share of the segment's 8 points (centre -+ half
+    # length along the axis) that land off its silhouette: cv2.projectPoints per view, the nearest pixel, points
+    # behind a camera or outside its image off.
     import cv2
 
     index = [_TRAIN, _TRAIN + 3]
@@ -465,6 +465,11 @@ def test_off_silhouette_matches_a_per_point_opencv_loop(capture, detector):
                     px = cv2.projectPoints(segment.numpy(), rvec, rig.t[v].numpy(), rig.K[v].numpy(),
                                            rig.dist[v].numpy())[0].reshape(-1, 2)
                     depth = segment @ rig.R[v, 2] + rig.t[v, 2]
+                    z = float(points[b, limb, k] @ rig.R[v, 2] + rig.t[v, 2])  # the centre's depth
+                    centre = cv2.projectPoints(points[b, limb, k][None].numpy(), rvec, rig.t[v].numpy(),
+                                               rig.K[v].numpy(), rig.dist[v].numpy())[0].reshape(2).tolist()
+                    if not (z > 0 and -0.5 <= centre[0] <= w - 0.5 and -0.5 <= centre[1] <= h - 0.5):
+                        continue  # a view whose image does not hold the centre does not count
                     on = 0
                     for (u, row), z in zip(px.tolist(), depth.tolist(), strict=True):
                         col, line = math.floor(u + 0.5), math.floor(row + 0.5)
@@ -481,22 +486,39 @@ def test_off_silhouette_matches_a_per_point_opencv_loop(capture, detector):
         lt.scoring.off_silhouette(points, axes, scores, masks, rig, half[:2], 20.0)
     with pytest.raises(ValueError, match="samples"):
         lt.scoring.off_silhouette(points, axes, scores, masks, rig, half, 20.0, samples=1)
+    with pytest.raises(ValueError, match="masks"):
+        lt.scoring.off_silhouette(points, axes, scores, masks[:1], rig, half, 20.0)
+    with pytest.raises(TypeError, match="half_lengths"):
+        lt.scoring.off_silhouette(points, axes, scores, masks, rig, torch.ones(len(detector.limbs), dtype=torch.long),
+                                  20.0)
+    empty = lt.scoring.off_silhouette(points[:0], axes[:0], scores[:0], masks[:0], rig, half, 20.0)  # no frames
+    assert empty.shape == (0, len(detector.limbs), 3)
+    away = points.clone()
+    away[0, 0, 0] += torch.tensor([0.0, 0.0, 100.0], dtype=torch.float64)  # high above, in no image: none counts
+    assert lt.scoring.off_silhouette(away, axes, scores, masks, rig, half, 20.0)[0, 0, 0] == scores[0, 0, 0]
 
 
-def test_joint_first_puts_the_pair_that_agrees_on_the_joint_first() -> None:
+def test_joint_first_puts_the_pair_that_agrees_on_the_joint_first(dtype: torch.dtype, device: torch.device
+                                                                   ) -> None:
     # Limb 0 (an upper arm, centre-to-elbow 0.15 m) and limb 1 (its lower arm, 0.1 m), axes along +z: limb 0's
     # proposals place the elbow at z = 0.15, 1.15, 2.15; limb 1's at z = -0.1, 0.9, 2.1. With sigma 0.1 m the two
     # third proposals, 0.05 m apart, give 9 + 4 - 0.125; the two bests, 0.25 m apart, 10 + 5 - 3.125; the rest less.
-    points = torch.zeros(2, 3, 3, 3, dtype=torch.float64)
+    points = torch.zeros(2, 3, 3, 3, dtype=torch.float64, device=device)
     points[:, 0, :, 2] = torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)
     points[:, 1, :, 2] = torch.tensor([0.0, 1.0, 2.2], dtype=torch.float64)
     axes = torch.zeros_like(points)
     axes[..., 2] = 1.0
     scores = torch.tensor([[[10.0, 1.0, 9.0], [5.0, 2.0, 4.0], [7.0, 6.0, 5.0]],
-                           [[10.0, 1.0, 9.0], [-math.inf, -math.inf, -math.inf], [7.0, 6.0, 5.0]]], dtype=torch.float64)
+                           [[10.0, 1.0, 9.0], [-math.inf, -math.inf, -math.inf], [7.0, 6.0, 5.0]]], dtype=dtype,
+                          device=device)
     got = lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.15, 0.1)], 0.1)
-    assert got[0, 0].tolist() == [math.nextafter(9.0, -math.inf), 1.0, 9.0]  # 0's third first, nothing rises
-    assert got[0, 1].tolist() == [math.nextafter(4.0, -math.inf), 2.0, 4.0]
+    assert got.dtype == dtype and got.device == points.device
+
+    def below(x: float) -> float:  # the next value down in the scores' dtype
+        return float(torch.nextafter(torch.tensor(x, dtype=dtype), torch.tensor(-math.inf, dtype=dtype)))
+
+    assert got[0, 0].tolist() == [below(9.0), 1.0, 9.0]  # 0's third first, nothing rises
+    assert got[0, 1].tolist() == [below(4.0), 2.0, 4.0]
     assert torch.equal(got[0, 2], scores[0, 2]) and torch.equal(got[1], scores[1])  # not paired; no lower arm
     wide = lt.scoring.joint_first(points, axes, scores, [(0, 1, 0.15, 0.1)], 10.0)  # the joint hardly counts
     assert torch.equal(wide, scores)  # the two bests stay first
