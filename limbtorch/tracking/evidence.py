@@ -7,6 +7,7 @@ from torch import Tensor
 
 from limbtorch._check import check_shape
 from limbtorch.cameras import CameraRig
+from limbtorch.carving import foreground_views
 from limbtorch.detector import Detector
 
 __all__ = ["score_limbs", "silhouette_coverage"]
@@ -22,7 +23,8 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
         samples: evenly spaced points per segment (both ends included).
 
     Returns:
-        (B, N) in [0, 1]; a point outside a view's image counts as background in that view.
+        (B, N) in [0, 1]; a point outside a view's image counts as background in that view (each point looked up
+        as the carving does, ``carving.foreground_views``).
     """
     dims: dict[str, int] = {"V": rig.num_views}
     h, w = rig.max_image_size
@@ -32,13 +34,7 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
         raise TypeError(f"masks: expected dtype torch.bool, got {masks.dtype}")
     t = torch.linspace(0, 1, samples, device=segments.device, dtype=segments.dtype)[:, None]  # (samples, 1)
     pts = segments[..., :1, :] + t * (segments[..., 1:, :] - segments[..., :1, :])  # (B, N, samples, 3)
-    b, n = segments.shape[:2]
-    pix, _, valid = rig.project(pts.reshape(b, n * samples, 3).to(rig.dtype))  # (B, V, N*samples, 2)
-    h, w = masks.shape[-2:]
-    u = pix[..., 0].round().long().clamp(0, w - 1)
-    v = pix[..., 1].round().long().clamp(0, h - 1)
-    fg = torch.gather(masks.flatten(-2), 2, v * w + u) & valid  # (B, V, N*samples)
-    return fg.to(segments.dtype).reshape(b, rig.num_views, n, samples).mean((1, 3))  # (B, N)
+    return foreground_views(masks, rig, pts).to(segments.dtype).mean((-2, -1))  # (B, N)
 
 
 def score_limbs(detector: Detector, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
