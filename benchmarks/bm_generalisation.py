@@ -60,6 +60,7 @@ __all__ = ["cases"]
 _GROUP = "generalisation"
 _BATCH = 4  # frames per search-box call (the detector's frames_per_batch)
 _TILE_PX = 16  # the eroded30 case clears tiles of this side
+_RULES = ("apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m", "support_m")  # the ranking rules (run-time)
 _FIGURE8 = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "walk_figure8.bvh"
 _FIGURE8_FRAMES = 220  # the file's 8.9 s at 25 fps
 _ARMS = tuple(LIMB_NAMES.index(n) for n in ("left_upper_arm", "right_upper_arm", "left_lower_arm",
@@ -124,14 +125,12 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
 
 
 def _g_place(quick: bool, search: str, *, occlusion: bool = False, appearance: str = "views", sides: str = "facing",
-             min_views: int | str | None = "auto", apart_m: float | None = 0.1, support_m: float | None = 0.1,
-             elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
-             joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+             min_views: int | str | None = "auto", **rules: float | None) -> dict[str, float | str]:
+    """G-place; ``rules``: ranking rules (``_RULES``) other than the defaults."""
     frames, train, test = (120, 50, list(range(60, 120, 4))) if quick else (211, 100, list(range(110, 211, 2)))
     cap = capture(seed=0, frames=frames)
     config = lt.DetectorConfig(search=search, occlusion=occlusion, appearance=appearance, sides=sides,
-                               min_views=min_views, apart_m=apart_m, support_m=support_m, elbow_deg=elbow_deg,
-                               silhouette_cost=silhouette_cost, joint_sigma_m=joint_sigma_m)
+                               min_views=min_views, **rules)
     det = fitted_detector(cap, range(train), config, f"seed0-{frames}")
     out = _figures(det, cap, test, None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(100, 60))  # issue 14's
@@ -187,18 +186,14 @@ def _g_rig(quick: bool) -> dict[str, float | str]:
     return out
 
 
-def _g_subjects(quick: bool, silhouette_channel: bool = False, apart_m: float | None = 0.1,
-                elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
-                joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+def _g_subjects(quick: bool, silhouette_channel: bool = False, **rules: float | None) -> dict[str, float | str]:
+    """G-subjects; ``rules``: ranking rules (``_RULES``) other than the defaults."""
     frames, train = (120, 100) if quick else (600, 500)
     subjects = [capture(seed=s, frames=frames) for s in (0, 1, 2)]
     det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(silhouette_channel=silhouette_channel),
                           f"seeds0-2-{frames}")  # pooled
     test = capture(seed=3, frames=frames)  # another subject, the same cameras and room
-    out = _figures(lt.runner.detector_for(det, test).with_config(apart_m=apart_m, elbow_deg=elbow_deg,
-                                                                 silhouette_cost=silhouette_cost,
-                                                                 joint_sigma_m=joint_sigma_m),
-                   test, list(range(train, frames)), None)
+    out = _figures(lt.runner.detector_for(det, test).with_config(**rules), test, list(range(train, frames)), None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
     return out
 
@@ -213,9 +208,9 @@ def _motion_test_frames(cap: lt.synthetic.SyntheticCapture) -> list[int]:
     return [i for i, ok in enumerate(inside) if ok]
 
 
-def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, apart_m: float | None = 0.1,
-              elbow_deg: float | None = 90.0, silhouette_cost: float | None = 20.0,
-              joint_sigma_m: float | None = 0.03) -> dict[str, float | str]:
+def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, **rules: float | None
+              ) -> dict[str, float | str]:
+    """G-motion, with the peer beside it (``peer``); ``rules``: ranking rules (``_RULES``) other than the defaults."""
     if not _FIGURE8.exists():
         return {"skipped": f"development data not found at {_FIGURE8} (../shared/data beside the repository)"}
     frames, train = (120, 100) if quick else (600, 500)
@@ -223,10 +218,7 @@ def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, 
                           lt.DetectorConfig(silhouette_channel=silhouette_channel), f"seed0-{frames}")
     walk = lt.synthetic.make_capture(frames=_FIGURE8_FRAMES, seed=0, motion=_FIGURE8, rig=det.rig)
     test = _motion_test_frames(walk)[: 12 if quick else None]
-    out = _figures(lt.runner.detector_for(det, walk).with_config(apart_m=apart_m, elbow_deg=elbow_deg,
-                                                                 silhouette_cost=silhouette_cost,
-                                                                 joint_sigma_m=joint_sigma_m),
-                   walk, test, None)
+    out = _figures(lt.runner.detector_for(det, walk).with_config(**rules), walk, test, None)
     out["frames"] = len(test)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
     if not peer:
@@ -261,9 +253,9 @@ def _targets_met(out: dict[str, float | str], limbs: tuple[str, ...], median_mm:
 
 def cases(quick: bool) -> list[Metric]:
     """G-place, G-silhouette (arms removed from view 0; 30 % erosion) and the clean default protocol."""
+    defaults = lt.DetectorConfig()
     params = {"views": 4, "size": [480, 640], "seed": 0, "search": "person", "appearance": "views", "sides": "facing",
-              "min_views": "auto", "apart_m": 0.1, "elbow_deg": 90.0, "silhouette_cost": 20.0, "joint_sigma_m": 0.03,
-              "support_m": 0.1}
+              "min_views": "auto", **{rule: getattr(defaults, rule) for rule in _RULES}}
     place = {"train": "0-99", "test": "110-210 every 2nd"}
     out = [Metric(_GROUP, "g_place", lambda: _g_place(quick, "person"), {**params, **place}),
            Metric(_GROUP, "g_place_composite", lambda: _g_place(quick, "person", appearance="composite"),
@@ -273,12 +265,9 @@ def cases(quick: bool) -> list[Metric]:
            Metric(_GROUP, "g_place_sides_any", lambda: _g_place(quick, "person", sides="any"),
                   {**params, **place, "sides": "any"}),
            Metric(_GROUP, "g_place_world", lambda: _g_place(quick, "world", appearance="composite", sides="any",
-                                                             min_views=None, apart_m=None, support_m=None,
-                                                             elbow_deg=None, silhouette_cost=None,
-                                                             joint_sigma_m=None),
+                                                             min_views=None, **dict.fromkeys(_RULES)),
                   {**params, **place, "search": "world (the paper's boxes)", "appearance": "composite",
-                   "sides": "any", "min_views": "all", "apart_m": None, "support_m": None, "elbow_deg": None,
-                   "silhouette_cost": None, "joint_sigma_m": None})]
+                   "sides": "any", "min_views": "all", **dict.fromkeys(_RULES)})]
     out.append(Metric(_GROUP, "g_rig", lambda: _g_rig(quick),
                       {**params, "train": "0-499 on the 4 cameras", "test": "500-599 on 6 other cameras (4.2 m ring, "
                        "1.6 m high, turned 25 deg)"}))

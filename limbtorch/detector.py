@@ -262,9 +262,8 @@ class Detector:
         cfg = self.config
         if cfg.support_m is not None:
             scores = support_first(points, scores, cfg.support_m, cfg.support_temperature)
-        twins = twin_pairs(self.limbs)
-        if cfg.apart_m is not None and twins:
-            scores = apart_twins(points, scores, twins, cfg.apart_m)
+        if cfg.apart_m is not None and self._twin_pairs:
+            scores = apart_twins(points, scores, self._twin_pairs, cfg.apart_m)
         if cfg.elbow_deg is not None and self._elbow_pairs:
             scores = clear_of(points, scores, self._elbow_pairs)
         return scores
@@ -280,10 +279,14 @@ class Detector:
                                     self.limb_lengths / 2, cfg.silhouette_cost)
         if cfg.joint_sigma_m is not None and self._joint_pairs:
             scores = joint_first(proposals.position, proposals.axis, scores, self._joint_pairs, cfg.joint_sigma_m)
-        twins = twin_pairs(self.limbs)
-        if scores is not proposals.log_ratio and cfg.apart_m is not None and twins:
-            scores = apart_twins(proposals.position, scores, twins, cfg.apart_m)
+        if scores is not proposals.log_ratio and cfg.apart_m is not None and self._twin_pairs:
+            scores = apart_twins(proposals.position, scores, self._twin_pairs, cfg.apart_m)
         return proposals if scores is proposals.log_ratio else proposals.ranked_by(scores)
+
+    @cached_property
+    def _twin_pairs(self) -> list[tuple[int, int]]:
+        """``config.apart_m``'s pairs (``body.twin_pairs``: each left limb with its right twin)."""
+        return twin_pairs(self.limbs)
 
     @cached_property
     def _joint_pairs(self) -> list[tuple[int, int, float, float]]:

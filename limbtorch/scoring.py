@@ -491,8 +491,9 @@ def joint_first(points: Tensor, axes: Tensor, scores: Tensor, pairs: list[tuple[
         apart = torch.cdist(at_a, at_b).square().to(scores.dtype)  # (B, K, K)
         total = scores[:, a, :, None] + scores[:, b, None, :] - apart / (2 * sigma_m ** 2)
         total = torch.where(torch.isfinite(total), total, -math.inf)  # an invalid proposal's NaN point counts as none
-        best = total.flatten(1).argmax(-1)  # (B,) the first of equal pairs
-        applies = torch.isfinite(total.flatten(1).amax(-1))[:, None]  # (B, 1)
+        flat = total.flatten(1)  # (B, K K)
+        best = flat.argmax(-1)  # (B,) the first of equal pairs
+        applies = torch.isfinite(flat.gather(1, best[:, None]))  # (B, 1) a finite pair exists
         for limb, pick in ((a, best // dims["K"]), (b, best % dims["K"])):
             own = out[:, limb]
             chosen = torch.gather(own, 1, pick[:, None])  # (B, 1)

@@ -268,10 +268,16 @@ def test_sides_rule_places_the_arms_at_half_agreement_and_the_legs_at_nine_tenth
     assert [(float(a), float(b)) for a, b in zip(side, needed, strict=True)] == [want[n] for n in detector.limbs]
 
 
+def _rule_alone(detector: lt.Detector, rule: str) -> lt.Detector:
+    """The detector with one ranking rule (a config field) and no other, nor the refinement: with the rule set to
+    None it gives the same proposals, in their log ratios' order."""
+    others = {"support_m", "apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m"} - {rule}
+    return detector.with_config(refine_top=0, **dict.fromkeys(others))
+
+
 def test_twins_apart_rescores_and_reorders_the_same_proposals(capture, detector):
     frames = capture.frames([_TRAIN, _TRAIN + 3])
-    plain = detector.with_config(support_m=None, refine_top=0, elbow_deg=None, silhouette_cost=None,
-                                 joint_sigma_m=None)  # the rule alone, on the same proposals
+    plain = _rule_alone(detector, "apart_m")
     together = plain.with_config(apart_m=None).propose(frames)
     apart = plain.propose(frames)
     head = detector.limbs.index("head")
@@ -315,8 +321,7 @@ def test_propose_finds_the_person_the_same_with_and_without_its_voxel_table(capt
 
 def test_elbow_rule_puts_each_upper_arms_best_clear_of_its_lower_arms(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, support_m=None, silhouette_cost=None,
-                                 joint_sigma_m=None)  # the rule alone, on the same proposals
+    plain = _rule_alone(detector, "elbow_deg")
     bent = plain.with_config(elbow_deg=None).propose(frames)
     ruled = plain.propose(frames)
     lengths = detector.limb_lengths
@@ -381,8 +386,7 @@ def test_joint_rule_ranks_each_arms_upper_and_lower_proposals_together(capture, 
 
 def test_support_first_reorders_the_same_proposals_its_best_place_first(capture, detector):
     frames = capture.frames(list(range(_TRAIN, _TRAIN + 6)))
-    plain = detector.with_config(refine_top=0, apart_m=None, elbow_deg=None, silhouette_cost=None,
-                                 joint_sigma_m=None)  # the same proposals, with and without it
+    plain = _rule_alone(detector, "support_m")  # the same proposals, with and without it
     spikes = plain.with_config(support_m=None).propose(frames)
     placed = plain.propose(frames)
     assert (placed.position[:, :, 0] != spikes.position[:, :, 0]).any()  # some limb's best moves on these frames
