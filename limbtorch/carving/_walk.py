@@ -1,20 +1,24 @@
-"""The ray sampler's inner loop: per-ray step ranges, chunks of rays of one frame and source camera, and the
-tests of their steps against the other views (``carving.rays._ray_search`` drives it).
+"""The ray sampler's inner loop: per-ray step ranges, chunks of rays, and the tests of their steps against the
+other views (``carving.rays._ray_search`` drives it).
 
 A step passes a view when its point, a + t b in that camera's frame, is valid there (``CameraRig.project``'s
-validity) and rounds to a foreground pixel of the view's padded mask. Steps are tested in camera coordinates,
-a view at a time on dense (steps, rays) blocks for the first view and on the survivors for the rest; each
-view's constants are 0-dim or (n, 1) tensors of the rig's dtype (a Python float operand costs a conversion per
-operation). Eager CPU costs shaped this code: per-ray operands broadcast along long rows (rays), not short
-ones (steps); invalid points are sent off the image by an offset instead of a bool mask (float comparisons
-cost ~3x an arithmetic pass); in-place operations where the operands allow.
+validity) and rounds to a foreground pixel of the view's padded mask. Steps are tested in camera coordinates on
+dense (steps, rays) blocks, by one of two walks that keep the same steps: by (frame, source camera) group
+(``_walk_group``: the every-view test on the CPU, a view at a time, the first on every step and the rest on its
+survivors) or batched (``_walk_batch``: the rays of all frames and cameras in the same chunks, every view on
+every step, counted; the k-of-V test, and every test off the CPU, where launches and host syncs must not grow
+with frames and cameras). Each view's constants are 0-dim, (n, 1) or per-ray (n, Rc) tensors of the rig's dtype
+(a Python float operand costs a conversion per operation). Eager CPU costs shaped this code: per-ray operands
+broadcast along long rows (rays), not short ones (steps); invalid points are sent off the image by an offset
+instead of a bool mask (float comparisons cost ~3x an arithmetic pass); in-place operations where the operands
+allow.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -49,11 +53,12 @@ def _step_range(t_near: Tensor, t_far: Tensor, lo: Tensor, hi: Tensor, depth: Te
     return mid, first, last.clamp_max(n_steps // 2) - first + 1
 
 
-def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
+def _groups(count: Tensor, group: Tensor, n_views: int, steps_per_chunk: int | None = None
+            ) -> Iterator[tuple[int, int, list[tuple[Tensor, int, bool]]]]:
     """Rays by frame and source view (``group`` (R,) = frame * V + view), each group's sorted by step count
-    ``count`` (R,), longest first, and cut in chunks: each of at most ``_CHUNK_RAY_POINTS`` steps (more on
-    accelerators) or one ray, all its rays at least half as long as its first, which sets its width, unless that would
-    leave it (or the rest of the group) under an eighth of that size (every chunk costs some 40 tensor
+    ``count`` (R,), longest first, and cut in chunks: each of at most ``steps_per_chunk`` steps (default
+    ``_chunk_steps``) or one ray, all its rays at least half as long as its first, which sets its width, unless
+    that would leave it (or the rest of the group) under an eighth of that size (every chunk costs some 40 tensor
     operations). Yields (frame, view, chunks) with chunks [(rays (Rc,), Sc the longest's count, whether the
     counts differ)]; rays of no steps are left out."""
     longest, top = torch.stack([count.max(), group.max()]).tolist() if count.numel() else (0, 0)  # one read-back
@@ -61,7 +66,7 @@ def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, i
     order = _argsort_small(key, top * (longest + 1) + longest + 1 if count.numel() else 1)
     host = torch.stack([count, group]).index_select(1, order).cpu().numpy()  # one more (tolist costs ~0.2 ms)
     neg, sizes = -host[0], np.bincount(host[1]).tolist()  # steps, ascending within each group; rays per group
-    per = _CHUNK_RAY_POINTS if count.device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+    per = _chunk_steps(count.device) if steps_per_chunk is None else steps_per_chunk
     end = 0
     for g, size in enumerate(sizes):
         start, end, chunks = end, end + size, []
@@ -81,6 +86,13 @@ def _groups(count: Tensor, group: Tensor, n_views: int) -> Iterator[tuple[int, i
             yield g // n_views, g % n_views, chunks
 
 
+def _chunk_steps(device: torch.device) -> int:
+    """Ray steps per chunk of the grouped walk, which tests each step in the V - 1 views other than its own: on the
+    CPU ``_CHUNK_RAY_POINTS`` (bounds the memory), elsewhere ``_ACCELERATOR_RAY_POINTS`` (fewer launches and host
+    syncs)."""
+    return _CHUNK_RAY_POINTS if device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+
+
 def _argsort_small(key: Tensor, bound: int) -> Tensor:
     """A stable argsort of (R,) int64 keys in [0, bound): as int16 (or int32) keys, padded to 2^15 keys with
     ``bound`` (torch's CPU sort takes a radix sort for that many small integers: 4x faster than int64 keys
@@ -93,9 +105,8 @@ def _argsort_small(key: Tensor, bound: int) -> Tensor:
 
 
 def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
-                step_m: float, walk: _Walk, need: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """The steps of one frame's rays from camera ``own`` that are foreground in every other view (or, with
-    ``need``, in at least that many of the others: ``_count_views``).
+                step_m: float, walk: _Walk) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
 
     The first other view (``_Walk.first``) tests each chunk's steps at once (``_first_view``); the remaining
     views test its survivors, all chunks and views in one pass. The own view is not tested: a point on the ray of a
@@ -112,10 +123,8 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     Returns:
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
-    first_view, rest = walk.first[own], walk.rest[own]
-    if need is not None:  # k of V: every other view on every step, counted (no compaction between views)
-        first_view, rest = walk.others[own], None
-    found = [_first_view(per_ray, rays, width, ragged, first_view, flat, step_m, need)
+    rest = walk.rest[own]
+    found = [_first_view(per_ray, rays, width, ragged, walk.first[own], flat, step_m)
              for rays, width, ragged in chunks]
     # (m,) each: ray, offset from its first k, t
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
@@ -131,22 +140,49 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     return ray, step, pts.t()
 
 
+def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: _Batch, padded: Tensor,
+                rig: CameraRig, step_m: float, need: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps of the rays of every frame and camera at once that are foreground in at least ``need`` of the
+    views other than their own (V - 1: every other view, ``_walk_group``'s steps): each step tested in all V views
+    (``_count_views``, its own view skipped), in a fixed number of tensor operations per chunk whatever the frames
+    and cameras, so that launches and host syncs do not grow with them.
+
+    Args:
+        per_ray: (6, R) as in ``_walk_group``; chunks: from ``_groups`` of all rays as one group.
+        batch: the rays' cameras and frames and the views' constants.
+        padded: (B, V, (H+2)*(W+2)) the frames' padded masks, flattened.
+
+    Returns:
+        ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
+    """
+    found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch, need)
+             for rays, width, ragged in chunks]
+    ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
+    d = per_ray[3:].index_select(1, ray)  # (3, M)
+    k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
+    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()  # s = 2k - 1 (k > 0), -2k (k <= 0)
+    origin = rig.centers.index_select(0, batch.source.index_select(0, ray)).t()  # (3, M)
+    return ray, step, torch.addcmul(origin, t[None], d).t()
+
+
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _ViewSet | None, flat: Tensor,
-                step_m: float, need: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                step_m: float, batch: _Batch | None = None, need: int = 0) -> tuple[Tensor, Tensor, Tensor]:
     """The Rc x Sc steps of a chunk of ``rays`` (Rc,) foreground in ``view`` (the first other view of their
     camera, or None: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
     ray by ray.
 
-    With ``need``, ``view`` holds every other view and a step is kept where at least ``need`` of them are
-    foreground. The steps are laid out (Sc, Rc): the per-ray operands broadcast along rows of Rc (Sc is short)."""
+    With ``batch`` (``view`` unused) the rays come from any frame and camera, and a step is kept where at least
+    ``need`` of the views other than its ray's own are foreground (``_count_views``). The steps are laid out
+    (Sc, Rc): the per-ray operands broadcast along rows of Rc (Sc is short)."""
     chunk = per_ray.index_select(1, rays)  # (6, Rc)
     mid, first, count = chunk[:3, None]  # (1, Rc) each
     k = torch.arange(width, device=chunk.device, dtype=chunk.dtype)[:, None] + first  # (Sc, Rc)
     past = (k - (first + count - 1)).clamp_min_(0) if ragged else None  # > 0 for steps past the ray's end
     t = k.mul_(step_m).add_(mid)  # as in _step_range
-    if view is not None and need is not None:
-        keep = _count_views(t, chunk[3:], view, flat, past, need)  # (Sc, Rc)
+    if batch is not None:
+        views, own = batch.of(rays)
+        keep = _count_views(t, chunk[3:], views, flat, past, need, own)  # (Sc, Rc)
     elif view is not None:
         keep = _on_foreground(t, (view.rotation[0] @ chunk[3:])[:, None], view, flat, past)  # (Sc, Rc)
     else:
@@ -165,12 +201,12 @@ def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: T
     return flat.index_select(0, idx.view(-1)).view_as(idx)
 
 
-def _count_views(t: Tensor, dirs: Tensor, views: _ViewSet, masks: Tensor, past: Tensor | None, need: int) -> Tensor:
-    """(Sc, Rc) bool: the steps t (Sc, Rc) along directions (3, Rc) foreground in at least ``need`` of ``views``
-    (and not past their ray's end)."""
+def _count_views(t: Tensor, dirs: Tensor, views: _ViewSet, masks: Tensor, past: Tensor | None, need: int,
+                 skip: Tensor) -> Tensor:
+    """(Sc, Rc) bool: the steps t (Sc, Rc) along directions (3, Rc) foreground in at least ``need`` of the n
+    ``views`` that count for their ray (``skip`` (n, Rc) > 0: it does not) and not past their ray's end."""
     b = (views.rotation @ dirs).transpose(0, 1)  # (3, n, Rc): broadcast against the steps (Sc, 1, Rc), not copied
-    fail = None if past is None else past[:, None]
-    fg = _on_foreground(t[:, None], b, views, masks, fail)  # (Sc, n, Rc)
+    fg = _on_foreground(t[:, None], b, views, masks, skip if past is None else past[:, None] + skip)  # (Sc, n, Rc)
     keep = fg.view(torch.uint8).sum(1, dtype=torch.uint8 if b.shape[1] < 256 else torch.int32) >= need  # (Sc, Rc)
     if past is not None:  # need = 0 keeps every step: those past the ray's end must still go
         keep &= past == 0
@@ -265,27 +301,52 @@ class _ViewSet:
 
 @dataclass(frozen=True)
 class _Walk:
-    """The walk's per-source constants of a rig: for rays from camera s, ``first[s]`` the other view tested on
-    every step and ``rest[s]`` the remaining views (None for one or two cameras: nothing left). The other
-    views come most nearly perpendicular first (the smallest |cos| between optical axes): a view facing the
-    source (or facing away) rejects the fewest (the carving benchmark's rays from camera 2: 30 k survivors of
-    camera 1's test, 53 k of camera 0's, which faces it). ``others[s]``: all of them in one set."""
+    """The walk's per-source constants of a rig. The walk by groups (``_walk_group``): for rays from camera s,
+    ``first[s]`` the other view tested on every step and ``rest[s]`` the remaining views (None for one or two
+    cameras: nothing left). The other views come most nearly perpendicular first (the smallest |cos| between
+    optical axes): a view facing the source (or facing away) rejects the fewest (the carving benchmark's rays from
+    camera 2: 30 k survivors of camera 1's test, 53 k of camera 0's, which faces it). The batched walk
+    (``_walk_batch``): ``every`` all V views (from the world origin) and ``centres`` (V, 3, V) camera s's centre in
+    each view's frame."""
 
     first: tuple[_ViewSet | None, ...]
     rest: tuple[_ViewSet | None, ...]
-    others: tuple[_ViewSet | None, ...]  # every other view at once (the k-of-V walk); None for one camera
+    every: _ViewSet
+    centres: Tensor
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """The walk of all frames and cameras at once (``_walk_batch``): each ray's camera ``source`` (R,) and frame
+    ``frame`` (R,), int64, and the rig's ``_Walk.every`` and ``_Walk.centres``."""
+
+    source: Tensor
+    frame: Tensor
+    views: _ViewSet
+    centres: Tensor
+
+    def of(self, rays: Tensor) -> tuple[_ViewSet, Tensor]:
+        """The V views' constants for a chunk of ``rays`` (Rc,) (each ray's own origin (3, V, Rc) and its frame's
+        rows in the stacked padded masks (V, Rc)) and (V, Rc), 1 at each ray's own camera (not tested), else 0."""
+        source = self.source.index_select(0, rays)  # (Rc,)
+        n, hp = len(self.views.views), self.views.hp
+        rows = self.views.row_offset + (self.frame.index_select(0, rays) * (n * hp)).to(torch.int32)  # (V, Rc)
+        own = torch.arange(n, device=rays.device)[:, None] == source  # (V, Rc)
+        return (replace(self.views, centre=self.centres.index_select(0, source).permute(1, 2, 0), row_offset=rows),
+                own.to(self.centres.dtype))
 
 
 def _walk_constants(rig: CameraRig) -> _Walk:
     """The ``_Walk`` of ``rig`` (read from the device once: a ray table holds it, see ``carving.ray_table``)."""
     cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
-    first, rest, every = [], [], []
+    first, rest = [], []
     for s in range(rig.num_views):
         others = tuple(sorted((j for j in range(rig.num_views) if j != s), key=lambda j: (cos[s][j], j)))
         first.append(_view_set(rig, rig.centers[s], others[:1]) if others else None)
         rest.append(_view_set(rig, rig.centers[s], others[1:]) if len(others) > 1 else None)
-        every.append(_view_set(rig, rig.centers[s], others) if others else None)
-    return _Walk(tuple(first), tuple(rest), tuple(every))
+    views = tuple(range(rig.num_views))
+    centres = torch.stack([_view_set(rig, rig.centers[s], views).centre[..., 0] for s in views])  # (V, 3, V)
+    return _Walk(tuple(first), tuple(rest), _view_set(rig, rig.centers.new_zeros(3), views), centres)
 
 
 def _view_set(rig: CameraRig, origin: Tensor, views: tuple[int, ...]) -> _ViewSet:

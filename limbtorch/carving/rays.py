@@ -14,14 +14,22 @@ from torch import Tensor
 from limbtorch.cameras import CameraRig
 from limbtorch.carving._common import _Draws, _padded
 from limbtorch.carving._cull import _box_interval, _silhouette_boxes
-from limbtorch.carving._walk import _groups, _step_range, _walk_constants, _walk_group
+from limbtorch.carving._walk import (
+    _Batch,
+    _chunk_steps,
+    _groups,
+    _step_range,
+    _walk_batch,
+    _walk_constants,
+    _walk_group,
+)
 from limbtorch.carving.box import _ray_box
 from limbtorch.carving.table import RayTable
 
 
 def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_m: float, n_steps: int,
-                draws: _Draws, table: RayTable | None, min_views: int | None = None, step_budget: int | None = None
-                ) -> tuple[Tensor, Tensor]:
+                draws: _Draws, table: RayTable | None, min_views: int | None = None, step_budget: int | None = None,
+                batched: bool | None = None) -> tuple[Tensor, Tensor]:
     """The ray sampler's valid candidates, compact (what ``sample_candidates`` pads).
 
     Draws the rays of every frame and limb and clips them to the limb boxes; steps are counted from each
@@ -29,10 +37,11 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     a ray table each segment is first cut to the part that projects into every other view's silhouette box
     (``_silhouette_boxes``, ``_box_interval``: only steps that would fail are left out, see
     ``lens.pixel_margin``).
-    Only the steps left on each segment are made (``_step_range``), in chunks of rays of one frame and one
-    source view (``_groups``), tested by ``_walk_group``. With ``min_views`` < V a step is kept where it is
-    foreground in at least that many views (its own view counts: a point on a foreground pixel's ray projects
-    onto it), and segments are cut to the part inside at least that many views' silhouette boxes.
+    Only the steps left on each segment are made (``_step_range``), in chunks (``_groups``) of all rays
+    (``_walk_batch``) or of rays of one frame and one source view (``_walk_group``, see ``batched``). With
+    ``min_views`` < V a step is kept where it is foreground in at least that many views (its own view counts: a
+    point on a foreground pixel's ray projects onto it), and segments are cut to the part inside at least that
+    many views' silhouette boxes.
     With ``step_budget`` each frame's limb walks its rays in the order drawn until their steps reach the budget
     (the first ray that reaches it still walks whole): a uniform random subset of its rays, so a limb with
     long segments inside the silhouettes (the arms' wide regions) tests no more steps than it needs.
@@ -40,6 +49,12 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     Args:
         boxes: (B, L, 2, 3) every frame's limb boxes (``sample_candidates`` expands shared ones).
         step_budget: the steps a frame's limb tests at most (give or take its last ray); None: every ray walks.
+        batched: walk the every-view test's rays of all frames and cameras at once (``_walk_batch``: each step
+            tested in the V views, a number of tensor operations and host syncs that does not grow with frames and
+            cameras) rather than by (frame, camera) group (``_walk_group``: V - 1 views, the survivors of the first
+            only in the rest, faster on the CPU); the same steps. Default: batched off the CPU. The k-of-V test
+            (``min_views`` < V) always walks batched (it counts every view on every step either way); one camera
+            by groups (nothing to test).
 
     Returns:
         index (M,) int64 flat indices into (B * L, R * S), in no particular order, and points (M, 3), metres.
@@ -78,15 +93,18 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
     padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     walk = table.walk if table is not None else _walk_constants(rig)
-    index, points = [], []
-    for f, cam, chunks in _groups(count, frame * v + own, v):
-        ray, step, pts = _walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk,
-                                     min_views - 1 if k_of_v else None)
-        index.append(ray * n_steps + step)
-        points.append(pts)
-    if not index:
+    if batched is None:
+        batched = rig.device.type != "cpu"
+    if (batched and v > 1) or k_of_v:  # one walk of every frame and camera, V views tested per step
+        batch, need = _Batch(own, frame, walk.every, walk.centres), min_views - 1 if k_of_v else v - 1
+        found = [_walk_batch(per_ray, chunks, batch, padded, rig, step_m, need) for _, _, chunks in
+                 _groups(count, torch.zeros_like(count), 1, _chunk_steps(rig.device) * 3 // v)]
+    else:
+        found = [_walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk)
+                 for f, cam, chunks in _groups(count, frame * v + own, v)]
+    if not found:
         return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
-    return torch.cat(index), torch.cat(points)
+    return torch.cat([ray * n_steps + step for ray, step, _ in found]), torch.cat([pts for *_, pts in found])
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
