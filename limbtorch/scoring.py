@@ -338,7 +338,7 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
     best pair is two of the K proposals, each limb's best re-scored proposal is its member of that pair. The rule
     cannot part twins whose proposals all lie within ``radius_m`` of each other (the lowest then wins), nor a twin
     with a single finite proposal (its lowest is its best). Limbs outside ``pairs``, a limb whose twin has no
-    finite score, and -inf scores are left as they are.
+    finite score, and -inf scores are left as they are. All pairs at once: no limb may be in two.
 
     Args:
         points: (B, L, K, 3) proposals' points, world frame, metres; scores: (B, L, K) their log ratios (-inf:
@@ -352,18 +352,24 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
     check_positive(radius_m, "radius_m", "a positive distance in metres")
     dims = check_shape(scores, "B L K", "scores")
     check_shape(points, "B L K 3", "points", dims)
+    seen: set[int] = set()
     for a, b in pairs:
-        if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]):
-            raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), got {(a, b)}")
+        if a == b or not (0 <= a < dims["L"] and 0 <= b < dims["L"]) or {a, b} & seen:
+            raise ValueError(f"pairs: expected two different limb indices in [0, {dims['L']}), each in one pair only, "
+                             f"got {(a, b)}")
+        seen |= {a, b}
     out = scores.clone()
-    for a, b in pairs:
-        apart = (points[:, a, :, None] - points[:, b, None, :]).norm(dim=-1) >= radius_m  # (B, K, K)
-        for me, twin, room in ((a, b, apart), (b, a, apart.transpose(1, 2))):
-            own, other = scores[:, me], scores[:, twin]  # (B, K) each
-            lowest = torch.where(torch.isfinite(other), other, math.inf).amin(-1, keepdim=True)  # (B, 1)
-            beside = torch.where(room, other[:, None, :], -math.inf).amax(-1)  # (B, K) the twin's best apart
-            loss = other.amax(-1, keepdim=True) - torch.maximum(beside, lowest)  # >= 0 where the twin has any
-            out[:, me] = torch.where(torch.isfinite(lowest), own - loss, own)
+    if not pairs:
+        return out
+    # Each pair both ways round, (2P,): limb ``me`` re-scored against its twin.
+    me = torch.tensor([a for a, _ in pairs] + [b for _, b in pairs], device=scores.device)
+    twin = torch.tensor([b for _, b in pairs] + [a for a, _ in pairs], device=scores.device)
+    room = (points[:, me, :, None] - points[:, twin, None, :]).norm(dim=-1) >= radius_m  # (B, 2P, K, K)
+    own, other = scores[:, me], scores[:, twin]  # (B, 2P, K) each
+    lowest = torch.where(torch.isfinite(other), other, math.inf).amin(-1, keepdim=True)  # (B, 2P, 1)
+    beside = torch.where(room, other[:, :, None, :], -math.inf).amax(-1)  # (B, 2P, K) the twin's best apart
+    loss = other.amax(-1, keepdim=True) - torch.maximum(beside, lowest)  # >= 0 where the twin has any
+    out[:, me] = torch.where(torch.isfinite(lowest), own - loss, own)
     return out
 
 

@@ -345,9 +345,10 @@ def test_apart_twins_errors() -> None:
         apart_twins(points, scores, [(0, 1)], 0.0)
     with pytest.raises(ValueError, match="points"):
         apart_twins(points[:, :, :2], scores, [(0, 1)], 0.1)
-    for pairs in ([(0, 0)], [(0, 2)]):
+    for pairs in ([(0, 0)], [(0, 2)], [(0, 1), (1, 0)]):  # a limb in two pairs: all pairs are re-scored at once
         with pytest.raises(ValueError, match="pairs"):
             apart_twins(points, scores, pairs, 0.1)
+    assert torch.equal(apart_twins(points, scores, [], 0.1), scores)
 
 
 def test_support_first_matches_the_loop_reference(dtype: torch.dtype, device: torch.device) -> None:
