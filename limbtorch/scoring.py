@@ -489,23 +489,24 @@ def joint_first(points: Tensor, axes: Tensor, scores: Tensor, pairs: list[tuple[
         check_positive(r_a, "pairs", "centre-to-joint distances that are positive lengths in metres")
         check_positive(r_b, "pairs", "centre-to-joint distances that are positive lengths in metres")
     out = scores.clone()
-    if dims["K"] == 0:
+    if dims["K"] == 0 or not pairs:
         return out
-    for a, b, r_a, r_b in pairs:
-        at_a = points[:, a] + r_a * axes[:, a]  # (B, K, 3) the joint as each of a's proposals places it
-        at_b = points[:, b] - r_b * axes[:, b]
-        apart = torch.cdist(at_a, at_b).square().to(scores.dtype)  # (B, K, K)
-        total = scores[:, a, :, None] + scores[:, b, None, :] - apart / (2 * sigma_m ** 2)
-        total = torch.where(torch.isfinite(total), total, -math.inf)  # an invalid proposal's NaN point counts as none
-        flat = total.flatten(1)  # (B, K K)
-        best = flat.argmax(-1)  # (B,) the first of equal pairs
-        applies = torch.isfinite(flat.gather(1, best[:, None]))  # (B, 1) a finite pair exists
-        for limb, pick in ((a, best // dims["K"]), (b, best % dims["K"])):
-            own = out[:, limb]
-            chosen = torch.gather(own, 1, pick[:, None])  # (B, 1)
-            lowered = torch.where(own >= chosen, torch.nextafter(chosen, own.new_tensor(-math.inf)), own)
-            lowered = lowered.scatter(1, pick[:, None], chosen)
-            out[:, limb] = torch.where(applies, lowered, own)
+    first = torch.tensor([a for a, *_ in pairs], device=scores.device)  # (P,) the pairs' limbs, all pairs at once
+    second = torch.tensor([b for _, b, *_ in pairs], device=scores.device)
+    reach = points.new_tensor([[r_a, r_b] for *_, r_a, r_b in pairs])[:, :, None, None]  # (P, 2, 1, 1)
+    at_a = points[:, first] + reach[:, 0] * axes[:, first]  # (B, P, K, 3) the joint as each of a's proposals places it
+    at_b = points[:, second] - reach[:, 1] * axes[:, second]
+    apart = torch.cdist(at_a, at_b).square().to(scores.dtype)  # (B, P, K, K)
+    total = scores[:, first, :, None] + scores[:, second, None, :] - apart / (2 * sigma_m ** 2)
+    total = torch.where(torch.isfinite(total), total, -math.inf)  # an invalid proposal's NaN point counts as none
+    flat = total.flatten(2)  # (B, P, K K)
+    best = flat.argmax(-1, keepdim=True)  # (B, P, 1) the first of equal pairs
+    applies = torch.isfinite(flat.gather(2, best))  # (B, P, 1) a finite pair exists
+    for limbs, pick in ((first, best // dims["K"]), (second, best % dims["K"])):
+        own = scores[:, limbs]  # (B, P, K)
+        chosen = torch.gather(own, 2, pick)  # (B, P, 1)
+        lowered = torch.where(own >= chosen, torch.nextafter(chosen, own.new_tensor(-math.inf)), own)
+        out[:, limbs] = torch.where(applies, lowered.scatter(2, pick, chosen), own)
     return out
 
 
