@@ -359,7 +359,7 @@ def apart_twins(points: Tensor, scores: Tensor, pairs: list[tuple[int, int]], ra
                              f"got {(a, b)}")
         seen |= {a, b}
     out = scores.clone()
-    if not pairs:
+    if not pairs or dims["K"] == 0:
         return out
     # Each pair both ways round, (2P,): limb ``me`` re-scored against its twin.
     me = torch.tensor([a for a, _ in pairs] + [b for _, b in pairs], device=scores.device)

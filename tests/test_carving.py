@@ -523,15 +523,15 @@ def test_groups_cover_every_ray_with_steps_once_longest_first() -> None:
 
 @pytest.mark.parametrize(("views", "table", "budget"), [(4, True, None), (4, True, 60), (3, False, None),
                                                       (5, False, 80), (2, True, None)])
-def test_batched_walk_takes_the_grouped_walks_steps(device: torch.device, views: int, table: bool,
-                                                     budget: int | None) -> None:
+def test_batched_walk_takes_the_grouped_walks_steps(device: torch.device, dtype: torch.dtype, views: int,
+                                                     table: bool, budget: int | None) -> None:
     # The batched walk of the every-view test (all frames and cameras at once, each step tested in all V views but
     # its own) keeps exactly the steps of the walk by (frame, camera) groups, bit for bit (the k-of-V test walks
     # batched only: test_k_of_v_ray_sampler_matches_loop_reference).
     from limbtorch.carving._common import _Draws
     from limbtorch.carving.rays import _ray_search
 
-    masks, rig, boxes = make_scene(frames=3, views=views, size=(30, 40), device=device)
+    masks, rig, boxes = make_scene(frames=3, views=views, size=(30, 40), dtype=dtype, device=device)
     masks[1, views - 1, :, :20] = False  # one view sees half the person
     boxes = boxes.expand(3, -1, -1, -1)
     found = []

@@ -349,6 +349,7 @@ def test_apart_twins_errors() -> None:
         with pytest.raises(ValueError, match="pairs"):
             apart_twins(points, scores, pairs, 0.1)
     assert torch.equal(apart_twins(points, scores, [], 0.1), scores)
+    assert apart_twins(points[:, :, :0], scores[:, :, :0], [(0, 1)], 0.1).shape == (1, 2, 0)  # no proposals
 
 
 def test_support_first_matches_the_loop_reference(dtype: torch.dtype, device: torch.device) -> None:

@@ -29,6 +29,7 @@ from limbtorch.lens import distort_terms
 
 _CHUNK_RAY_POINTS = 1 << 17  # ray steps per chunk of the ray sampler on the CPU (bounds the memory)
 _ACCELERATOR_RAY_POINTS = 1 << 22  # and elsewhere (fewer launches and host syncs)
+_BATCH_VIEWS = 3  # views per step that the batched walk's chunks are sized for (``_chunk_steps``)
 _INVALID_PX = 1e38  # pixel offset per unit by which a depth or r2 is out of range (>= an ulp: >= 1e16 px)
 _R2_CAP = 1e8  # r2 fed to the distortion polynomial is capped (points ~90 degrees off axis) so it stays finite
 
@@ -86,11 +87,14 @@ def _groups(count: Tensor, group: Tensor, n_views: int, steps_per_chunk: int | N
             yield g // n_views, g % n_views, chunks
 
 
-def _chunk_steps(device: torch.device) -> int:
-    """Ray steps per chunk of the grouped walk, which tests each step in the V - 1 views other than its own: on the
-    CPU ``_CHUNK_RAY_POINTS`` (bounds the memory), elsewhere ``_ACCELERATOR_RAY_POINTS`` (fewer launches and host
-    syncs)."""
-    return _CHUNK_RAY_POINTS if device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+def _chunk_steps(device: torch.device, n_views: int | None = None) -> int:
+    """Ray steps per chunk: on the CPU ``_CHUNK_RAY_POINTS`` (bounds the memory), elsewhere
+    ``_ACCELERATOR_RAY_POINTS`` (fewer launches and host syncs). That is for the grouped walk, whose steps meet the
+    first other view at once (and the rest only as survivors); the batched walk's steps each meet all ``n_views``
+    views at once, so its chunks hold ``_BATCH_VIEWS`` / ``n_views`` of that many steps: the (step, view) tests of
+    a grouped k-of-V chunk at the usual four cameras (0.4 M on the CPU, 12.6 M elsewhere, whatever the cameras)."""
+    steps = _CHUNK_RAY_POINTS if device.type == "cpu" else _ACCELERATOR_RAY_POINTS
+    return steps if n_views is None else max(1, steps * _BATCH_VIEWS // n_views)
 
 
 def _argsort_small(key: Tensor, bound: int) -> Tensor:
@@ -155,7 +159,7 @@ def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: 
     Returns:
         ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
     """
-    found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch, need)
+    found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch=batch, need=need)
              for rays, width, ragged in chunks]
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
     d = per_ray[3:].index_select(1, ray)  # (3, M)
@@ -166,7 +170,7 @@ def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: 
 
 
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _ViewSet | None, flat: Tensor,
-                step_m: float, batch: _Batch | None = None, need: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+                step_m: float, *, batch: _Batch | None = None, need: int = 0) -> tuple[Tensor, Tensor, Tensor]:
     """The Rc x Sc steps of a chunk of ``rays`` (Rc,) foreground in ``view`` (the first other view of their
     camera, or None: all steps), less the steps past each ray's end when ``ragged`` (the counts differ).
     Returns ray (m,) int64 index into R, col (m,) offset from its first k (float, exact integers), t (m,),
@@ -193,10 +197,11 @@ def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _
 
 def _on_foreground(t: Tensor, b: Tensor, views: _ViewSet, masks: Tensor, fail: Tensor | None = None) -> Tensor:
     """Whether the points a + t b in the frames of n cameras (a = ``views.centre``, b (3, ...) directions
-    there, broadcasting against t and the views' (n, 1) constants) are valid there (``CameraRig.project``'s
-    validity) and round to foreground pixels of the frame's padded masks (V, (H+2)*(W+2)); ``fail`` (>= 0,
-    of the broadcast shape) fails the points where it is positive. Returns bool of the broadcast shape."""
-    flat = masks[views.views[0]] if len(views.views) == 1 else masks.view(-1)  # one view's, or the frame's
+    there, broadcasting against t and the views' constants) are valid there (``CameraRig.project``'s
+    validity) and round to foreground pixels of the padded masks: one frame's (V, (H+2)*(W+2)), or with a batch's
+    views (``_Batch.of``) all frames' (B, V, (H+2)*(W+2)); ``fail`` (>= 0, of the broadcast shape) fails the points
+    where it is positive. Returns bool of the broadcast shape."""
+    flat = masks[views.views[0]] if len(views.views) == 1 else masks.view(-1)  # one view's, or all the stack's
     idx = _pixel_index(t, b, views, fail, wide=flat.numel() >= 2 ** 31)
     return flat.index_select(0, idx.view(-1)).view_as(idx)
 
@@ -218,10 +223,10 @@ def _pixel_index(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = No
     """The carving's projection: where the points a + t b (as in ``_on_foreground``) round to in padded masks.
 
     Returns the flat index of the nearest pixel, ``floor(u + 0.5) + 1`` and ``floor(v + 0.5) + 1``, into one
-    view's padded mask ((H+2)*(W+2)) when ``views`` holds one view, else into the frame's stacked padded masks
-    (V*(H+2)*(W+2), the view's rows offset). Points that are not valid (behind the camera, beyond the fold, or
-    ``fail`` > 0) land on the ring of background around the mask, as do points outside the image. int32
-    (int64 when ``wide``), of the broadcast shape.
+    view's padded mask ((H+2)*(W+2)) when ``views`` holds one view, else into the stacked padded masks (the view's
+    rows offset by ``views.row_offset``: V*(H+2)*(W+2) of one frame, B*V*(H+2)*(W+2) of a batch's). Points that
+    are not valid (behind the camera, beyond the fold, or ``fail`` > 0) land on the ring of background around the
+    mask, as do points outside the image. int32 (int64 when ``wide``), of the broadcast shape.
     """
     col, row, _, _, off = _project_views(t, b, views, fail)
     col = col.add_(off, alpha=_INVALID_PX).clamp_(0, views.wp - 1).to(torch.int32)
@@ -264,7 +269,8 @@ def _project_views(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = 
 @dataclass(frozen=True)
 class _ViewSet:
     """Projection constants of n views, for points a + t b from one origin, as (n, 1) tensors of the rig's dtype
-    and device (a Python float operand costs a conversion per operation).
+    and device (a Python float operand costs a conversion per operation); in a batched walk's chunk
+    (``_Batch.of``) ``centre`` and ``row_offset`` are per ray instead, (3, n, Rc) and (n, Rc).
 
     Attributes:
         views: the n views.
@@ -273,7 +279,8 @@ class _ViewSet:
         fx, fy: focal lengths; cx, cy: principal points plus 1.5 (pixels: floor(u + 0.5) + 1 indexes the padded
             masks).
         radius2: squared valid radius; two_p1, two_p2: twice the tangential coefficients.
-        row_offset: (n, 1) int32, the view's first row in the frame's stacked padded masks.
+        row_offset: (n, 1) int32, the view's first row in the frame's stacked padded masks (a batch's: each ray's
+            frame's view's first row in the stack of all frames).
         depth_ok: 0-dim, the smallest valid depth (the next value above MIN_DEPTH_M); one: 0-dim 1.
         dist: per coefficient, the largest magnitude over the views (0: the term is skipped); dist_t the
             coefficients, (n, 1) each.

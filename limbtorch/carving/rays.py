@@ -98,7 +98,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     if (batched and v > 1) or k_of_v:  # one walk of every frame and camera, V views tested per step
         batch, need = _Batch(own, frame, walk.every, walk.centres), min_views - 1 if k_of_v else v - 1
         found = [_walk_batch(per_ray, chunks, batch, padded, rig, step_m, need) for _, _, chunks in
-                 _groups(count, torch.zeros_like(count), 1, _chunk_steps(rig.device) * 3 // v)]
+                 _groups(count, torch.zeros_like(count), 1, _chunk_steps(rig.device, v))]
     else:
         found = [_walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk)
                  for f, cam, chunks in _groups(count, frame * v + own, v)]
