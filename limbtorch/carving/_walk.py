@@ -138,10 +138,7 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
                                                                  flat).unbind(0))  # (m,); .all(0) is slower
         sel = keep.nonzero()[:, 0]
         ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
-    k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
-    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()  # s = 2k - 1 (k > 0), -2k (k <= 0)
-    pts = torch.addcmul(rig.centers[own][:, None], t[None], d)  # (3, M)
-    return ray, step, pts.t()
+    return _kept(per_ray, ray, col, t, d, rig.centers[own][:, None])
 
 
 def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: _Batch, padded: Tensor,
@@ -162,10 +159,17 @@ def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: 
     found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch=batch, need=need)
              for rays, width, ragged in chunks]
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
-    d = per_ray[3:].index_select(1, ray)  # (3, M)
+    origin = rig.centers.index_select(0, batch.source.index_select(0, ray)).t()  # (3, M) each ray's camera
+    return _kept(per_ray, ray, col, t, per_ray[3:].index_select(1, ray), origin)
+
+
+def _kept(per_ray: Tensor, ray: Tensor, col: Tensor, t: Tensor, d: Tensor, origin: Tensor
+          ) -> tuple[Tensor, Tensor, Tensor]:
+    """A walk's kept steps, (M,) each: ``ray`` (index into R), ``col`` (offset from its first k), ``t`` along the
+    direction ``d`` (3, M) from ``origin`` (3, 1 or M), as ray (M,), step s (M,) int64 (s = 2k - 1 for k > 0, -2k
+    for k <= 0) and world points (M, 3), metres."""
     k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
-    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()  # s = 2k - 1 (k > 0), -2k (k <= 0)
-    origin = rig.centers.index_select(0, batch.source.index_select(0, ray)).t()  # (3, M)
+    step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()
     return ray, step, torch.addcmul(origin, t[None], d).t()
 
 
@@ -313,8 +317,8 @@ class _Walk:
     cameras: nothing left). The other views come most nearly perpendicular first (the smallest |cos| between
     optical axes): a view facing the source (or facing away) rejects the fewest (the carving benchmark's rays from
     camera 2: 30 k survivors of camera 1's test, 53 k of camera 0's, which faces it). The batched walk
-    (``_walk_batch``): ``every`` all V views (from the world origin) and ``centres`` (V, 3, V) camera s's centre in
-    each view's frame."""
+    (``_walk_batch``): ``every`` all V views (``_Batch.of`` gives each chunk its rays' origins) and ``centres``
+    (V, 3, V) camera s's centre in each view's frame."""
 
     first: tuple[_ViewSet | None, ...]
     rest: tuple[_ViewSet | None, ...]
@@ -352,8 +356,14 @@ def _walk_constants(rig: CameraRig) -> _Walk:
         first.append(_view_set(rig, rig.centers[s], others[:1]) if others else None)
         rest.append(_view_set(rig, rig.centers[s], others[1:]) if len(others) > 1 else None)
     views = tuple(range(rig.num_views))
-    centres = torch.stack([_view_set(rig, rig.centers[s], views).centre[..., 0] for s in views])  # (V, 3, V)
-    return _Walk(tuple(first), tuple(rest), _view_set(rig, rig.centers.new_zeros(3), views), centres)
+    every = torch.arange(rig.num_views, device=rig.device)
+    centres = torch.stack([_origin_in(rig, rig.centers[s], every) for s in views])  # (V, 3, V, 1)
+    return _Walk(tuple(first), tuple(rest), _view_set(rig, rig.centers.new_zeros(3), views), centres[..., 0])
+
+
+def _origin_in(rig: CameraRig, origin: Tensor, sel: Tensor) -> Tensor:
+    """(3, n, 1) the world point ``origin`` (3,) in the frames of the n cameras ``sel`` (n,), metres."""
+    return (rig.R[sel] @ origin + rig.t[sel]).t()[..., None].contiguous()
 
 
 def _view_set(rig: CameraRig, origin: Tensor, views: tuple[int, ...]) -> _ViewSet:
@@ -363,10 +373,9 @@ def _view_set(rig: CameraRig, origin: Tensor, views: tuple[int, ...]) -> _ViewSe
     sel = torch.tensor(views, device=rig.device)
     k, dist, rot = rig.K[sel], rig.dist[sel], rig.R[sel]  # (n, 3, 3), (n, P), (n, 3, 3)
     col = dict(device=rig.device, dtype=rig.dtype)
-    centre = (rot @ origin + rig.t[sel]).t()[..., None]  # (3, n, 1)
     one = torch.ones((), **col)
     return _ViewSet(
-        views, centre.contiguous(), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
+        views, _origin_in(rig, origin, sel), rot, k[:, 0, 0, None], k[:, 1, 1, None], k[:, 0, 2, None] + 1.5,
         k[:, 1, 2, None] + 1.5, rig.valid_radius[sel, None].square(), 2 * dist[:, 2:3], 2 * dist[:, 3:4],
         (sel[:, None] * (h + 2)).to(torch.int32), torch.nextafter(one * MIN_DEPTH_M, one), one,
         tuple(dist.abs().amax(0).tolist()), tuple(dist.t()[..., None].clone().unbind()), h + 2, w + 2)
