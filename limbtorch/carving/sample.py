@@ -198,14 +198,13 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
         keys = torch.randint(0, 1 << 40, group.shape, generator=generator,
                              device=generator.device)  # type: ignore[union-attr]
     order = (group * (1 << 40) + keys.to(group.device)).argsort(stable=True)  # by group, at random within each
-    group = group[order]
+    group = group.index_select(0, order)
     counts = torch.bincount(group, minlength=n_groups)  # (G,)
-    rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts)[group]
-    keep = rank < k
-    out = points.new_zeros(n_groups, k, 3)
-    valid = torch.zeros(n_groups, k, dtype=torch.bool, device=points.device)
-    out[group[keep], rank[keep]] = points[order[keep]]
-    valid[group[keep], rank[keep]] = True
+    rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts).index_select(0, group)
+    kept = (rank < k).nonzero()[:, 0]  # one read-back; index_select, not four boolean masks
+    slot = group.index_select(0, kept) * k + rank.index_select(0, kept)  # (m,) into the flat (G * k) output
+    out = points.new_zeros(n_groups * k, 3).index_copy_(0, slot, points.index_select(0, order.index_select(0, kept)))
+    valid = torch.zeros(n_groups * k, dtype=torch.bool, device=points.device).index_fill_(0, slot, True)
     shape = (n_groups,) if shape is None else shape
     return out.reshape(*shape, k, 3), valid.reshape(*shape, k)
 
