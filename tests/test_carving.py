@@ -545,6 +545,34 @@ def test_batched_walk_takes_the_grouped_walks_steps(device: torch.device, dtype:
     assert index.numel() > 100 and torch.equal(batch_index, index) and torch.equal(batch_points, points)
 
 
+@pytest.mark.parametrize(("views", "min_views", "batched"), [(4, None, False), (4, None, True), (4, 3, None),
+                                                             (5, 2, None), (2, None, False)])
+def test_float32_step_tests_keep_a_float64_walks_steps_and_points(monkeypatch: pytest.MonkeyPatch, device: torch.device,
+                                                                  views: int, min_views: int | None,
+                                                                  batched: bool | None) -> None:
+    # A float64 rig's steps are tested in float32 (_walk._test_dtype) and their points made in float64: the same
+    # steps and bit for bit the same points as a walk tested in float64 (they could differ only for a point within
+    # float32 rounding of a pixel's edge; none of these scenes has one).
+    import limbtorch.carving._walk as walk
+    from limbtorch.carving._common import _Draws
+    from limbtorch.carving.rays import _ray_search
+
+    masks, rig, boxes = make_scene(frames=3, views=views, size=(30, 40), dtype=torch.float64, device=device)
+    masks[1, views - 1, :, :20] = False
+    boxes = boxes.expand(3, -1, -1, -1)
+    found = []
+    for test_dtype in (lambda d: d, walk._test_dtype):
+        monkeypatch.setattr(walk, "_test_dtype", test_dtype)
+        for table in (None, ray_table(rig)):
+            draws = _Draws(torch.Generator(device=device).manual_seed(4), 3)
+            index, points = _ray_search(masks, rig, boxes, 40, 0.05, 31, draws, table, min_views, batched=batched)
+            order = index.argsort()
+            found.append((index[order], points[order]))
+    assert found[0][0].numel() > 100 and found[0][1].dtype == torch.float64
+    for index, points in found[1:]:
+        assert torch.equal(index, found[0][0]) and torch.equal(points, found[0][1])
+    assert ray_table(rig).walk.centres.dtype == torch.float32
+
 def test_ray_table_normalized_coordinates() -> None:
     rig = make_rig(2, (60, 80))
     table = ray_table(rig)

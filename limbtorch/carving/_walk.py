@@ -7,11 +7,13 @@ dense (steps, rays) blocks, by one of two walks that keep the same steps: by (fr
 (``_walk_group``: the every-view test on the CPU, a view at a time, the first on every step and the rest on its
 survivors) or batched (``_walk_batch``: the rays of all frames and cameras in the same chunks, every view on
 every step, counted; the k-of-V test, and every test off the CPU, where launches and host syncs must not grow
-with frames and cameras). Each view's constants are 0-dim, (n, 1) or per-ray (n, Rc) tensors of the rig's dtype
-(a Python float operand costs a conversion per operation). Eager CPU costs shaped this code: per-ray operands
-broadcast along long rows (rays), not short ones (steps); invalid points are sent off the image by an offset
-instead of a bool mask (float comparisons cost ~3x an arithmetic pass); in-place operations where the operands
-allow.
+with frames and cameras). A float64 rig's steps are tested in float32 (``_test_dtype``: the default search of one
+frame 48 -> 42 ms; the two can round differently only within float32 rounding of a pixel's edge); the walks return
+each kept step as (ray, step column), and ``_kept`` makes its world point in the rig's dtype, the point a float64
+walk makes. Each view's constants are 0-dim, (n, 1) or per-ray (n, Rc) tensors of the test dtype (a Python float
+operand costs a conversion per operation). Eager CPU costs shaped this code: per-ray operands broadcast along
+long rows (rays), not short ones (steps); invalid points are sent off the image by an offset instead of a bool
+mask (float comparisons cost ~3x an arithmetic pass); in-place operations where the operands allow.
 """
 
 from __future__ import annotations
@@ -108,8 +110,8 @@ def _argsort_small(key: Tensor, bound: int) -> Tensor:
     return key.to(small).argsort(stable=True)[:n]
 
 
-def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, rig: CameraRig,
-                step_m: float, walk: _Walk) -> tuple[Tensor, Tensor, Tensor]:
+def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: int, flat: Tensor, step_m: float,
+                walk: _Walk) -> tuple[Tensor, Tensor]:
     """The steps of one frame's rays from camera ``own`` that are foreground in every other view.
 
     The first other view (``_Walk.first``) tests each chunk's steps at once (``_first_view``); the remaining
@@ -119,30 +121,31 @@ def _walk_group(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], own: in
     b the direction, without forming world points first.
 
     Args:
-        per_ray: (6, R) mid, first k, step count (see ``_step_range``) and direction (3 rows) of every ray.
+        per_ray: (6, R) mid, first k, step count (see ``_step_range``) and direction (3 rows) of every ray, in the
+            test dtype (``_test_dtype``, that of ``walk``).
         chunks: from ``_groups``.
         own: the rays' camera.
         flat: (V, (H+2)*(W+2)) the frame's padded masks, flattened.
 
     Returns:
-        ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
+        ray (M,) int64 index into R and col (M,) offset from its first k (float, exact integers): ``_kept``'s input.
     """
     rest = walk.rest[own]
     found = [_first_view(per_ray, rays, width, ragged, walk.first[own], flat, step_m)
              for rays, width, ragged in chunks]
     # (m,) each: ray, offset from its first k, t
     ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
-    d = per_ray[3:].index_select(1, ray)  # (3, m)
     if rest is not None:  # foreground in the other views at once (few fail there: no compaction in between)
+        d = per_ray[3:].index_select(1, ray)  # (3, m)
         keep = functools.reduce(torch.logical_and, _on_foreground(t, (rest.rotation @ d).transpose(0, 1), rest,
                                                                  flat).unbind(0))  # (m,); .all(0) is slower
         sel = keep.nonzero()[:, 0]
-        ray, col, t, d = (x.index_select(-1, sel) for x in (ray, col, t, d))
-    return _kept(per_ray, ray, col, t, d, rig.centers[own][:, None])
+        ray, col = ray.index_select(0, sel), col.index_select(0, sel)
+    return ray, col
 
 
 def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: _Batch, padded: Tensor,
-                rig: CameraRig, step_m: float, need: int) -> tuple[Tensor, Tensor, Tensor]:
+                step_m: float, need: int) -> tuple[Tensor, Tensor]:
     """The steps of the rays of every frame and camera at once that are foreground in at least ``need`` of the
     views other than their own (V - 1: every other view, ``_walk_group``'s steps): each step tested in all V views
     (``_count_views``, its own view skipped), in a fixed number of tensor operations per chunk whatever the frames
@@ -154,23 +157,23 @@ def _walk_batch(per_ray: Tensor, chunks: list[tuple[Tensor, int, bool]], batch: 
         padded: (B, V, (H+2)*(W+2)) the frames' padded masks, flattened.
 
     Returns:
-        ray (M,) int64 index into R, step s (M,) int64 and points (M, 3), metres, world frame.
+        ray (M,) int64 index into R and col (M,) as in ``_walk_group``.
     """
-    found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch=batch, need=need)
+    found = [_first_view(per_ray, rays, width, ragged, None, padded, step_m, batch=batch, need=need)[:2]
              for rays, width, ragged in chunks]
-    ray, col, t = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
-    origin = rig.centers.index_select(0, batch.source.index_select(0, ray)).t()  # (3, M) each ray's camera
-    return _kept(per_ray, ray, col, t, per_ray[3:].index_select(1, ray), origin)
+    ray, col = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))
+    return ray, col
 
 
-def _kept(per_ray: Tensor, ray: Tensor, col: Tensor, t: Tensor, d: Tensor, origin: Tensor
-          ) -> tuple[Tensor, Tensor, Tensor]:
-    """A walk's kept steps, (M,) each: ``ray`` (index into R), ``col`` (offset from its first k), ``t`` along the
-    direction ``d`` (3, M) from ``origin`` (3, 1 or M), as ray (M,), step s (M,) int64 (s = 2k - 1 for k > 0, -2k
-    for k <= 0) and world points (M, 3), metres."""
-    k = per_ray[1].index_select(0, ray).add_(col)  # (M,) float, exact integers
+def _kept(per_ray: Tensor, ray: Tensor, col: Tensor, origin: Tensor, step_m: float) -> tuple[Tensor, Tensor]:
+    """The walks' kept steps (``ray`` (M,) index into R, ``col`` (M,) offset from its first k) as step s (M,) int64
+    (s = 2k - 1 for k > 0, -2k for k <= 0) and world points (M, 3), metres: t = k ``step_m`` + mid along the ray's
+    direction from ``origin`` (3, M), each ray's camera centre, in the dtype of ``per_ray`` (6, R) (the rig's: the
+    same points as a walk tested in that dtype would make, ``_first_view``'s t)."""
+    k = per_ray[1].index_select(0, ray).add_(col.to(per_ray.dtype))  # (M,) float, exact integers
+    t = k.mul(step_m).add_(per_ray[0].index_select(0, ray))
     step = k.mul_(2).sub_(0.5).abs_().sub_(0.5).long()
-    return ray, step, torch.addcmul(origin, t[None], d).t()
+    return step, torch.addcmul(origin, t[None], per_ray[3:].index_select(1, ray)).t()
 
 
 def _first_view(per_ray: Tensor, rays: Tensor, width: int, ragged: bool, view: _ViewSet | None, flat: Tensor,
@@ -273,8 +276,8 @@ def _project_views(t: Tensor, b: Tensor, views: _ViewSet, fail: Tensor | None = 
 @dataclass(frozen=True)
 class _ViewSet:
     """Projection constants of n views, for points a + t b from one origin, as (n, 1) tensors of the rig's dtype
-    and device (a Python float operand costs a conversion per operation); in a batched walk's chunk
-    (``_Batch.of``) ``centre`` and ``row_offset`` are per ray instead, (3, n, Rc) and (n, Rc).
+    (the walk's: ``_test_dtype``, ``to``) and device (a Python float operand costs a conversion per operation); in a
+    batched walk's chunk (``_Batch.of``) ``centre`` and ``row_offset`` are per ray instead, (3, n, Rc) and (n, Rc).
 
     Attributes:
         views: the n views.
@@ -308,6 +311,16 @@ class _ViewSet:
     dist_t: tuple[Tensor, ...]
     hp: int
     wp: int
+
+    def to(self, dtype: torch.dtype) -> _ViewSet:
+        """The same views' constants in ``dtype`` (``depth_ok`` the smallest valid depth there)."""
+        if dtype == self.one.dtype:
+            return self
+        one = self.one.to(dtype)
+        cast = {f: getattr(self, f).to(dtype) for f in ("centre", "rotation", "fx", "fy", "cx", "cy", "radius2",
+                                                        "two_p1", "two_p2")}
+        return replace(self, **cast, depth_ok=torch.nextafter(one * MIN_DEPTH_M, one), one=one,
+                       dist_t=tuple(c.to(dtype) for c in self.dist_t))
 
 
 @dataclass(frozen=True)
@@ -347,8 +360,15 @@ class _Batch:
                 own.to(self.centres.dtype))
 
 
+def _test_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the walk tests its steps in: float32 for a float64 rig (points still made in float64, ``_kept``)."""
+    return torch.float32 if dtype == torch.float64 else dtype
+
+
 def _walk_constants(rig: CameraRig) -> _Walk:
-    """The ``_Walk`` of ``rig`` (read from the device once: a ray table holds it, see ``carving.ray_table``)."""
+    """The ``_Walk`` of ``rig`` in ``_test_dtype`` (computed in the rig's dtype, then cast: the camera-relative
+    origins of a rig far from the world origin lose nothing; read from the device once: a ray table holds it, see
+    ``carving.ray_table``)."""
     cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
     first, rest = [], []
     for s in range(rig.num_views):
@@ -358,7 +378,10 @@ def _walk_constants(rig: CameraRig) -> _Walk:
     views = tuple(range(rig.num_views))
     every = torch.arange(rig.num_views, device=rig.device)
     centres = torch.stack([_origin_in(rig, rig.centers[s], every) for s in views])  # (V, 3, V, 1)
-    return _Walk(tuple(first), tuple(rest), _view_set(rig, rig.centers.new_zeros(3), views), centres[..., 0])
+    dtype = _test_dtype(rig.dtype)
+    return _Walk(tuple(None if f is None else f.to(dtype) for f in first),
+                 tuple(None if r is None else r.to(dtype) for r in rest),
+                 _view_set(rig, rig.centers.new_zeros(3), views).to(dtype), centres[..., 0].to(dtype))
 
 
 def _origin_in(rig: CameraRig, origin: Tensor, sel: Tensor) -> Tensor:

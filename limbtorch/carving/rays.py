@@ -18,6 +18,7 @@ from limbtorch.carving._walk import (
     _Batch,
     _chunk_steps,
     _groups,
+    _kept,
     _step_range,
     _walk_batch,
     _walk_constants,
@@ -93,18 +94,21 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
     padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     walk = table.walk if table is not None else _walk_constants(rig)
+    tests = per_ray.to(walk.centres.dtype)  # the steps are tested in float32 (``_walk._test_dtype``)
     if batched is None:
         batched = rig.device.type != "cpu"
     if (batched and v > 1) or k_of_v:  # one walk of every frame and camera, V views tested per step
         batch, need = _Batch(own, frame, walk.every, walk.centres), min_views - 1 if k_of_v else v - 1
-        found = [_walk_batch(per_ray, chunks, batch, padded, rig, step_m, need) for _, _, chunks in
+        found = [_walk_batch(tests, chunks, batch, padded, step_m, need) for _, _, chunks in
                  _groups(count, torch.zeros_like(count), 1, _chunk_steps(rig.device, v))]
     else:
-        found = [_walk_group(per_ray, chunks, cam, padded[f], rig, step_m, walk)
+        found = [_walk_group(tests, chunks, cam, padded[f], step_m, walk)
                  for f, cam, chunks in _groups(count, frame * v + own, v)]
     if not found:
         return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
-    return torch.cat([ray * n_steps + step for ray, step, _ in found]), torch.cat([pts for *_, pts in found])
+    ray, col = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))  # every kept step
+    step, points = _kept(per_ray, ray, col, rig.centers.index_select(0, own.index_select(0, ray)).t(), step_m)
+    return ray * n_steps + step, points
 
 
 def _draw_pixels(masks: Tensor, u_view: Tensor, u_pix: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
