@@ -79,22 +79,28 @@ _TO_HOST = ("item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__"
 
 def _host_round_trips(detector: lt.Detector, frames: torch.Tensor) -> dict[str, float | str]:
     """What one ``propose`` call reads back to the host: calls of the tensor methods that hand Python a value
-    (``_TO_HOST``: ``.item()``, ``.tolist()``, ``.cpu()``, ``bool(t)``, ``int(t)``, ...) and of ``nonzero`` (its
-    shape depends on the data), each a synchronisation on an accelerator; counted on this device by wrapping the
-    methods for the call, after one call that builds what the detector caches (its ray table); a conversion made
-    inside another one counts once)."""
+    (``_TO_HOST``: ``.item()``, ``.tolist()``, ``.cpu()``, ``bool(t)``, ``int(t)``, ...), of ``nonzero`` and of
+    indexing by a bool mask (``mask_index``: ``x[mask]``, ``x[mask] = y``; both shapes depend on the data), each a
+    synchronisation on an accelerator; counted on this device by wrapping the methods for the call, after one call
+    that builds what the detector caches (its ray table); a conversion made inside another one counts once)."""
     detector.propose(frames)
-    counts = dict.fromkeys((*_TO_HOST, "nonzero"), 0)
-    originals = {name: getattr(torch.Tensor, name) for name in counts}
+    counts = dict.fromkeys((*_TO_HOST, "nonzero", "mask_index"), 0)
+    names = (*_TO_HOST, "nonzero", "__getitem__", "__setitem__")
+    originals = {name: getattr(torch.Tensor, name) for name in names}
     inside = [False]
+
+    def by_mask(index) -> bool:
+        parts = index if isinstance(index, tuple) else (index,)
+        return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in parts)
 
     def counting(name: str, method):
         def wrapper(self, *args, **kwargs):
-            if inside[0]:
+            key = name if name not in ("__getitem__", "__setitem__") else "mask_index" if by_mask(args[0]) else None
+            if inside[0] or key is None:
                 return method(self, *args, **kwargs)
             inside[0] = True
             try:
-                counts[name] += 1
+                counts[key] += 1
                 return method(self, *args, **kwargs)
             finally:
                 inside[0] = False
