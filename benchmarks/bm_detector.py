@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from safetensors import safe_open
+from torch.overrides import TorchFunctionMode
 
 import limbtorch as lt
 from benchmarks._detector_setup import capture, fitted_detector, stage_inputs
@@ -81,37 +82,42 @@ def _host_round_trips(detector: lt.Detector, frames: torch.Tensor) -> dict[str, 
     """What one ``propose`` call reads back to the host: calls of the tensor methods that hand Python a value
     (``_TO_HOST``: ``.item()``, ``.tolist()``, ``.cpu()``, ``bool(t)``, ``int(t)``, ...), of ``nonzero`` and of
     indexing by a bool mask (``mask_index``: ``x[mask]``, ``x[mask] = y``; both shapes depend on the data), each a
-    synchronisation on an accelerator; counted on this device by wrapping the methods for the call, after one call
-    that builds what the detector caches (its ray table); a conversion made inside another one counts once)."""
+    synchronisation on an accelerator; counted on this device, after one call that builds what the detector caches
+    (its ray table), by wrapping the methods for the call and, for the indexing, a ``TorchFunctionMode`` (a
+    ``__getitem__`` set on ``torch.Tensor`` would make every tensor a sequence to ``torch.tensor``'s list parser,
+    for good); a conversion made inside another one counts once. Syncs made inside C++ (``bincount`` on CUDA
+    reads its maximum) are not seen."""
     detector.propose(frames)
     counts = dict.fromkeys((*_TO_HOST, "nonzero", "mask_index"), 0)
-    names = (*_TO_HOST, "nonzero", "__getitem__", "__setitem__")
-    originals = {name: getattr(torch.Tensor, name) for name in names}
+    originals = {name: getattr(torch.Tensor, name) for name in (*_TO_HOST, "nonzero")}
     inside = [False]
-
-    def by_mask(index) -> bool:
-        parts = index if isinstance(index, tuple) else (index,)
-        return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in parts)
 
     def counting(name: str, method):
         def wrapper(self, *args, **kwargs):
-            key = name if name not in ("__getitem__", "__setitem__") else "mask_index" if by_mask(args[0]) else None
-            if inside[0] or key is None:
+            if inside[0]:
                 return method(self, *args, **kwargs)
             inside[0] = True
             try:
-                counts[key] += 1
+                counts[name] += 1
                 return method(self, *args, **kwargs)
             finally:
                 inside[0] = False
         return wrapper
+
+    class MaskIndexing(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in (torch.Tensor.__getitem__, torch.Tensor.__setitem__) and not inside[0]:
+                parts = args[1] if isinstance(args[1], tuple) else (args[1],)
+                counts["mask_index"] += any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in parts)
+            return func(*args, **(kwargs or {}))
 
     function = torch.nonzero
     try:
         for name, method in originals.items():
             setattr(torch.Tensor, name, counting(name, method))
         torch.nonzero = counting("nonzero", function)
-        detector.propose(frames)
+        with MaskIndexing():
+            detector.propose(frames)
     finally:
         for name, method in originals.items():
             setattr(torch.Tensor, name, method)

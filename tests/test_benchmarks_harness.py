@@ -106,8 +106,11 @@ def test_host_round_trips_counts_and_puts_the_tensor_methods_back(capture, detec
     from benchmarks.bm_detector import _TO_HOST, _host_round_trips
 
     originals = {name: getattr(torch.Tensor, name) for name in (*_TO_HOST, "nonzero")}
+    own = set(vars(torch.Tensor))
     counts = _host_round_trips(detector, capture.frames([30]))
     assert counts["total"] == sum(v for k, v in counts.items() if k != "total") and counts["nonzero"] > 0
+    assert not {"__getitem__", "__setitem__"} & (set(vars(torch.Tensor)) - own)  # no indexing slot left behind
+    assert torch.tensor([[torch.tensor(2.0).cos(), 0.0]]).shape == (1, 2)  # 0-dim tensors are no sequences
 
     class FailsWhenCounted:  # the warm-up call works, the counted one raises inside the wrapped methods
         calls = 0

@@ -561,9 +561,10 @@ def test_float32_step_tests_keep_a_float64_walks_steps_and_points(monkeypatch: p
     masks[1, views - 1, :, :20] = False
     boxes = boxes.expand(3, -1, -1, -1)
     found = []
-    for test_dtype in (lambda d: d, walk._test_dtype):
+    for test_dtype, tested_in in ((lambda d: d, torch.float64), (walk._test_dtype, torch.float32)):
         monkeypatch.setattr(walk, "_test_dtype", test_dtype)
         for table in (None, ray_table(rig)):
+            assert (walk._walk_constants(rig) if table is None else table.walk).centres.dtype == tested_in
             draws = _Draws(torch.Generator(device=device).manual_seed(4), 3)
             index, points = _ray_search(masks, rig, boxes, 40, 0.05, 31, draws, table, min_views, batched=batched)
             order = index.argsort()
@@ -571,7 +572,7 @@ def test_float32_step_tests_keep_a_float64_walks_steps_and_points(monkeypatch: p
     assert found[0][0].numel() > 100 and found[0][1].dtype == torch.float64
     for index, points in found[1:]:
         assert torch.equal(index, found[0][0]) and torch.equal(points, found[0][1])
-    assert ray_table(rig).walk.centres.dtype == torch.float32
+
 
 def test_ray_table_normalized_coordinates() -> None:
     rig = make_rig(2, (60, 80))

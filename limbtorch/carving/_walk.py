@@ -8,12 +8,13 @@ dense (steps, rays) blocks, by one of two walks that keep the same steps: by (fr
 survivors) or batched (``_walk_batch``: the rays of all frames and cameras in the same chunks, every view on
 every step, counted; the k-of-V test, and every test off the CPU, where launches and host syncs must not grow
 with frames and cameras). A float64 rig's steps are tested in float32 (``_test_dtype``: the default search of one
-frame 48 -> 42 ms; the two can round differently only within float32 rounding of a pixel's edge); the walks return
-each kept step as (ray, step column), and ``_kept`` makes its world point in the rig's dtype, the point a float64
-walk makes. Each view's constants are 0-dim, (n, 1) or per-ray (n, Rc) tensors of the test dtype (a Python float
-operand costs a conversion per operation). Eager CPU costs shaped this code: per-ray operands broadcast along
-long rows (rays), not short ones (steps); invalid points are sent off the image by an offset instead of a bool
-mask (float comparisons cost ~3x an arithmetic pass); in-place operations where the operands allow.
+frame 48 -> 42 ms; the two can disagree only within float32 rounding of a pixel's edge, the smallest depth or the
+lens's fold: ``CameraRig.project``'s validity and pixel, to that rounding); the walks return each kept step as
+(ray, step column), and ``_kept`` makes its world point in the rig's dtype, the point a float64 walk makes. Each
+view's constants are 0-dim, (n, 1) or per-ray (n, Rc) tensors of the test dtype (a Python float operand costs a
+conversion per operation). Eager CPU costs shaped this code: per-ray operands broadcast along long rows (rays),
+not short ones (steps); invalid points are sent off the image by an offset instead of a bool mask (float
+comparisons cost ~3x an arithmetic pass); in-place operations where the operands allow.
 """
 
 from __future__ import annotations
@@ -366,9 +367,9 @@ def _test_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _walk_constants(rig: CameraRig) -> _Walk:
-    """The ``_Walk`` of ``rig`` in ``_test_dtype`` (computed in the rig's dtype, then cast: the camera-relative
-    origins of a rig far from the world origin lose nothing; read from the device once: a ray table holds it, see
-    ``carving.ray_table``)."""
+    """The ``_Walk`` of ``rig`` in ``_test_dtype`` (computed in the rig's dtype, then rounded: the camera-relative
+    origins of a rig far from the world origin lose nothing to cancellation; read from the device once: a ray table
+    holds it, see ``carving.ray_table``)."""
     cos = (rig.R[:, 2] @ rig.R[:, 2].t()).abs().tolist()  # (V, V)
     first, rest = [], []
     for s in range(rig.num_views):

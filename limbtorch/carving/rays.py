@@ -94,7 +94,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
     padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     walk = table.walk if table is not None else _walk_constants(rig)
-    tests = per_ray.to(walk.centres.dtype)  # the steps are tested in float32 (``_walk._test_dtype``)
+    tests = per_ray.to(walk.centres.dtype)  # a float64 rig's steps are tested in float32 (``_walk._test_dtype``)
     if batched is None:
         batched = rig.device.type != "cpu"
     if (batched and v > 1) or k_of_v:  # one walk of every frame and camera, V views tested per step

@@ -199,9 +199,9 @@ def pick_compact(group: Tensor, points: Tensor, n_groups: int, k: int, generator
                              device=generator.device)  # type: ignore[union-attr]
     order = (group * (1 << 40) + keys.to(group.device)).argsort(stable=True)  # by group, at random within each
     group = group.index_select(0, order)
-    counts = torch.bincount(group, minlength=n_groups)  # (G,)
+    counts = torch.zeros(n_groups, dtype=group.dtype, device=group.device).index_add_(0, group, torch.ones_like(group))
     rank = torch.arange(group.numel(), device=group.device) - (counts.cumsum(0) - counts).index_select(0, group)
-    kept = (rank < k).nonzero()[:, 0]  # one read-back; index_select, not four boolean masks
+    kept = (rank < k).nonzero()[:, 0]  # the one read-back (bincount, and five boolean masks, would each add one)
     slot = group.index_select(0, kept) * k + rank.index_select(0, kept)  # (m,) into the flat (G * k) output
     out = points.new_zeros(n_groups * k, 3).index_copy_(0, slot, points.index_select(0, order.index_select(0, kept)))
     valid = torch.zeros(n_groups * k, dtype=torch.bool, device=points.device).index_fill_(0, slot, True)
