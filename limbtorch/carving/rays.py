@@ -107,7 +107,7 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
     if not found:
         return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
     ray, col = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*found, strict=True))  # every kept step
-    step, points = _kept(per_ray, ray, col, rig.centers.index_select(0, own.index_select(0, ray)).t(), step_m)
+    step, points = _kept(per_ray, ray, col, rig.centers.t().index_select(1, own.index_select(0, ray)), step_m)
     return ray * n_steps + step, points
 
 
