@@ -63,6 +63,7 @@ _TILE_PX = 16  # the eroded30 case clears tiles of this side
 _RULES = ("apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m", "support_m")  # the ranking rules (run-time)
 _FIGURE8 = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "walk_figure8.bvh"
 _FIGURE8_FRAMES = 220  # the file's 8.9 s at 25 fps
+_CROP_SHIFT = 0.25  # the lower arms' crops a quarter of their length toward the wrist (DetectorConfig.crop_shift)
 _ARMS = tuple(LIMB_NAMES.index(n) for n in ("left_upper_arm", "right_upper_arm", "left_lower_arm",
                                             "right_lower_arm"))  # true_limbs labels (hands count as lower arms)
 
@@ -186,12 +187,14 @@ def _g_rig(quick: bool) -> dict[str, float | str]:
     return out
 
 
-def _g_subjects(quick: bool, silhouette_channel: bool = False, **rules: float | None) -> dict[str, float | str]:
-    """G-subjects; ``rules``: ranking rules (``_RULES``) other than the defaults."""
+def _g_subjects(quick: bool, silhouette_channel: bool = False, crop_shift: float = 0.0, **rules: float | None
+                ) -> dict[str, float | str]:
+    """G-subjects; ``rules``: ranking rules (``_RULES``) other than the defaults; the other arguments are fitting
+    settings."""
     frames, train = (120, 100) if quick else (600, 500)
     subjects = [capture(seed=s, frames=frames) for s in (0, 1, 2)]
-    det = fitted_detector(subjects, [range(train)] * 3, lt.DetectorConfig(silhouette_channel=silhouette_channel),
-                          f"seeds0-2-{frames}")  # pooled
+    config = lt.DetectorConfig(silhouette_channel=silhouette_channel, crop_shift=crop_shift)
+    det = fitted_detector(subjects, [range(train)] * 3, config, f"seeds0-2-{frames}")  # pooled
     test = capture(seed=3, frames=frames)  # another subject, the same cameras and room
     out = _figures(lt.runner.detector_for(det, test).with_config(**rules), test, list(range(train, frames)), None)
     out["targets_met"] = _targets_met(out, det.limbs, median_mm=(80, 50), strict_within=0.1)  # issue 15's
@@ -208,14 +211,15 @@ def _motion_test_frames(cap: lt.synthetic.SyntheticCapture) -> list[int]:
     return [i for i, ok in enumerate(inside) if ok]
 
 
-def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, **rules: float | None
-              ) -> dict[str, float | str]:
-    """G-motion, with the peer beside it (``peer``); ``rules``: ranking rules (``_RULES``) other than the defaults."""
+def _g_motion(quick: bool, silhouette_channel: bool = False, peer: bool = True, crop_shift: float = 0.0,
+              **rules: float | None) -> dict[str, float | str]:
+    """G-motion, with the peer beside it (``peer``); ``rules``: ranking rules (``_RULES``) other than the defaults;
+    ``silhouette_channel`` and ``crop_shift`` fitting settings."""
     if not _FIGURE8.exists():
         return {"skipped": f"development data not found at {_FIGURE8} (../shared/data beside the repository)"}
     frames, train = (120, 100) if quick else (600, 500)
-    det = fitted_detector(capture(seed=0, frames=frames), range(train),
-                          lt.DetectorConfig(silhouette_channel=silhouette_channel), f"seed0-{frames}")
+    config = lt.DetectorConfig(silhouette_channel=silhouette_channel, crop_shift=crop_shift)
+    det = fitted_detector(capture(seed=0, frames=frames), range(train), config, f"seed0-{frames}")
     walk = lt.synthetic.make_capture(frames=_FIGURE8_FRAMES, seed=0, motion=_FIGURE8, rig=det.rig)
     test = _motion_test_frames(walk)[: 12 if quick else None]
     out = _figures(lt.runner.detector_for(det, walk).with_config(**rules), walk, test, None)
@@ -283,6 +287,8 @@ def cases(quick: bool) -> list[Metric]:
                       {**params, **subjects, "joint_sigma_m": None}))
     out.append(Metric(_GROUP, "g_subjects_silhouette_channel", lambda: _g_subjects(quick, silhouette_channel=True),
                       {**params, **subjects, "silhouette_channel": True}))
+    out.append(Metric(_GROUP, "g_subjects_crop_shift", lambda: _g_subjects(quick, crop_shift=_CROP_SHIFT),
+                      {**params, **subjects, "crop_shift": _CROP_SHIFT, "shifted_parts": "lower_arm"}))
     motion = {"train": "0-499 (circle walk)", "test": "walk_figure8.bvh, frames with the whole person in every view"}
     out.append(Metric(_GROUP, "g_motion", lambda: _g_motion(quick),
                       {**params, **motion, "peer": "MediaPipe Pose 0.10.14 (complexity 1, video mode) per view + DLT "
@@ -298,6 +304,8 @@ def cases(quick: bool) -> list[Metric]:
     out.append(Metric(_GROUP, "g_motion_silhouette_channel", lambda: _g_motion(quick, silhouette_channel=True,
                                                                                 peer=False),
                       {**params, **motion, "silhouette_channel": True}))
+    out.append(Metric(_GROUP, "g_motion_crop_shift", lambda: _g_motion(quick, peer=False, crop_shift=_CROP_SHIFT),
+                      {**params, **motion, "crop_shift": _CROP_SHIFT, "shifted_parts": "lower_arm"}))
     for min_views in ("auto", None):  # the defaults (3 of the 4 views), then the paper's rule (every view)
         for how in ("clean", "arms_view0", "eroded30"):
             name = f"g_silhouette_{how}" + ("" if min_views == "auto" else "_every_view")

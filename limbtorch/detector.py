@@ -393,12 +393,43 @@ class Detector:
         training pose of each point's limb (``appearance="views"``: from every view, ``pose.view_proposals``)."""
         models = self.models
         if self.config.appearance == "views" and models.view_pose_bank is not None:
-            return view_proposals(self.limbs, points, scores, models.view_bank.coefficients(views),  # type: ignore
-                                  models.view_pose_bank, self.rig.centers, self.rig.R)
-        vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
-        return composite_proposals(self.limbs, points, scores, models.bank.coefficients(vectors), models.pose_bank)
+            posed = view_proposals(self.limbs, points, scores, models.view_bank.coefficients(views),  # type: ignore
+                                   models.view_pose_bank, self.rig.centers, self.rig.R)
+        else:
+            vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
+            posed = composite_proposals(self.limbs, points, scores, models.bank.coefficients(vectors),
+                                        models.pose_bank)
+        shift = self._crop_shift_m
+        if shift is None:
+            return posed
+        # the crops were taken off-centre (config.crop_shift): back to the limb's centre along its pose axis
+        return replace(posed, position=torch.addcmul(posed.position, shift[:, None, None].to(posed.axis), posed.axis,
+                                                     value=-1))
 
-    def score_limbs(self, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
+    @cached_property
+    def _crop_shift_m(self) -> Tensor | None:
+        """(L,) where each limb's crops are taken, metres along its axis from its centre (``config.crop_offsets``
+        times its median training length); None when every crop is centred."""
+        if not any(self.config.crop_offsets):
+            return None
+        share = torch.tensor(self.config.crop_offsets, dtype=self.rig.dtype, device=self.rig.device)
+        return share * self.limb_lengths.to(share)
+
+    def _crop_points(self, positions: Tensor, axis: Tensor | None) -> Tensor:
+        """Where hypotheses (B, L, N, 3) with unit axes (B, L, N, 3) of the limbs are scored: their centres moved by
+        ``_crop_shift_m`` along their axes (the centres themselves when every crop is centred)."""
+        shift = self._crop_shift_m
+        if shift is None:
+            return positions
+        if axis is None:
+            raise ValueError(f"axis: this detector takes its crops off the limbs' centres (crop_shift "
+                             f"{self.config.crop_shift} of {self.config.shifted_parts}): pass each hypothesis' unit "
+                             f"axis, shaped like positions {tuple(positions.shape)}")
+        check_shape(axis, " ".join(map(str, positions.shape)), "axis")
+        return torch.addcmul(positions, shift[:, None, None].to(positions), axis.to(positions))
+
+    def score_limbs(self, frames: Tensor, positions: Tensor, masks: Tensor | None = None, *,
+                    axis: Tensor | None = None) -> Tensor:
         """Every limb's log likelihood ratio at its own 3D positions, in one batched call (a tracker's local
         evidence; ``score`` is the one-limb form).
 
@@ -407,6 +438,8 @@ class Detector:
             positions: (B, L, N, 3) limb centres, world frame, metres, L = ``len(self.limbs)`` in their order.
             masks: optional (B, V, H, W) bool silhouettes of the frames, for ``config.silhouette_channel`` (default:
                 the background model's, as ``propose`` makes them); the other detectors do not read them.
+            axis: (B, L, N, 3) each hypothesis' unit axis (proximal -> distal), needed when ``config.crop_shift``
+                takes the crops off the centres (they are scored where the training crops were taken); else unused.
 
         Returns:
             (B, L, N) log ratio (float32), -inf where a position falls outside some view.
@@ -417,11 +450,13 @@ class Detector:
         if positions.numel() == 0:
             return torch.zeros(positions.shape[:-1], dtype=torch.float32, device=self.rig.device)
         images = to_float_images(frames, grey=self.config.grey)
-        return score_points(images, self.rig, self.models, positions.to(device=self.rig.device, dtype=self.rig.dtype),
-                            crop_size_px=self.config.crop_size_px, chunk_points=self.config.chunk_points,
-                            appearance=self.config.appearance, silhouettes=self._silhouettes(frames, masks))
+        points = self._crop_points(positions.to(device=self.rig.device, dtype=self.rig.dtype), axis)
+        return score_points(images, self.rig, self.models, points, crop_size_px=self.config.crop_size_px,
+                            chunk_points=self.config.chunk_points, appearance=self.config.appearance,
+                            silhouettes=self._silhouettes(frames, masks))
 
-    def score(self, frames: Tensor, limb_name: str, positions: Tensor, masks: Tensor | None = None) -> Tensor:
+    def score(self, frames: Tensor, limb_name: str, positions: Tensor, masks: Tensor | None = None, *,
+              axis: Tensor | None = None) -> Tensor:
         """Log likelihood ratio of limb hypotheses at arbitrary 3D positions (the tracker's local evidence).
 
         Args:
@@ -429,6 +464,7 @@ class Detector:
             limb_name: one of ``self.limbs``.
             positions: (B, N, 3) limb centres, world frame, metres.
             masks: optional silhouettes, as in ``score_limbs``.
+            axis: (B, N, 3) unit axes, as in ``score_limbs``.
 
         Returns:
             (B, N) log ratio, -inf where a position falls outside some view.
@@ -442,6 +478,12 @@ class Detector:
         i = self.limbs.index(limb_name)
         images = to_float_images(frames, grey=self.config.grey)
         pts = positions.to(self.rig.dtype)
+        if self._crop_shift_m is not None and self.config.crop_offsets[i]:
+            if axis is None:
+                raise ValueError(f"axis: this detector takes {limb_name}'s crops off its centre (crop_shift "
+                                 f"{self.config.crop_shift}): pass each hypothesis' unit axis, shaped like positions")
+            check_shape(axis, " ".join(map(str, positions.shape)), "axis")
+            pts = torch.addcmul(pts, self._crop_shift_m[i].to(pts), axis.to(pts))
         vectors, inside = crop_vectors(images, self.rig, pts, tuple(self.models.extents[i].tolist()),
                                        self.config.crop_size_px, chunk_points=self.config.chunk_points,
                                        silhouettes=self._silhouettes(frames, masks))

@@ -65,6 +65,17 @@ class DetectorConfig:
             upper arm went 105 -> 132-139 mm.
         turned_parts: the parts (limb names without ``left_`` / ``right_``) whose single-view models learn the
             turned crops.
+        crop_shift: the crops of the limbs of ``shifted_parts`` are taken this share of the limb's length from its
+            centre along its axis, toward the distal joint (negative: toward the proximal one), in training and in
+            the search; each proposal's position is its crop point moved back along its pose axis by that share of
+            the limb's median training length (``crop_offsets``), so it is still the limb's centre. 0 (default):
+            crops at the centre (the paper). On the ``generalisation`` benchmarks, 0.25 on the lower arms
+            (``g_motion_crop_shift``, ``g_subjects_crop_shift``): G-motion's strict best medians 72 / 40 -> 54 / 32
+            mm (lower arms), 45 -> 42 (right upper arm), 34 -> 39 (left upper arm); G-subjects' arms 74 / 78 / 27 /
+            50 -> 71 / 74 / 24 / 49 mm; on the default protocol's proposals the right lower arm 22 -> 25 mm. Not yet
+            the default: the whole ``accuracy`` and ``generalisation`` groups have not been run with it.
+            ``Detector.score_limbs`` then needs the hypotheses' axes.
+        shifted_parts: the parts whose crops ``crop_shift`` moves.
         search: where each limb is searched for. "person" (default): in a region relative to the person, who is
             located in every frame from the silhouettes alone (``limbtorch.person``; the region learned relative
             to the person located the same way in training), so limbs are found wherever the person stands;
@@ -167,6 +178,8 @@ class DetectorConfig:
     explained_variance: float = 0.8
     train_turns_deg: tuple[float, ...] = (-10.0, 10.0)
     turned_parts: tuple[str, ...] = ("lower_arm", "calf")
+    crop_shift: float = 0.0
+    shifted_parts: tuple[str, ...] = ("lower_arm",)
     search: str = "person"
     person_voxel_m: float = 0.1
     box_margin_m: float = 0.15
@@ -199,6 +212,12 @@ class DetectorConfig:
         """The limbs, in ``limbs`` order, whose single-view models learn the turned training crops
         (``turned_parts``)."""
         return tuple(n for n in self.limbs if _part(n) in self.turned_parts)
+
+    @property
+    def crop_offsets(self) -> tuple[float, ...]:
+        """Per limb, in ``limbs`` order, where its crops are taken: this share of its length from its centre along
+        its axis (``crop_shift`` for the limbs of ``shifted_parts``, else 0)."""
+        return tuple(self.crop_shift if _part(n) in self.shifted_parts else 0.0 for n in self.limbs)
 
     @property
     def image_channels(self) -> int:
@@ -236,7 +255,8 @@ class DetectorConfig:
             check_positive(self.silhouette_cost, "silhouette_cost", "a positive finite cost per view (log-ratio units) "
                            "or None")
         check_positive(self.support_temperature, "support_temperature", "a positive finite number (log-ratio units)")
-        for name, what in (("train_turns_deg", "angles in degrees"), ("turned_parts", "part names")):
+        for name, what in (("train_turns_deg", "angles in degrees"), ("turned_parts", "part names"),
+                           ("shifted_parts", "part names")):
             value = getattr(self, name)
             if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
                 raise TypeError(f"{name}: expected a sequence of {what}, got {value!r}")
@@ -252,8 +272,13 @@ class DetectorConfig:
             raise ValueError(f"train_turns_deg: expected distinct angles, got {self.train_turns_deg!r}")
         object.__setattr__(self, "train_turns_deg", angles)
         parts = {_part(n) for n in LIMB_NAMES}
-        if not all(isinstance(p, str) and p in parts for p in self.turned_parts):
-            raise ValueError(f"turned_parts: expected parts among {sorted(parts)}, got {self.turned_parts!r}")
+        for name in ("turned_parts", "shifted_parts"):
+            if not all(isinstance(p, str) and p in parts for p in getattr(self, name)):
+                raise ValueError(f"{name}: expected parts among {sorted(parts)}, got {getattr(self, name)!r}")
+        shift = self.crop_shift
+        if isinstance(shift, bool) or not isinstance(shift, (int, float)) or not -0.5 < shift < 0.5:
+            raise ValueError(f"crop_shift: expected a share of the limb's length in (-0.5, 0.5), got {shift!r}")
+        object.__setattr__(self, "crop_shift", float(shift))
         if self.min_views is not None and self.min_views != "auto":
             if isinstance(self.min_views, str):
                 raise ValueError(f"min_views: expected an int, 'auto' or None, got {self.min_views!r}")

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -185,7 +185,8 @@ def fit_limb_models(capture: Capture | Sequence[Capture], frames: range | list[i
 
 @dataclass(frozen=True)
 class _Part:
-    """One capture's training frames: their joints (T, J, 3) in ``JOINT_NAMES`` order, poses and limb ends."""
+    """One capture's training frames: their joints (T, J, 3) in ``JOINT_NAMES`` order, poses (their centres the
+    crop points: off the limb centres by ``config.crop_offsets``) and limb ends."""
 
     capture: Capture
     frames: list[int]
@@ -207,7 +208,11 @@ class _Part:
             raise ValueError(f"capture: joints lack {missing}")
         joints = capture.joints[frames][:, order].to(rig.dtype)  # (T, J, 3)
         check_joint_units(joints, rig)
-        return cls(capture, frames, joints, limb_poses(joints, config.limbs), limb_endpoints(joints, config.limbs))
+        poses = limb_poses(joints, config.limbs)
+        if any(config.crop_offsets):  # the crops are taken off-centre (config.crop_shift): at the crop points
+            share = torch.tensor(config.crop_offsets, dtype=poses.centre.dtype, device=poses.centre.device)
+            poses = replace(poses, centre=poses.centre + (share * poses.length)[..., None] * poses.axis)
+        return cls(capture, frames, joints, poses, limb_endpoints(joints, config.limbs))
 
 
 def _view_pose_table(view_model: EigenModel, x: Tensor, centre: Tensor, rotation: Tensor, frames: Tensor,

@@ -27,12 +27,13 @@ from limbtorch.silhouette import BackgroundModel
 __all__ = ["FORMAT", "FORMAT_VERSION", "load_model", "save_model"]
 
 FORMAT = "limbtorch-detector"
-FORMAT_VERSION = 8  # 8: config.joint_sigma_m, config.silhouette_cost; 7: config.elbow_deg (older files read with
-# their defaults); 6: the turned training crops (config.train_turns_deg; older files have none); 5: each limb's
-# clearance from the person's axis (search.inner; older files have none); 4: the crops' silhouette channel
-# (config.silhouette_channel; older files read as False); 3: single-view models (view_appearance.<limb>,
-# view_background.<limb>; older files read as appearance="composite"); 2: the person-relative search (search.*;
-# format 1 reads as search="world")
+FORMAT_VERSION = 9  # 9: config.crop_shift, config.shifted_parts (older files read as 0: crops at the centres, which an
+# older limbtorch would assume of a newer file); 8: config.joint_sigma_m, config.silhouette_cost; 7: config.elbow_deg
+# (older files read with their defaults); 6: the turned training crops (config.train_turns_deg; older files have none);
+# 5: each limb's clearance from the person's axis (search.inner; older files have none); 4: the crops' silhouette
+# channel (config.silhouette_channel; older files read as False); 3: single-view models (view_appearance.<limb>,
+# view_background.<limb>; older files read as appearance="composite"); 2: the person-relative search (search.*; format 1
+# reads as search="world")
 
 
 def _flatten(prefix: str, state: dict[str, Tensor]) -> dict[str, Tensor]:

@@ -37,7 +37,8 @@ def silhouette_coverage(masks: Tensor, rig: CameraRig, segments: Tensor, *, samp
     return foreground_views(masks, rig, pts).to(segments.dtype).mean((-2, -1))  # (B, N)
 
 
-def score_limbs(detector: Detector, frames: Tensor, positions: Tensor, masks: Tensor | None = None) -> Tensor:
+def score_limbs(detector: Detector, frames: Tensor, positions: Tensor, masks: Tensor | None = None, *,
+                axis: Tensor | None = None) -> Tensor:
     """Every limb's log likelihood ratio at its own 3D positions (``Detector.score_limbs``), with a large negative
     finite value (-1e6) instead of -inf where a position falls outside some view, so that messages stay finite.
 
@@ -47,9 +48,11 @@ def score_limbs(detector: Detector, frames: Tensor, positions: Tensor, masks: Te
         positions: (B, L, N, 3) limb centres, world frame, metres, L = len(detector.limbs).
         masks: optional (B, V, H, W) bool silhouettes of the frames (``Detector.score_limbs``: read by detectors
             whose crops hold a silhouette channel; default the detector's background model's).
+        axis: (B, L, N, 3) the hypotheses' unit axes, for a detector fitted with ``crop_shift`` (e.g. a particle
+            rotation's third column).
 
     Returns:
         (B, L, N) log ratio, in the dtype of ``positions``.
     """
-    ratio = detector.score_limbs(frames, positions, masks)
+    ratio = detector.score_limbs(frames, positions, masks, axis=axis)
     return torch.where(torch.isfinite(ratio), ratio, ratio.new_tensor(-1e6)).to(positions.dtype)
