@@ -415,18 +415,20 @@ class Detector:
         share = torch.tensor(self.config.crop_offsets, dtype=self.rig.dtype, device=self.rig.device)
         return share * self.limb_lengths.to(share)
 
-    def _crop_points(self, positions: Tensor, axis: Tensor | None) -> Tensor:
-        """Where hypotheses (B, L, N, 3) with unit axes (B, L, N, 3) of the limbs are scored: their centres moved by
-        ``_crop_shift_m`` along their axes (the centres themselves when every crop is centred)."""
+    def _crop_points(self, positions: Tensor, axis: Tensor | None, limb: int | None = None) -> Tensor:
+        """Where hypotheses with unit axes (the same shape) are scored: their centres moved by ``_crop_shift_m``
+        along their axes (the centres themselves where the crops are centred). positions: (B, L, N, 3) of every limb,
+        or with ``limb`` (B, N, 3) of that one."""
         shift = self._crop_shift_m
-        if shift is None:
+        if shift is None or (limb is not None and not self.config.crop_offsets[limb]):
             return positions
         if axis is None:
-            raise ValueError(f"axis: this detector takes its crops off the limbs' centres (crop_shift "
-                             f"{self.config.crop_shift} of {self.config.shifted_parts}): pass each hypothesis' unit "
-                             f"axis, shaped like positions {tuple(positions.shape)}")
+            raise ValueError(f"axis: this detector takes the crops of {self.config.shifted_parts} off the limbs' "
+                             f"centres (crop_shift {self.config.crop_shift}): pass each hypothesis' unit axis, shaped "
+                             f"like positions {tuple(positions.shape)}")
         check_shape(axis, " ".join(map(str, positions.shape)), "axis")
-        return torch.addcmul(positions, shift[:, None, None].to(positions), axis.to(positions))
+        shift = shift[:, None, None] if limb is None else shift[limb]
+        return torch.addcmul(positions, shift.to(positions), axis.to(positions))
 
     def score_limbs(self, frames: Tensor, positions: Tensor, masks: Tensor | None = None, *,
                     axis: Tensor | None = None) -> Tensor:
@@ -477,13 +479,7 @@ class Detector:
             return positions.new_zeros(positions.shape[:2], dtype=torch.float32)
         i = self.limbs.index(limb_name)
         images = to_float_images(frames, grey=self.config.grey)
-        pts = positions.to(self.rig.dtype)
-        if self._crop_shift_m is not None and self.config.crop_offsets[i]:
-            if axis is None:
-                raise ValueError(f"axis: this detector takes {limb_name}'s crops off its centre (crop_shift "
-                                 f"{self.config.crop_shift}): pass each hypothesis' unit axis, shaped like positions")
-            check_shape(axis, " ".join(map(str, positions.shape)), "axis")
-            pts = torch.addcmul(pts, self._crop_shift_m[i].to(pts), axis.to(pts))
+        pts = self._crop_points(positions.to(self.rig.dtype), axis, i)
         vectors, inside = crop_vectors(images, self.rig, pts, tuple(self.models.extents[i].tolist()),
                                        self.config.crop_size_px, chunk_points=self.config.chunk_points,
                                        silhouettes=self._silhouettes(frames, masks))
