@@ -345,7 +345,9 @@ class RatioBank:
             block = views[i].reshape(batch, n, -1)
             proj.baddbmm_(weights[:, :, i], block.transpose(1, 2))
             norm2 = norm2 + torch.linalg.vector_norm(block, dim=-1).square()
-        y2 = proj[:, :-2].square()  # (batch, M1 + M2, N)
+        # (batch, M1 + M2, N), squared in place unless autograd needs the projections (one 11 MB temporary less at
+        # the default 4 views x 7 limbs x 2,048 candidates); the mean's two rows below it stay as they are
+        y2 = proj[:, :-2].square() if proj.requires_grad else proj[:, :-2].square_()
         # both models' sums of y^2 / lambda and of y^2 in one product with (L, 4, M1 + M2) rows
         reductions = self._reductions().to(y2.dtype).expand(*lead, -1, -1, -1).reshape(batch, 4, m - 2)
         sums = torch.bmm(reductions, y2).reshape(*lead, n_limbs, 4, n)  # (*, L, 4, N)

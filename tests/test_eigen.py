@@ -155,6 +155,11 @@ def test_ratio_bank_views_blocks_and_gradients():
         bank.log_ratio_views(x[None, ..., :-1])
     xg = x.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda v: bank.log_ratio(v), (xg,))
+    # the projections are squared in place only without autograd: both paths give the same values
+    blocks = x.reshape(*x.shape[:-1], 2, d // 2).movedim(-2, 0).contiguous()
+    tracked = blocks.clone().requires_grad_()
+    assert torch.equal(bank.log_ratio_views(tracked).detach(), bank.log_ratio_views(blocks))
+    assert torch.autograd.gradcheck(lambda v: bank.log_ratio_views(v), (tracked,))
 
 
 def test_ratio_bank_passes_over_the_lead_dimension_give_the_same_values(monkeypatch):
