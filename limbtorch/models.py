@@ -72,9 +72,11 @@ class DetectorConfig:
             crops at the centre (the paper). On the ``generalisation`` benchmarks, 0.25 on the lower arms
             (``g_motion_crop_shift``, ``g_subjects_crop_shift``): G-motion's strict best medians 72 / 40 -> 54 / 32
             mm (lower arms), 45 -> 42 (right upper arm), 34 -> 39 (left upper arm); G-subjects' arms 74 / 78 / 27 /
-            50 -> 71 / 74 / 24 / 49 mm; on the default protocol's proposals the right lower arm 22 -> 25 mm. Not yet
-            the default: the whole ``accuracy`` and ``generalisation`` groups have not been run with it.
-            ``Detector.score_limbs`` then needs the hypotheses' axes.
+            50 -> 71 / 74 / 24 / 49 mm. Not the default: run as the default through the whole ``accuracy`` and
+            ``generalisation`` groups every target still holds, but the lower arms (left / right) mostly lose
+            elsewhere: G-rig 14 / 22 -> 18 / 37 mm, the default protocol 16 / 22 -> 13 / 25 (subject 0) and 15 / 23
+            -> 16 / 31 (subject 1), G-place 12 / 19 -> 15 / 18. ``Detector.score_limbs`` then needs the hypotheses'
+            axes.
         shifted_parts: the parts whose crops ``crop_shift`` moves.
         search: where each limb is searched for. "person" (default): in a region relative to the person, who is
             located in every frame from the silhouettes alone (``limbtorch.person``; the region learned relative
