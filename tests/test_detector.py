@@ -456,6 +456,11 @@ def test_nan_and_0_255_float_frames_are_refused(capture, detector):
         detector.propose(frames, masks=torch.ones(1, 4, 96, 128, dtype=torch.bool))
     with pytest.raises(ValueError, match="frames"):
         detector.propose(capture.frames([_TRAIN]).float())  # 0-255 floats
+    # score_limbs too: both check the frames once, then score their float images unchecked
+    centres = torch.zeros(1, len(detector.limbs), 2, 3)
+    for bad in (frames, capture.frames([_TRAIN]).float()):
+        with pytest.raises(ValueError, match="frames"):
+            detector.score_limbs(bad, centres)
 
 
 def test_score_limbs_scores_every_limb_at_once(capture, detector):
