@@ -31,11 +31,13 @@ joint rule, ``joint_sigma_m=None``;
 ``g_place_occlusion``: views in which a candidate is hidden behind the person's hull left out;
 ``g_place_sides_any``: no left/right rule; ``_silhouette_channel``: crops that also hold the silhouette's, a channel
 after the image's) and reports, per limb, top-25 recall within 100 mm and the best proposal's median error, strict
-and left/right-tolerant (``_lr``), the share of the test limb centres inside the search regions (each frame's own
-boxes) and the cost of finding the person (``locate_ms_per_frame``: the coarse hull, looked up in the detector's
-voxel table as ``propose`` does, on the detector's silhouettes, 4-frame batches, median of 5 runs; 0 for the world
-boxes). Targets (issue): G-place tolerant top-25 >= 90 % head and calves, >= 75 % each arm; tolerant best median <=
-60 mm head and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall within 5 points of the clean run.
+and left/right-tolerant (``_lr``), the median error of the nearest of the 25 (``_nearest_mm``, strict: how close the
+proposal set comes, for a tracker that weighs them all; no target), the share of the test limb centres inside the
+search regions (each frame's own boxes) and the cost of finding the person (``locate_ms_per_frame``: the coarse
+hull, looked up in the detector's voxel table as ``propose`` does, on the detector's silhouettes, 4-frame batches,
+median of 5 runs; 0 for the world boxes). Targets (issue): G-place tolerant top-25 >= 90 % head and calves, >= 75 %
+each arm; tolerant best median <= 60 mm head and calves, <= 100 mm arms; G-silhouette: every limb's top-25 recall
+within 5 points of the clean run.
 """
 
 from __future__ import annotations
@@ -114,7 +116,8 @@ def _short(limb: str) -> str:
 
 def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str, float]:
     """Each limb's recall and best-proposal median, strict and left/right-tolerant (``_lr``), as the entries
-    ``{prefix}{limb}_{recall}``, ``{prefix}{limb}_{mm}`` and their ``_lr`` twins."""
+    ``{prefix}{limb}_{recall}``, ``{prefix}{limb}_{mm}`` and their ``_lr`` twins; with more than one proposal per
+    limb also the median error of the nearest of them, ``{prefix}{limb}_nearest_mm`` (strict; no target)."""
     out = {}
     for limb, f in scores.as_dict().items():
         key = f"{prefix}{_short(limb)}"
@@ -122,6 +125,8 @@ def _per_limb(scores: LimbScores, prefix: str, recall: str, mm: str) -> dict[str
         out[f"{key}_{recall}_lr"] = round(f["recall_tolerant"], 3)
         out[f"{key}_{mm}"] = round(f["best_error_mm"], 1)
         out[f"{key}_{mm}_lr"] = round(f["best_error_mm_tolerant"], 1)
+        if scores.top_k > 1:
+            out[f"{key}_nearest_mm"] = round(f["nearest_error_mm"], 1)
     return out
 
 

@@ -39,6 +39,9 @@ class LimbScores:
     best_error_mm: median 3D distance of the best proposal to the true limb centre, mm.
     recall: share of frames whose top-K holds a proposal within ``radius_mm`` of the truth.
     axis_error_deg: median axis error of the best proposal, degrees.
+    nearest_error_mm: median 3D distance of the nearest of the top-K proposals to the true limb centre, mm: how
+        close the proposal set comes, which a tracker that weighs all K (not just the best) can use; the same as
+        ``best_error_mm`` for K = 1.
     """
 
     limbs: tuple[str, ...]
@@ -49,13 +52,15 @@ class LimbScores:
     recall_tolerant: Tensor
     axis_error_deg: Tensor
     axis_error_deg_tolerant: Tensor
+    nearest_error_mm: Tensor
+    nearest_error_mm_tolerant: Tensor
     radius_mm: float
     top_k: int
 
     def as_dict(self) -> dict[str, dict[str, float]]:
         """{limb: {figure: value}} with plain floats."""
         names = ("frames", "best_error_mm", "best_error_mm_tolerant", "recall", "recall_tolerant",
-                 "axis_error_deg", "axis_error_deg_tolerant")
+                 "axis_error_deg", "axis_error_deg_tolerant", "nearest_error_mm", "nearest_error_mm_tolerant")
         return {limb: {n: float(getattr(self, n)[i]) for n in names} for i, limb in enumerate(self.limbs)}
 
 
@@ -77,24 +82,28 @@ def score_proposals(proposals: Proposals, centre: Tensor, axis: Tensor, *, radiu
     mirror = [proposals.limbs.index(mirror_limb(n)) if mirror_limb(n) in proposals.limbs else i
               for i, n in enumerate(proposals.limbs)]
     centre, axis = centre.to(proposals.position), axis.to(proposals.position)
-    err_s, hit_s, ang_s = _limb_figures(proposals, centre, axis, radius_mm)
-    err_m, hit_m, ang_m = _limb_figures(proposals, centre[:, mirror], axis[:, mirror], radius_mm)
+    err_s, hit_s, ang_s, near_s = _limb_figures(proposals, centre, axis, radius_mm)
+    err_m, hit_m, ang_m, near_m = _limb_figures(proposals, centre[:, mirror], axis[:, mirror], radius_mm)
     err_t, hit_t, ang_t = torch.fmin(err_s, err_m), torch.fmax(hit_s, hit_m), torch.fmin(ang_s, ang_m)
+    near_t = torch.fmin(near_s, near_m)
     known = torch.isfinite(centre).all(-1) & torch.isfinite(axis).all(-1)  # (B, L)
     return LimbScores(
         proposals.limbs, known.sum(0).float(), _masked_median(err_s * 1000, known), _masked_median(err_t * 1000, known),
         _masked_mean(hit_s, known), _masked_mean(hit_t, known), _masked_median(ang_s, known),
-        _masked_median(ang_t, known), radius_mm, proposals.top_k)
+        _masked_median(ang_t, known), _masked_median(near_s * 1000, known), _masked_median(near_t * 1000, known),
+        radius_mm, proposals.top_k)
 
 
-def _limb_figures(p: Proposals, centre: Tensor, axis: Tensor, radius_mm: float) -> tuple[Tensor, Tensor, Tensor]:
-    """(B, L) best-proposal error (m), top-K hit (0/1), best-proposal axis error (deg); inf where invalid."""
+def _limb_figures(p: Proposals, centre: Tensor, axis: Tensor, radius_mm: float
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(B, L) best-proposal error (m), top-K hit (0/1), best-proposal axis error (deg), nearest proposal's error
+    (m); inf where invalid."""
     dist = (p.position - centre[:, :, None]).norm(dim=-1)  # (B, L, K)
     dist = torch.where(p.valid, dist, dist.new_tensor(math.inf))
     best = dist[..., 0]
     hit = (dist <= radius_mm / 1000).any(-1).to(dist.dtype)
     ang = torch.where(p.valid[..., 0], axis_error_deg(p.axis[..., 0, :], axis), dist.new_tensor(180.0))
-    return best, hit, ang
+    return best, hit, ang, dist.amin(-1)
 
 
 def _masked_median(x: Tensor, mask: Tensor) -> Tensor:
@@ -116,12 +125,13 @@ def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
 def format_table(scores: LimbScores) -> str:
     """A Markdown table of the per-limb figures (strict / left-right tolerant)."""
     k, r = scores.top_k, int(scores.radius_mm)
-    lines = [f"| limb | frames | best error mm | top-{k} within {r} mm | axis error deg |",
-             "|---|---:|---:|---:|---:|"]
+    lines = [f"| limb | frames | best error mm | top-{k} within {r} mm | axis error deg | nearest of top-{k} mm |",
+             "|---|---:|---:|---:|---:|---:|"]
     for limb, f in scores.as_dict().items():
         lines.append(f"| {limb} | {int(f['frames'])} | {f['best_error_mm']:.0f} / {f['best_error_mm_tolerant']:.0f} "
                      f"| {100 * f['recall']:.0f} % / {100 * f['recall_tolerant']:.0f} % "
-                     f"| {f['axis_error_deg']:.1f} / {f['axis_error_deg_tolerant']:.1f} |")
+                     f"| {f['axis_error_deg']:.1f} / {f['axis_error_deg_tolerant']:.1f} "
+                     f"| {f['nearest_error_mm']:.0f} / {f['nearest_error_mm_tolerant']:.0f} |")
     return "\n".join(lines)
 
 

@@ -41,6 +41,29 @@ def test_swapped_limbs_are_wrong_strict_right_tolerant():
     assert "left_calf" in format_table(s)
 
 
+def test_nearest_of_the_top_k_is_the_closest_valid_proposal_strict_and_tolerant():
+    # Left calf: best proposal 0.2 m off, the 3rd 0.03 m off, the 2nd nearer (0.01 m) but not valid; right calf: its
+    # proposals sit on the left calf's truth (nearest strict 0.3 m, tolerant 0).
+    truth = torch.tensor([[[0.0, 0.15, 0.25], [0.0, -0.15, 0.25]]], dtype=torch.float64)
+    left = [[0.2, 0.15, 0.25], [0.01, 0.15, 0.25], [0.0, 0.18, 0.25]]
+    right = [[0.0, 0.15, 0.25], [0.0, 0.15, 0.25], [0.0, 0.15, 0.25]]
+    pos = torch.tensor([left, right], dtype=torch.float64)[None]  # (1, L=2, K=3, 3)
+    axis = torch.tensor([0.0, 0, -1], dtype=torch.float64).expand(1, 2, 3, 3).clone()
+    valid = torch.tensor([[[True, False, True], [True, True, True]]])
+    p = Proposals(("left_calf", "right_calf"), pos, axis, torch.eye(3, dtype=torch.float64).expand(1, 2, 3, 3, 3),
+                  torch.tensor([[[3.0, 2.0, 1.0]] * 2], dtype=torch.float64), torch.zeros(1, 2, 3, dtype=torch.int64),
+                  valid)
+    s = score_proposals(p, truth, axis[:, :, 0])
+    assert s.best_error_mm.tolist() == pytest.approx([200.0, 300.0])
+    assert s.nearest_error_mm.tolist() == pytest.approx([30.0, 300.0])
+    assert s.nearest_error_mm_tolerant.tolist() == pytest.approx([30.0, 0.0])
+    assert s.as_dict()["left_calf"]["nearest_error_mm"] == pytest.approx(30.0)
+    assert "nearest of top-3 mm" in format_table(s)
+    single = score_proposals(_one_frame([[0.05, 0.15, 0.25], [0.0, -0.15, 0.25]], [[0.0, 0, -1]] * 2), truth,
+                             axis[:, :, 0])  # K = 1: nearest = best
+    assert torch.equal(single.nearest_error_mm, single.best_error_mm)
+
+
 def test_missing_truth_is_excluded():
     truth = torch.tensor([[[0.0, 0, 0], [math.nan, math.nan, math.nan]]], dtype=torch.float64)
     axes = torch.tensor([[[0.0, 0, 1], [math.nan, math.nan, math.nan]]], dtype=torch.float64)
