@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from limbtorch._check import as_generator, check_shape, check_tensor, check_unit_range
+from limbtorch._scoring import score_unchecked
 from limbtorch.body import elbow_pairs, joint_pairs, twin_pairs
 from limbtorch.cameras import CameraRig
 from limbtorch.capture import Capture
@@ -43,7 +44,6 @@ from limbtorch.pose import composite_proposals, person_left, ray_frames, view_pr
 from limbtorch.proposals import Proposals
 from limbtorch.scoring import (
     OCCLUSION_CLEARANCE_M,
-    _score,
     apart_twins,
     clear_of,
     joint_first,
@@ -241,10 +241,10 @@ class Detector:
         crops = dict(crop_size_px=cfg.crop_size_px, chunk_points=cfg.chunk_points, in_image=missing,
                      occluders=occluders, appearance=cfg.appearance,
                      silhouettes=masks if cfg.silhouette_channel else None)
-        # score_points without its checks (as in score_limbs): the float images are made here from frames checked
-        # once (``_check_inputs``); its range check, a read-back, would only repeat that one
-        scores, views = _score(images, self.rig, self.models, cand.points, cand.valid,
-                               **crops)  # (B, L, N), (V, B, L, N, D / V)
+        # scoring.score_points without its checks (as in score_limbs): the float images are made here from frames
+        # checked once (``_check_inputs``); its range check, a read-back, would only repeat that one
+        scores, views = score_unchecked(images, self.rig, self.models, cand.points, cand.valid,
+                                        **crops)  # (B, L, N), (V, B, L, N, D / V)
         if cfg.sides == "facing" and "head" in self.limbs:
             scores = self._on_their_side(cand.points, scores, views)
         if cfg.off_axis and where is not None:
@@ -455,9 +455,9 @@ class Detector:
             return torch.zeros(positions.shape[:-1], dtype=torch.float32, device=self.rig.device)
         images = to_float_images(frames, grey=self.config.grey)
         points = self._crop_points(positions.to(device=self.rig.device, dtype=self.rig.dtype), axis)
-        return _score(images, self.rig, self.models, points, None, crop_size_px=self.config.crop_size_px,
-                      chunk_points=self.config.chunk_points, appearance=self.config.appearance,
-                      silhouettes=self._silhouettes(frames, masks))[0]  # score_points unchecked, as in propose
+        return score_unchecked(images, self.rig, self.models, points, None, crop_size_px=self.config.crop_size_px,
+                               chunk_points=self.config.chunk_points, appearance=self.config.appearance,
+                               silhouettes=self._silhouettes(frames, masks))[0]  # score_points unchecked, as in propose
 
     def score(self, frames: Tensor, limb_name: str, positions: Tensor, masks: Tensor | None = None, *,
               axis: Tensor | None = None) -> Tensor:

@@ -23,7 +23,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.body",),
     ("limbtorch._sampling",),  # the crops' sampling, unchecked (crops and scoring call it)
     ("limbtorch.silhouette", "limbtorch.carving", "limbtorch.person", "limbtorch.crops", "limbtorch.eigen",
-     "limbtorch.pose", "limbtorch.scoring", "limbtorch.proposals"),  # the stages
+     "limbtorch.pose", "limbtorch._scoring", "limbtorch.scoring", "limbtorch.proposals"),  # the stages (_scoring:
+    # scoring unchecked, for scoring and the detector)
     ("limbtorch.models",),  # fitted-model types
     ("limbtorch.io",),
     ("limbtorch.capture",),
