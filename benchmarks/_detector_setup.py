@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -20,12 +21,24 @@ from limbtorch.crops import to_float_images
 from limbtorch.io.model import FORMAT_VERSION
 from limbtorch.person import INNER_MARGIN_M
 
-__all__ = ["capture", "fitted_detector", "stage_inputs"]
+__all__ = ["bench_device", "capture", "fitted_detector", "stage_inputs"]
 
 _CACHE = Path(__file__).resolve().parent / ".cache"
 # what training never reads, or reads without changing the result
 _RUN_ONLY = ("appearance", "occlusion", "sides", "apart_m", "elbow_deg", "silhouette_cost", "joint_sigma_m",
              "support_m", "support_temperature", "off_axis", "top_k", "refine_top", "max_candidates", "chunk_points")
+
+
+def bench_device() -> torch.device:
+    """Where the timing groups that follow it (``detector``, ``scaling``) run their detectors and frames:
+    ``python -m benchmarks --device cuda`` sets it (``LIMBTORCH_BENCH_DEVICE``); the CPU by default. Models are
+    fitted (and cached) on the CPU, then moved."""
+    name = os.environ.get("LIMBTORCH_BENCH_DEVICE", "cpu")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"LIMBTORCH_BENCH_DEVICE: expected 'cpu' or 'cuda', got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("LIMBTORCH_BENCH_DEVICE: 'cuda' asked for, but torch sees no CUDA device")
+    return torch.device(name)
 
 
 def capture(seed: int, frames: int = 600, size: tuple[int, int] = (480, 640)) -> lt.synthetic.SyntheticCapture:
@@ -60,7 +73,7 @@ def stage_inputs(det: lt.Detector, frames: torch.Tensor
     masks = det.background.foreground(frames, prior_fg=cfg.fg_prior)
     boxes, _ = det.search_boxes(frames, masks)
     cand = sample_candidates(masks, det.rig, boxes, cfg.n_rays, cfg.step_m,
-                             torch.Generator().manual_seed(cfg.seed), rays=det.ray_table(),
+                             torch.Generator(device=det.rig.device).manual_seed(cfg.seed), rays=det.ray_table(),
                              max_candidates=cfg.max_candidates)
     return (to_float_images(frames, grey=cfg.grey), cand.points, cand.valid,
             masks if cfg.silhouette_channel else None)

@@ -1,17 +1,17 @@
-"""Detector speed, CPU: ``Detector.propose`` for one frame (7 limbs, 4 views at 640x480, up to 2,048 scored candidates
-per limb; the metric reports how many) with the default person-relative search and per-view appearance, the same
-with the paper's composite appearance, with the paper's world boxes and composite (the paper's detector, the same
-fitted models, every view required, no left/right rule, twins not kept apart, no support or elbow rule), with crops that
-also hold the silhouette's (``silhouette_channel=True``, fitted on the same frames), with every view required
-(``min_views=None``), without the left/right rule (``sides="any"``) and with ``occlusion``, against a naive
-reference that scores the same candidates one at a time in a Python loop (crop each view, normalise, eigen
-log-likelihoods); and the share of the machine's ceiling that two stages reach, both as ``propose`` runs them (view
-by view): crop sampling (``crop_views``) against a bare ``grid_sample`` of the same size, and eigen scoring
-(``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size, for the default
-per-view appearance (the V views of the L limbs one batch of single-view crops) and the paper's composite; and the
-host round trips of one ``propose`` (``host_round_trips``: one frame; ``_batch``: 8 frames, 4 per batch), each a
-synchronisation on an accelerator.
-"""
+"""Detector speed, on the CPU (or ``python -m benchmarks --device cuda``): ``Detector.propose`` for one frame (7 limbs,
+4 views at 640x480, up to 2,048 scored candidates per limb; the metric reports how many) with the default
+person-relative search and per-view appearance, the same with the paper's composite appearance, with the paper's world
+boxes and composite (the paper's detector, the same fitted models, every view required, no left/right rule, twins not
+kept apart, no support or elbow rule), with crops that also hold the silhouette's (``silhouette_channel=True``, fitted
+on the same frames), with every view required (``min_views=None``), without the left/right rule (``sides="any"``) and
+with ``occlusion``, against a naive reference that scores the same candidates one at a time in a Python loop (crop each
+view, normalise, eigen log-likelihoods); and the share of the machine's ceiling that two stages reach, both as
+``propose`` runs them (view by view): crop sampling (``crop_views``) against a bare ``grid_sample`` of the same size,
+and eigen scoring (``RatioBank.log_ratio_views``, its matmul FLOPs) against a bare batched matmul of the same size, for
+the default per-view appearance (the V views of the L limbs one batch of single-view crops) and the paper's composite;
+and the host round trips of one ``propose`` (``host_round_trips``: one frame; ``_batch``: 8 frames, 4 per batch), each a
+synchronisation on an accelerator; and 32 frames in one call of 32 frames per batch (``propose_32_frames``, frames per
+second). On a GPU the naive loop is left out (minutes of per-candidate kernel launches)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from safetensors import safe_open
 from torch.overrides import TorchFunctionMode
 
 import limbtorch as lt
-from benchmarks._detector_setup import capture, fitted_detector, stage_inputs
+from benchmarks._detector_setup import bench_device, capture, fitted_detector, stage_inputs
 from benchmarks.harness import Case, Metric
 from limbtorch.crops import crop_views, with_silhouettes
 from limbtorch.scoring import score_points
@@ -33,6 +33,7 @@ from tests.reference import score_candidates_loop
 __all__ = ["cases"]
 
 _GROUP = "detector"
+_BATCH_FRAMES = 32  # frames of the batched call (frames/s; issue 19's GPU goal: >= 500 at 4 views, 640 x 480)
 
 
 def _naive_propose(det, frames, limit: int | None):
@@ -146,14 +147,17 @@ def _flops_scoring(bank, batch: int, n: int) -> float:
 def cases(quick: bool) -> list[Case | Metric]:
     """propose vs naive loop; crop and scoring stages vs bare kernels."""
     cap = capture(seed=0)
-    det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600")  # the accuracy benchmark's model
-    frames = cap.frames([550])
+    device = bench_device()  # python -m benchmarks --device
+    det = fitted_detector(cap, range(500), lt.DetectorConfig(), "seed0-600").to(device)  # the accuracy benchmark's
+    frames = cap.frames([550]).to(device)
+    batch = cap.frames(list(range(550, 550 + _BATCH_FRAMES))).to(device)
+    batched = det.with_config(frames_per_batch=_BATCH_FRAMES)
     every_view = det.with_config(min_views=None)  # the paper's rule: a candidate on every view's silhouette
     sides_any = det.with_config(sides="any")  # no left/right rule
     world = det.with_config(search="world", appearance="composite", min_views=None, sides="any",
                             apart_m=None, support_m=None, elbow_deg=None, silhouette_cost=None,
                             joint_sigma_m=None)  # the paper's
-    channel = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=True), "seed0-600")
+    channel = fitted_detector(cap, range(500), lt.DetectorConfig(silhouette_channel=True), "seed0-600").to(device)
     occlusion = det.with_config(occlusion=True)
     composite = det.with_config(appearance="composite")
     images, points, valid, silhouettes = stage_inputs(det, frames)
@@ -168,14 +172,14 @@ def cases(quick: bool) -> list[Case | Metric]:
     d = views * blocks.shape[-1]
     stacked = with_silhouettes(images, silhouettes)  # the image's channels and the silhouette's, as crops sample
     bare_input = stacked.reshape(b * views, *stacked.shape[2:])
-    bare_grid = _local_grid(b * views, n_limbs * n, (h, w))
+    bare_grid = _local_grid(b * views, n_limbs * n, (h, w)).to(device)
     m = det.models.ratio.weights.shape[2]
-    bare_a = torch.randn(n_limbs, n, d)
-    bare_b = torch.randn(n_limbs, d, m)
+    bare_a = torch.randn(n_limbs, n, d, device=device)
+    bare_b = torch.randn(n_limbs, d, m, device=device)
     per_view = blocks.flatten(0, 1)[None]  # (1, V * B, L, N, D / V): the default appearance scores views as a batch
     view_bank = det.models.view_ratio
-    bare_view_a = torch.randn(views * n_limbs, n, d // views)
-    bare_view_b = torch.randn(views * n_limbs, d // views, view_bank.weights.shape[2])
+    bare_view_a = torch.randn(views * n_limbs, n, d // views, device=device)
+    bare_view_b = torch.randn(views * n_limbs, d // views, view_bank.weights.shape[2], device=device)
     flops, view_flops = _flops_scoring(det.models.ratio, n_limbs, n), _flops_scoring(view_bank, views * n_limbs, n)
     limit = 64 if quick else None
     naive_items = n_limbs * (limit or n)
@@ -186,7 +190,7 @@ def cases(quick: bool) -> list[Case | Metric]:
         Metric(_GROUP, "scored_candidates", lambda: _counts(det, frames), params),
         Metric(_GROUP, "model_file", lambda: _model_file(det), {**params, "training_frames": 500}),
         Metric(_GROUP, "host_round_trips", lambda: _host_round_trips(det, frames), params),
-        Metric(_GROUP, "host_round_trips_batch", lambda: _host_round_trips(det, cap.frames(list(range(550, 558)))),
+        Metric(_GROUP, "host_round_trips_batch", lambda: _host_round_trips(det, batch[:8]),
                {**params, "frames": 8, "frames_per_batch": det.config.frames_per_batch}),
         Case(_GROUP, "propose_one_frame", lambda: det.propose(frames), params, items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_world", lambda: world.propose(frames),
@@ -204,8 +208,11 @@ def cases(quick: bool) -> list[Case | Metric]:
              {**params, "min_views": "all"}, reference="propose_one_frame", items=1, repeats=5),
         Case(_GROUP, "propose_one_frame_sides_any", lambda: sides_any.propose(frames), {**params, "sides": "any"},
              reference="propose_one_frame", items=1, repeats=5),
-        Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
-             {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1),
+        Case(_GROUP, f"propose_{_BATCH_FRAMES}_frames", lambda: batched.propose(batch),
+             {**params, "frames": _BATCH_FRAMES, "frames_per_batch": _BATCH_FRAMES}, items=_BATCH_FRAMES, repeats=3),
+        *([Case(_GROUP, "naive_loop_propose", lambda: _naive_propose(det, frames, limit),
+                {**params, "candidates_scored": naive_items}, reference="propose_one_frame", items=1, repeats=1)]
+          if device.type == "cpu" else []),  # the per-candidate loop: minutes of kernel launches on a GPU
         Case(_GROUP, "bare_grid_sample", lambda: F.grid_sample(bare_input, bare_grid, align_corners=False),
              {"samples": samples}, items=samples, repeats=5),
         Case(_GROUP, "crop_stage", lambda: crop_views(images, det.rig, flat, extents, (h, w),

@@ -1,15 +1,14 @@
-"""How ``Detector.propose`` grows, CPU: one frame, 7 limbs, the default config, against the number of cameras (2, 4,
-8, 12, 16 on the built-in ring at 640x480), the candidates scored per limb (512 to 8,192, ``max_candidates``, with
-``n_rays`` scaled alike so that the search finds them) and the image size (320x240 to 1920x1080, 4 cameras). One
-model: the detector benchmark's (4 cameras at 640x480, frames 0-499 of subject 0), moved to each rig by
-``runner.detector_for`` (the view-relative models; a silhouette model fitted on the rig's own background frames, as
-``fit`` makes it, for every point including the training rig's, so that each point's silhouettes come alike); frame
-550 of the capture that rig sees. Each axis is a table (ratio: time / the smallest point's) and a metric: the fitted
-exponent (least-squares slope of log time against log size, from the table's own runs), each point's median, the
-peak memory of one call (tensor bytes: ``torch.cuda.max_memory_allocated`` on a GPU; on the CPU the running sum of
-the allocations and frees that ``torch.profiler`` records with ``profile_memory=True``), and what the points took
-to set up (the background fit of each new rig) or found (candidates scored per limb).
-"""
+"""How ``Detector.propose`` grows, on the CPU (or ``--device cuda``): one frame, 7 limbs, the default config, against
+the number of cameras (2, 4, 8, 12, 16 on the built-in ring at 640x480), the candidates scored per limb (512 to 8,192,
+``max_candidates``, with ``n_rays`` scaled alike so that the search finds them) and the image size (320x240 to
+1920x1080, 4 cameras). One model: the detector benchmark's (4 cameras at 640x480, frames 0-499 of subject 0), moved to
+each rig by ``runner.detector_for`` (the view-relative models; a silhouette model fitted on the rig's own background
+frames, as ``fit`` makes it, for every point including the training rig's, so that each point's silhouettes come alike);
+frame 550 of the capture that rig sees. Each axis is a table (ratio: time / the smallest point's) and a metric: the
+fitted exponent (least-squares slope of log time against log size, from the table's own runs), each point's median, the
+peak memory of one call (tensor bytes: ``torch.cuda.max_memory_allocated`` on a GPU; on the CPU the running sum of the
+allocations and frees that ``torch.profiler`` records with ``profile_memory=True``), and what the points took to set up
+(the background fit of each new rig) or found (candidates scored per limb)."""
 
 from __future__ import annotations
 
@@ -23,7 +22,7 @@ from dataclasses import dataclass, field
 import torch
 
 import limbtorch as lt
-from benchmarks._detector_setup import capture, fitted_detector, stage_inputs
+from benchmarks._detector_setup import bench_device, capture, fitted_detector, stage_inputs
 from benchmarks.harness import Case, Metric
 from limbtorch.training import fit_background
 
@@ -108,10 +107,10 @@ def _slope(sizes: list[float], times: list[float]) -> float:
 
 class _Rigs:
     """The detector moved to the built-in ring of V cameras at (H, W), made once per rig (the 4-camera 640x480 rig
-    serves all three axes)."""
+    serves all three axes): made on the CPU, then moved with its frame to ``device`` (``--device``)."""
 
-    def __init__(self, det: lt.Detector) -> None:
-        self.det = det
+    def __init__(self, det: lt.Detector, device: torch.device) -> None:
+        self.det, self.device = det, device
         self.made: dict[tuple[int, int, int], tuple[lt.Detector, torch.Tensor, dict]] = {}
 
     def __call__(self, views: int, size: tuple[int, int]) -> tuple[lt.Detector, torch.Tensor, dict]:
@@ -125,7 +124,8 @@ class _Rigs:
             moved = lt.runner.detector_for(self.det, cap)
             if moved is self.det:  # the training cameras: a silhouette model fitted as on the others
                 moved = self.det.with_background(fit_background(cap, self.det.config))
-            self.made[key] = moved, cap.frames([_FRAME]).to(rig.device), {"move_s": time.perf_counter() - start}
+            self.made[key] = (moved.to(self.device), cap.frames([_FRAME]).to(self.device),
+                              {"move_s": time.perf_counter() - start})
         return self.made[key]
 
 
@@ -183,7 +183,8 @@ def _size_points(rigs: _Rigs, quick: bool) -> list[_Point]:
 
 def cases(quick: bool) -> list[Case | Metric]:
     """One table and one metric per axis: cameras, candidates per limb, image size."""
-    rigs = _Rigs(fitted_detector(capture(seed=0), range(500), lt.DetectorConfig(), "seed0-600"))  # bm_detector's
+    rigs = _Rigs(fitted_detector(capture(seed=0), range(500), lt.DetectorConfig(), "seed0-600"),  # bm_detector's
+                 bench_device())
     cameras, candidates, sizes = _camera_points(rigs, quick), _candidate_points(rigs, quick), _size_points(rigs, quick)
 
     def camera_ratio(medians: list[float]) -> dict[str, float | str]:

@@ -238,15 +238,22 @@ def collect_environment() -> dict[str, Any]:
         "cores": cores, "usable_cores": usable, "python": platform.python_version(),
         "torch": torch.__version__, "kornia": _version("kornia"), "numpy": np.__version__,
         "opencv": _version("cv2"), "torch_threads": torch.get_num_threads(), "opencv_threads": cv2_threads,
-        "device": device, "git_commit": commit, "git_dirty": bool(status) if status is not None else None,
+        "device": device, "bench_device": os.environ.get("LIMBTORCH_BENCH_DEVICE", "cpu"), "git_commit": commit,
+        "git_dirty": bool(status) if status is not None else None,
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def _bench_on(env: dict[str, Any]) -> str:
+    """' (timed on cuda)' when ``--device`` moved the timing groups off the CPU."""
+    where = env.get("bench_device", "cpu")
+    return "" if where == "cpu" else f" (timed on {where})"
 
 
 def _env_line(env: dict[str, Any]) -> str:
     commit = (env.get("git_commit") or "unknown")[:10] + (" (dirty)" if env.get("git_dirty") else "")
     return (f"{env.get('cpu')} ({env.get('usable_cores')}/{env.get('cores')} cores), {env.get('platform')}, "
-            f"device {env.get('device')} · Python {env.get('python')} · torch {env.get('torch')} · "
+            f"device {env.get('device')}{_bench_on(env)} · Python {env.get('python')} · torch {env.get('torch')} · "
             f"kornia {env.get('kornia')} · numpy {env.get('numpy')} · opencv {env.get('opencv')} · "
             f"threads torch {env.get('torch_threads')} / opencv {env.get('opencv_threads')} · "
             f"load average {env.get('load_average_1m')} before / {env.get('load_average_1m_after')} after · "
@@ -379,8 +386,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="Markdown output (default benchmarks/RESULTS.md, or DIR/RESULTS.md with --results-dir)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch and OpenCV intra-op threads (default: torch's own default); recorded")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None,
+                        help="where the detector and scaling groups run (default: cpu); recorded")
     parser.add_argument("--list", action="store_true", help="list the groups and exit")
     args = parser.parse_args(argv)
+    if args.device is not None:
+        if args.device == "cuda" and not torch.cuda.is_available():
+            parser.error("--device cuda: torch sees no CUDA device")
+        os.environ["LIMBTORCH_BENCH_DEVICE"] = args.device  # benchmarks._detector_setup.bench_device reads it
     if args.threads is not None:
         if args.threads < 1:
             parser.error(f"--threads: expected a positive count, got {args.threads}")

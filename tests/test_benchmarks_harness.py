@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
 from benchmarks import harness
 
@@ -125,3 +126,20 @@ def test_host_round_trips_counts_and_puts_the_tensor_methods_back(capture, detec
         _host_round_trips(FailsWhenCounted(), capture.frames([30]))
     assert {name: getattr(torch.Tensor, name) for name in originals} == originals
     assert torch.nonzero.__name__ == "nonzero"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_main_refuses_cuda_without_a_gpu_and_bench_device_reads_the_setting(capsys, monkeypatch) -> None:
+    from benchmarks._detector_setup import bench_device
+
+    with pytest.raises(SystemExit) as info:
+        harness.main(["--device", "cuda", "--list"])
+    assert info.value.code == 2 and "--device cuda" in capsys.readouterr().err
+    monkeypatch.setenv("LIMBTORCH_BENCH_DEVICE", "cpu")
+    assert bench_device() == torch.device("cpu")
+    for bad, match in (("cuda", "no CUDA device"), ("tpu", "'cpu' or 'cuda'")):
+        monkeypatch.setenv("LIMBTORCH_BENCH_DEVICE", bad)
+        with pytest.raises(ValueError, match=match):
+            bench_device()
+    monkeypatch.delenv("LIMBTORCH_BENCH_DEVICE")
+    assert bench_device() == torch.device("cpu")
