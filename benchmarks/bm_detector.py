@@ -52,9 +52,11 @@ def _counts(det, frames) -> dict[str, float | str]:
                            chunk_points=det.config.chunk_points, appearance=det.config.appearance,
                            silhouettes=silhouettes)
     subset = slice(0, 64)
-    looped = score_candidates_loop(det, images, points[:, :, subset], valid[:, :, subset], masks=silhouettes)
+    cpu = det.to("cpu")  # the per-candidate reference runs on the CPU, whatever device the detector is on
+    looped = score_candidates_loop(cpu, images.cpu(), points[:, :, subset].cpu(), valid[:, :, subset].cpu(),
+                                   masks=None if silhouettes is None else silhouettes.cpu())
     ok = torch.isfinite(looped)
-    agree = (batched[:, :, subset][ok] - looped[ok]).abs().max() / looped[ok].abs().max().clamp_min(1)
+    agree = (batched[:, :, subset].cpu()[ok] - looped[ok]).abs().max() / looped[ok].abs().max().clamp_min(1)
     out = {f"scored_{n}": int(c) for n, c in zip(det.limbs, per_limb, strict=True)}
     out.update(min_scored_per_limb=int(per_limb.min()), naive_vs_batched_max_rel_diff=float(agree))
     return out

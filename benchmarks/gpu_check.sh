@@ -11,7 +11,8 @@
 # /tmp/site. For kornia, fetched here with:
 #   python -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl kornia==0.9.2 kornia_rs==0.2.0
-# and run through the device tool as: bash benchmarks/gpu_check.sh   (carry: [".whl"], timeout_s: 600)
+# and run through the device tool as: bash benchmarks/gpu_check.sh   (carry: [".whl"], timeout_s: 480: the
+# steps' own limits sum to 410 s, and a machine's start takes 1-2 of the 15 device minutes, leaving time for a rerun)
 set -uo pipefail
 out="${OUT:-benchmarks/results-cuda}"
 mkdir -p "$out"
@@ -20,19 +21,19 @@ if compgen -G ".whl/*.whl" > /dev/null; then
         || exit 1
     export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 fi
-export PYTHONPATH=".:$PYTHONPATH" PYTHONUNBUFFERED=1
+export PYTHONPATH=".${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 python3 -c "import torch, kornia; assert torch.cuda.is_available(), 'torch sees no CUDA device'; \
 print('torch', torch.__version__, 'on', torch.cuda.get_device_name(0))" || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 status=0
 workers=$(python3 -c "import importlib.util as u; print('-n 8' if u.find_spec('xdist') else '')")
 # shellcheck disable=SC2086  # $workers: no option, or two words
-timeout 240 python3 -m pytest -q -p no:cacheprovider $workers tests > "$out/tests.log" 2>&1 || status=1
+timeout 150 python3 -m pytest -q -p no:cacheprovider $workers tests > "$out/tests.log" 2>&1 || status=1
 tail -5 "$out/tests.log"
-timeout 240 python3 -m benchmarks --threads 4 --device cuda --results-dir "$out" detector > "$out/detector.log" 2>&1 \
+timeout 180 python3 -m benchmarks --threads 8 --device cuda --results-dir "$out" detector > "$out/detector.log" 2>&1 \
     || status=1
 grep -E "detector/(propose|crop|scoring|bare|host)" "$out/detector.log" | cut -c1-160
-timeout 100 python3 -m benchmarks --threads 4 --device cuda --quick --results-dir "$out" scaling \
+timeout 80 python3 -m benchmarks --threads 8 --device cuda --quick --results-dir "$out" scaling \
     > "$out/scaling.log" 2>&1 || status=1
 grep -E "scaling/.*(exponent|ratio_16)" "$out/scaling.log" | cut -c1-200
 exit $status

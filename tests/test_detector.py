@@ -586,3 +586,17 @@ def test_view_relative_scores_do_not_depend_on_camera_order_and_the_composites_d
     assert b.valid[:, 0, 0].all() and float((b.position[:, 0, 0] - a.position[:, 0, 0]).norm()) < 0.05
     with pytest.raises(ValueError, match="appearance='composite' is tied to the training cameras"):
         detector.with_config(appearance="composite").with_rig(permuted_rig)
+
+
+def test_propose_and_score_limbs_run_on_every_device(capture, detector, device):
+    # The detector moved to each available device (cuda too, where torch sees one) proposes there and scores the
+    # same positions as on the CPU (candidates may differ: the draws come from the device's generator).
+    frames = capture.frames([_TRAIN, _TRAIN + 1])
+    moved = detector.to(device)
+    props = moved.propose(frames.to(device))
+    assert props.position.device.type == device.type and props.log_ratio.device.type == device.type
+    assert props.valid[:, :, 0].all() and torch.isfinite(props.log_ratio[:, :, 0]).all()
+    at = detector.propose(frames).position[:, :, :3]  # (B, L, 3, 3) the CPU's top proposals
+    here = moved.score_limbs(frames.to(device), at.to(device))
+    assert here.device.type == device.type
+    torch.testing.assert_close(here.cpu(), detector.score_limbs(frames, at), rtol=1e-4, atol=1e-2)

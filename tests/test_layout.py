@@ -21,7 +21,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("limbtorch.lens",),
     ("limbtorch.cameras",),
     ("limbtorch.body",),
-    ("limbtorch._sampling",),  # the crops' sampling, unchecked (crops and scoring call it)
+    ("limbtorch._sampling",),  # the crops' sampling, unchecked (crops and _scoring call it)
     ("limbtorch.silhouette", "limbtorch.carving", "limbtorch.person", "limbtorch.crops", "limbtorch.eigen",
      "limbtorch.pose", "limbtorch._scoring", "limbtorch.scoring", "limbtorch.proposals"),  # the stages (_scoring:
     # scoring unchecked, for scoring and the detector)
