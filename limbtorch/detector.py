@@ -401,12 +401,10 @@ class Detector:
             vectors = views.permute(1, 2, 3, 0, 4).flatten(3)  # (B, L, K, D)
             posed = composite_proposals(self.limbs, points, scores, models.bank.coefficients(vectors),
                                         models.pose_bank)
-        shift = self._crop_shift_m
-        if shift is None:
+        if self._crop_shift_m is None:
             return posed
-        # the crops were taken off-centre (config.crop_shift): back to the limb's centre along its pose axis
-        return replace(posed, position=torch.addcmul(posed.position, shift[:, None, None].to(posed.axis), posed.axis,
-                                                     value=-1))
+        # the crops were taken off-centre (config.crop_shift): back to the limb's centre, against its pose axis
+        return replace(posed, position=self._crop_points(posed.position, -posed.axis))
 
     @cached_property
     def _crop_shift_m(self) -> Tensor | None:

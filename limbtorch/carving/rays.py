@@ -94,15 +94,15 @@ def _ray_search(masks: Tensor, rig: CameraRig, boxes: Tensor, n_rays: int, step_
                          dirs.permute(3, 0, 1, 2)]).reshape(6, -1)  # (6, B*L*R)
     padded = _padded(masks).flatten(2)  # (B, V, (H+2)*(W+2))
     walk = table.walk if table is not None else _walk_constants(rig)
-    tests = per_ray.to(walk.centres.dtype)  # a float64 rig's steps are tested in float32 (``_walk._test_dtype``)
+    per_ray_test = per_ray.to(walk.centres.dtype)  # a float64 rig's steps are tested in float32 (``_walk._test_dtype``)
     if batched is None:
         batched = rig.device.type != "cpu"
     if (batched and v > 1) or k_of_v:  # one walk of every frame and camera, V views tested per step
         batch, need = _Batch(own, frame, walk.every, walk.centres), min_views - 1 if k_of_v else v - 1
-        found = [_walk_batch(tests, chunks, batch, padded, step_m, need) for _, _, chunks in
+        found = [_walk_batch(per_ray_test, chunks, batch, padded, step_m, need) for _, _, chunks in
                  _groups(count, torch.zeros_like(count), 1, _chunk_steps(rig.device, v))]
     else:
-        found = [_walk_group(tests, chunks, cam, padded[f], step_m, walk)
+        found = [_walk_group(per_ray_test, chunks, cam, padded[f], step_m, walk)
                  for f, cam, chunks in _groups(count, frame * v + own, v)]
     if not found:
         return torch.zeros(0, dtype=torch.int64, device=rig.device), dirs.new_zeros(0, 3)
